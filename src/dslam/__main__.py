@@ -1,0 +1,3 @@
+from dslam.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Datasets and files: the KITTI odometry layout, trajectories, reference data."""
