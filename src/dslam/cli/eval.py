@@ -1,5 +1,267 @@
-"""`dslam eval`: placeholder until its module lands."""
+"""`dslam eval`: trajectory and place-recognition figures from files.
+
+``dslam eval odometry --gt GT.txt --est EST.txt [--align none|origin|se3|sim3]``
+    KITTI t_err / r_err (the official devkit metric), ATE and RPE (evo). Files are KITTI (12 numbers
+    a line, or 13 with a leading frame index) or TUM. ``--align`` (default ``se3``, the usual choice
+    for ATE) is applied to the estimate before every metric. A rigid alignment (none, origin,
+    se3) does not change the KITTI metric, which is then computed on the estimate as given,
+    exactly as the devkit does; ``sim3`` also corrects the scale, and the KITTI metric is then
+    computed on the scale-corrected estimate. The output says which (``kitti_alignment``).
+
+``dslam eval place --descriptors D.npy --poses P.txt [--radius 6] [--exclude 50] [--pairs F]``
+    Loop-closure PR figures (see :mod:`dslam.eval.place` for the protocol). ``D.npy`` is (M, D)
+    float; row k is frame ``D.frames.npy[k]`` when that file exists beside it, else frame k.
+    Ground truth: poses within ``--radius`` metres, or the pair list given by ``--pairs``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+ALIGNMENTS = ("none", "origin", "se3", "sim3")
+
+ODOMETRY_DESCRIPTION = (
+    "KITTI t_err/r_err (the official devkit metric), ATE and RPE (evo) of an estimated trajectory. "
+    "--align (default se3) is applied to the estimate before every metric; rigid alignments leave the "
+    "KITTI metric as the devkit computes it, sim3 also corrects the scale first (kitti_alignment in the output)."
+)
+PLACE_DESCRIPTION = (
+    "Loop-closure PR curve, AUC (step-wise), recall at 100% precision, max F1 and recall@1. Each query "
+    "retrieves its best frame among earlier frames outside the exclusion window; see dslam.eval.place."
+)
 
 
-def register(subparsers):
-    subparsers.add_parser("eval", help="(not yet available)")
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("eval", help="evaluate trajectories (KITTI metric, ATE, RPE) and place recognition")
+    sub = parser.add_subparsers(dest="eval_command", required=True, metavar="WHAT")
+
+    odo = sub.add_parser(
+        "odometry",
+        help="KITTI t_err/r_err, ATE and RPE of an estimated trajectory",
+        description=ODOMETRY_DESCRIPTION,
+    )
+    odo.add_argument("--gt", required=True, type=Path, help="ground-truth trajectory (KITTI or TUM)")
+    odo.add_argument("--est", required=True, type=Path, help="estimated trajectory (KITTI, KITTI with index, or TUM)")
+    odo.add_argument(
+        "--align",
+        choices=ALIGNMENTS,
+        default="se3",
+        help="alignment of the estimate before all metrics (default se3; sim3 for monocular scale)",
+    )
+    odo.add_argument("--rpe-delta", type=float, default=1, help="RPE pair spacing (default 1)")
+    odo.add_argument("--rpe-unit", choices=("frames", "m"), default="frames", help="unit of --rpe-delta")
+    odo.add_argument(
+        "--max-time-diff", type=float, default=0.01, help="seconds; pairing tolerance of TUM timestamps"
+    )
+    odo.add_argument("--json", action="store_true", help="print one JSON object")
+    odo.add_argument("--plot", type=Path, metavar="DIR", help="write figures (PNG + JSON) and the aligned estimate here")
+    odo.set_defaults(func=run_odometry)
+
+    place = sub.add_parser(
+        "place",
+        help="place-recognition PR curve, AUC, recall@100%% precision, max F1, recall@1",
+        description=PLACE_DESCRIPTION,
+    )
+    place.add_argument("--descriptors", required=True, type=Path, help="(M, D) float .npy; frames in D.frames.npy")
+    place.add_argument("--poses", required=True, type=Path, help="poses of the sequence (KITTI or TUM)")
+    place.add_argument("--radius", type=float, default=6.0, help="metres; same place within this distance")
+    place.add_argument("--exclude", type=int, default=50, help="recent frames a query may not match (default 50)")
+    place.add_argument("--pairs", type=Path, help="loop pair list ('query ref' a line) instead of --radius")
+    place.add_argument("--metric", choices=("cosine", "l2"), default="cosine", help="descriptor similarity")
+    place.add_argument("--json", action="store_true", help="print one JSON object")
+    place.add_argument("--plot", type=Path, metavar="DIR", help="write the PR figure (PNG + JSON) here")
+    place.set_defaults(func=run_place)
+
+
+def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    print(title)
+    width = max(len(name) for name, _ in rows)
+    for name, value in rows:
+        print(f"  {name:<{width}}  {value}")
+
+
+def run_odometry(args: argparse.Namespace) -> int:
+    from dslam.data.trajectory import read_trajectory, write_kitti_poses, write_tum
+    from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error
+    from dslam.eval.trajectory import Alignment, align_poses, ate, match_trajectories, rpe
+
+    gt = read_trajectory(args.gt)
+    est = read_trajectory(args.est)
+    matched = match_trajectories(gt, est, max_time_diff_s=args.max_time_diff)
+    alignment = Alignment(args.align)
+    aligned = align_poses(matched.gt_poses, matched.est_poses, alignment)
+
+    # Rigid alignments leave the KITTI metric unchanged: use the estimate as given, like the devkit.
+    kitti_alignment = "sim3" if alignment is Alignment.SIM3 else "none"
+    kitti_est = aligned.est_poses_aligned if alignment is Alignment.SIM3 else matched.est_poses
+    try:
+        kitti = kitti_odometry_error(matched.gt_poses, kitti_est)
+        kitti_note = None
+    except NoSegmentsError as err:
+        kitti, kitti_note = None, str(err)
+    ate_result = ate(matched.gt_poses, matched.est_poses, alignment)
+    rpe_result = rpe(matched.gt_poses, matched.est_poses, args.rpe_delta, args.rpe_unit, alignment)
+
+    report = {
+        "gt": str(args.gt),
+        "est": str(args.est),
+        "poses": int(len(matched.gt_poses)),
+        "pairing": matched.method,
+        "alignment": alignment.value,
+        "alignment_scale": aligned.scale,
+        "kitti_alignment": kitti_alignment,
+        "t_err_pct": kitti.t_err_pct if kitti else None,
+        "r_err_deg_per_100m": kitti.r_err_deg_per_100m if kitti else None,
+        "segments": kitti.segments if kitti else 0,
+        "per_length": [row.to_dict() for row in kitti.per_length] if kitti else [],
+        "ate_m": ate_result.rmse_m,
+        "ate": ate_result.to_dict(),
+        "rpe": rpe_result.to_dict(),
+    }
+    if kitti_note:
+        report["kitti_note"] = kitti_note
+    if matched.method != "rows":
+        report["pairing_note"] = (
+            f"poses paired by {matched.method.replace('_', ' ')}; KITTI segments start every 10 paired rows"
+        )
+
+    if args.plot:
+        from dslam.eval.plots import save_json, save_per_length_figure, save_trajectory_figure
+
+        out = Path(args.plot)
+        label = f"estimate ({alignment.value})"
+        files = {"trajectory": save_trajectory_figure(out / "trajectory.png", {label: aligned.est_poses_aligned}, matched.gt_poses)}
+        if kitti:
+            files["per_length"] = save_per_length_figure(
+                out / "per_length_errors.png", {"estimate": kitti}, title=f"KITTI errors (alignment {kitti_alignment})"
+            )
+        if est.timestamps is not None:
+            files["est_aligned"] = write_tum(out / "est_aligned.txt", aligned.est_poses_aligned, est.timestamps[matched.est_rows])
+        else:
+            files["est_aligned"] = write_kitti_poses(out / "est_aligned.txt", aligned.est_poses_aligned, est.frame_indices)
+        report["files"] = {key: str(path) for key, path in files.items()}
+        save_json(out / "odometry.json", report)
+
+    if args.json:
+        print(json.dumps(report, allow_nan=False))
+        return 0
+    rows = []
+    if kitti:
+        rows += [
+            ("KITTI t_err", f"{kitti.t_err_pct:.3f} %  ({kitti.segments} segments, alignment {kitti_alignment})"),
+            ("KITTI r_err", f"{kitti.r_err_deg_per_100m:.3f} deg/100 m"),
+        ]
+    else:
+        rows.append(("KITTI t_err/r_err", f"n/a: {kitti_note}"))
+    rows += [
+        ("ATE rmse", f"{ate_result.rmse_m:.3f} m  (mean {ate_result.stats_m.mean:.3f}, max {ate_result.stats_m.max:.3f})"),
+        (
+            "RPE trans rmse",
+            f"{rpe_result.trans_m.rmse:.4f} m  (delta {rpe_result.delta:g} {rpe_result.delta_unit}, {rpe_result.pairs} pairs)",
+        ),
+        ("RPE rot rmse", f"{rpe_result.rot_deg.rmse:.4f} deg"),
+    ]
+    _print_table(
+        f"{args.est} vs {args.gt}: {report['poses']} poses paired by {matched.method}, "
+        f"alignment {alignment.value} (scale {aligned.scale:.4f})",
+        rows,
+    )
+    if kitti:
+        print("  per length:  length_m  segments  t_err_%  r_err_deg/100m")
+        for row in kitti.per_length:
+            print(f"              {row.length_m:8.0f}  {row.segments:8d}  {row.t_err_pct:7.3f}  {row.r_err_deg_per_100m:14.3f}")
+    return 0
+
+
+def _load_descriptors(path: Path):
+    import numpy as np
+
+    if not path.is_file():
+        raise FileNotFoundError(f"descriptor file not found: {path}")
+    try:
+        descriptors = np.load(path, allow_pickle=False)
+    except ValueError as err:
+        raise ValueError(f"{path}: not a numpy .npy array ({err})") from None
+    if descriptors.ndim != 2 or 0 in descriptors.shape:
+        raise ValueError(f"{path}: descriptors must be a non-empty (M, D) array, got shape {descriptors.shape}")
+    if not np.issubdtype(descriptors.dtype, np.floating):
+        raise ValueError(f"{path}: descriptors must be floating point, got {descriptors.dtype}")
+    finite = np.isfinite(descriptors).all(axis=1)
+    if not finite.all():
+        raise ValueError(f"{path}: descriptor row {int(np.flatnonzero(~finite)[0])} contains NaN or inf")
+
+    frames_path = path.with_suffix(".frames.npy")
+    if not frames_path.is_file():
+        return descriptors, np.arange(len(descriptors)), None
+    try:
+        frames = np.load(frames_path, allow_pickle=False)
+    except ValueError as err:
+        raise ValueError(f"{frames_path}: not a numpy .npy array ({err})") from None
+    if frames.shape != (len(descriptors),):
+        raise ValueError(
+            f"{frames_path}: {len(descriptors)} descriptors in {path.name} but frame indices of shape {frames.shape}"
+        )
+    if not np.issubdtype(frames.dtype, np.integer):
+        raise ValueError(f"{frames_path}: frame indices must be integers, got {frames.dtype}")
+    return descriptors, frames.astype(np.int64), frames_path
+
+
+def run_place(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from dslam.data.trajectory import read_trajectory
+    from dslam.eval.place import (
+        LoopGroundTruth,
+        evaluate_place_recognition,
+        loop_ground_truth_from_positions,
+        read_loop_pairs,
+    )
+
+    descriptors, frames, frames_path = _load_descriptors(args.descriptors)
+    poses = read_trajectory(args.poses)
+    frame_ids = poses.frame_indices if poses.frame_indices is not None else np.arange(len(poses))
+    if np.any(np.diff(frame_ids) <= 0):
+        raise ValueError(f"{args.poses}: frame indices must increase from line to line")
+    known = np.isin(frames, frame_ids)
+    if not known.all():
+        bad = int(frames[~known][0])
+        raise ValueError(
+            f"{frames_path or args.descriptors}: frame {bad} is not among the {len(poses)} poses of {args.poses} "
+            f"(frames {int(frame_ids[0])}..{int(frame_ids[-1])})"
+        )
+    if args.pairs:
+        truth = read_loop_pairs(args.pairs)
+    else:
+        by_row = loop_ground_truth_from_positions(poses.positions_xyz, radius_m=args.radius)
+        truth = LoopGroundTruth.from_pairs(frame_ids[by_row.pairs], source=by_row.source)
+    result = evaluate_place_recognition(descriptors, frames, truth, exclude_frames=args.exclude, metric=args.metric)
+
+    report = {
+        "descriptors": str(args.descriptors),
+        "frames": str(frames_path) if frames_path else "rows are frames 0..M-1",
+        "poses": str(args.poses),
+        "descriptor_count": int(len(descriptors)),
+        "descriptor_dim": int(descriptors.shape[1]),
+        **result.to_dict(),
+    }
+    if args.plot:
+        from dslam.eval.plots import save_pr_figure
+
+        label = args.descriptors.stem
+        report["files"] = {"pr_curve": str(save_pr_figure(Path(args.plot) / "pr_curve.png", {label: result}))}
+
+    if args.json:
+        print(json.dumps(report, allow_nan=False))
+        return 0
+    _print_table(
+        f"{args.descriptors}: {result.queries} queries, {result.positives} with a true loop "
+        f"(ground truth: {result.ground_truth}; exclusion {result.exclude_frames} frames; {result.metric})",
+        [
+            ("AUC (step-wise)", f"{result.auc:.4f}"),
+            ("recall @ 100% precision", f"{result.recall_at_100_precision:.4f}"),
+            ("max F1", f"{result.max_f1:.4f}"),
+            ("recall@1", f"{result.recall_at_1:.4f}"),
+        ],
+    )
+    return 0
