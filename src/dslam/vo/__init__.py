@@ -1,0 +1,1 @@
+"""Visual odometry baselines that need no learned model (the CNN odometry lives in ``models``)."""
