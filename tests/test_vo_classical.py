@@ -143,7 +143,8 @@ def test_refine_disparities_finds_sub_pixel_shifts():
     right = cv2.warpAffine(texture, shift, (640, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     points = np.stack([rng.uniform(60, 600, 50), rng.uniform(20, 220, 50)], axis=1)
     coarse = np.full(50, 12.0)
-    refined = refine_disparities(texture.astype(np.uint8), np.clip(right, 0, 255).astype(np.uint8), points, coarse, 5, 2)
+    left_gray, right_gray = texture.astype(np.uint8), np.clip(right, 0, 255).astype(np.uint8)
+    refined = refine_disparities(left_gray, right_gray, points, coarse, half_window=5, search_px=2)
     assert np.all(np.isfinite(refined))
     assert np.median(np.abs(refined - true_disparity)) < 0.15
 

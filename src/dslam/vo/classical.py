@@ -121,7 +121,9 @@ class ClassicalVOConfig:
 
     def __post_init__(self) -> None:
         if self.essential_method not in ESSENTIAL_METHODS:
-            raise ValueError(f"essential_method must be one of {sorted(ESSENTIAL_METHODS)}, got {self.essential_method!r}")
+            raise ValueError(
+                f"essential_method must be one of {sorted(ESSENTIAL_METHODS)}, got {self.essential_method!r}"
+            )
         if self.scale_method not in SCALE_METHODS:
             raise ValueError(f"scale_method must be one of {SCALE_METHODS}, got {self.scale_method!r}")
 
@@ -189,18 +191,16 @@ def _gray(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an (H, W) or (H, W, 3) uint8 image, got shape {image.shape}")
 
 
-def match_descriptors(
-    query: np.ndarray, train: np.ndarray, ratio: float, max_hamming: int, mask: np.ndarray | None = None
-) -> np.ndarray:
+def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_hamming: int) -> np.ndarray:
     """(M, 2) int index pairs ``(query_i, train_j)`` of ORB descriptors that pass the ratio test.
 
-    ``query`` (Nq, 32) and ``train`` (Nt, 32) uint8; ``mask`` (Nq, Nt) uint8 limits the candidates
-    (e.g. to the same image row). A query with a single candidate is kept if within ``max_hamming``.
+    ``query`` (Nq, 32) and ``train`` (Nt, 32) uint8, compared exhaustively (OpenCV's brute-force
+    matcher); the best match must be within ``max_hamming`` and below ``ratio`` times the second.
     """
     if len(query) == 0 or len(train) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    candidates = matcher.knnMatch(query, train, k=2, mask=mask) if mask is not None else matcher.knnMatch(query, train, k=2)
+    candidates = matcher.knnMatch(query, train, k=2)
     pairs = []
     for found in candidates:
         if not found or found[0].distance > max_hamming:
@@ -264,7 +264,10 @@ def refine_disparities(
     left_patch = left_gray[rows, cols].astype(np.int32)
     shifts = np.arange(-search_px, search_px + 1)
     costs = np.stack(
-        [np.abs(left_patch - right_gray[rows, cols - (d0 + shift)[:, None, None]]).sum(axis=(1, 2)) for shift in shifts],
+        [
+            np.abs(left_patch - right_gray[rows, cols - (d0 + shift)[:, None, None]]).sum(axis=(1, 2))
+            for shift in shifts
+        ],
         axis=1,
     ).astype(np.float64)  # (M, 2 search + 1), cost of disparity d0 + shift
     best = np.argmin(costs, axis=1)
@@ -503,7 +506,12 @@ class ClassicalVO:
         keypoints, descriptors = self._orb.detectAndCompute(gray, None)
         if descriptors is None:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8))
-        return Features(np.array([kp.pt for kp in keypoints], dtype=np.float32), descriptors)
+        points = np.array([kp.pt for kp in keypoints], dtype=np.float32)
+        # OpenCV reports a keypoint found at pyramid level L as its level-L pixel times the level's
+        # scale s; with pixel centres at integers that pixel's centre sits at (x_L + 0.5) s - 0.5
+        # in the full image, i.e. 0.5 (s - 1) further right and down (1.3 px at level 7).
+        level_scale = self._orb.getScaleFactor() ** np.array([kp.octave for kp in keypoints], dtype=np.float32)
+        return Features(points + 0.5 * (level_scale[:, None] - 1.0), descriptors)
 
     def step(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Add the next stereo pair; returns ``prev_from_curr`` (4, 4) and appends a :class:`StepInfo`."""
@@ -548,7 +556,9 @@ class ClassicalVO:
             scale, n_points = scale_from_depth_ratio(depth_stereo, motion.depth_prev, motion.parallax_deg, config)
         agreement = float("nan")
         if np.isfinite(scale):
-            errors = reprojection_errors_px(points_prev_cam, points_curr[stereo], rotation, scale * direction, self.camera)
+            errors = reprojection_errors_px(
+                points_prev_cam, points_curr[stereo], rotation, scale * direction, self.camera
+            )
             agreement = float(np.mean(errors < config.scale_inlier_px))
         if np.isfinite(agreement) and agreement < config.min_agreement:
             # The stereo points contradict the essential matrix: repeat the previous motion.
