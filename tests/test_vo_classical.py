@@ -149,11 +149,13 @@ def test_refine_disparities_finds_sub_pixel_shifts():
     assert np.median(np.abs(refined - true_disparity)) < 0.15
 
 
-def test_classical_vo_step_on_rendered_views():
-    """Whole step on images: textured patches at random 3-D points seen by a stereo pair twice."""
-    baseline = 0.5
-    points_prev = _scene(seed=8, count=200)
-    rng = np.random.default_rng(9)
+BASELINE_M = 0.5
+
+
+def _renderer(seed: int):
+    """Images of textured patches at random 3-D points: ``render(cam_from_prev) -> (H, W) uint8``."""
+    points_prev = _scene(seed=seed, count=200)
+    rng = np.random.default_rng(seed + 1)
     half = 8  # 17x17 patches: big enough for ORB's descriptors to see mostly one patch
     patches = rng.integers(0, 256, size=(len(points_prev), 2 * half + 1, 2 * half + 1), dtype=np.uint8)
 
@@ -167,9 +169,18 @@ def test_classical_vo_step_on_rendered_views():
                 image[v - half : v + half + 1, u - half : u + half + 1] = patches[index]
         return image
 
-    right_from_left = se3(translation=[-baseline, 0.0, 0.0])
+    return render
+
+
+RIGHT_FROM_LEFT = se3(translation=[-BASELINE_M, 0.0, 0.0])
+
+
+def test_classical_vo_step_on_rendered_views():
+    """Whole step on images: textured patches at random 3-D points seen by a stereo pair twice."""
+    render = _renderer(seed=8)
+    right_from_left = RIGHT_FROM_LEFT
     curr_from_prev = se3_inverse(PREV_FROM_CURR)
-    vo = ClassicalVO(CAMERA, baseline, ClassicalVOConfig())
+    vo = ClassicalVO(CAMERA, BASELINE_M, ClassicalVOConfig())
     first = vo.step(render(np.eye(4)), render(right_from_left))
     np.testing.assert_array_equal(first, np.eye(4))
     estimate = vo.step(render(curr_from_prev), render(right_from_left @ curr_from_prev))
@@ -179,9 +190,29 @@ def test_classical_vo_step_on_rendered_views():
     assert np.linalg.norm(error[:3, 3]) < 0.03 * np.linalg.norm(PREV_FROM_CURR[:3, 3])
 
 
+def test_failed_step_repeats_the_previous_motion():
+    render = _renderer(seed=8)
+    curr_from_prev = se3_inverse(PREV_FROM_CURR)
+    vo = ClassicalVO(CAMERA, BASELINE_M, ClassicalVOConfig())
+    vo.step(render(np.eye(4)), render(RIGHT_FROM_LEFT))
+    good = vo.step(render(curr_from_prev), render(RIGHT_FROM_LEFT @ curr_from_prev))
+    blank = np.full((CAMERA.height, CAMERA.width), 128, dtype=np.uint8)  # nothing to match
+    repeated = vo.step(blank, blank)
+    np.testing.assert_array_equal(repeated, good)
+    assert vo.history[-1].status is StepStatus.MOTION_FALLBACK and vo.n_failures == 1
+    vo.step(render(np.eye(4)), render(RIGHT_FROM_LEFT))  # from a blank image: a second failure
+    assert vo.n_failures == 2
+    # The same view again: standing still, identity, not a failure.
+    still = vo.step(render(np.eye(4)), render(RIGHT_FROM_LEFT))
+    np.testing.assert_array_equal(still, np.eye(4))
+    assert vo.history[-1].status is StepStatus.STILL and vo.n_failures == 2
+
+
 def test_config_refuses_unknown_methods():
     with pytest.raises(ValueError, match="essential_method"):
         ClassicalVOConfig(essential_method="eight_point")
+    with pytest.raises(ValueError, match="retry_essential_method"):
+        ClassicalVOConfig(retry_essential_method="guess")
     with pytest.raises(ValueError, match="scale_method"):
         ClassicalVOConfig(scale_method="guess")
     with pytest.raises(ValueError, match="baseline"):
@@ -205,5 +236,5 @@ def test_real_kitti_snippet_tracks_ground_truth():
     assert est_length == pytest.approx(path_length, rel=0.10)
     final_error = np.linalg.norm(result.world_from_cam[-1, :3, 3] - truth[-1, :3, 3])
     assert final_error < 0.05 * path_length
-    assert result.n_failures <= 5
+    assert result.n_failures <= 3
     assert np.all(result.step_time_ms[1:] > 0)

@@ -17,7 +17,8 @@ Each step relates the previous left image to the current one:
    ``Z_stereo / z_mono`` over the points triangulated from the monocular pair (with a parallax
    threshold), the textbook recipe; it is biased upward by that threshold (see the benchmark).
 5. The same reprojection check verifies the motion: if too few stereo points agree with it
-   (``min_agreement``), the essential matrix is taken to be wrong.
+   (``min_agreement``), the essential matrix is taken to be wrong and a second estimator
+   (``retry_essential_method``, LMedS) is tried.
 
 When a step fails, the motion falls back to constant velocity: without a usable essential matrix
 (or one the stereo points contradict) the previous step's motion is repeated; with a good motion
@@ -81,6 +82,10 @@ class ClassicalVOConfig:
     max_hamming : largest accepted Hamming distance of a match (ORB descriptors have 256 bits).
     essential_method : robust estimator of the essential matrix, a key of :data:`ESSENTIAL_METHODS`
         (plain RANSAC gave 4x larger rotation errors on KITTI 06 than USAC "accurate").
+    retry_essential_method : estimator tried when the stereo points contradict the first one's
+        motion, or ``None``. On KITTI 06 USAC twice preferred a wrong motion (5 degrees of
+        rotation, translation sideways) that explained more matches than the true one, the
+        ambiguity of forward motion among distant points; LMedS found the true one.
     ransac_threshold_px : epipolar distance of an inlier for the essential matrix.
     ransac_confidence : confidence of the robust estimator.
     min_inliers : fewest essential-matrix inliers (after the cheirality test) for a usable motion.
@@ -103,6 +108,7 @@ class ClassicalVOConfig:
     ratio: float = 0.8
     max_hamming: int = 64
     essential_method: str = "usac_accurate"
+    retry_essential_method: str | None = "lmeds"
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.999
     min_inliers: int = 30
@@ -120,6 +126,11 @@ class ClassicalVOConfig:
     max_step_m: float = 5.0
 
     def __post_init__(self) -> None:
+        if self.retry_essential_method is not None and self.retry_essential_method not in ESSENTIAL_METHODS:
+            raise ValueError(
+                f"retry_essential_method must be None or one of {sorted(ESSENTIAL_METHODS)}, "
+                f"got {self.retry_essential_method!r}"
+            )
         if self.essential_method not in ESSENTIAL_METHODS:
             raise ValueError(
                 f"essential_method must be one of {sorted(ESSENTIAL_METHODS)}, got {self.essential_method!r}"
@@ -144,8 +155,9 @@ class StepStatus(enum.Enum):
 
 @dataclass(frozen=True)
 class StepInfo:
-    """What one :meth:`ClassicalVO.step` did: status, match counts, the scale it chose (m), and the
-    fraction of stereo points that agree with the motion."""
+    """What one :meth:`ClassicalVO.step` did: status, match counts, the scale it chose (m), the
+    fraction of stereo points that agree with the motion, and whether the motion came from
+    ``retry_essential_method`` after the first estimator's was rejected."""
 
     status: StepStatus
     n_matches: int = 0
@@ -153,6 +165,7 @@ class StepInfo:
     n_scale_points: int = 0
     scale_m: float = float("nan")
     agreement: float = float("nan")
+    retried: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,12 +349,17 @@ def stereo_depths(
 
 
 def essential_motion(
-    points_prev: np.ndarray, points_curr: np.ndarray, camera: PinholeCamera, config: ClassicalVOConfig
+    points_prev: np.ndarray,
+    points_curr: np.ndarray,
+    camera: PinholeCamera,
+    config: ClassicalVOConfig,
+    method: str | None = None,
 ) -> EssentialMotion | None:
     """Rotation and translation direction from (M, 2) matched pixels, or ``None`` if it fails.
 
-    Fails when there are fewer than ``config.min_inliers`` matches or RANSAC inliers that pass the
-    cheirality test.
+    ``method`` is a key of :data:`ESSENTIAL_METHODS` (default ``config.essential_method``). Fails
+    when there are fewer than ``config.min_inliers`` matches or inliers that pass the cheirality
+    test.
     """
     if len(points_prev) < max(config.min_inliers, 5):
         return None
@@ -352,7 +370,7 @@ def essential_motion(
         prev,
         curr,
         K,
-        method=ESSENTIAL_METHODS[config.essential_method],
+        method=ESSENTIAL_METHODS[method or config.essential_method],
         prob=config.ransac_confidence,
         threshold=config.ransac_threshold_px,
     )
@@ -540,11 +558,38 @@ class ClassicalVO:
             flow = np.median(np.linalg.norm(points_curr - points_prev, axis=1))
             if flow < config.still_flow_px:
                 return np.eye(4), StepInfo(StepStatus.STILL, n_matches)
-        motion = essential_motion(points_prev, points_curr, self.camera, config)
-        if motion is None:
-            return self._last_prev_from_curr, StepInfo(StepStatus.MOTION_FALLBACK, n_matches)
-        n_inliers = int(motion.inliers.sum())
         depth_stereo = prev_depths[pairs[:, 0]]
+        methods = [config.essential_method]
+        if config.retry_essential_method not in (None, config.essential_method):
+            methods.append(config.retry_essential_method)
+        info = StepInfo(StepStatus.MOTION_FALLBACK, n_matches)
+        for attempt, method in enumerate(methods):
+            motion = essential_motion(points_prev, points_curr, self.camera, config, method)
+            if motion is None:
+                continue
+            scale, n_points, agreement = self._scale(motion, points_prev, points_curr, depth_stereo)
+            n_inliers = int(motion.inliers.sum())
+            if agreement < config.min_agreement:  # the stereo points contradict this motion
+                info = StepInfo(StepStatus.MOTION_FALLBACK, n_matches, n_inliers, n_points, scale, agreement)
+                continue
+            status = StepStatus.OK
+            if not 0.0 < scale <= config.max_step_m:  # also catches nan
+                status = StepStatus.SCALE_FALLBACK
+                scale = float(np.linalg.norm(self._last_prev_from_curr[:3, 3]))
+            curr_from_prev = se3(motion.curr_from_prev_rotation, scale * motion.curr_from_prev_direction)
+            info = StepInfo(status, n_matches, n_inliers, n_points, scale, agreement, retried=attempt > 0)
+            return se3_inverse(curr_from_prev), info
+        return self._last_prev_from_curr, info  # constant velocity
+
+    def _scale(
+        self, motion: EssentialMotion, points_prev: np.ndarray, points_curr: np.ndarray, depth_stereo: np.ndarray
+    ) -> tuple[float, int, float]:
+        """``(scale_m, n_points, agreement)`` of a motion from the previous frame's stereo depths.
+
+        ``agreement`` is the fraction of the stereo points among the inliers that reproject within
+        ``scale_inlier_px`` at that scale; ``nan`` (with the scale) when there is no scale.
+        """
+        config = self.config
         stereo = motion.inliers & np.isfinite(depth_stereo)
         points_prev_cam = self.camera.backproject(points_prev[stereo], depth_stereo[stereo])
         rotation, direction = motion.curr_from_prev_rotation, motion.curr_from_prev_direction
@@ -554,22 +599,10 @@ class ClassicalVO:
             )
         else:
             scale, n_points = scale_from_depth_ratio(depth_stereo, motion.depth_prev, motion.parallax_deg, config)
-        agreement = float("nan")
-        if np.isfinite(scale):
-            errors = reprojection_errors_px(
-                points_prev_cam, points_curr[stereo], rotation, scale * direction, self.camera
-            )
-            agreement = float(np.mean(errors < config.scale_inlier_px))
-        if np.isfinite(agreement) and agreement < config.min_agreement:
-            # The stereo points contradict the essential matrix: repeat the previous motion.
-            info = StepInfo(StepStatus.MOTION_FALLBACK, n_matches, n_inliers, n_points, scale, agreement)
-            return self._last_prev_from_curr, info
-        status = StepStatus.OK
-        if not 0.0 < scale <= config.max_step_m:  # also catches nan
-            status = StepStatus.SCALE_FALLBACK
-            scale = float(np.linalg.norm(self._last_prev_from_curr[:3, 3]))
-        curr_from_prev = se3(rotation, scale * direction)
-        return se3_inverse(curr_from_prev), StepInfo(status, n_matches, n_inliers, n_points, scale, agreement)
+        if not np.isfinite(scale):
+            return scale, n_points, float("nan")
+        errors = reprojection_errors_px(points_prev_cam, points_curr[stereo], rotation, scale * direction, self.camera)
+        return scale, n_points, float(np.mean(errors < config.scale_inlier_px))
 
 
 @dataclass(frozen=True, eq=False)
