@@ -8,14 +8,16 @@ Each step relates the previous left image to the current one:
    (``cv2.findEssentialMat``, USAC "accurate" by default) and its decomposition with the
    cheirality test (``cv2.recoverPose``). Monocular geometry cannot give the translation's length.
 4. **The scale comes from stereo triangulation.** Every left feature of a frame is matched to a
-   right feature on the same rectified row, giving a metric point ``Z = fx * baseline / disparity``.
-   The scale ``s`` of the unit translation is the one at which the stereo points of the previous
-   frame, moved by ``(R, s t)``, land on their matches in the current image: each point gives its
-   own ``s_i`` in closed form, the robust estimate is their weighted median (weights: how well a
-   point constrains ``s``; points near the epipole barely do), refined by least squares over the
-   points within ``scale_inlier_px``. ``scale_method="depth_ratio"`` instead takes the median of
+   right feature on the same rectified row; block matching refines the disparity to sub-pixel,
+   giving a metric point ``Z = fx * baseline / disparity``. The scale ``s`` of the unit
+   translation is the one at which the stereo points of the previous frame, moved by
+   ``(R, s t)``, land on their matches in the current image: each point gives its own ``s_i`` in
+   closed form, the robust estimate is their weighted median (weights: how well a point
+   constrains ``s``; points near the epipole barely do), refined by least squares over the points
+   within ``scale_inlier_px``. ``scale_method="depth_ratio"`` instead takes the median of
    ``Z_stereo / z_mono`` over the points triangulated from the monocular pair (with a parallax
-   threshold), the textbook recipe; it is biased upward by that threshold (see the benchmark).
+   threshold), the textbook recipe; on KITTI 06 it made the path about 1 % longer
+   (``benchmarks/bench_vo_classical.py``).
 5. The same reprojection check verifies the motion: if too few stereo points agree with it
    (``min_agreement``), the essential matrix is taken to be wrong and a second estimator
    (``retry_essential_method``, LMedS) is tried.
