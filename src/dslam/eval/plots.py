@@ -23,10 +23,12 @@ from dslam.eval.place import PlaceResult
 __all__ = [
     "plot_per_length_errors",
     "plot_pr_curves",
+    "plot_stereo_depth",
     "plot_trajectories_top_down",
     "save_json",
     "save_per_length_figure",
     "save_pr_figure",
+    "save_stereo_figure",
     "save_trajectory_figure",
 ]
 
@@ -64,20 +66,31 @@ def _positions(poses_or_positions: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected (N, 4, 4) poses or (N, 3) positions, got shape {array.shape}")
 
 
+def _ground_truth_items(
+    ground_truth: np.ndarray | Mapping[str, np.ndarray] | None, label: str
+) -> list[tuple[str, np.ndarray]]:
+    if ground_truth is None:
+        return []
+    if isinstance(ground_truth, Mapping):
+        return list(ground_truth.items())
+    return [(label, ground_truth)]
+
+
 def plot_trajectories_top_down(
     ax,
     trajectories: Mapping[str, np.ndarray],
-    ground_truth: np.ndarray | None = None,
+    ground_truth: np.ndarray | Mapping[str, np.ndarray] | None = None,
     ground_truth_label: str = "ground truth",
 ) -> None:
     """Draw trajectories in the x-z plane (KITTI top-down view) with a start marker each.
 
     ``trajectories`` maps a label (e.g. a robot's name) to (N, 4, 4) ``world_from_cam`` poses or
-    (N, 3) positions; ``ground_truth`` is drawn dashed in black.
+    (N, 3) positions; ``ground_truth`` (one trajectory, or a mapping label -> trajectory for
+    several robots) is drawn dashed in black.
     """
-    if ground_truth is not None:
-        xyz = _positions(ground_truth)
-        ax.plot(xyz[:, 0], xyz[:, 2], "--", color="black", linewidth=1.0, label=ground_truth_label)
+    for label, truth in _ground_truth_items(ground_truth, ground_truth_label):
+        xyz = _positions(truth)
+        ax.plot(xyz[:, 0], xyz[:, 2], "--", color="black", linewidth=1.0, label=label)
         ax.plot(xyz[0, 0], xyz[0, 2], "ks", markersize=6)
     for label, poses in trajectories.items():
         xyz = _positions(poses)
@@ -136,7 +149,7 @@ def _save(fig, path: Path, data: Mapping) -> Path:
 def save_trajectory_figure(
     path: str | Path,
     trajectories: Mapping[str, np.ndarray],
-    ground_truth: np.ndarray | None = None,
+    ground_truth: np.ndarray | Mapping[str, np.ndarray] | None = None,
     title: str | None = None,
 ) -> Path:
     """Save a top-down trajectory figure at ``path`` and its positions (x, z) as JSON beside it."""
@@ -150,7 +163,9 @@ def save_trajectory_figure(
         "trajectories": {label: _positions(p)[:, [0, 2]] for label, p in trajectories.items()},
     }
     if ground_truth is not None:
-        data["ground_truth"] = _positions(ground_truth)[:, [0, 2]]
+        data["ground_truth"] = {
+            label: _positions(truth)[:, [0, 2]] for label, truth in _ground_truth_items(ground_truth, "ground truth")
+        }
     return _save(fig, path, data)
 
 
@@ -172,3 +187,36 @@ def save_pr_figure(path: str | Path, results: Mapping[str, PlaceResult], title: 
     if title:
         ax.set_title(title)
     return _save(fig, path, {label: r.to_dict(curve=True) for label, r in results.items()})
+
+
+def plot_stereo_depth(axes, left: np.ndarray, right: np.ndarray, depth_m: np.ndarray | None, max_depth_m: float = 80.0) -> None:
+    """Draw a stereo pair and its depth on three axes: left, right, depth (inverse-depth colours, 0 = none)."""
+    axes[0].imshow(left)
+    axes[0].set_title("left (image_2)", fontsize="small")
+    axes[1].imshow(right)
+    axes[1].set_title("right (image_3)", fontsize="small")
+    if depth_m is not None:
+        depth = np.asarray(depth_m, dtype=float)
+        inverse = np.where(depth > 0, 1.0 / np.clip(depth, 1e-3, None), 0.0)
+        shown = axes[2].imshow(inverse, cmap="magma", vmin=0.0, vmax=1.0 / 3.0)
+        colorbar = axes[2].figure.colorbar(shown, ax=axes[2], fraction=0.025, pad=0.01)
+        ticks = np.array([3.0, 5.0, 10.0, 20.0, max_depth_m])
+        colorbar.set_ticks(1.0 / ticks, labels=[f"{t:g} m" for t in ticks])
+        axes[2].set_title("ground-truth depth (black: sky)", fontsize="small")
+    for ax in axes:
+        ax.set_axis_off()
+
+
+def save_stereo_figure(path: str | Path, left: np.ndarray, right: np.ndarray, depth_m: np.ndarray | None) -> Path:
+    """Save a stereo pair with its depth (stacked vertically) at ``path``, its depth statistics as JSON."""
+    height, width = np.asarray(left).shape[:2]
+    fig = _new_figure(9, 3 * 9 * height / width + 0.6)
+    axes = fig.subplots(3, 1)
+    plot_stereo_depth(axes, left, right, depth_m)
+    valid = np.asarray(depth_m)[np.asarray(depth_m) > 0] if depth_m is not None else np.zeros(0)
+    data = {
+        "size": [int(width), int(height)],
+        "depth_valid_fraction": float(valid.size / (width * height)) if depth_m is not None else None,
+        "depth_median_m": float(np.median(valid)) if valid.size else None,
+    }
+    return _save(fig, path, data)
