@@ -308,6 +308,10 @@ class KittiSequence:
         (``world_from_origin.txt``, written by the simulator), or ``None``.
     size : (width, height) or None
         The size frames are resized to, or ``None`` for the native size.
+    native_camera : PinholeCamera
+        Left intrinsics at the size of the files (``camera`` when ``size`` is None).
+    left_files, right_files, depth_files : tuple of Path
+        The PNG of each frame (``right_files`` / ``depth_files`` are None when not loaded).
     """
 
     path: Path
