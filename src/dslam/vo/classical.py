@@ -629,12 +629,13 @@ def run_classical_vo(
     sequence: KittiSequence,
     config: ClassicalVOConfig | None = None,
     max_frames: int | None = None,
+    progress: bool = False,
 ) -> ClassicalVOResult:
     """Run :class:`ClassicalVO` over a sequence opened with its right images (``load_right=True``).
 
     The VO tracks the sequence's left camera; its poses are converted to camera 0 with
     ``sequence.cam0_from_left`` so that they compare with ``sequence.poses``. ``max_frames`` limits
-    the run to the first frames.
+    the run to the first frames; ``progress`` shows a tqdm bar.
     """
     if sequence.right_files is None:
         raise ValueError(f"{sequence.path}: classical VO needs the right images (open with load_right=True)")
@@ -642,7 +643,12 @@ def run_classical_vo(
     vo = ClassicalVO(sequence.camera, sequence.baseline_m, config)
     left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
     step_time_ms = np.zeros(count)
-    for index in range(count):
+    indices = range(count)
+    if progress:
+        from tqdm import tqdm
+
+        indices = tqdm(indices, desc=f"classical VO {sequence.name}", unit="frame")
+    for index in indices:
         frame = sequence.frame(index)
         start = time.perf_counter()
         prev_from_curr = vo.step(frame.left, frame.right)
