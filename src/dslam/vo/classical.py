@@ -368,14 +368,19 @@ def essential_motion(
     K = camera.K  # noqa: N806 - the usual name
     prev = np.ascontiguousarray(points_prev, dtype=np.float64)
     curr = np.ascontiguousarray(points_curr, dtype=np.float64)
-    essential, ransac_mask = cv2.findEssentialMat(
-        prev,
-        curr,
-        K,
-        method=ESSENTIAL_METHODS[method or config.essential_method],
-        prob=config.ransac_confidence,
-        threshold=config.ransac_threshold_px,
-    )
+    try:
+        essential, ransac_mask = cv2.findEssentialMat(
+            prev,
+            curr,
+            K,
+            method=ESSENTIAL_METHODS[method or config.essential_method],
+            prob=config.ransac_confidence,
+            threshold=config.ransac_threshold_px,
+        )
+    except cv2.error:
+        # Degenerate samples (e.g. all matches on one plane far away) can make the five-point
+        # solver's polynomial vanish; OpenCV then raises instead of returning no solution.
+        return None
     if essential is None:
         return None
     essential = essential[:3]  # with several solutions OpenCV stacks them (3k, 3): take the best
