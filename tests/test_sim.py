@@ -88,13 +88,13 @@ def test_right_image_warped_with_true_depth_matches_left(grid_city):
     assert l1_warped < 4.0 and l1_warped < 0.25 * l1_unwarped, (l1_warped, l1_unwarped)
 
 
-def _bottom_centre_checks(world, route, frames, camera):
+def _bottom_centre_checks(world, route, frames, camera, tolerance_m):
     """Camera height over the ground under it, and the bottom-centre ray's hit lies on that ground."""
     renderer = Renderer(world, camera)
     for i in frames:
         pose = route.world_from_cam[i]
         x, y, z = pose[:3, 3]
-        assert world.ground_y(x, z) - y == pytest.approx(CAMERA_HEIGHT_M, abs=0.15), i
+        assert world.ground_y(x, z) - y == pytest.approx(CAMERA_HEIGHT_M, abs=tolerance_m), i
         _, _, depth = renderer.render_stereo(pose)
         row, col = camera.height - 1, camera.width // 2
         d = depth[row, col]
@@ -110,7 +110,7 @@ def test_camera_rides_1_65_m_above_the_ground_on_grid_routes(grid_city):
     for route in routes:
         heights = world.ground_y(route.positions_xyz[:, 0], route.positions_xyz[:, 2]) - route.positions_xyz[:, 1]
         np.testing.assert_allclose(heights, CAMERA_HEIGHT_M, atol=0.05)
-    _bottom_centre_checks(world, routes[0], [0, 60, 119], kitti_camera(64, 24))
+    _bottom_centre_checks(world, routes[0], [0, 60, 119], kitti_camera(64, 24), 0.05)
 
 
 @pytest.mark.parametrize("sequence", ["07", "08"])
@@ -125,7 +125,7 @@ def test_camera_rides_1_65_m_above_the_ground_on_kitti_routes(shared_data, seque
     # there the 4 m ground raster lags by up to 1.2 m; everywhere else it holds to centimetres
     assert np.percentile(error, 95) < 0.1 and np.percentile(error, 98) < 0.3
     assert error[100:].max() < 0.3
-    _bottom_centre_checks(world, route, np.linspace(100, len(route) - 1, 5).astype(int), kitti_camera(64, 24))
+    _bottom_centre_checks(world, route, np.linspace(100, len(route) - 1, 5).astype(int), kitti_camera(64, 24), 0.3)
 
 
 def test_objects_keep_clear_of_the_route(kitti07):
