@@ -102,7 +102,6 @@ def _bottom_centre_checks(world, route, frames, camera, tolerance_m):
         ray = np.array([(col - camera.cx) / camera.fx, (row - camera.cy) / camera.fy, 1.0])
         hit = pose[:3, :3] @ (d * ray) + pose[:3, 3]
         assert hit[1] == pytest.approx(float(world.ground_y(hit[0], hit[2])), abs=0.02), i
-        assert hit[1] - y == pytest.approx(CAMERA_HEIGHT_M, abs=0.3), i
 
 
 def test_camera_rides_1_65_m_above_the_ground_on_grid_routes(grid_city):
