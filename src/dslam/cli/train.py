@@ -1,0 +1,173 @@
+"""`dslam train`: the Depth-VO-Feat training runs and the data they are trained on.
+
+``dslam train vo --recipe NAME --run-dir DIR [--steps N] [--resume] [--stage N]``
+    Renders the recipe's simulated data (missing sequences only) into ``DIR/data`` (or
+    ``--data-root``), then trains its stages into ``DIR/stage1``, ``stage2``, ``stage3``; finished
+    stages are skipped. ``--steps`` sets every stage's step count (smoke runs).
+``dslam train vo --data DIR [DIR ...] --stage 1|2|3 --run-dir DIR [options]``
+    One stage on given sequence folders, every option of :class:`dslam.train.trainer.TrainConfig`.
+``dslam train render-data --recipe NAME --out DIR``
+    Only the rendering (skips finished sequences); prints the folders.
+``dslam train recipes``
+    Lists the recipes.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+VO_DESCRIPTION = (
+    "Train the depth and pose CNNs (Depth-VO-Feat, three stages: 1 depth from stereo, 2 depth + odometry, "
+    "3 + feature reconstruction with a frozen stage-1 encoder). Either --recipe (renders its data, trains "
+    "all stages) or --data with --stage (one stage on your folders). A run folder holds config.json, "
+    "command.txt, git.txt, log.jsonl (every loss term per step), validation.jsonl, checkpoints/, final.pt "
+    "and posenet.pt; --resume continues from its latest checkpoint. See docs/training.md."
+)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 608x160, got {text!r}") from None
+    if width < 1 or height < 1:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
+    return width, height
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("train", help="train the VO CNNs, render their training data")
+    sub = parser.add_subparsers(dest="train_command", required=True, metavar="WHAT")
+
+    vo = sub.add_parser("vo", help="train the depth and pose nets (a recipe, or one stage on given data)",
+                        description=VO_DESCRIPTION)
+    source = vo.add_mutually_exclusive_group(required=True)
+    source.add_argument("--recipe", help="named recipe (dslam train recipes lists them)")
+    source.add_argument("--data", type=Path, nargs="+", metavar="DIR", help="training sequence folders (KITTI layout, stereo)")
+    vo.add_argument("--run-dir", required=True, type=Path, help="run folder (a recipe puts stage1/, stage2/, stage3/ in it)")
+    vo.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in the run folder")
+    vo.add_argument("--steps", type=int, help="training steps (a recipe: of every stage; default: the recipe's, or 1000)")
+    vo.add_argument("--stage", type=int, choices=(1, 2, 3), action="append",
+                    help="stage to train (with --data: required; with --recipe: repeat to run only some stages)")
+    vo.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    recipe = vo.add_argument_group("with --recipe")
+    recipe.add_argument("--data-root", type=Path, help="where the recipe's data is rendered (default RUN_DIR/data)")
+
+    one = vo.add_argument_group("with --data (one stage; defaults are TrainConfig's)")
+    one.add_argument("--validation", type=Path, nargs="+", default=[], metavar="DIR",
+                     help="held-out sequence folders with poses.txt (and depth/) for the periodic validation")
+    one.add_argument("--depth-size", type=_size, default=(608, 160), metavar="WxH",
+                     help="depth net input and loss resolution, multiples of 32 (default 608x160)")
+    one.add_argument("--pose-size", type=_size, default=(608, 160), metavar="WxH",
+                     help="pose net input; its FC layer is sized from it (default 608x160, the published input)")
+    one.add_argument("--batch", type=int, default=4, help="batch size (default 4)")
+    one.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    one.add_argument("--lambda-ir", type=float, default=1.0, help="weight of image reconstruction (default 1)")
+    one.add_argument("--lambda-fr", type=float, default=0.1, help="weight of feature reconstruction, stage 3 (default 0.1)")
+    one.add_argument("--lambda-ds", type=float, default=10.0, help="weight of depth smoothness (default 10)")
+    one.add_argument("--num-scales", type=int, default=4, choices=(1, 2, 3, 4), help="inverse-depth scales in the losses (default 4)")
+    one.add_argument("--scale-mode", choices=("native", "full_resolution"), default="native",
+                     help="photometric error per scale at its own resolution, or upsampled (default native)")
+    one.add_argument("--strides", type=int, nargs="+", default=[1], metavar="K",
+                     help="frame gaps of the temporal neighbours t-K, t+K (default 1)")
+    one.add_argument("--no-jitter", action="store_true", help="no photometric augmentation")
+    one.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation (default 0)")
+    one.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    one.add_argument("--channels-last", action="store_true", help="channels-last memory format for the convolutions")
+    one.add_argument("--init-from", type=Path, metavar="CKPT", help="start from this checkpoint's weights (previous stage's final.pt)")
+    one.add_argument("--features-from", type=Path, metavar="CKPT",
+                     help="stage 3: checkpoint whose depth encoder, frozen, gives the features (stage 1's final.pt)")
+    one.add_argument("--feature-level", type=int, default=1, help="encoder level of the features (default 1, 1/4 resolution)")
+    one.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
+    one.add_argument("--validate-every", type=int, default=1000, help="steps between validations, 0 = at the end only (default 1000)")
+    one.add_argument("--validation-frames", type=int, default=200, help="frames of each validation sequence (default 200)")
+    vo.set_defaults(func=run_train_vo)
+
+    render = sub.add_parser("render-data", help="render a recipe's simulated sequences (skips finished ones)",
+                            description="Render the training and validation sequences of a recipe into OUT/NAME "
+                            "(KITTI layout with depth); sequences whose sim.json exists are skipped.")
+    render.add_argument("--recipe", required=True, help="named recipe (dslam train recipes lists them)")
+    render.add_argument("--out", required=True, type=Path, help="data folder")
+    render.add_argument("--poses-dir", type=Path,
+                        help="folder of KITTI poses files NN.txt (default: shared reference data kitti_odometry_poses)")
+    render.add_argument("--no-progress", action="store_true", help="no progress bar")
+    render.set_defaults(func=run_render_data)
+
+    listing = sub.add_parser("recipes", help="list the training recipes", description="List the named training recipes.")
+    listing.set_defaults(func=run_list_recipes)
+
+
+def run_train_vo(args: argparse.Namespace) -> int:
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be at least 1, got {args.steps}")
+    progress = not args.no_progress
+    if args.recipe:
+        from dslam.train.recipes import get_recipe, train_recipe
+
+        stages = tuple(sorted(set(args.stage))) if args.stage else None
+        done = train_recipe(get_recipe(args.recipe), args.run_dir, args.data_root, steps=args.steps,
+                            resume=args.resume, stages=stages, progress=progress, command=sys.argv)
+        for folder in done:
+            print(f"finished: {folder}")
+        return 0
+
+    from dslam.train.losses import LossWeights
+    from dslam.train.dataset import ColourJitter
+    from dslam.train.trainer import TrainConfig, train
+
+    if args.data_root is not None:
+        raise ValueError("--data-root goes with --recipe; with --data, name the folders")
+    if not args.stage or len(args.stage) != 1:
+        raise ValueError("with --data, give exactly one --stage (1, 2 or 3)")
+    config = TrainConfig(
+        stage=args.stage[0],
+        data=tuple(str(p) for p in args.data),
+        validation=tuple(str(p) for p in args.validation),
+        depth_size=args.depth_size,
+        pose_size=args.pose_size,
+        batch_size=args.batch,
+        learning_rate=args.lr,
+        steps=1000 if args.steps is None else args.steps,
+        weights=LossWeights(args.lambda_ir, args.lambda_fr, args.lambda_ds),
+        num_scales=args.num_scales,
+        scale_mode=args.scale_mode,
+        strides=tuple(args.strides),
+        jitter=None if args.no_jitter else ColourJitter(),
+        seed=args.seed,
+        num_threads=args.threads,
+        channels_last=args.channels_last,
+        init_from=str(args.init_from) if args.init_from else None,
+        features_from=str(args.features_from) if args.features_from else None,
+        feature_level=args.feature_level,
+        checkpoint_every=args.checkpoint_every,
+        validate_every=args.validate_every,
+        validation_frames=args.validation_frames,
+    )
+    result = train(config, args.run_dir, resume=args.resume, command=sys.argv, progress=progress)
+    print(f"stage {config.stage}: {result.step} steps in {result.run_dir}; final checkpoint {result.final_checkpoint}")
+    if result.pose_net_file:
+        print(f"  pose net: {result.pose_net_file}")
+    for report in result.validation:
+        shown = {k: v for k, v in report.items() if k != "sequence" and isinstance(v, float)}
+        print(f"  validation {report['sequence']}: " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+    return 0
+
+
+def run_render_data(args: argparse.Namespace) -> int:
+    from dslam.train.recipes import get_recipe, render_training_data
+
+    for folder in render_training_data(get_recipe(args.recipe), args.out, args.poses_dir, progress=not args.no_progress):
+        print(folder)
+    return 0
+
+
+def run_list_recipes(args: argparse.Namespace) -> int:
+    from dslam.train.recipes import RECIPES
+
+    for name, recipe in RECIPES.items():
+        frames = ", ".join(f"stage {s.stage}: {s.steps} steps" for s in recipe.stages)
+        print(f"{name}: {len(recipe.train)} training + {len(recipe.validation)} validation sequences; {frames}")
+        print(f"  {recipe.description}")
+    return 0

@@ -1,0 +1,98 @@
+"""`dslam vo run`: visual odometry over a KITTI-layout sequence, written as a KITTI poses file.
+
+``dslam vo run --sequence DIR --out EST.txt [--method cnn|classical] [--model PATH]``
+    ``cnn`` (default): the Depth-VO-Feat pose net, monocular (left images only, resized to the
+    net's input), metric from stereo training. ``classical``: ORB + essential matrix with the
+    scale from *stereo* triangulation (it reads the right images too; see
+    :mod:`dslam.vo.classical`). Both write camera-0 poses, the first the identity, one line per
+    frame; ``dslam eval odometry --gt DIR/poses.txt --est EST.txt`` scores them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+RUN_DESCRIPTION = (
+    "Run visual odometry over a KITTI-layout sequence and write the trajectory (camera-0 poses, KITTI "
+    "format, first pose the identity). --method cnn (default) runs the pose CNN on the left images only; "
+    "--method classical runs the ORB baseline, which uses the stereo pair for its scale."
+)
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("vo", help="visual odometry over a sequence (pose CNN or the classical baseline)")
+    sub = parser.add_subparsers(dest="vo_command", required=True, metavar="WHAT")
+    run = sub.add_parser("run", help="run VO over a sequence, write a KITTI trajectory", description=RUN_DESCRIPTION)
+    run.add_argument("--sequence", required=True, type=Path, help="KITTI-layout sequence folder (calib.txt, image_2 or image_0, ...)")
+    run.add_argument("--out", required=True, type=Path, help="trajectory file to write (KITTI format, 12 numbers a line)")
+    run.add_argument(
+        "--method",
+        choices=("cnn", "classical"),
+        default="cnn",
+        help="cnn: pose net on the left images (monocular); classical: ORB VO scaled by the stereo pair (default cnn)",
+    )
+    run.add_argument(
+        "--model",
+        type=Path,
+        help="pose-net file for --method cnn: a training checkpoint or posenet.pt (default: the shipped weights)",
+    )
+    run.add_argument("--camera", choices=("auto", "color", "gray"), default="auto", help="which stereo pair to read (default auto: colour if present)")
+    run.add_argument("--max-frames", type=int, help="process only the first N frames")
+    run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
+    run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
+    run.set_defaults(func=run_vo)
+
+
+def run_vo(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from dslam.data.kitti import KittiSequence
+    from dslam.data.trajectory import write_kitti_poses
+
+    if args.max_frames is not None and args.max_frames < 2:
+        raise ValueError(f"--max-frames must be at least 2, got {args.max_frames}")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    if args.method == "cnn":
+        import torch
+
+        from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
+
+        torch.set_num_threads(args.threads)
+        net = load_pose_net(args.model)
+        sequence = open_sequence_for(net, args.sequence, camera=args.camera)
+        result = run_cnn_vo(sequence, net, max_frames=args.max_frames)
+        poses, times_ms, model = result.world_from_cam, result.pair_time_ms, str(args.model or "shipped")
+        timing = "pose net per frame pair"
+    else:
+        if args.model is not None:
+            raise ValueError("--model applies to --method cnn only")
+        from dslam.vo.classical import run_classical_vo
+
+        sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)
+        result = run_classical_vo(sequence, max_frames=args.max_frames)
+        poses, times_ms, model = result.world_from_cam, result.step_time_ms, None
+        timing = "classical step per frame (stereo features included)"
+    written = write_kitti_poses(args.out, poses)
+    report = {
+        "sequence": str(args.sequence),
+        "method": args.method,
+        "model": model,
+        "frames": int(len(poses)),
+        "image_size": list(sequence.size) if sequence.size else [sequence.camera.width, sequence.camera.height],
+        "time_ms_median": float(np.median(times_ms)) if len(times_ms) else None,
+        "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
+        "timing": timing,
+        "out": str(written),
+    }
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{args.method} VO over {report['frames']} frames of {args.sequence} at {report['image_size'][0]}x{report['image_size'][1]}")
+    if report["time_ms_median"] is not None:
+        print(f"  {timing}: median {report['time_ms_median']:.2f} ms, mean {report['time_ms_mean']:.2f} ms")
+    print(f"  wrote {written}")
+    if sequence.poses is not None:
+        print(f"  score it: dslam eval odometry --gt {sequence.path / 'poses.txt'} --est {written}")
+    return 0

@@ -1,0 +1,659 @@
+"""Depth-VO-Feat training in three stages, with run folders, checkpoints, resume and validation.
+
+Stages (Zhan et al., CVPR 2018, section 3.3):
+
+1. :attr:`Stage.DEPTH_STEREO`: the depth net alone, from stereo image reconstruction (the
+   known baseline fixes the metric scale).
+2. :attr:`Stage.DEPTH_ODOMETRY`: depth + pose nets, stereo and temporal reconstruction
+   (the left images at ``t - k`` and ``t + k`` warped through the predicted poses).
+3. :attr:`Stage.FEATURES`: as 2, plus feature reconstruction on the maps of a *frozen* copy of
+   a stage-1 depth encoder (:class:`dslam.models.DepthEncoderFeatures`).
+
+Image sizes
+-----------
+The pose net's first FC layer is sized from its input, so the pose net always runs at
+``pose_size`` (608x160, the published input) in every stage: its weights move between stages
+unchanged. The depth net is fully convolutional, so its weights fit any size that is a multiple of
+32: ``depth_size`` (also the resolution of every reconstruction loss) may be smaller in early
+stages to make them cheaper. The dataset reads images at ``pose_size`` when the pose net is in
+use; the depth net's inputs are area-resized from them and the intrinsics scaled to match.
+
+Run folder (one place for everything a run is)::
+
+    RUN/config.json         the TrainConfig (JSON)
+    RUN/command.txt         every command line that ran in this folder, with a UTC time
+    RUN/git.txt             commit and working-tree state at each start
+    RUN/log.jsonl           one line per step: every loss term, seconds per step
+    RUN/validation.jsonl    one line per validation (KITTI t_err/r_err, ATE, RPE, depth errors)
+    RUN/checkpoints/step_NNNNNNN.pt   model + optimiser + step + RNG states (the latest kept)
+    RUN/final.pt            the checkpoint at the last step
+    RUN/posenet.pt, posenet.json      the pose net alone and its card (stages 2 and 3)
+
+Determinism: the batch of step ``s`` and its augmentation are functions of ``(seed, s)`` only
+(:func:`batch_indices`), the nets are initialised after :func:`make_deterministic`, and a
+checkpoint stores the optimiser and every RNG state, so a resumed run computes what an
+uninterrupted one would (bit for bit on one machine with the same thread count).
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import random
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from enum import IntEnum
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import default_collate
+
+from dslam.data.kitti import KittiSequence
+from dslam.models import DepthEncoderFeatures, DepthNet, DepthNetConfig, PoseNet, PoseNetConfig, invert_se3
+from dslam.models import pose_vec_to_matrix
+from dslam.train.dataset import ColourJitter, StereoTemporalDataset
+from dslam.train.losses import LossWeights, ReconstructionViews, ScaleMode, depth_vo_feat_loss
+from dslam.train.warping import resize_intrinsics
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "Stage",
+    "TrainConfig",
+    "TrainResult",
+    "Trainer",
+    "batch_indices",
+    "export_pose_net",
+    "latest_checkpoint",
+    "make_deterministic",
+    "train",
+    "validate_depth",
+    "validate_odometry",
+]
+
+CHECKPOINT_FORMAT = "dslam-train-checkpoint-v1"
+#: Depth beyond this is left out of the depth validation (KITTI's depth benchmark uses 80 m).
+VALIDATION_MAX_DEPTH_M = 80.0
+
+
+class Stage(IntEnum):
+    """The three training stages (see the module docstring)."""
+
+    DEPTH_STEREO = 1
+    DEPTH_ODOMETRY = 2
+    FEATURES = 3
+
+    @property
+    def uses_pose(self) -> bool:
+        return self is not Stage.DEPTH_STEREO
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run depends on; stored as ``RUN/config.json``.
+
+    Fields:
+        stage: 1, 2 or 3 (:class:`Stage`).
+        data: training sequence folders (KITTI layout with stereo pairs).
+        validation: held-out sequence folders with ground-truth poses (and optionally depth).
+        depth_size: ``(width, height)`` of the depth net's input and of every loss; multiples of 32.
+        pose_size: ``(width, height)`` of the pose net's input (its FC layer is sized from it).
+        batch_size, learning_rate, steps: Adam on all trainable weights for ``steps`` steps.
+        weights: the lambdas of eq. 1.
+        num_scales: inverse-depth scales in the losses (1 to 4, finest first).
+        scale_mode: ``"native"`` or ``"full_resolution"`` (:class:`ScaleMode`).
+        strides: frame gaps ``k`` of the temporal neighbours (see the dataset).
+        jitter: photometric augmentation, or ``None``.
+        seed: seeds initialisation, batch order and augmentation.
+        num_threads: torch intra-op threads.
+        channels_last: run the convolutions in channels-last memory format.
+        init_from: checkpoint whose weights start this run (the previous stage's ``final.pt``);
+            nets it lacks (the pose net after stage 1) start from the seed.
+        features_from: stage 3 only: checkpoint whose depth encoder, frozen, gives the features.
+        feature_level: encoder level of those features (0 = 1/2 resolution, 1 = 1/4, ...).
+        log_every: steps between progress-bar updates (every step is written to ``log.jsonl``).
+        checkpoint_every, keep_checkpoints: checkpoint period and how many periodic ones to keep.
+        validate_every: steps between validations (0: only at the end).
+        validation_frames: frames of each validation sequence the pose net runs over.
+    """
+
+    stage: int
+    data: tuple[str, ...]
+    validation: tuple[str, ...] = ()
+    depth_size: tuple[int, int] = (608, 160)
+    pose_size: tuple[int, int] = (608, 160)
+    batch_size: int = 4
+    learning_rate: float = 1e-4
+    steps: int = 1000
+    weights: LossWeights = LossWeights()
+    num_scales: int = 4
+    scale_mode: str = ScaleMode.NATIVE.value
+    strides: tuple[int, ...] = (1,)
+    jitter: ColourJitter | None = ColourJitter()
+    seed: int = 0
+    num_threads: int = 2
+    channels_last: bool = False
+    init_from: str | None = None
+    features_from: str | None = None
+    feature_level: int = 1
+    log_every: int = 1
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    validate_every: int = 1000
+    validation_frames: int = 200
+
+    def __post_init__(self) -> None:
+        if self.stage not in tuple(Stage):
+            raise ValueError(f"TrainConfig: stage must be 1, 2 or 3, got {self.stage}")
+        if not self.data:
+            raise ValueError("TrainConfig: no training data folders")
+        for name in ("depth_size", "pose_size"):
+            width, height = getattr(self, name)
+            if width < 1 or height < 1:
+                raise ValueError(f"TrainConfig: {name} must be positive, got {width}x{height}")
+        for name in ("batch_size", "steps", "num_threads", "checkpoint_every", "keep_checkpoints", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig: {name} must be >= 1, got {getattr(self, name)}")
+        if self.learning_rate <= 0:
+            raise ValueError(f"TrainConfig: learning_rate must be positive, got {self.learning_rate}")
+        if not 1 <= self.num_scales <= 4:
+            raise ValueError(f"TrainConfig: num_scales must be 1..4, got {self.num_scales}")
+        ScaleMode(self.scale_mode)
+        if self.stage == Stage.FEATURES and not self.features_from:
+            raise ValueError("TrainConfig: stage 3 needs features_from (a stage-1 checkpoint, frozen encoder)")
+        if self.validate_every < 0 or self.validation_frames < 2:
+            raise ValueError("TrainConfig: validate_every must be >= 0 and validation_frames >= 2")
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields (tuples become lists)."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"TrainConfig: unknown fields {unknown}")
+        values = dict(values)
+        for key in ("data", "validation", "depth_size", "pose_size", "strides"):
+            if key in values:
+                values[key] = tuple(values[key])
+        if "weights" in values:
+            values["weights"] = LossWeights(**values["weights"])
+        if values.get("jitter") is not None:
+            values["jitter"] = ColourJitter(**values["jitter"])
+        return cls(**values)
+
+    @property
+    def stage_kind(self) -> Stage:
+        return Stage(self.stage)
+
+    @property
+    def load_size(self) -> tuple[int, int]:
+        """``(width, height)`` the dataset reads images at."""
+        return self.pose_size if self.stage_kind.uses_pose else self.depth_size
+
+
+def make_deterministic(seed: int) -> None:
+    """Seed Python's, numpy's and torch's global generators (the one place seeds are set)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> tuple[int, np.ndarray]:
+    """``(epoch, (batch_size,) sample indices)`` of training step ``step`` (0-based).
+
+    An epoch is ``num_samples // batch_size`` whole batches of one seeded permutation (the
+    remainder is left out that epoch), so a batch never straddles two epochs and any step can be
+    computed without replaying the ones before it.
+    """
+    per_epoch = num_samples // batch_size
+    if per_epoch < 1:
+        raise ValueError(f"{num_samples} training samples are fewer than one batch of {batch_size}")
+    epoch, slot = divmod(step, per_epoch)
+    order = np.random.default_rng([seed, epoch]).permutation(num_samples)
+    return epoch, order[slot * batch_size : (slot + 1) * batch_size]
+
+
+def _git_state() -> dict:
+    """Commit and working-tree state of the repository holding this file (or 'unknown')."""
+    where = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": commit or "unknown", "dirty": bool(status) if status is not None else None}
+
+
+def _rng_state() -> dict:
+    kind, keys, position, has_gauss, cached = np.random.get_state()
+    return {
+        "python": random.getstate(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(position),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "torch": torch.get_rng_state(),
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    saved = state["numpy"]
+    np.random.set_state(
+        (saved["kind"], saved["keys"].numpy().astype(np.uint32), saved["pos"], saved["has_gauss"], saved["cached_gaussian"])
+    )
+    torch.set_rng_state(state["torch"])
+
+
+def _load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle, zip and runtime errors for files that are not checkpoints
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+    if not isinstance(content, dict) or content.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a dslam training checkpoint (format {CHECKPOINT_FORMAT})")
+    return content
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The periodic checkpoint with the highest step in ``run_dir/checkpoints``, or ``None``."""
+    found = sorted(Path(run_dir, "checkpoints").glob("step_*.pt"))
+    return found[-1] if found else None
+
+
+def _stack(batch: list[dict]) -> dict[str, torch.Tensor]:
+    return default_collate(batch)
+
+
+def _resize_images(images: torch.Tensor, size_hw: tuple[int, int]) -> torch.Tensor:
+    if tuple(images.shape[-2:]) == size_hw:
+        return images
+    return F.interpolate(images, size=size_hw, mode="area")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` wrote: the run folder, the final checkpoint, the exported pose net
+    (``None`` for stage 1), the step reached and the last validation, one report per sequence."""
+
+    run_dir: Path
+    final_checkpoint: Path
+    pose_net_file: Path | None
+    step: int
+    validation: tuple[dict, ...] = ()
+
+
+class Trainer:
+    """The nets, the optimiser and one training step of a :class:`TrainConfig`.
+
+    Built from a config alone (:meth:`__init__` seeds and initialises, then, with ``initialise``,
+    loads ``init_from`` / ``features_from``; a resumed run skips that, its checkpoint holds every
+    weight); :meth:`load_state` / :meth:`state` move its full state through a checkpoint.
+    :func:`train` drives it over a run folder.
+    """
+
+    def __init__(self, config: TrainConfig, initialise: bool = True) -> None:
+        self.config = config
+        stage = config.stage_kind
+        make_deterministic(config.seed)
+        depth_width, depth_height = config.depth_size
+        self.depth_net = DepthNet(DepthNetConfig(height=depth_height, width=depth_width))
+        self.pose_net: PoseNet | None = None
+        if stage.uses_pose:
+            pose_width, pose_height = config.pose_size
+            self.pose_net = PoseNet(PoseNetConfig(height=pose_height, width=pose_width))
+        self.feature_net: DepthEncoderFeatures | None = None
+        if config.init_from and initialise:
+            self._load_weights(_load_checkpoint(config.init_from), config.init_from)
+        if stage is Stage.FEATURES:
+            frozen = DepthNet(self.depth_net.config)
+            if initialise:
+                frozen.load_state_dict(_load_checkpoint(config.features_from)["depth_net"])
+            self.feature_net = DepthEncoderFeatures(frozen, level=config.feature_level)
+        if config.channels_last:
+            for net in self._nets():
+                net.to(memory_format=torch.channels_last)
+        parameters = [p for net in (self.depth_net, self.pose_net) if net is not None for p in net.parameters()]
+        self.optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+        self.step = 0
+
+    def _nets(self) -> list[torch.nn.Module]:
+        return [net for net in (self.depth_net, self.pose_net, self.feature_net) if net is not None]
+
+    def _load_weights(self, checkpoint: dict, source: str) -> None:
+        try:
+            self.depth_net.load_state_dict(checkpoint["depth_net"])
+            if self.pose_net is not None and checkpoint.get("pose_net") is not None:
+                self.pose_net.load_state_dict(checkpoint["pose_net"])
+        except RuntimeError as err:
+            raise ValueError(f"{source}: weights do not fit this run's nets ({err})") from None
+
+    def state(self) -> dict:
+        """Everything a checkpoint holds (format :data:`CHECKPOINT_FORMAT`)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "step": self.step,
+            "config": self.config.to_dict(),
+            "depth_net": self.depth_net.state_dict(),
+            "depth_config": json.loads(json.dumps(asdict(self.depth_net.config))),
+            "pose_net": None if self.pose_net is None else self.pose_net.state_dict(),
+            "pose_config": None if self.pose_net is None else json.loads(json.dumps(asdict(self.pose_net.config))),
+            "feature_net": None if self.feature_net is None else self.feature_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": _rng_state(),
+        }
+
+    def load_state(self, checkpoint: dict, source: str) -> None:
+        """Restore a :meth:`state` (from ``source``, named in errors): weights, optimiser, step, RNGs."""
+        self._load_weights(checkpoint, source)
+        if self.feature_net is not None:
+            if checkpoint.get("feature_net") is None:
+                raise ValueError(f"{source}: a stage-3 checkpoint must hold the frozen feature encoder")
+            self.feature_net.load_state_dict(checkpoint["feature_net"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        self.step = int(checkpoint["step"])
+        _set_rng_state(checkpoint["rng"])
+
+    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One Adam step on a collated batch of :class:`StereoTemporalDataset` samples.
+
+        Returns every loss term (floats), plus ``pose_translation_m``: the mean length of the
+        predicted ``cam_t_from_cam_{t+k}`` translation (stages 2 and 3), a scale diagnostic.
+        """
+        config = self.config
+        for net in (self.depth_net, self.pose_net):
+            if net is not None:
+                net.train()
+        memory = torch.channels_last if config.channels_last else torch.contiguous_format
+        load_hw = tuple(batch["target"].shape[-2:])
+        depth_hw = (config.depth_size[1], config.depth_size[0])
+        target = _resize_images(batch["target"], depth_hw).contiguous(memory_format=memory)
+        stereo = _resize_images(batch["stereo"], depth_hw).contiguous(memory_format=memory)
+        K = batch["K"] if load_hw == depth_hw else resize_intrinsics(batch["K"], load_hw, depth_hw)  # noqa: N806
+        batch_size = target.shape[0]
+        right_from_left = torch.eye(4).repeat(batch_size, 1, 1)
+        right_from_left[:, 0, 3] = -batch["baseline_m"]
+
+        temporal: tuple[torch.Tensor, ...] = ()
+        poses: list[torch.Tensor] = []
+        diagnostics: dict[str, float] = {}
+        if self.pose_net is not None:
+            # The net sees every pair in time order: (t-k, t) gives cam_{t-k}_from_cam_t directly,
+            # (t, t+k) gives cam_t_from_cam_{t+k}, inverted to cam_{t+k}_from_cam_t. One batched call.
+            pairs = torch.cat(
+                [
+                    torch.cat([batch["previous"], batch["target"]], dim=1),
+                    torch.cat([batch["target"], batch["next"]], dim=1),
+                ]
+            ).contiguous(memory_format=memory)
+            motions = pose_vec_to_matrix(self.pose_net(pairs))
+            previous_from_target, target_from_next = motions[:batch_size], motions[batch_size:]
+            poses = [previous_from_target, invert_se3(target_from_next)]
+            temporal = tuple(
+                _resize_images(batch[key], depth_hw).contiguous(memory_format=memory) for key in ("previous", "next")
+            )
+            diagnostics["pose_translation_m"] = float(target_from_next[:, :3, 3].detach().norm(dim=1).mean())
+
+        views = ReconstructionViews(
+            target=target, K=K, stereo=stereo, right_from_left=right_from_left, temporal=temporal
+        )
+        inv_depths = self.depth_net(target).inv_depths[: config.num_scales]
+        terms = depth_vo_feat_loss(
+            views, inv_depths, poses, config.weights, self.feature_net, ScaleMode(config.scale_mode)
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        self.optimizer.step()
+        self.step += 1
+        return {key: float(value.detach()) for key, value in terms.items()} | diagnostics
+
+
+def validate_odometry(pose_net: PoseNet, folder: str | Path, max_frames: int) -> dict:
+    """Run the pose net over the first ``max_frames`` frames of ``folder`` and score the trajectory.
+
+    Returns ``frames``, ``path_length_m``, the KITTI ``t_err_pct`` / ``r_err_deg_per_100m``
+    (``None`` when the path is shorter than 100 m), ``ate_m`` (both trajectories start at the
+    identity and are compared as they are: the drift), ``ate_se3_m`` (after a rigid Umeyama fit;
+    ``None`` when the path is a straight line), no scale correction in either (stereo training
+    makes the scale metric), ``rpe_trans_m`` / ``rpe_rot_deg`` (RMSE over consecutive frames) and
+    ``scale_ratio`` (estimated / true path length).
+    """
+    from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error, trajectory_distances
+    from dslam.eval.trajectory import Alignment, ate, rpe
+    from dslam.vo.cnn import open_sequence_for, run_cnn_vo
+
+    sequence = open_sequence_for(pose_net, folder)
+    if sequence.poses is None:
+        raise ValueError(f"{folder}: a validation sequence needs ground-truth poses (poses.txt)")
+    result = run_cnn_vo(sequence, pose_net, max_frames=max_frames, batch_size=8)
+    estimate = result.world_from_cam
+    truth = sequence.poses[: len(estimate)]
+    true_length = float(trajectory_distances(truth)[-1])
+    report = {
+        "sequence": str(folder),
+        "frames": len(estimate),
+        "path_length_m": true_length,
+        "scale_ratio": float(trajectory_distances(estimate)[-1]) / true_length if true_length > 0 else None,
+        "ate_m": ate(truth, estimate, Alignment.ORIGIN).rmse_m,
+    }
+    try:
+        report["ate_se3_m"] = ate(truth, estimate, Alignment.SE3).rmse_m
+    except ValueError:  # camera centres on a line: the SE(3) fit is undetermined
+        report["ate_se3_m"] = None
+    relative = rpe(truth, estimate, 1, "frames", Alignment.NONE)
+    report["rpe_trans_m"] = relative.trans_m.rmse
+    report["rpe_rot_deg"] = relative.rot_deg.rmse
+    try:
+        kitti = kitti_odometry_error(truth, estimate)
+        report["t_err_pct"], report["r_err_deg_per_100m"] = kitti.t_err_pct, kitti.r_err_deg_per_100m
+    except NoSegmentsError:
+        report["t_err_pct"] = report["r_err_deg_per_100m"] = None
+    return report
+
+
+def validate_depth(depth_net: DepthNet, folder: str | Path, max_frames: int, samples: int = 8) -> dict | None:
+    """Metric depth errors on ``samples`` frames spread over the first ``max_frames`` of ``folder``.
+
+    Needs ``folder/depth`` (the simulator writes it); returns ``None`` without it. ``abs_rel`` is
+    ``mean |d - d*| / d*`` and ``rmse_m`` the RMSE over pixels with true depth in
+    ``(0, VALIDATION_MAX_DEPTH_M]``, with no scale correction.
+    """
+    if not Path(folder, "depth").is_dir():
+        return None
+    config = depth_net.config
+    sequence = KittiSequence.open(folder, size=(config.width, config.height), load_right=False, load_depth=True)
+    frames = np.unique(np.linspace(0, min(max_frames, len(sequence)) - 1, samples).round().astype(int))
+    from dslam.train.dataset import image_to_tensor
+
+    errors_rel, errors_sq = [], []
+    was_training = depth_net.training
+    depth_net.eval()
+    try:
+        with torch.inference_mode():
+            for index in frames:
+                frame = sequence.frame(int(index))
+                predicted = 1.0 / depth_net(image_to_tensor(frame.left)[None]).inv_depths[0][0, 0].double().numpy()
+                truth = frame.depth_m.astype(np.float64)
+                valid = (truth > 0) & (truth <= VALIDATION_MAX_DEPTH_M)
+                errors_rel.append(np.abs(predicted[valid] - truth[valid]) / truth[valid])
+                errors_sq.append((predicted[valid] - truth[valid]) ** 2)
+    finally:
+        depth_net.train(was_training)
+    rel, sq = np.concatenate(errors_rel), np.concatenate(errors_sq)
+    return {"depth_frames": len(frames), "abs_rel": float(rel.mean()), "rmse_m": float(np.sqrt(sq.mean()))}
+
+
+def _validate(trainer: Trainer, config: TrainConfig) -> list[dict]:
+    reports = []
+    for folder in config.validation:
+        report: dict = {"sequence": str(folder)}
+        if trainer.pose_net is not None:
+            report |= validate_odometry(trainer.pose_net, folder, config.validation_frames)
+        depth = validate_depth(trainer.depth_net, folder, config.validation_frames)
+        if depth is not None:
+            report |= depth
+        reports.append(report)
+    return reports
+
+
+def export_pose_net(checkpoint_path: str | Path, out_path: str | Path, card: dict) -> Path:
+    """Write the pose net of a checkpoint alone (``pose_net`` + ``pose_config``) and a JSON card.
+
+    The card (``out_path`` with ``.json``) gets ``card`` plus the checkpoint's step and config.
+    Returns ``out_path``.
+    """
+    checkpoint = _load_checkpoint(checkpoint_path)
+    if checkpoint.get("pose_net") is None:
+        raise ValueError(f"{checkpoint_path}: no pose net in this checkpoint (stage 1 trains depth only)")
+    out_path = Path(out_path)
+    torch.save({"pose_net": checkpoint["pose_net"], "pose_config": checkpoint["pose_config"]}, out_path)
+    full_card = dict(card, step=checkpoint["step"], config=checkpoint["config"], source=str(checkpoint_path))
+    out_path.with_suffix(".json").write_text(json.dumps(full_card, indent=2, sort_keys=True) + "\n")
+    return out_path
+
+
+def _append_jsonl(path: Path, record: dict) -> None:
+    with path.open("a") as handle:
+        handle.write(json.dumps(record, allow_nan=True) + "\n")
+
+
+def _truncate_log(path: Path, last_step: int) -> None:
+    """Drop log lines past ``last_step`` (written after the checkpoint a run resumes from)."""
+    if not path.is_file():
+        return
+    kept = [line for line in path.read_text().splitlines() if line and json.loads(line).get("step", 0) <= last_step]
+    path.write_text("".join(line + "\n" for line in kept))
+
+
+def _check_resumable(run_dir: Path, config: TrainConfig) -> None:
+    stored_path = run_dir / "config.json"
+    if not stored_path.is_file():
+        return
+    stored = TrainConfig.from_dict(json.loads(stored_path.read_text()))
+    if replace(stored, steps=config.steps) != config:
+        changed = sorted(k for k, v in stored.to_dict().items() if k != "steps" and config.to_dict()[k] != v)
+        raise ValueError(
+            f"{stored_path}: this run folder was started with another configuration (differs in {changed}); "
+            "only --steps may change on resume: use a new run folder"
+        )
+
+
+def train(
+    config: TrainConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    command: Sequence[str] | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train ``config`` in ``run_dir`` (see the module docstring for the files) and return what it wrote.
+
+    ``resume=True`` continues from the latest checkpoint of ``run_dir`` (``steps`` may be raised;
+    any other change of the config is refused); without a checkpoint it starts afresh. A run
+    folder that already holds a run is refused unless resuming. ``command`` is recorded in
+    ``command.txt`` (default ``sys.argv``).
+    """
+    from tqdm import tqdm
+
+    from dslam.train.recipes import check_training_folder
+
+    for folder in config.data:
+        check_training_folder(folder)
+    run_dir = Path(run_dir)
+    checkpoints = run_dir / "checkpoints"
+    log_path, validation_path = run_dir / "log.jsonl", run_dir / "validation.jsonl"
+    previous = latest_checkpoint(run_dir)
+    if resume:
+        _check_resumable(run_dir, config)
+    elif previous is not None or (run_dir / "config.json").is_file():
+        raise ValueError(f"{run_dir}: already holds a training run (resume it, or choose a new run folder)")
+    checkpoints.mkdir(parents=True, exist_ok=True)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.num_threads)
+    try:
+        dataset = StereoTemporalDataset(config.data, size=config.load_size, strides=config.strides,
+                                        jitter=config.jitter, seed=config.seed)
+        trainer = Trainer(config, initialise=not (resume and previous is not None))
+        if resume and previous is not None:
+            trainer.load_state(_load_checkpoint(previous), str(previous))
+            _truncate_log(log_path, trainer.step)
+            _truncate_log(validation_path, trainer.step)
+        (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+        stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        with (run_dir / "command.txt").open("a") as handle:
+            handle.write(f"{stamp} {' '.join(command if command is not None else sys.argv)}\n")
+        _append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **_git_state()})
+
+        validation: list[dict] = []
+        bar = tqdm(total=config.steps, initial=trainer.step, disable=not progress, unit="step",
+                   desc=f"stage {config.stage}", dynamic_ncols=True)
+        with bar:
+            while trainer.step < config.steps:
+                epoch, indices = batch_indices(trainer.step, len(dataset), config.batch_size, config.seed)
+                dataset.set_epoch(epoch)
+                batch = _stack([dataset[int(i)] for i in indices])
+                tick = time.perf_counter()
+                terms = trainer.train_step(batch)
+                seconds = time.perf_counter() - tick
+                _append_jsonl(log_path, {"step": trainer.step, "epoch": epoch, "s_per_step": seconds, **terms})
+                bar.update(1)
+                if trainer.step % config.log_every == 0 or trainer.step == config.steps:
+                    bar.set_postfix({_short(k): f"{v:.4g}" for k, v in terms.items()}, refresh=False)
+                if trainer.step % config.checkpoint_every == 0 or trainer.step == config.steps:
+                    _save_checkpoint(trainer, checkpoints, config.keep_checkpoints)
+                periodic = config.validate_every and trainer.step % config.validate_every == 0
+                if config.validation and (periodic or trainer.step == config.steps):
+                    validation = _validate(trainer, config)
+                    for report in validation:
+                        _append_jsonl(validation_path, {"step": trainer.step, **report})
+        final = run_dir / "final.pt"
+        torch.save(trainer.state(), final)
+        pose_file = None
+        if trainer.pose_net is not None:
+            card = {"command": " ".join(command if command is not None else sys.argv), "data": list(config.data),
+                    **_git_state(), "validation": validation}
+            pose_file = export_pose_net(final, run_dir / "posenet.pt", card)
+        return TrainResult(run_dir, final, pose_file, trainer.step, tuple(validation))
+    finally:
+        torch.set_num_threads(threads)
+
+
+_SHORT_NAMES = {
+    "image_reconstruction_stereo": "ir_s",
+    "image_reconstruction_temporal": "ir_t",
+    "image_reconstruction": "ir",
+    "feature_reconstruction_stereo": "fr_s",
+    "feature_reconstruction_temporal": "fr_t",
+    "feature_reconstruction": "fr",
+    "smoothness": "ds",
+    "total": "L",
+    "pose_translation_m": "t_m",
+}
+
+
+def _short(name: str) -> str:
+    return _SHORT_NAMES.get(name, name)
+
+
+def _save_checkpoint(trainer: Trainer, folder: Path, keep: int) -> Path:
+    path = folder / f"step_{trainer.step:07d}.pt"
+    partial = path.with_suffix(".pt.partial")
+    torch.save(trainer.state(), partial)
+    partial.replace(path)  # a crash mid-write never leaves a truncated "latest" checkpoint
+    for old in sorted(folder.glob("step_*.pt"))[:-keep]:
+        old.unlink()
+    return path

@@ -1,0 +1,168 @@
+"""Monocular CNN visual odometry: the Depth-VO-Feat pose net run frame to frame over a sequence.
+
+For every consecutive pair of left images ``(t, t+1)`` the pose net predicts
+``cam_t_from_cam_{t+1}`` (metric, as stereo training made it) and the trajectory grows as
+``world_from_cam[t+1] = world_from_cam[t] @ cam_t_from_cam_{t+1}``, the first pose the identity.
+Only left images are read. The net tracks the left camera; the result is converted to camera 0
+with ``sequence.cam0_from_left`` so that it compares with the sequence's ground truth (for the
+simulator and KITTI's gray camera the two coincide).
+
+Pose-net files
+--------------
+A pose-net file is a ``torch.save`` dict holding at least ``"pose_net"`` (a state dict) and
+``"pose_config"`` (the :class:`~dslam.models.PoseNetConfig` fields); training checkpoints
+(:mod:`dslam.train.trainer`) and exported weights (``posenet.pt``) both qualify. The shipped
+weights live at :data:`SHIPPED_WEIGHTS` with a JSON card beside them (:data:`SHIPPED_CARD`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dslam.data.kitti import KittiSequence
+from dslam.geometry import se3_inverse
+from dslam.models import PoseNet, PoseNetConfig, pose_vec_to_matrix
+from dslam.train.dataset import image_to_tensor
+
+__all__ = [
+    "SHIPPED_CARD",
+    "SHIPPED_WEIGHTS",
+    "CnnVOResult",
+    "NoShippedWeightsError",
+    "load_pose_net",
+    "open_sequence_for",
+    "pose_config_from_dict",
+    "run_cnn_vo",
+]
+
+#: Where the shipped pose-net weights are looked for, and their JSON card.
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "posenet.pt"
+SHIPPED_CARD = SHIPPED_WEIGHTS.with_suffix(".json")
+
+
+class NoShippedWeightsError(FileNotFoundError):
+    """No pose-net weights are shipped with this copy of dslam (the message says how to train some)."""
+
+
+def pose_config_from_dict(values: dict) -> PoseNetConfig:
+    """A :class:`PoseNetConfig` from its fields as stored in a file (lists become tuples)."""
+    known = {f.name for f in fields(PoseNetConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown PoseNetConfig fields {unknown}")
+    return PoseNetConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in values.items()})
+
+
+def load_pose_net(path: str | Path | None = None) -> PoseNet:
+    """Load a pose net from a pose-net file (see the module docstring), in eval mode.
+
+    ``path=None`` loads the shipped weights, raising :class:`NoShippedWeightsError` when there
+    are none. Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file
+    for one that is not a pose-net file.
+    """
+    if path is None:
+        if not SHIPPED_WEIGHTS.is_file():
+            raise NoShippedWeightsError(
+                f"no shipped pose-net weights at {SHIPPED_WEIGHTS}: train them with "
+                "'dslam train vo --recipe sim-v1 --run-dir RUN' (see docs/training.md) and pass "
+                "--model RUN/stage3/posenet.pt, or copy that file and its .json card there"
+            )
+        path = SHIPPED_WEIGHTS
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pose-net file not found: {path}")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises pickle, zip and runtime errors for foreign files
+        raise ValueError(f"{path}: not a torch file dslam can read ({type(err).__name__}: {err})") from None
+    if not isinstance(content, dict) or "pose_net" not in content or "pose_config" not in content:
+        raise ValueError(f"{path}: not a pose-net file (needs 'pose_net' and 'pose_config' entries)")
+    if content["pose_net"] is None:
+        raise ValueError(f"{path}: this checkpoint has no pose net (a stage-1, depth-only training run)")
+    try:
+        net = PoseNet(pose_config_from_dict(content["pose_config"]))
+        net.load_state_dict(content["pose_net"])
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: pose-net weights do not fit their configuration ({err})") from None
+    return net.eval()
+
+
+def open_sequence_for(pose_net: PoseNet, path: str | Path, camera: str = "auto") -> KittiSequence:
+    """Open a sequence folder with its left images resized to ``pose_net``'s input size."""
+    config = pose_net.config
+    return KittiSequence.open(path, camera=camera, size=(config.width, config.height), load_right=False)
+
+
+@dataclass(frozen=True, eq=False)
+class CnnVOResult:
+    """Output of :func:`run_cnn_vo`.
+
+    ``world_from_cam`` (N, 4, 4): camera-0 poses (KITTI's convention), the first the identity.
+    ``cam_t_from_cam_t1`` (N-1, 4, 4): the net's left-camera motions between consecutive frames.
+    ``pair_time_ms`` (N-1,): wall time of the net on each pair (preprocessing and reading
+    excluded; a batched run divides each batch's time among its pairs).
+    """
+
+    world_from_cam: np.ndarray
+    cam_t_from_cam_t1: np.ndarray
+    pair_time_ms: np.ndarray
+
+
+def run_cnn_vo(
+    sequence: KittiSequence,
+    pose_net: PoseNet,
+    max_frames: int | None = None,
+    batch_size: int = 1,
+) -> CnnVOResult:
+    """Run ``pose_net`` over consecutive left images of ``sequence`` and compose the trajectory.
+
+    ``sequence`` must deliver images at the net's input size (open it with
+    :func:`open_sequence_for`). ``max_frames`` keeps the first frames only. ``batch_size`` > 1
+    runs several pairs per call (faster, for validation); 1 measures per-frame latency as a robot
+    would see it. The net's train/eval mode is restored afterwards.
+    """
+    config = pose_net.config
+    if sequence.size != (config.width, config.height):
+        raise ValueError(
+            f"{sequence.path}: opened at size {sequence.size}, the pose net takes {config.width}x{config.height} "
+            "(open it with open_sequence_for)"
+        )
+    if config.channels_per_image != 3:
+        raise ValueError(f"run_cnn_vo: the pose net takes {config.channels_per_image}-channel images, frames are RGB")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
+    if count < 1:
+        raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+    motions = np.zeros((max(count - 1, 0), 4, 4))
+    pair_time_ms = np.zeros(max(count - 1, 0))
+    was_training = pose_net.training
+    pose_net.eval()
+    try:
+        with torch.inference_mode():
+            previous = image_to_tensor(sequence.frame(0).left)
+            for start in range(0, count - 1, batch_size):
+                stop = min(start + batch_size, count - 1)
+                pairs = []
+                for index in range(start + 1, stop + 1):
+                    current = image_to_tensor(sequence.frame(index).left)
+                    pairs.append(torch.cat([previous, current], dim=0))
+                    previous = current
+                stacked = torch.stack(pairs)
+                tick = time.perf_counter()
+                pose_vec = pose_net(stacked)
+                elapsed_ms = (time.perf_counter() - tick) * 1e3
+                motions[start:stop] = pose_vec_to_matrix(pose_vec).double().numpy()
+                pair_time_ms[start:stop] = elapsed_ms / (stop - start)
+    finally:
+        pose_net.train(was_training)
+    left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
+    for index, motion in enumerate(motions):
+        left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
+    cam0_from_left = sequence.cam0_from_left
+    world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
+    return CnnVOResult(world_from_cam0, motions, pair_time_ms)

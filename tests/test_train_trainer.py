@@ -1,0 +1,125 @@
+"""The trainer on a tiny folder: run files, checkpoints, exact resume, the three stages, validation."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dslam.train.trainer import TrainConfig, batch_indices, latest_checkpoint, train
+from test_train_dataset import write_tiny_sequence
+
+LOSS_TERMS = ("image_reconstruction_stereo", "image_reconstruction_temporal", "image_reconstruction", "smoothness", "total")
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return write_tiny_sequence(tmp_path_factory.mktemp("train") / "seq", frames=8, depth=True)
+
+
+def small_config(data: Path, **changes) -> TrainConfig:
+    base = TrainConfig(
+        stage=2, data=(str(data),), depth_size=(64, 32), pose_size=(128, 64), batch_size=2, steps=3,
+        num_threads=1, checkpoint_every=3, validate_every=0, seed=11,
+    )
+    return replace(base, **changes)
+
+
+def read_log(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+
+
+def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    state = torch.load(run_dir / "final.pt", weights_only=True)
+    return {f"depth.{k}": v for k, v in state["depth_net"].items()} | {f"pose.{k}": v for k, v in state["pose_net"].items()}
+
+
+def test_batch_order_is_a_seeded_permutation_per_epoch():
+    seen = np.concatenate([batch_indices(step, 10, 3, seed=4)[1] for step in range(3)])
+    assert sorted(seen) == sorted(set(seen)) and len(seen) == 9  # one epoch: 3 batches, no repeats
+    assert batch_indices(3, 10, 3, seed=4)[0] == 1
+    assert np.array_equal(batch_indices(5, 10, 3, 4)[1], batch_indices(5, 10, 3, 4)[1])
+    assert not np.array_equal(batch_indices(0, 10, 3, 4)[1], batch_indices(0, 10, 3, 5)[1])
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        batch_indices(0, 2, 3, 0)
+
+
+def test_run_folder_checkpoint_and_exact_resume(data, tmp_path):
+    config = small_config(data)
+    first = train(config, tmp_path / "split", command=["dslam", "train", "test"], progress=False)
+    run = tmp_path / "split"
+    for name in ("config.json", "command.txt", "git.txt", "log.jsonl", "final.pt", "posenet.pt", "posenet.json"):
+        assert (run / name).is_file(), name
+    assert latest_checkpoint(run).name == "step_0000003.pt"
+    assert first.step == 3
+    log = read_log(run)
+    assert [row["step"] for row in log] == [1, 2, 3]
+    assert all(np.isfinite(row[term]) for row in log for term in LOSS_TERMS)
+    assert TrainConfig.from_dict(json.loads((run / "config.json").read_text())) == config
+    assert "commit" in json.loads((run / "git.txt").read_text().splitlines()[0])
+
+    # Continue to step 6; compare with 6 uninterrupted steps.
+    longer = replace(config, steps=6)
+    train(longer, run, resume=True, progress=False)
+    train(longer, tmp_path / "whole", progress=False)
+    resumed, whole = read_log(run), read_log(tmp_path / "whole")
+    assert [row["step"] for row in resumed] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(resumed, whole):
+        for term in LOSS_TERMS:
+            assert a[term] == pytest.approx(b[term], abs=1e-6, rel=1e-6)
+    weights_resumed, weights_whole = final_weights(run), final_weights(tmp_path / "whole")
+    assert max(float((weights_resumed[k] - weights_whole[k]).abs().max()) for k in weights_whole) <= 1e-6
+    # Training moved the weights.
+    start = torch.load(run / "checkpoints" / "step_0000006.pt", weights_only=True)
+    assert start["step"] == 6
+    assert len(list((run / "checkpoints").glob("step_*.pt"))) == 2
+    assert len((run / "command.txt").read_text().splitlines()) == 2
+
+
+def test_a_run_folder_is_not_reused_or_resumed_with_another_config(data, tmp_path):
+    config = small_config(data, steps=1, checkpoint_every=1)
+    train(config, tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="already holds"):
+        train(config, tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="learning_rate"):
+        train(replace(config, learning_rate=1e-3, steps=2), tmp_path / "run", resume=True, progress=False)
+
+
+def test_stages_one_then_three_with_a_frozen_encoder_and_validation(data, tmp_path):
+    stage1 = train(small_config(data, stage=1, steps=2, strides=(1,)), tmp_path / "s1", progress=False)
+    assert stage1.pose_net_file is None
+    assert "image_reconstruction_temporal" not in read_log(tmp_path / "s1")[0]
+    stage3_config = small_config(
+        data, stage=3, steps=2, init_from=str(stage1.final_checkpoint), features_from=str(stage1.final_checkpoint),
+        validation=(str(data),), validation_frames=8,
+    )
+    result = train(stage3_config, tmp_path / "s3", progress=False)
+    row = read_log(tmp_path / "s3")[-1]
+    for term in ("feature_reconstruction_stereo", "feature_reconstruction_temporal", "pose_translation_m"):
+        assert np.isfinite(row[term])
+    # The feature encoder stayed what stage 1 left; the trained depth encoder moved away from it.
+    s1 = torch.load(stage1.final_checkpoint, weights_only=True)
+    s3 = torch.load(result.final_checkpoint, weights_only=True)
+    frozen = s3["feature_net"]["levels.0.0.weight"]
+    assert torch.equal(frozen, s1["depth_net"]["encoder.levels.0.0.weight"])
+    assert not torch.equal(s3["depth_net"]["encoder.levels.0.0.weight"], frozen)
+    (report,) = result.validation
+    assert report["frames"] == 8 and report["path_length_m"] == pytest.approx(7.0)
+    for key in ("ate_m", "rpe_trans_m", "rpe_rot_deg", "abs_rel", "rmse_m", "scale_ratio"):
+        assert np.isfinite(report[key]), key
+    assert report["ate_se3_m"] is None  # a straight path leaves the rigid fit undetermined
+    assert report["t_err_pct"] is None  # 7 m is shorter than the KITTI metric's 100 m segments
+    logged = json.loads((tmp_path / "s3" / "validation.jsonl").read_text().splitlines()[-1])
+    assert logged["step"] == 2 and logged["ate_m"] == pytest.approx(report["ate_m"])
+
+
+def test_bad_configs_are_refused(data):
+    with pytest.raises(ValueError, match="features_from"):
+        small_config(data, stage=3)
+    with pytest.raises(ValueError, match="stage"):
+        small_config(data, stage=4)
+    with pytest.raises(ValueError, match="unknown fields"):
+        TrainConfig.from_dict({"stage": 1, "data": ["x"], "learning_rat": 1.0})
