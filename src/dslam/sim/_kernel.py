@@ -248,7 +248,7 @@ def _clamp01(x: float) -> float:
 # Intersections
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _hit_box(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     """Entry parameter of the ray into a yawed box, or -1; the box is [-A, A] x [ytop, ybot] x [-C, C]."""
     c = prims[j, P_COS]
@@ -310,7 +310,7 @@ def _hit_box(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     return t0
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _hit_cylinder(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     """Entry parameter into a vertical cylinder's side (no caps), or -1."""
     rx = ox - prims[j, P_CX]
@@ -333,7 +333,7 @@ def _hit_cylinder(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     return t
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _hit_ellipsoid(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     """Entry parameter into an axis-aligned ellipsoid, or -1."""
     ia = 1.0 / prims[j, P_A]
@@ -357,7 +357,7 @@ def _hit_ellipsoid(prims, j, ox, oy, oz, dx, dy, dz, tmax):
     return t
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _hit_ground_cell(h00, h10, h01, h11, u0, v0, du, dv, oy, dy, t_in, t_out):
     """First ``t`` in [t_in, t_out] where the ray reaches the bilinear ground patch, or -1.
 
@@ -733,71 +733,91 @@ def _shade_prim(p, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
 # Ray casting
 
 
-@nb.njit(**_JIT)
+#: Cells per side of the coarse blocks used to skip empty space above the city.
+BLOCK = 8
+
+
+# inlined into the pixel loop: the call with its 30 arguments cost a third of the time
+@nb.njit(inline="always", **_JIT)
 def _trace(
     ox, oy, oz, dx, dy, dz, pix,
-    grid_x0, grid_z0, cell, nx_cells, nz_cells, heights, cell_top, global_top,
+    grid_x0, grid_z0, cell, nx_cells, nz_cells, heights, cell_top, block_top, global_top,
     cell_prim_start, cell_prims, prims,
     cell_seg_start, cell_segs, segs,
-    look, scratch, out_rgb,
+    look, stamp, ray_id, scratch, out_rgb,
 ):
-    """Trace one ray; writes the linear colour into ``out_rgb`` and returns the z-depth (0: sky)."""
+    """Trace one ray; writes the linear colour into ``out_rgb`` and returns the z-depth (0: sky).
+
+    Cells are visited in ray order (Amanatides & Woo). A cell's contents are tested only when
+    the ray dips to the cell's highest point (``cell_top``); a whole block of BLOCK x BLOCK cells
+    is jumped when the ray stays above ``block_top`` across it. ``stamp`` (P,) marks primitives
+    already tested by ray ``ray_id`` (a primitive spans several cells): testing it again could
+    not change the result, since the best ``t`` only decreases.
+    """
     t_limit = look[L_MAX_DEPTH]
     dnorm = math.sqrt(dx * dx + dy * dy + dz * dz)
-    fx = (ox - grid_x0) / cell
-    fz = (oz - grid_z0) / cell
-    ix = int(math.floor(fx))
-    iz = int(math.floor(fz))
     best_t = t_limit
     best_kind = -1  # -1 nothing, 0 ground, 1 primitive
     best_prim = -1
     best_cell = -1
-    if ix >= 0 and iz >= 0 and ix < nx_cells and iz < nz_cells:
-        # DDA set-up (Amanatides & Woo) in units of cells
-        if dx > _TINY:
-            step_x = 1
-            t_max_x = ((ix + 1) - fx) * cell / dx
-            t_delta_x = cell / dx
-        elif dx < -_TINY:
-            step_x = -1
-            t_max_x = (ix - fx) * cell / dx
-            t_delta_x = -cell / dx
-        else:
-            step_x = 0
-            t_max_x = 1e30
-            t_delta_x = 1e30
-        if dz > _TINY:
-            step_z = 1
-            t_max_z = ((iz + 1) - fz) * cell / dz
-            t_delta_z = cell / dz
-        elif dz < -_TINY:
-            step_z = -1
-            t_max_z = (iz - fz) * cell / dz
-            t_delta_z = -cell / dz
-        else:
-            step_z = 0
-            t_max_z = 1e30
-            t_delta_z = 1e30
-        t_in = 0.0
+    inv_dx = 1.0 / dx if abs(dx) > _TINY else 1e30
+    inv_dz = 1.0 / dz if abs(dz) > _TINY else 1e30
+    step_x = 1 if dx > 0.0 else -1
+    step_z = 1 if dz > 0.0 else -1
+    nbx = (nx_cells + BLOCK - 1) // BLOCK
+    t_in = 0.0
+    fx = (ox - grid_x0) / cell
+    fz = (oz - grid_z0) / cell
+    ix = int(math.floor(fx))
+    iz = int(math.floor(fz))
+    while ix >= 0 and iz >= 0 and ix < nx_cells and iz < nz_cells and t_in < best_t and t_in < t_limit:
+        # jump over a block that the ray passes above
+        bx = ix // BLOCK
+        bz = iz // BLOCK
+        bx_edge = grid_x0 + cell * BLOCK * (bx + 1 if dx > 0.0 else bx)
+        bz_edge = grid_z0 + cell * BLOCK * (bz + 1 if dz > 0.0 else bz)
+        tb = (bx_edge - ox) * inv_dx if abs(dx) > _TINY else 1e30
+        tbz = (bz_edge - oz) * inv_dz if abs(dz) > _TINY else 1e30
+        if tbz < tb:
+            tb = tbz
+        y_a = oy + t_in * dy
+        y_b = oy + (tb if tb < best_t else best_t) * dy
+        if (y_a if y_a > y_b else y_b) < block_top[bz * nbx + bx]:
+            if dy < 0.0 and y_b < global_top:
+                break  # climbing above everything in the world
+            t_in = tb + 1e-9
+            ix = int(math.floor((ox + t_in * dx - grid_x0) / cell))
+            iz = int(math.floor((oz + t_in * dz - grid_z0) / cell))
+            continue
+        # the cells of this block, one by one
+        t_max_x = (grid_x0 + cell * (ix + 1 if dx > 0.0 else ix) - ox) * inv_dx if abs(dx) > _TINY else 1e30
+        t_max_z = (grid_z0 + cell * (iz + 1 if dz > 0.0 else iz) - oz) * inv_dz if abs(dz) > _TINY else 1e30
+        t_delta_x = cell * abs(inv_dx) if abs(dx) > _TINY else 1e30
+        t_delta_z = cell * abs(inv_dz) if abs(dz) > _TINY else 1e30
         while True:
             t_out = t_max_x if t_max_x < t_max_z else t_max_z
             c = iz * nx_cells + ix
             t_hi = t_out if t_out < best_t else best_t
             y_in = oy + t_in * dy
             y_hi = oy + t_hi * dy
-            y_low_point = y_in if y_in > y_hi else y_hi  # the lowest point of the ray in the cell
-            if y_low_point >= cell_top[c]:
-                # ground patch of this cell
-                tg = _hit_ground_cell(
-                    heights[iz, ix], heights[iz, ix + 1], heights[iz + 1, ix], heights[iz + 1, ix + 1],
-                    fx - ix, fz - iz, dx / cell, dz / cell, oy, dy, t_in, t_hi,
-                )
-                if tg > 0.0 and tg < best_t:
-                    best_t = tg
-                    best_kind = 0
-                    best_cell = c
+            y_low = y_in if y_in > y_hi else y_hi  # the ray's lowest point in the cell
+            if y_low >= cell_top[c]:
+                h00 = heights[iz, ix]
+                h10 = heights[iz, ix + 1]
+                h01 = heights[iz + 1, ix]
+                h11 = heights[iz + 1, ix + 1]
+                g_top = min(min(h00, h10), min(h01, h11))
+                if y_low >= g_top:  # the ray may reach the ground patch here
+                    tg = _hit_ground_cell(h00, h10, h01, h11, fx - ix, fz - iz, dx / cell, dz / cell, oy, dy, t_in, t_hi)
+                    if tg > 0.0 and tg < best_t:
+                        best_t = tg
+                        best_kind = 0
+                        best_cell = c
                 for k in range(cell_prim_start[c], cell_prim_start[c + 1]):
                     j = cell_prims[k]
+                    if stamp[j] == ray_id:
+                        continue
+                    stamp[j] = ray_id
                     kind = int(prims[j, P_KIND])
                     if kind == BOX:
                         t = _hit_box(prims, j, ox, oy, oz, dx, dy, dz, best_t)
@@ -809,23 +829,21 @@ def _trace(
                         best_t = t
                         best_kind = 1
                         best_prim = j
-            if best_t <= t_out:
-                break
-            if dy < 0.0 and y_hi < global_top:
-                break  # climbing above everything in the world
-            if t_out >= t_limit:
-                break
             t_in = t_out
+            if best_t <= t_out or t_out >= t_limit:
+                break
             if t_max_x < t_max_z:
                 ix += step_x
                 t_max_x += t_delta_x
-                if ix < 0 or ix >= nx_cells:
-                    break
             else:
                 iz += step_z
                 t_max_z += t_delta_z
-                if iz < 0 or iz >= nz_cells:
-                    break
+            if ix < 0 or iz < 0 or ix >= nx_cells or iz >= nz_cells:
+                break
+            if ix // BLOCK != bx or iz // BLOCK != bz:
+                break  # next block: test it for a jump first
+        if best_t <= t_in:
+            break
     ux = dx / dnorm
     uy = dy / dnorm
     uz = dz / dnorm
@@ -880,7 +898,7 @@ def tone_lut() -> np.ndarray:
     return np.round(255.0 * s ** (2.0 / 2.2)).astype(np.uint8)
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _tone(x: float, exposure: float, lut) -> np.uint8:
     """Linear radiance to 8 bits: exposure, Reinhard shoulder ``y = e x / (1 + e x)``, gamma 2.2 (table)."""
     ex = x * exposure
@@ -893,7 +911,7 @@ def _tone(x: float, exposure: float, lut) -> np.uint8:
 @nb.njit(parallel=True, **_JIT)
 def render_views(
     world_from_cams, fx, fy, cx, cy, row_order,
-    grid_x0, grid_z0, cell, heights, cell_top, global_top,
+    grid_x0, grid_z0, cell, heights, cell_top, block_top, global_top,
     cell_prim_start, cell_prims, prims,
     cell_seg_start, cell_segs, segs,
     look, lut, out_rgb, out_depth,
@@ -922,6 +940,7 @@ def render_views(
         oz = pose[2, 3]
         rgb = np.empty(3)
         scratch = np.empty(3)
+        stamp = np.zeros(prims.shape[0], dtype=np.int64)
         yc = (row - cy) / fy
         for col in range(width):
             xc = (col - cx) / fx
@@ -930,10 +949,10 @@ def render_views(
             dz = pose[2, 0] * xc + pose[2, 1] * yc + pose[2, 2]
             t = _trace(
                 ox, oy, oz, dx, dy, dz, pix,
-                grid_x0, grid_z0, cell, nx_cells, nz_cells, heights, cell_top, global_top,
+                grid_x0, grid_z0, cell, nx_cells, nz_cells, heights, cell_top, block_top, global_top,
                 cell_prim_start, cell_prims, prims,
                 cell_seg_start, cell_segs, segs,
-                look, scratch, rgb,
+                look, stamp, col + 1, scratch, rgb,
             )
             out_depth[view, row, col] = t
             for k in range(3):

@@ -49,6 +49,7 @@ class World:
         cell: cell side (m).
         heights: (nz + 1, nx + 1) ground y at the grid nodes (node (i, j) is ``heights[j, i]``).
         cell_top: (nz * nx,) smallest y (highest point) of anything in each cell.
+        block_top: (ceil(nz / BLOCK) * ceil(nx / BLOCK),) the same over blocks of BLOCK x BLOCK cells.
         prims: (P, N_PRIM_COLS) primitives; cell_prim_start (nz * nx + 1,) and cell_prims
             index them per cell (CSR).
         segs: (S, N_SEG_COLS) road centreline segments; cell_seg_start, cell_segs per cell.
@@ -62,6 +63,7 @@ class World:
     cell: float
     heights: np.ndarray
     cell_top: np.ndarray
+    block_top: np.ndarray
     prims: np.ndarray
     cell_prim_start: np.ndarray
     cell_prims: np.ndarray
@@ -83,7 +85,8 @@ class World:
     def kernel_args(self) -> tuple:
         """The world's arguments of :func:`dslam.sim._kernel.render_views`, in order."""
         return (
-            self.grid_x0, self.grid_z0, self.cell, self.heights, self.cell_top, float(self.cell_top.min()),
+            self.grid_x0, self.grid_z0, self.cell, self.heights, self.cell_top, self.block_top,
+            float(self.cell_top.min()),
             self.cell_prim_start, self.cell_prims, self.prims,
             self.cell_seg_start, self.cell_segs, self.segs,
             self.look,
@@ -656,11 +659,15 @@ def build_world(routes: Route | list[Route], seed: int = 0) -> World:
         counts = np.diff(prim_start)
         cell_of_item = np.repeat(np.arange(nx * nz), counts)
         np.minimum.at(cell_top, cell_of_item, prim_top[prim_items])
+    nbz, nbx = -(-nz // K.BLOCK), -(-nx // K.BLOCK)
+    padded = np.full((nbz * K.BLOCK, nbx * K.BLOCK), np.inf)
+    padded[:nz, :nx] = cell_top.reshape(nz, nx)
+    block_top = padded.reshape(nbz, K.BLOCK, nbx, K.BLOCK).min(axis=(1, 3)).ravel()
     counts = dict(placer.counts)
     counts["road_pieces"] = len(streets)
     return World(
         grid_x0=float(x0), grid_z0=float(z0), cell=CELL_M, heights=np.ascontiguousarray(heights),
-        cell_top=cell_top, prims=np.ascontiguousarray(prims), cell_prim_start=prim_start, cell_prims=prim_items,
+        cell_top=cell_top, block_top=block_top, prims=np.ascontiguousarray(prims), cell_prim_start=prim_start, cell_prims=prim_items,
         segs=np.ascontiguousarray(segs), cell_seg_start=seg_start, cell_segs=seg_items, look=look,
         seed=int(seed), counts=counts,
     )
