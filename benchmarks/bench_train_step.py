@@ -51,24 +51,25 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--quick", action="store_true", help="only the settings the recipe uses")
+    parser.add_argument("--quick", action="store_true", help="only the first six settings (the recipe's and their baselines)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    # (stage, depth size, num_scales, channels_last); the first five are what docs/training.md compares.
     settings = [
-        # (stage, depth size, num_scales, channels_last)
         (1, (608, 160), 4, False),
-        (1, (416, 128), 4, False),
+        (1, (608, 160), 4, True),
+        (1, (416, 128), 4, True),
         (2, (608, 160), 4, False),
-        (3, (608, 160), 4, False),
+        (2, (608, 160), 4, True),
+        (3, (608, 160), 4, True),
     ]
     if not args.quick:
         settings += [
-            (1, (384, 96), 4, False),
-            (1, (608, 160), 1, False),
-            (1, (608, 160), 4, True),
-            (2, (416, 128), 4, False),
-            (2, (608, 160), 1, False),
-            (2, (608, 160), 4, True),
+            (1, (416, 128), 4, False),
+            (1, (384, 96), 4, True),
+            (1, (608, 160), 1, True),
+            (2, (416, 128), 4, True),
+            (2, (608, 160), 1, True),
         ]
     print(f"threads {args.threads}, batch {args.batch}, {args.steps} timed steps after {args.warmup} warm-up steps")
     for stage, depth_size, scales, channels_last in settings:

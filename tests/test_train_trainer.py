@@ -123,3 +123,18 @@ def test_bad_configs_are_refused(data):
         small_config(data, stage=4)
     with pytest.raises(ValueError, match="unknown fields"):
         TrainConfig.from_dict({"stage": 1, "data": ["x"], "learning_rat": 1.0})
+
+
+def test_cli_trains_one_stage_and_reports_user_errors(data, tmp_path, capsys):
+    from dslam.cli import main
+
+    run = tmp_path / "cli"
+    base = ["train", "vo", "--data", str(data), "--run-dir", str(run), "--no-progress", "--threads", "1"]
+    assert main(base) == 2
+    assert "exactly one --stage" in capsys.readouterr().err
+    small = ["--depth-size", "64x32", "--pose-size", "128x64", "--batch", "2", "--steps", "1"]
+    assert main(base + ["--stage", "1", *small]) == 0
+    assert "stage 1: 1 steps" in capsys.readouterr().out
+    assert TrainConfig.from_dict(json.loads((run / "config.json").read_text())).depth_size == (64, 32)
+    assert main(base + ["--stage", "1", *small]) == 2  # the folder holds a run now
+    assert "already holds" in capsys.readouterr().err

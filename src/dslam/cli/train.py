@@ -51,6 +51,8 @@ def register(subparsers) -> None:
     vo.add_argument("--stage", type=int, choices=(1, 2, 3), action="append",
                     help="stage to train (with --data: required; with --recipe: repeat to run only some stages)")
     vo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    vo.add_argument("--threads", type=int, default=2,
+                    help="torch threads (default 2; use 1 when other jobs share the cores, see docs/training.md)")
 
     recipe = vo.add_argument_group("with --recipe")
     recipe.add_argument("--data-root", type=Path, help="where the recipe's data is rendered (default RUN_DIR/data)")
@@ -74,7 +76,6 @@ def register(subparsers) -> None:
                      help="frame gaps of the temporal neighbours t-K, t+K (default 1)")
     one.add_argument("--no-jitter", action="store_true", help="no photometric augmentation")
     one.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation (default 0)")
-    one.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     one.add_argument("--channels-last", action="store_true", help="channels-last memory format for the convolutions")
     one.add_argument("--init-from", type=Path, metavar="CKPT", help="start from this checkpoint's weights (previous stage's final.pt)")
     one.add_argument("--features-from", type=Path, metavar="CKPT",
@@ -100,6 +101,8 @@ def register(subparsers) -> None:
 
 
 def run_train_vo(args: argparse.Namespace) -> int:
+    if args.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {args.threads}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be at least 1, got {args.steps}")
     progress = not args.no_progress
@@ -108,7 +111,8 @@ def run_train_vo(args: argparse.Namespace) -> int:
 
         stages = tuple(sorted(set(args.stage))) if args.stage else None
         done = train_recipe(get_recipe(args.recipe), args.run_dir, args.data_root, steps=args.steps,
-                            resume=args.resume, stages=stages, progress=progress, command=sys.argv)
+                            resume=args.resume, stages=stages, progress=progress, command=sys.argv,
+                            num_threads=args.threads)
         for folder in done:
             print(f"finished: {folder}")
         return 0

@@ -18,7 +18,7 @@ up; evaluation and demo worlds use seeds below it, so a test city is never a tra
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from dslam.train.losses import LossWeights
@@ -163,11 +163,19 @@ class Recipe:
         if [s.stage for s in self.stages] != list(range(1, len(self.stages) + 1)):
             raise ValueError(f"recipe {self.name}: stages must be 1, 2, ... in order")
 
-    def stage_config(self, stage: int, data_root: str | Path, run_root: str | Path, steps: int | None = None) -> TrainConfig:
+    def stage_config(
+        self,
+        stage: int,
+        data_root: str | Path,
+        run_root: str | Path,
+        steps: int | None = None,
+        num_threads: int = 2,
+    ) -> TrainConfig:
         """The :class:`TrainConfig` of ``stage`` with data in ``data_root`` and runs in ``run_root/stageN``.
 
         Stage 2 starts from stage 1's ``final.pt``; stage 3 from stage 2's, with stage 1's depth
-        encoder frozen as the feature extractor. ``steps`` overrides the recipe's step count.
+        encoder frozen as the feature extractor. ``steps`` overrides the recipe's step count;
+        ``num_threads`` is the machine's choice, not the recipe's (see docs/training.md).
         """
         if not 1 <= stage <= len(self.stages):
             raise ValueError(f"recipe {self.name} has stages 1..{len(self.stages)}, not {stage}")
@@ -187,6 +195,7 @@ class Recipe:
             strides=part.strides,
             channels_last=part.channels_last,
             seed=self.seed,
+            num_threads=num_threads,
             init_from=str(run_root / f"stage{stage - 1}" / "final.pt") if stage > 1 else None,
             features_from=str(run_root / "stage1" / "final.pt") if stage == 3 else None,
             checkpoint_every=part.checkpoint_every,
@@ -211,8 +220,8 @@ RECIPES: dict[str, Recipe] = {
         description=(
             "The shipped pose net. Training: the full KITTI routes 01-04 and 06-08 (13,107 frames), each in "
             "its own world, 06 and 07 again in a second world, and two three-robot street grids (3,600 frames); "
-            "validation: a street grid of its own seed and world. Stage 1 trains depth at 416x128 "
-            "(cheap), stages 2-3 at 608x160, the pose net always at 608x160 (its published input)."
+            "validation: a street grid of its own seed and world. Depth and losses at 416x128 in stages 1-2 "
+            "(cheap), 608x160 in stage 3; the pose net always at 608x160 (its published input)."
         ),
         train=(
             _kitti("01", 1001),
@@ -230,7 +239,7 @@ RECIPES: dict[str, Recipe] = {
         validation=_grid(1201, 1, 300, 1201),
         stages=(
             StageRecipe(stage=1, steps=10_000, depth_size=(416, 128)),
-            StageRecipe(stage=2, steps=20_000, strides=(1, 2, 4, 8)),
+            StageRecipe(stage=2, steps=20_000, depth_size=(416, 128), strides=(1, 2, 4, 8)),
             StageRecipe(stage=3, steps=10_000, strides=(1, 2, 4, 8), learning_rate=5e-5),
         ),
     ),
@@ -325,7 +334,7 @@ def _stage_finished(stage_dir: Path, config: TrainConfig) -> bool:
     stored = stage_dir / "config.json"
     if not (stage_dir / "final.pt").is_file() or not stored.is_file():
         return False
-    return TrainConfig.from_dict(json.loads(stored.read_text())) == config
+    return replace(TrainConfig.from_dict(json.loads(stored.read_text())), num_threads=config.num_threads) == config
 
 
 def train_recipe(
@@ -337,13 +346,15 @@ def train_recipe(
     stages: tuple[int, ...] | None = None,
     progress: bool = True,
     command: list[str] | None = None,
+    num_threads: int = 2,
 ) -> list[Path]:
     """Render the recipe's data if missing, then train its stages in ``run_root/stage1``, ``stage2``, ...
 
     ``data_root`` defaults to ``run_root/data``. A stage whose ``final.pt`` matches its config is
     skipped; ``resume`` continues an interrupted stage from its latest checkpoint. ``steps``
     overrides every stage's step count (smoke runs); ``stages`` limits the run to some stages
-    (their predecessors must be finished). Returns the stage folders that hold a finished run.
+    (their predecessors must be finished); ``num_threads``: torch threads. Returns the stage
+    folders that hold a finished run.
     """
     from dslam.train.trainer import train
 
@@ -353,7 +364,7 @@ def train_recipe(
     wanted = tuple(range(1, len(recipe.stages) + 1)) if stages is None else tuple(stages)
     done = []
     for stage in wanted:
-        config = recipe.stage_config(stage, data_root, run_root, steps=steps)
+        config = recipe.stage_config(stage, data_root, run_root, steps=steps, num_threads=num_threads)
         stage_dir = run_root / f"stage{stage}"
         for needed in (config.init_from, config.features_from):
             if needed and not Path(needed).is_file():

@@ -544,11 +544,12 @@ def _check_resumable(run_dir: Path, config: TrainConfig) -> None:
     if not stored_path.is_file():
         return
     stored = TrainConfig.from_dict(json.loads(stored_path.read_text()))
-    if replace(stored, steps=config.steps) != config:
-        changed = sorted(k for k, v in stored.to_dict().items() if k != "steps" and config.to_dict()[k] != v)
+    if replace(stored, steps=config.steps, num_threads=config.num_threads) != config:
+        free = ("steps", "num_threads")
+        changed = sorted(k for k, v in stored.to_dict().items() if k not in free and config.to_dict()[k] != v)
         raise ValueError(
             f"{stored_path}: this run folder was started with another configuration (differs in {changed}); "
-            "only --steps may change on resume: use a new run folder"
+            "only the steps and the thread count may change on resume: use a new run folder"
         )
 
 
@@ -561,8 +562,9 @@ def train(
 ) -> TrainResult:
     """Train ``config`` in ``run_dir`` (see the module docstring for the files) and return what it wrote.
 
-    ``resume=True`` continues from the latest checkpoint of ``run_dir`` (``steps`` may be raised;
-    any other change of the config is refused); without a checkpoint it starts afresh. A run
+    ``resume=True`` continues from the latest checkpoint of ``run_dir`` (``steps`` may be raised
+    and ``num_threads`` changed, which makes the results differ in the last bits; any other
+    change of the config is refused); without a checkpoint it starts afresh. A run
     folder that already holds a run is refused unless resuming. ``command`` is recorded in
     ``command.txt`` (default ``sys.argv``).
     """
