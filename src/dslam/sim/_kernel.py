@@ -114,11 +114,11 @@ _HS = 0x165667B1
 
 @nb.njit(**_JIT)
 def _mix(h: int) -> float:
-    """Uniform [0, 1) from a 32-bit lattice sum (one multiply-xorshift round)."""
+    """Uniform [0, 1) from a 32-bit lattice sum: one xorshift-multiply-xorshift round (enough to hide
+    the lattice in value noise; cheap, as noise is most of a pixel's cost)."""
     h &= 0xFFFFFFFF
-    h = ((h ^ (h >> 16)) * 0x45D9F3B) & 0xFFFFFFFF
-    h = ((h ^ (h >> 16)) * 0x45D9F3B) & 0xFFFFFFFF
-    h ^= h >> 16
+    h = ((h ^ (h >> 15)) * 0x2C1B3C6D) & 0xFFFFFFFF
+    h ^= h >> 13
     return h * (1.0 / 4294967296.0)
 
 
@@ -485,7 +485,7 @@ def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
         dist = math.sqrt(qx * qx + qz * qz)
         if dist < d1:
             d1 = dist
-            lat1 = rx * ez - rz * ex  # signed offset, positive to the left of a -> b... sign only matters for symmetry
+            lat1 = rx * ez - rz * ex  # signed lateral offset from the segment line (markings are symmetric in it)
             s1 = segs[j, S_S0] + along
             piece1 = segs[j, S_PIECE]
             dir1x = ex
@@ -537,7 +537,7 @@ def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
             if paint > 1.0:
                 paint = 1.0
             if paint > 0.0:
-                paint *= 0.75 + 0.25 * _fbm2(x, z, 1.3, 4, fp, seed + 3)
+                paint *= 0.7 + 0.3 * _vnoise2(x * 2.3, z * 2.3, seed + 3) * _octave_weight(2.3, fp) + 0.15 * (1.0 - _octave_weight(2.3, fp))
         for c in range(3):
             asph = look[L_ASPHALT_RGB + c] * grain * patch
             park = look[L_PARKING_RGB + c] * grain
