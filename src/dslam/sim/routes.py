@@ -119,8 +119,8 @@ def kitti_route(path: str | Path, name: str | None = None, level_revisits: bool 
 
 def _level_revisits(positions: np.ndarray, radius_m: float = 6.0, min_separation_m: float = 20.0) -> np.ndarray:
     """(N,) smooth y offsets that make the heights agree where the path meets itself (see kitti_route)."""
-    from scipy.sparse import coo_matrix, vstack
-    from scipy.sparse.linalg import lsqr
+    from scipy.sparse import coo_matrix, identity, vstack
+    from scipy.sparse.linalg import spsolve
     from scipy.spatial import cKDTree
 
     n = len(positions)
@@ -139,7 +139,7 @@ def _level_revisits(positions: np.ndarray, radius_m: float = 6.0, min_separation
     rows = np.repeat(np.arange(m), 2)
     meet = coo_matrix((np.tile([10.0, -10.0], m), (rows, pairs_arr.ravel())), shape=(m, n))
     meet_rhs = -10.0 * (positions[pairs_arr[:, 0], 1] - positions[pairs_arr[:, 1], 1])
-    # second differences, per metre of path (frames are ~1 m apart when driving; stops weigh less)
+    # second differences per frame (about a metre apart when driving)
     k = np.arange(1, n - 1)
     smooth_w = 30.0
     smooth = coo_matrix(
@@ -148,9 +148,11 @@ def _level_revisits(positions: np.ndarray, radius_m: float = 6.0, min_separation
         shape=(n - 2, n),
     )
     anchor = coo_matrix(([10.0], ([0], [0])), shape=(1, n))
-    system = vstack([meet, smooth, anchor]).tocsr()
-    rhs = np.concatenate([meet_rhs, np.zeros(n - 2), [0.0]])
-    return lsqr(system, rhs, atol=1e-10, btol=1e-10, iter_lim=20000)[0]
+    small = identity(n, format="coo") * 1e-3  # keeps the system regular; prefers small offsets
+    system = vstack([meet, smooth, anchor, small]).tocsr()
+    rhs = np.concatenate([meet_rhs, np.zeros(n - 2), [0.0], np.zeros(n)])
+    # normal equations: banded (second differences) plus the meeting pairs; a direct solve
+    return spsolve((system.T @ system).tocsc(), system.T @ rhs)
 
 
 def split_route(route: Route, n_agents: int, overlap: float = 0.0) -> list[Route]:
