@@ -65,6 +65,10 @@ def register(subparsers) -> None:
         help="KITTI route: split the frames among K agents, one folder per agent (robot_0, robot_1, ...)",
     )
     parser.add_argument("--depth", action="store_true", help="also write depth/NNNNNN.png (KITTI uint16, m*256)")
+    parser.add_argument(
+        "--keep-heights", action="store_true",
+        help="KITTI route: keep the poses' heights as given (default: level KITTI's height drift where the route meets itself)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="numba threads for rendering (default: all cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -83,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "depth": bool(args.depth),
     }
+    if args.route != "grid":
+        meta["keep_heights"] = bool(args.keep_heights)
     common = dict(depth=args.depth, threads=args.threads, progress=not args.no_progress)
     if args.route == "grid":
         if args.split is not None or args.frames != (None, None):
@@ -95,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {len(folders)} robot sequences to {args.out}")
         return 0
 
-    route = kitti_route(args.route)
+    route = kitti_route(args.route, level_revisits=not args.keep_heights)
     world = build_world(route, seed=args.seed)  # the whole route, whatever the frame range
     start, stop = args.frames
     start = 0 if start is None else start

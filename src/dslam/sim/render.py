@@ -150,6 +150,11 @@ def render_sequence(
         baseline_m=renderer.baseline_m,
         depth=bool(depth),
     )
+    if route.height_correction_m is not None:
+        # y added to the source poses to level KITTI's height drift (see kitti_route)
+        info["height_correction_m"] = dict(
+            first=round(float(route.height_correction_m[0]), 4), max_abs=round(float(np.abs(route.height_correction_m).max()), 4)
+        )
     (out / "sim.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     return out
 
