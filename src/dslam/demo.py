@@ -43,7 +43,7 @@ class DemoConfig:
     frames_per_robot: int | None = None
     overlap: float = 0.3
     route: Path | None = None
-    frames: tuple[int, int] | None = None
+    frames: tuple[int | None, int | None] | None = None
     size: tuple[int, int] = (608, 160)
     seed: int = 7
     threads: int | None = None
@@ -91,7 +91,8 @@ def render_scene(config: DemoConfig) -> list[Path]:
         route = kitti_route(config.route)
         world = build_world(route, seed=config.seed)
         if config.frames is not None:
-            route = route.frames(*config.frames)
+            first, stop = config.frames
+            route = route.frames(first or 0, len(route) if stop is None else min(stop, len(route)))
         routes = split_route(route, config.robots, overlap=0.0)
     else:
         routes = grid_routes(config.robots, config.n_frames, overlap=config.overlap, seed=config.seed)

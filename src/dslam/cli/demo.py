@@ -4,25 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 608x160, got {text!r}") from None
-    if width <= 0 or height <= 0:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
-    return width, height
-
-
-def _frames(text: str) -> tuple[int, int]:
-    try:
-        first, stop = (int(v) for v in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"frames must be A:B (poses A to B-1), got {text!r}") from None
-    if not 0 <= first < stop:
-        raise argparse.ArgumentTypeError(f"frames A:B need 0 <= A < B, got {text!r}")
-    return first, stop
+from dslam.cli._args import frame_range, image_size
 
 
 def register(subparsers) -> None:
@@ -50,8 +32,8 @@ def register(subparsers) -> None:
         help="a KITTI poses file (e.g. ../shared/data/kitti_odometry_poses/00.txt) to split among the robots "
         "instead of the procedural grid",
     )
-    parser.add_argument("--frames", type=_frames, default=None, help="with --route: use poses A to B-1 only (A:B)")
-    parser.add_argument("--size", type=_size, default=(608, 160), help="image size WIDTHxHEIGHT (default: 608x160)")
+    parser.add_argument("--frames", type=frame_range, default=None, help="with --route: use poses A to B-1 only (A:B)")
+    parser.add_argument("--size", type=image_size, default=(608, 160), help="image size WIDTHxHEIGHT (default: 608x160)")
     parser.add_argument("--seed", type=int, default=7, help="world and route seed (default: 7)")
     parser.add_argument("--threads", type=int, default=None, help="renderer threads (default: all cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

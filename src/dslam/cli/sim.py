@@ -11,27 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 608x160, got {text!r}") from None
-    if width < 8 or height < 8:
-        raise argparse.ArgumentTypeError(f"size must be at least 8x8, got {text!r}")
-    return width, height
-
-
-def _frames(text: str) -> tuple[int | None, int | None]:
-    start, sep, stop = text.partition(":")
-    try:
-        a = int(start) if start else None
-        b = int(stop) if stop else None
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"frames must be A:B (poses A to B-1), got {text!r}") from None
-    if not sep:
-        raise argparse.ArgumentTypeError(f"frames must be A:B (poses A to B-1), got {text!r}")
-    return a, b
+from dslam.cli._args import frame_range, image_size
 
 
 def register(subparsers) -> None:
@@ -47,10 +27,10 @@ def register(subparsers) -> None:
         help="a KITTI poses file (12 numbers a line) to build the city around, or 'grid' for procedural robots",
     )
     parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--size", type=_size, default=(608, 160), help="image size WIDTHxHEIGHT (default 608x160)")
+    parser.add_argument("--size", type=image_size, default=(608, 160), help="image size WIDTHxHEIGHT (default 608x160)")
     parser.add_argument("--seed", type=int, default=0, help="world and appearance seed (default 0)")
     parser.add_argument(
-        "--frames", type=_frames, default=(None, None),
+        "--frames", type=frame_range, default=(None, None),
         help="KITTI route: render poses A to B-1, as A:B (default: all); the city is always built from the whole route",
     )
     parser.add_argument("--robots", type=int, default=2, help="grid route: number of robots (default 2)")

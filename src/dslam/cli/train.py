@@ -17,6 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from dslam.cli._args import image_size
+
 VO_DESCRIPTION = (
     "Train the depth and pose CNNs (Depth-VO-Feat, three stages: 1 depth from stereo, 2 depth + odometry, "
     "3 + feature reconstruction with a frozen stage-1 encoder). Either --recipe (renders its data, trains "
@@ -24,16 +26,6 @@ VO_DESCRIPTION = (
     "command.txt, git.txt, log.jsonl (every loss term per step), validation.jsonl, checkpoints/, final.pt "
     "and posenet.pt; --resume continues from its latest checkpoint. See docs/training.md."
 )
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 608x160, got {text!r}") from None
-    if width < 1 or height < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
-    return width, height
 
 
 def register(subparsers) -> None:
@@ -60,9 +52,9 @@ def register(subparsers) -> None:
     one = vo.add_argument_group("with --data (one stage; defaults are TrainConfig's)")
     one.add_argument("--validation", type=Path, nargs="+", default=[], metavar="DIR",
                      help="held-out sequence folders with poses.txt (and depth/) for the periodic validation")
-    one.add_argument("--depth-size", type=_size, default=(608, 160), metavar="WxH",
+    one.add_argument("--depth-size", type=image_size, default=(608, 160), metavar="WxH",
                      help="depth net input and loss resolution, multiples of 32 (default 608x160)")
-    one.add_argument("--pose-size", type=_size, default=(608, 160), metavar="WxH",
+    one.add_argument("--pose-size", type=image_size, default=(608, 160), metavar="WxH",
                      help="pose net input; its FC layer is sized from it (default 608x160, the published input)")
     one.add_argument("--batch", type=int, default=4, help="batch size (default 4)")
     one.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
