@@ -18,3 +18,19 @@ __all__ = [
     "pose_vec_to_matrix",
     "pose_vec_to_matrix_numpy",
 ]
+
+# Place recognition: VGG-like encoders, the NetVLAD layer, PCA whitening, the two-stage recognizer.
+from dslam.models.encoders import LIGHT_VGG, VGG16_CONV5, ConvEncoder, EncoderConfig, conv_macs  # noqa: E402
+from dslam.models.netvlad import NetVLAD, PCAWhitening, PlaceConfig, PlaceRecognizer  # noqa: E402
+
+__all__ += [
+    "LIGHT_VGG",
+    "VGG16_CONV5",
+    "ConvEncoder",
+    "EncoderConfig",
+    "NetVLAD",
+    "PCAWhitening",
+    "PlaceConfig",
+    "PlaceRecognizer",
+    "conv_macs",
+]

@@ -1,0 +1,440 @@
+"""NetVLAD place recognition: encoder CNN, VLAD layer, PCA whitening, and the two-stage recognizer.
+
+The pipeline (Arandjelovic et al., "NetVLAD: CNN architecture for weakly supervised place
+recognition", CVPR 2016), split as the seed paper splits it between accelerator and host:
+
+1. ``cnn``: :class:`~dslam.models.encoders.ConvEncoder`, ``(B, 3, H, W)`` in [0, 1] ->
+   ``(B, D, h, w)`` local features (T0, on the accelerator).
+2. ``host``: :class:`NetVLAD` then :class:`PCAWhitening`, ``(B, D, h, w)`` -> ``(B, dim)`` unit
+   codes (T3, on the host CPU).
+
+NetVLAD layer
+-------------
+Each local feature ``x_i`` (a column of the map, L2-normalised over its ``D`` channels first, as
+in the paper's implementation) is softly assigned to ``K`` clusters::
+
+    a_k(x_i) = softmax_k( w_k . x_i + b_k )
+
+and the residuals to the cluster centres ``c_k`` are summed: ``V[k] = sum_i a_k(x_i) (x_i - c_k)``,
+a ``(K, D)`` matrix. Each row is L2-normalised (*intra-normalisation*), then the flattened
+``K * D`` vector is L2-normalised. The assignment weights are decoupled from the centres; from
+k-means centres they start at ``w_k = 2 alpha c_k``, ``b_k = -alpha ||c_k||^2``, which makes
+``a_k`` the softmax of ``-alpha ||x_i - c_k||^2`` (the ``||x_i||^2`` term is the same for all k
+and cancels): hard assignment to the nearest centre as ``alpha`` grows.
+
+PCA whitening
+-------------
+Learned from training VLAD vectors ``X`` (N, F): mean ``mu``; the eigen-decomposition of their
+covariance through the SVD of ``X - mu`` gives directions ``u_j`` and variances ``lambda_j``;
+the first ``dim`` become the rows of ``W = diag(1 / sqrt(lambda_j + eps)) U^T`` and the code is
+``L2(W (x - mu))``. Before the final L2 the projected training vectors have identity covariance.
+The paper's "4096-D" NetVLAD is this with ``dim = 4096``; the code base transmits ``dim = 128``.
+
+Example::
+
+    recognizer = PlaceRecognizer.from_training_images(train_images, PlaceConfig(), seed=0)
+    codes = recognizer.describe(images)              # (B, 128), unit rows
+    local = recognizer.cnn(images)                   # the accelerator part
+    assert torch.allclose(recognizer.host(local), codes)
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dslam.models.encoders import LIGHT_VGG, ConvEncoder, EncoderConfig, conv_macs
+from dslam.models.spec import TensorSpec
+
+__all__ = [
+    "NetVLAD",
+    "PCAWhitening",
+    "PlaceConfig",
+    "PlaceRecognizer",
+    "images_to_tensor",
+    "local_descriptors",
+]
+
+# alpha is chosen so that a typical local feature weighs its nearest centre this many times
+# more than its second nearest (the ratio of the two softmax terms is exp(alpha * gap)).
+NEAREST_TO_SECOND_WEIGHT = 100.0
+_FORMAT_VERSION = 1
+
+
+def local_descriptors(features: torch.Tensor) -> torch.Tensor:
+    """``(B, D, h, w)`` maps (or ``(N, D)`` rows) -> ``(B*h*w, D)`` (or ``(N, D)``) L2-normalised rows."""
+    if features.ndim == 4:
+        features = features.permute(0, 2, 3, 1).reshape(-1, features.shape[1])
+    elif features.ndim != 2:
+        raise ValueError(f"local_descriptors: expected (B, D, h, w) or (N, D), got shape {tuple(features.shape)}")
+    return F.normalize(features.float(), p=2, dim=1)
+
+
+class NetVLAD(nn.Module):
+    """VLAD pooling of ``(B, D, h, w)`` local features into ``(B, K*D)`` unit vectors (module docstring).
+
+    Parameters: ``assignment`` (a 1x1 convolution, ``K`` outputs: ``w_k``, ``b_k``) and
+    ``centroids`` ``(K, D)`` (``c_k``). Use :meth:`init_from_features` to start from k-means.
+    """
+
+    output_specs = (TensorSpec("vlad", ("B", "K*D"), "intra-normalised, then L2-normalised VLAD vectors"),)
+
+    def __init__(self, num_clusters: int = 64, dim: int = 512, alpha: float = 1.0) -> None:
+        super().__init__()
+        if num_clusters < 1 or dim < 1:
+            raise ValueError(f"NetVLAD: num_clusters and dim must be >= 1, got {num_clusters} and {dim}")
+        self.num_clusters = num_clusters
+        self.dim = dim
+        self.input_specs = (TensorSpec("features", ("B", dim, "h", "w"), "local features (not yet normalised)"),)
+        self.assignment = nn.Conv2d(dim, num_clusters, kernel_size=1, bias=True)
+        self.centroids = nn.Parameter(torch.randn(num_clusters, dim) / math.sqrt(dim))
+        self.register_buffer("alpha", torch.tensor(float(alpha)))
+        self.set_centroids(self.centroids.detach().clone(), alpha)
+
+    @property
+    def output_dim(self) -> int:
+        return self.num_clusters * self.dim
+
+    @torch.no_grad()
+    def set_centroids(self, centroids: torch.Tensor, alpha: float) -> None:
+        """Set ``c_k`` and the assignment ``w_k = 2 alpha c_k``, ``b_k = -alpha ||c_k||^2``."""
+        centroids = torch.as_tensor(centroids, dtype=torch.float32)
+        if centroids.shape != (self.num_clusters, self.dim):
+            raise ValueError(
+                f"NetVLAD: centroids must have shape ({self.num_clusters}, {self.dim}), got {tuple(centroids.shape)}"
+            )
+        if not alpha > 0 or not math.isfinite(alpha):
+            raise ValueError(f"NetVLAD: alpha must be positive and finite, got {alpha}")
+        self.centroids.copy_(centroids)
+        self.alpha.fill_(alpha)
+        self.assignment.weight.copy_((2.0 * alpha * centroids)[:, :, None, None])
+        self.assignment.bias.copy_(-alpha * centroids.pow(2).sum(dim=1))
+
+    @classmethod
+    def init_from_features(
+        cls,
+        features: torch.Tensor,
+        num_clusters: int = 64,
+        seed: int = 0,
+        max_descriptors: int = 100_000,
+        iterations: int = 25,
+    ) -> "NetVLAD":
+        """A layer whose centres are k-means centres of the local descriptors in ``features``.
+
+        ``features``: ``(B, D, h, w)`` maps or ``(N, D)`` rows (L2-normalised here, as in
+        :meth:`forward`). At most ``max_descriptors`` rows, drawn with ``seed``, go into faiss
+        k-means (``iterations`` rounds, seeded; one thread). ``alpha`` is set so that the median
+        descriptor weighs its nearest centre :data:`NEAREST_TO_SECOND_WEIGHT` times its second
+        nearest: ``alpha = ln(100) / median(d2_second - d2_nearest)`` in squared distances.
+        """
+        import faiss
+
+        descriptors = local_descriptors(torch.as_tensor(features))
+        count, dim = descriptors.shape
+        if count < num_clusters:
+            raise ValueError(f"NetVLAD.init_from_features: {count} local descriptors for {num_clusters} clusters")
+        rng = np.random.default_rng(seed)
+        if count > max_descriptors:
+            descriptors = descriptors[torch.from_numpy(np.sort(rng.choice(count, max_descriptors, replace=False)))]
+        data = np.ascontiguousarray(descriptors.numpy(), dtype=np.float32)
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            kmeans = faiss.Kmeans(dim, num_clusters, niter=iterations, seed=int(rng.integers(1 << 30)), verbose=False)
+            kmeans.train(data)
+            squared, _ = kmeans.index.search(data, 2)  # (N, 2) squared distances, nearest first
+        finally:
+            faiss.omp_set_num_threads(threads)
+        gap = float(np.median(squared[:, 1] - squared[:, 0]))
+        if num_clusters == 1 or not gap > 0:
+            gap = 1.0  # one cluster, or duplicated centres: the assignment is uniform anyway
+        layer = cls(num_clusters=num_clusters, dim=dim)
+        layer.set_centroids(torch.from_numpy(kmeans.centroids.copy()), alpha=math.log(NEAREST_TO_SECOND_WEIGHT) / gap)
+        return layer
+
+    def soft_assignment(self, features: torch.Tensor) -> torch.Tensor:
+        """``(B, D, h, w)`` -> ``(B, K, h*w)`` assignment weights of each (normalised) local feature."""
+        normalised = F.normalize(features, p=2, dim=1)
+        return F.softmax(self.assignment(normalised).flatten(2), dim=1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """``(B, D, h, w)`` local features -> ``(B, K*D)`` NetVLAD vectors (unit L2 norm)."""
+        self.input_specs[0].check(features, type(self).__name__)
+        normalised = F.normalize(features, p=2, dim=1)
+        weights = F.softmax(self.assignment(normalised).flatten(2), dim=1)  # (B, K, N)
+        columns = normalised.flatten(2)  # (B, D, N)
+        # sum_i a_k(x_i) (x_i - c_k) = (a @ x^T)[k] - (sum_i a_k(x_i)) c_k
+        vlad = weights @ columns.transpose(1, 2) - weights.sum(dim=2, keepdim=True) * self.centroids  # (B, K, D)
+        vlad = F.normalize(vlad, p=2, dim=2)
+        return F.normalize(vlad.flatten(1), p=2, dim=1)
+
+
+class PCAWhitening(nn.Module):
+    """``(B, F)`` -> ``(B, dim)``: ``L2(W (x - mu))`` as one linear layer (see the module docstring).
+
+    ``eps`` is added to each variance before the inverse square root (in the units of the input's
+    squared components).
+    """
+
+    def __init__(self, in_dim: int, dim: int = 128, eps: float = 1e-9) -> None:
+        super().__init__()
+        if not 1 <= dim <= in_dim:
+            raise ValueError(f"PCAWhitening: dim must be in [1, {in_dim}], got {dim}")
+        self.in_dim = in_dim
+        self.dim = dim
+        self.eps = eps
+        self.input_specs = (TensorSpec("vlad", ("B", in_dim), "vectors to project"),)
+        self.projection = nn.Linear(in_dim, dim, bias=True)
+        self.register_buffer("variances", torch.ones(dim))
+
+    @classmethod
+    def fit(cls, descriptors: torch.Tensor, dim: int = 128, eps: float = 1e-9) -> "PCAWhitening":
+        """Learn ``mu`` and ``W`` from ``(N, F)`` training descriptors (float64 SVD on the host).
+
+        Needs ``dim <= rank``: at most ``N - 1`` directions carry variance. Raises ``ValueError``
+        when the data has fewer.
+        """
+        data = torch.as_tensor(descriptors).detach().to(torch.float64)
+        if data.ndim != 2:
+            raise ValueError(f"PCAWhitening.fit: expected (N, F) descriptors, got shape {tuple(data.shape)}")
+        count, in_dim = data.shape
+        if dim > min(count - 1, in_dim):
+            raise ValueError(
+                f"PCAWhitening.fit: {count} training descriptors of dimension {in_dim} give at most "
+                f"{max(min(count - 1, in_dim), 0)} principal directions, {dim} asked for"
+            )
+        mean = data.mean(dim=0)
+        _, singular, directions_t = torch.linalg.svd(data - mean, full_matrices=False)  # directions_t: (r, F)
+        variances = singular[:dim] ** 2 / (count - 1)
+        if not variances[-1] > 0:
+            raise ValueError(f"PCAWhitening.fit: the training descriptors span fewer than {dim} directions")
+        weight = directions_t[:dim] / torch.sqrt(variances + eps)[:, None]  # (dim, F)
+        layer = cls(in_dim, dim, eps)
+        with torch.no_grad():
+            layer.projection.weight.copy_(weight.float())
+            layer.projection.bias.copy_((-weight @ mean).float())
+            layer.variances.copy_(variances.float())
+        return layer
+
+    def whiten(self, descriptors: torch.Tensor) -> torch.Tensor:
+        """``(B, F)`` -> ``(B, dim)`` whitened projections, before the final L2."""
+        self.input_specs[0].check(descriptors, type(self).__name__)
+        return self.projection(descriptors)
+
+    def forward(self, descriptors: torch.Tensor) -> torch.Tensor:
+        """``(B, F)`` -> ``(B, dim)`` unit codes."""
+        return F.normalize(self.whiten(descriptors), p=2, dim=1)
+
+
+@dataclass(frozen=True)
+class PlaceConfig:
+    """Shape of a :class:`PlaceRecognizer`.
+
+    ``encoder``: the CNN (default :data:`~dslam.models.encoders.LIGHT_VGG`).
+    ``height`` x ``width``: the image size the recognizer is used at (frames are resized to it).
+    ``num_clusters``: K of the VLAD layer. ``dim``: length of the code after PCA whitening, or
+    ``None`` to keep the raw ``K * D`` VLAD vector. ``pca_eps``: whitening regulariser.
+    """
+
+    encoder: EncoderConfig = field(default_factory=lambda: LIGHT_VGG)
+    height: int = 160
+    width: int = 608
+    num_clusters: int = 64
+    dim: int | None = 128
+    pca_eps: float = 1e-9
+
+    def __post_init__(self) -> None:
+        if self.height < 1 or self.width < 1:
+            raise ValueError(f"PlaceConfig: image size must be positive, got {self.width}x{self.height}")
+        if self.num_clusters < 1:
+            raise ValueError(f"PlaceConfig: num_clusters must be >= 1, got {self.num_clusters}")
+        if self.dim is not None and not 1 <= self.dim <= self.vlad_dim:
+            raise ValueError(f"PlaceConfig: dim must be in [1, {self.vlad_dim}] or None, got {self.dim}")
+        self.encoder.feature_shape(self.height, self.width)  # raises when the image is too small
+
+    @property
+    def vlad_dim(self) -> int:
+        return self.num_clusters * self.encoder.out_channels
+
+    @property
+    def code_dim(self) -> int:
+        return self.vlad_dim if self.dim is None else self.dim
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """``(D, h, w)`` of the local feature map at ``height`` x ``width``."""
+        return self.encoder.feature_shape(self.height, self.width)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "PlaceConfig":
+        encoder = data["encoder"]
+        encoder = EncoderConfig(**dict(encoder, stages=tuple(tuple(stage) for stage in encoder["stages"])))
+        return cls(**dict(data, encoder=encoder))
+
+
+class PlaceRecognizer(nn.Module):
+    """Images -> unit place codes, in two stages: :meth:`cnn` (accelerator) and :meth:`host`.
+
+    ``describe(images) == host(cnn(images))``; :meth:`forward` is :meth:`describe`. Build one with
+    :meth:`from_training_images` (k-means centres and PCA from images; the encoder as given, e.g.
+    random or loaded weights), or :meth:`load` a saved one.
+    """
+
+    def __init__(
+        self,
+        config: PlaceConfig = PlaceConfig(),
+        encoder: ConvEncoder | None = None,
+        vlad: NetVLAD | None = None,
+        pca: PCAWhitening | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = encoder if encoder is not None else ConvEncoder(config.encoder)
+        if self.encoder.config != config.encoder:
+            raise ValueError(f"PlaceRecognizer: encoder {self.encoder.config.name!r} differs from the config's")
+        self.vlad = vlad if vlad is not None else NetVLAD(config.num_clusters, config.encoder.out_channels)
+        if (self.vlad.num_clusters, self.vlad.dim) != (config.num_clusters, config.encoder.out_channels):
+            raise ValueError(
+                f"PlaceRecognizer: VLAD layer ({self.vlad.num_clusters} x {self.vlad.dim}) differs from the config "
+                f"({config.num_clusters} x {config.encoder.out_channels})"
+            )
+        if config.dim is None:
+            if pca is not None:
+                raise ValueError("PlaceRecognizer: a PCA layer was given but the config has dim=None")
+            self.pca = None
+        else:
+            self.pca = pca if pca is not None else PCAWhitening(config.vlad_dim, config.dim, config.pca_eps)
+            if (self.pca.in_dim, self.pca.dim) != (config.vlad_dim, config.dim):
+                raise ValueError(
+                    f"PlaceRecognizer: PCA {self.pca.in_dim} -> {self.pca.dim} differs from the config "
+                    f"({config.vlad_dim} -> {config.dim})"
+                )
+        self.input_specs = (
+            TensorSpec("images", ("B", 3, config.height, config.width), "RGB images, floats in [0, 1]"),
+        )
+        self.output_specs = (TensorSpec("codes", ("B", config.code_dim), "unit-norm place codes"),)
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """``(width, height)`` the images must have."""
+        return self.config.width, self.config.height
+
+    @property
+    def code_dim(self) -> int:
+        return self.config.code_dim
+
+    def cnn(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` in [0, 1] -> ``(B, D, h, w)`` local features (the accelerator stage, T0)."""
+        self.input_specs[0].check(images, type(self).__name__)
+        return self.encoder(images)
+
+    def vlad_vectors(self, local_features: torch.Tensor) -> torch.Tensor:
+        """``(B, D, h, w)`` -> ``(B, K*D)`` NetVLAD vectors, before PCA."""
+        return self.vlad(local_features)
+
+    def host(self, local_features: torch.Tensor) -> torch.Tensor:
+        """``(B, D, h, w)`` local features -> ``(B, code_dim)`` unit codes (VLAD + PCA, T3)."""
+        vlad = self.vlad(local_features)
+        return vlad if self.pca is None else self.pca(vlad)
+
+    def describe(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` in [0, 1] -> ``(B, code_dim)`` unit codes: ``host(cnn(images))``."""
+        return self.host(self.cnn(images))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.describe(images)
+
+    @torch.inference_mode()
+    def describe_images(self, images: np.ndarray) -> np.ndarray:
+        """``(B, H, W, 3)`` uint8 RGB at :attr:`input_size` -> ``(B, code_dim)`` float32 codes."""
+        return self.describe(images_to_tensor(images, self.input_size)).numpy().astype(np.float32)
+
+    @classmethod
+    @torch.no_grad()
+    def from_training_images(
+        cls,
+        images: torch.Tensor,
+        config: PlaceConfig = PlaceConfig(),
+        encoder: ConvEncoder | None = None,
+        seed: int = 0,
+        batch: int = 8,
+        max_descriptors: int = 100_000,
+    ) -> "PlaceRecognizer":
+        """k-means centres from the local features of ``images`` (B, 3, H, W) in [0, 1], then PCA
+        from their VLAD vectors (needs more than ``config.dim`` images). ``encoder`` defaults to a
+        freshly initialised one (seeded with ``seed``)."""
+        if encoder is None:
+            torch.manual_seed(seed)
+            encoder = ConvEncoder(config.encoder)
+        encoder = encoder.eval()
+        features = torch.cat([encoder(images[i : i + batch]) for i in range(0, len(images), batch)])
+        vlad = NetVLAD.init_from_features(features, config.num_clusters, seed=seed, max_descriptors=max_descriptors)
+        pca = None
+        if config.dim is not None:
+            vectors = torch.cat([vlad(features[i : i + batch]) for i in range(0, len(features), batch)])
+            pca = PCAWhitening.fit(vectors, config.dim, config.pca_eps)
+        return cls(config, encoder, vlad, pca).eval()
+
+    def save(self, path: str | Path, card: dict | None = None) -> Path:
+        """Write the whole recognizer to ``path`` (``.pt``) and a JSON card beside it; returns ``path``.
+
+        The card (``path`` with ``.json``) holds ``card`` plus the configuration, the local
+        feature shape and the encoder's multiply-accumulates per image.
+        """
+        path = Path(path)
+        if path.suffix != ".pt":
+            raise ValueError(f"{path}: a place recognizer is saved as a .pt file")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"format": _FORMAT_VERSION, "config": self.config.to_dict(), "state": self.state_dict()}, path)
+        full_card = dict(
+            card or {},
+            model="NetVLAD place recognizer",
+            config=self.config.to_dict(),
+            local_feature_shape=list(self.config.feature_shape),
+            code_dim=self.code_dim,
+            encoder_macs=conv_macs(self.config.encoder, self.config.height, self.config.width),
+        )
+        path.with_suffix(".json").write_text(json.dumps(full_card, indent=2, sort_keys=True) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PlaceRecognizer":
+        """Read a recognizer written by :meth:`save` (in eval mode)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"place recognizer not found: {path}")
+        try:
+            stored = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # torch raises several types for a file that is not a checkpoint
+            raise ValueError(f"{path}: not a saved place recognizer ({type(err).__name__}: {err})") from None
+        if not isinstance(stored, dict) or stored.get("format") != _FORMAT_VERSION:
+            raise ValueError(f"{path}: not a saved place recognizer (format {_FORMAT_VERSION} expected)")
+        try:
+            config = PlaceConfig.from_dict(stored["config"])
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"{path}: bad recognizer configuration ({err})") from None
+        model = cls(config)
+        try:
+            model.load_state_dict(stored["state"])
+        except RuntimeError as err:
+            raise ValueError(f"{path}: weights do not fit the configuration ({err})") from None
+        return model.eval()
+
+
+def images_to_tensor(images: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """``(B, H, W, 3)`` uint8 RGB -> ``(B, 3, H, W)`` float32 in [0, 1]; checks ``(W, H) == size``."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[3] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"expected (B, H, W, 3) uint8 RGB images, got shape {images.shape} {images.dtype}")
+    if (images.shape[2], images.shape[1]) != tuple(size):
+        raise ValueError(f"images are {images.shape[2]}x{images.shape[1]}, the model takes {size[0]}x{size[1]}")
+    return torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float().div_(255.0)
