@@ -223,6 +223,16 @@ def test_two_stage_split_equals_describe_and_is_batch_independent(recognizer):
     assert from_uint8.dtype == np.float32 and np.allclose(from_uint8, codes.numpy(), atol=0.05)
 
 
+def test_vlad_of_a_translated_image_stays_close(recognizer):
+    images = _images(2, seed=11)
+    shifted = torch.roll(images[:1], shifts=16, dims=3)  # 16 px = 4 feature columns, wrapped round
+    with torch.no_grad():
+        vlad = recognizer.vlad_vectors(recognizer.cnn(torch.cat([images, shifted])))
+    same_place, other_place = float(vlad[0] @ vlad[2]), float(vlad[0] @ vlad[1])
+    # Pooling forgets where features were; only the wrapped seam and the borders differ.
+    assert same_place > other_place + 0.5
+
+
 def test_recognizer_checks_the_image_size(recognizer):
     with pytest.raises(ValueError, match=r"\(B, 3, 32, 64\)"):
         recognizer.describe(torch.rand(1, 3, 48, 64))
