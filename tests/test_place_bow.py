@@ -117,3 +117,20 @@ def test_save_load_round_trip(vocabulary, tmp_path):
         BowVocabulary.load(tmp_path / "bad.npz")
     with pytest.raises(ValueError, match=r"expected \(B, 96, 320, 3\)"):
         vocabulary.describe_images(np.zeros((1, 10, 10, 3), dtype=np.uint8))
+
+
+def test_on_real_kitti_frames_nearby_frames_score_higher_than_distant_ones(shared_data):
+    from dslam.data.kitti import KittiSequence
+    from dslam.place.describe import describe_sequence
+
+    folder = shared_data / "kitti_real_stereo" / "seq06_000-050"
+    if not folder.is_dir():
+        pytest.skip(f"real KITTI snippet not found at {folder}")
+    sequence = KittiSequence.open(folder, size=(608, 160), load_right=False)
+    training = [sequence.frame(i).left for i in range(0, 51, 2)]  # even frames; odd frames are unseen
+    vocabulary = BowVocabulary.train(training, BowConfig(words=200), seed=0)
+    codes, frames = describe_sequence(folder, vocabulary, every=1)
+    assert frames.tolist() == list(range(51))
+    similarity = codes @ codes.T  # about 1.2 m per frame: frame 50 is some 60 m away from frame 0
+    assert similarity[0, 1] > similarity[0, 10] > similarity[0, 50]
+    assert min(similarity[25, 24], similarity[25, 26]) > max(similarity[25, 0], similarity[25, 50])

@@ -373,8 +373,9 @@ class PlaceRecognizer(nn.Module):
         from their VLAD vectors (needs more than ``config.dim`` images). ``encoder`` defaults to a
         freshly initialised one (seeded with ``seed``)."""
         if encoder is None:
-            torch.manual_seed(seed)
-            encoder = ConvEncoder(config.encoder)
+            with torch.random.fork_rng(devices=[]):  # seeded without touching the caller's generator
+                torch.manual_seed(seed)
+                encoder = ConvEncoder(config.encoder)
         encoder = encoder.eval()
         features = torch.cat([encoder(images[i : i + batch]) for i in range(0, len(images), batch)])
         vlad = NetVLAD.init_from_features(features, config.num_clusters, seed=seed, max_descriptors=max_descriptors)
