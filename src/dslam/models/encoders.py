@@ -25,11 +25,13 @@ from torchvision loads into it key for key (torchvision itself is not a dependen
 
 :data:`LIGHT_VGG` (the default for this CPU): 9 convolutions, the first with stride 2, widths
 32-32 / 64-64 / 128-128 / 256x3, stride 16, D = 256; 1.49 G multiply-accumulates at 608x160,
-1.76 M parameters (20x fewer MACs than VGG-16). Its width was chosen by measurement: ONNX Runtime
-fp32 on one core of the 2-core development machine ran it in 27-30 ms (median, 608x160, batch 1,
-load average about 2.6; 40-55 ms when the machine's load average was 3.5), where VGG-16 took
-16-17x as long in the same runs. Torch eager is 1.3-3x slower than ONNX Runtime on one thread
-(channels-last memory helps it). ``benchmarks/bench_place.py`` prints the current figures.
+1.76 M parameters (20x fewer MACs than VGG-16). Its widths were chosen by measurement: ONNX Runtime
+fp32 on one core of the shared 2-core development machine, 608x160, batch 1, ran it in 30-55 ms
+(median; fastest runs 27-42 ms) while other work kept the load average at 1.7-3.5. In the same
+runs VGG-16 took 16-20x as long (820-900 ms, against 346 ms in the field notes' quieter
+measurement), which puts this encoder near 20 ms on an idle core. Torch eager is 1.3-3x slower
+than ONNX Runtime on one thread (channels-last memory helps it). ``benchmarks/bench_place.py``
+prints the current figures.
 
 Multiply-accumulates are counted analytically by :func:`conv_macs`: a 3x3 convolution from C_in to
 C_out channels on an output map of h x w costs ``9 * C_in * C_out * h * w`` MACs (bias, ReLU and
