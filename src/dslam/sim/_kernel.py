@@ -22,6 +22,8 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 _JIT = dict(cache=True, error_model="numpy", nogil=True)
 
@@ -100,6 +102,36 @@ N_LOOK = 45
 
 _TINY = 1e-12
 _NEAR = 0.05  # near clip (m of z-depth)
+
+
+# ------------------------------------------------------------------------------------------
+# Borrowed arrays
+
+
+@intrinsic
+def _borrowed(typingctx, arr):
+    """The same array (data, shape, strides) without a reference count (NULL meminfo).
+
+    numba increments and decrements the count of every array passed to a helper function, an
+    atomic operation each; with a NULL meminfo that is a test of NULL. Only for arrays whose
+    owner outlives every use of the borrowed one.
+    """
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(arr)(context, builder, value=args[0])
+        dst = context.make_array(arr)(context, builder)
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        dst.parent = cgutils.get_null_value(dst.parent.type)
+        dst.nitems = src.nitems
+        dst.itemsize = src.itemsize
+        dst.data = src.data
+        dst.shape = src.shape
+        dst.strides = src.strides
+        return dst._getvalue()
+
+    return arr(arr), codegen
 
 
 # ------------------------------------------------------------------------------------------
@@ -266,8 +298,9 @@ def _hit_box(prims, j, ox, oy, oz, dx, dy, dz, tmax):
         if abs(lx) > a:
             return -1.0
     else:
-        ta = (-a - lx) / ldx
-        tb = (a - lx) / ldx
+        inv = 1.0 / ldx
+        ta = (-a - lx) * inv
+        tb = (a - lx) * inv
         if ta > tb:
             ta, tb = tb, ta
         if ta > t0:
@@ -281,8 +314,9 @@ def _hit_box(prims, j, ox, oy, oz, dx, dy, dz, tmax):
         if abs(lz) > cz:
             return -1.0
     else:
-        ta = (-cz - lz) / ldz
-        tb = (cz - lz) / ldz
+        inv = 1.0 / ldz
+        ta = (-cz - lz) * inv
+        tb = (cz - lz) * inv
         if ta > tb:
             ta, tb = tb, ta
         if ta > t0:
@@ -295,8 +329,9 @@ def _hit_box(prims, j, ox, oy, oz, dx, dy, dz, tmax):
         if oy < prims[j, P_YTOP] or oy > prims[j, P_YBOT]:
             return -1.0
     else:
-        ta = (prims[j, P_YTOP] - oy) / dy
-        tb = (prims[j, P_YBOT] - oy) / dy
+        inv = 1.0 / dy
+        ta = (prims[j, P_YTOP] - oy) * inv
+        tb = (prims[j, P_YBOT] - oy) * inv
         if ta > tb:
             ta, tb = tb, ta
         if ta > t0:
@@ -408,7 +443,7 @@ def _hit_ground_cell(h00, h10, h01, h11, u0, v0, du, dv, oy, dy, t_in, t_out):
 # Shading
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _sky(nx, ny, nz, look, out):
     """Sky colour of a unit direction (world frame, y down) into ``out``: depends on the direction only."""
     up = -ny
@@ -444,7 +479,7 @@ def _sky(nx, ny, nz, look, out):
             out[k] = out[k] * (1.0 - c) + c * (0.85 * look[L_HORIZON_RGB + k] + 0.25)
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _light(nx, ny, nz, look, k):
     """Irradiance factor of channel k for a surface with unit normal n: sun (Lambert) + sky ambient."""
     lam = nx * look[L_SUN] + ny * look[L_SUN + 1] + nz * look[L_SUN + 2]
@@ -454,7 +489,7 @@ def _light(nx, ny, nz, look, k):
     return look[L_SUN_RGB + k] * lam + look[L_AMB_RGB + k] * sky_view
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always", **_JIT)
 def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
     """Albedo of the ground at (x, z): road, markings, parking strip, kerb, sidewalk or verge."""
     seed = int(look[L_TEX_SEED])
@@ -482,9 +517,9 @@ def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
             along = segs[j, S_LEN]
         qx = rx - along * ex
         qz = rz - along * ez
-        dist = math.sqrt(qx * qx + qz * qz)
-        if dist < d1:
-            d1 = dist
+        dist2 = qx * qx + qz * qz
+        if dist2 < d1:
+            d1 = dist2
             lat1 = rx * ez - rz * ex  # signed lateral offset from the segment line (markings are symmetric in it)
             s1 = segs[j, S_S0] + along
             piece1 = segs[j, S_PIECE]
@@ -506,9 +541,11 @@ def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
             along = segs[j, S_LEN]
         qx = rx - along * segs[j, S_DX]
         qz = rz - along * segs[j, S_DZ]
-        dist = math.sqrt(qx * qx + qz * qz)
-        if dist < d2:
-            d2 = dist
+        dist2 = qx * qx + qz * qz
+        if dist2 < d2:
+            d2 = dist2
+    d1 = math.sqrt(d1)  # squared distances until here
+    d2 = math.sqrt(d2)
     for c in range(3):
         out[c] = 0.0
     # zone weights (box-filtered over the footprint, so zone borders do not alias)
@@ -560,14 +597,14 @@ def _ground_albedo(x, z, fp, segs, seg_idx, s_start, s_end, look, out):
             out[c] += wv * col * (0.65 + 0.7 * n)
 
 
-@nb.njit(**_JIT)
-def _facade_albedo(p, u, v, half_u, fp, out):
+@nb.njit(inline="always", **_JIT)
+def _facade_albedo(prims, jp, u, v, half_u, fp, out):
     """Facade of a building: wall material with floors of windows. ``u`` along the wall, ``v`` height."""
-    mat = int(p[P_MAT])
-    seed = int(p[P_SEED] * 1e6)
-    base_r = p[P_R]
-    base_g = p[P_G]
-    base_b = p[P_BL]
+    mat = int(prims[jp, P_MAT])
+    seed = int(prims[jp, P_SEED] * 1e6)
+    base_r = prims[jp, P_R]
+    base_g = prims[jp, P_G]
+    base_b = prims[jp, P_BL]
     dirt = 0.8 + 0.4 * _vnoise2(u * 0.3, v * 0.3, seed + 11)
     if mat == MAT_BRICK:
         row_h = 0.085
@@ -592,8 +629,8 @@ def _facade_albedo(p, u, v, half_u, fp, out):
         for c in range(3):
             out[c] = (base_r, base_g, base_b)[c] * (0.75 + 0.5 * n) * joint * dirt
     # windows
-    spacing = p[P_P0]
-    floor_h = p[P_P1]
+    spacing = prims[jp, P_P0]
+    floor_h = prims[jp, P_P1]
     if v > 0.0:
         storey = math.floor(v / floor_h)
         ground_floor = storey < 1.0
@@ -624,27 +661,27 @@ def _facade_albedo(p, u, v, half_u, fp, out):
         out[c] *= foot
 
 
-@nb.njit(**_JIT)
-def _shade_prim(p, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
-    """Lit colour at the hit point h of primitive p into ``out``; ``alb`` (3,) is scratch space."""
-    kind = int(p[P_KIND])
-    mat = int(p[P_MAT])
+@nb.njit(inline="always", **_JIT)
+def _shade_prim(prims, jp, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
+    """Lit colour at the hit point h of primitive ``prims[jp]`` into ``out``; ``alb`` (3,) is scratch space."""
+    kind = int(prims[jp, P_KIND])
+    mat = int(prims[jp, P_MAT])
     nx = 0.0
     ny = 0.0
     nz = 0.0
     if kind == BOX:
-        c = p[P_COS]
-        s = p[P_SIN]
-        rx = hx - p[P_CX]
-        rz = hz - p[P_CZ]
+        c = prims[jp, P_COS]
+        s = prims[jp, P_SIN]
+        rx = hx - prims[jp, P_CX]
+        rz = hz - prims[jp, P_CZ]
         lx = rx * c + rz * s
         lz = -rx * s + rz * c
-        a = p[P_A]
-        cz = p[P_C]
+        a = prims[jp, P_A]
+        cz = prims[jp, P_C]
         # which face: the coordinate closest to its bound (relative)
         ex = abs(abs(lx) - a)
         ez = abs(abs(lz) - cz)
-        ey = abs(hy - p[P_YTOP])
+        ey = abs(hy - prims[jp, P_YTOP])
         if ey <= ex and ey <= ez:
             face = 2
             nx = 0.0
@@ -662,21 +699,19 @@ def _shade_prim(p, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
             nz = sg * c
         cosi = abs(nx * dx + ny * dy + nz * dz) / math.sqrt(dx * dx + dy * dy + dz * dz)
         fp = fp_base / math.sqrt(cosi if cosi > 0.05 else 0.05)
-        v = p[P_CY] - hy  # height above the base
+        v = prims[jp, P_CY] - hy  # height above the base
         if mat == MAT_BRICK or mat == MAT_PLASTER or mat == MAT_CONCRETE:
             if face == 2:
-                n = _fbm2(hx, hz, 0.5, 4, fp, int(p[P_SEED] * 1e6) + 21)
+                n = _fbm2(hx, hz, 0.5, 4, fp, int(prims[jp, P_SEED] * 1e6) + 21)
                 for k in range(3):
                     alb[k] = 0.22 * (0.8 + 0.4 * n)
-            elif face == 0:
-                _facade_albedo(p, lz, v, cz, fp, alb)
-            else:
-                _facade_albedo(p, lx, v, a, fp, alb)
+            else:  # one call site: the facade is inlined
+                _facade_albedo(prims, jp, lz if face == 0 else lx, v, cz if face == 0 else a, fp, alb)
         elif mat == MAT_CAR_BODY:
-            n = _fbm2(hx + hz, hy, 3.0, 3, fp, int(p[P_SEED] * 1e6) + 22)
+            n = _fbm2(hx + hz, hy, 3.0, 3, fp, int(prims[jp, P_SEED] * 1e6) + 22)
             lower = _band(v, -1.0, 0.32, fp)
             for k in range(3):
-                body = p[P_R + k] * (0.9 + 0.2 * n)
+                body = prims[jp, P_R + k] * (0.9 + 0.2 * n)
                 alb[k] = body * (1.0 - lower) + 0.03 * lower
             # head / tail lights on the short faces
             if face == 0:
@@ -686,39 +721,39 @@ def _shade_prim(p, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
         else:  # car cabin: glass on the sides, body colour on the roof
             if face == 2:
                 for k in range(3):
-                    alb[k] = p[P_R + k]
+                    alb[k] = prims[jp, P_R + k]
             else:
                 pillar = _band(abs(lx if face == 1 else lz), (a if face == 1 else cz) - 0.12, 9.0, fp)
-                n = _fbm2(hx + hz, hy, 1.0, 2, fp, int(p[P_SEED] * 1e6) + 23)
+                n = _fbm2(hx + hz, hy, 1.0, 2, fp, int(prims[jp, P_SEED] * 1e6) + 23)
                 for k in range(3):
                     glass = (0.05 + 0.06 * n) * (0.9, 1.0, 1.1)[k]
-                    alb[k] = glass * (1.0 - pillar) + p[P_R + k] * pillar
+                    alb[k] = glass * (1.0 - pillar) + prims[jp, P_R + k] * pillar
     elif kind == CYLINDER:
-        rx = hx - p[P_CX]
-        rz = hz - p[P_CZ]
+        rx = hx - prims[jp, P_CX]
+        rz = hz - prims[jp, P_CZ]
         rn = math.sqrt(rx * rx + rz * rz)
         nx = rx / rn
         nz = rz / rn
         fp = fp_base * 1.2
-        arc = math.atan2(rz, rx) * p[P_A]
-        n = _fbm2(arc * 3.0, hy * 0.5, 1.0, 4, fp * 3.0, int(p[P_SEED] * 1e6) + 31)
+        arc = math.atan2(rz, rx) * prims[jp, P_A]
+        n = _fbm2(arc * 3.0, hy * 0.5, 1.0, 4, fp * 3.0, int(prims[jp, P_SEED] * 1e6) + 31)
         for k in range(3):
-            alb[k] = p[P_R + k] * (0.6 + 0.8 * n)
+            alb[k] = prims[jp, P_R + k] * (0.6 + 0.8 * n)
     else:
-        qx = (hx - p[P_CX]) / (p[P_A] * p[P_A])
-        qy = (hy - p[P_CY]) / (p[P_B] * p[P_B])
-        qz = (hz - p[P_CZ]) / (p[P_C] * p[P_C])
+        qx = (hx - prims[jp, P_CX]) / (prims[jp, P_A] * prims[jp, P_A])
+        qy = (hy - prims[jp, P_CY]) / (prims[jp, P_B] * prims[jp, P_B])
+        qz = (hz - prims[jp, P_CZ]) / (prims[jp, P_C] * prims[jp, P_C])
         qn = math.sqrt(qx * qx + qy * qy + qz * qz)
         nx = qx / qn
         ny = qy / qn
         nz = qz / qn
         fp = fp_base * 1.3
-        seed = int(p[P_SEED] * 1e6) + 41
+        seed = int(prims[jp, P_SEED] * 1e6) + 41
         leaf = _fbm3(hx, hy, hz, 2.0, 3, fp, seed)
         clump = _vnoise3(hx * 0.5, hy * 0.5, hz * 0.5, seed + 5)
         shade = 0.3 + 1.2 * leaf * (0.6 + 0.4 * clump)
         for k in range(3):
-            alb[k] = p[P_R + k] * shade
+            alb[k] = prims[jp, P_R + k] * shade
         # leaves scatter light: soften the terminator a little
         ny = ny * 0.8 - 0.2
         nn = math.sqrt(nx * nx + ny * ny + nz * nz)
@@ -735,6 +770,7 @@ def _shade_prim(p, hx, hy, hz, dx, dy, dz, fp_base, look, alb, out):
 
 #: Cells per side of the coarse blocks used to skip empty space above the city.
 BLOCK = 8
+BLOCK_SHIFT = 3  # BLOCK == 1 << BLOCK_SHIFT
 
 
 # inlined into the pixel loop: the call with its 30 arguments cost a third of the time
@@ -760,24 +796,31 @@ def _trace(
     best_kind = -1  # -1 nothing, 0 ground, 1 primitive
     best_prim = -1
     best_cell = -1
-    inv_dx = 1.0 / dx if abs(dx) > _TINY else 1e30
-    inv_dz = 1.0 / dz if abs(dz) > _TINY else 1e30
+    has_dx = abs(dx) > _TINY
+    has_dz = abs(dz) > _TINY
+    inv_dx = 1.0 / dx if has_dx else 1e30
+    inv_dz = 1.0 / dz if has_dz else 1e30
+    t_delta_x = cell * abs(inv_dx) if has_dx else 1e30
+    t_delta_z = cell * abs(inv_dz) if has_dz else 1e30
     step_x = 1 if dx > 0.0 else -1
     step_z = 1 if dz > 0.0 else -1
-    nbx = (nx_cells + BLOCK - 1) // BLOCK
+    next_x = 1 if dx > 0.0 else 0  # which border of a cell / block the ray leaves by
+    next_z = 1 if dz > 0.0 else 0
+    nbx = (nx_cells + BLOCK - 1) >> BLOCK_SHIFT
+    inv_cell = 1.0 / cell
+    du = dx * inv_cell  # the ray in cell units
+    dv = dz * inv_cell
     t_in = 0.0
-    fx = (ox - grid_x0) / cell
-    fz = (oz - grid_z0) / cell
+    fx = (ox - grid_x0) * inv_cell
+    fz = (oz - grid_z0) * inv_cell
     ix = int(math.floor(fx))
     iz = int(math.floor(fz))
     while ix >= 0 and iz >= 0 and ix < nx_cells and iz < nz_cells and t_in < best_t and t_in < t_limit:
         # jump over a block that the ray passes above
-        bx = ix // BLOCK
-        bz = iz // BLOCK
-        bx_edge = grid_x0 + cell * BLOCK * (bx + 1 if dx > 0.0 else bx)
-        bz_edge = grid_z0 + cell * BLOCK * (bz + 1 if dz > 0.0 else bz)
-        tb = (bx_edge - ox) * inv_dx if abs(dx) > _TINY else 1e30
-        tbz = (bz_edge - oz) * inv_dz if abs(dz) > _TINY else 1e30
+        bx = ix >> BLOCK_SHIFT
+        bz = iz >> BLOCK_SHIFT
+        tb = (grid_x0 + cell * BLOCK * (bx + next_x) - ox) * inv_dx if has_dx else 1e30
+        tbz = (grid_z0 + cell * BLOCK * (bz + next_z) - oz) * inv_dz if has_dz else 1e30
         if tbz < tb:
             tb = tbz
         y_a = oy + t_in * dy
@@ -786,14 +829,12 @@ def _trace(
             if dy < 0.0 and y_b < global_top:
                 break  # climbing above everything in the world
             t_in = tb + 1e-9
-            ix = int(math.floor((ox + t_in * dx - grid_x0) / cell))
-            iz = int(math.floor((oz + t_in * dz - grid_z0) / cell))
+            ix = int(math.floor(fx + t_in * du))
+            iz = int(math.floor(fz + t_in * dv))
             continue
         # the cells of this block, one by one
-        t_max_x = (grid_x0 + cell * (ix + 1 if dx > 0.0 else ix) - ox) * inv_dx if abs(dx) > _TINY else 1e30
-        t_max_z = (grid_z0 + cell * (iz + 1 if dz > 0.0 else iz) - oz) * inv_dz if abs(dz) > _TINY else 1e30
-        t_delta_x = cell * abs(inv_dx) if abs(dx) > _TINY else 1e30
-        t_delta_z = cell * abs(inv_dz) if abs(dz) > _TINY else 1e30
+        t_max_x = (grid_x0 + cell * (ix + next_x) - ox) * inv_dx if has_dx else 1e30
+        t_max_z = (grid_z0 + cell * (iz + next_z) - oz) * inv_dz if has_dz else 1e30
         while True:
             t_out = t_max_x if t_max_x < t_max_z else t_max_z
             c = iz * nx_cells + ix
@@ -808,7 +849,7 @@ def _trace(
                 h11 = heights[iz + 1, ix + 1]
                 g_top = min(min(h00, h10), min(h01, h11))
                 if y_low >= g_top:  # the ray may reach the ground patch here
-                    tg = _hit_ground_cell(h00, h10, h01, h11, fx - ix, fz - iz, dx / cell, dz / cell, oy, dy, t_in, t_hi)
+                    tg = _hit_ground_cell(h00, h10, h01, h11, fx - ix, fz - iz, du, dv, oy, dy, t_in, t_hi)
                     if tg > 0.0 and tg < best_t:
                         best_t = tg
                         best_kind = 0
@@ -840,7 +881,7 @@ def _trace(
                 t_max_z += t_delta_z
             if ix < 0 or iz < 0 or ix >= nx_cells or iz >= nz_cells:
                 break
-            if ix // BLOCK != bx or iz // BLOCK != bz:
+            if (ix >> BLOCK_SHIFT) != bx or (iz >> BLOCK_SHIFT) != bz:
                 break  # next block: test it for a jump first
         if best_t <= t_in:
             break
@@ -875,7 +916,7 @@ def _trace(
         for k in range(3):
             out_rgb[k] *= _light(nx, ny, nz, look, k)
     else:
-        _shade_prim(prims[best_prim], hx, hy, hz, dx, dy, dz, fp_base, look, scratch, out_rgb)
+        _shade_prim(prims, best_prim, hx, hy, hz, dx, dy, dz, fp_base, look, scratch, out_rgb)
     # aerial haze towards the horizon colour, complete at the far limit
     dist = best_t
     h0 = look[L_HAZE_START]
@@ -886,6 +927,9 @@ def _trace(
             out_rgb[k] = out_rgb[k] * (1.0 - f) + look[L_HORIZON_RGB + k] * f
     return best_t
 
+
+#: Columns of the scratch array ``work`` (V * H, WORK_COLS) of :func:`render_views`: one row per image row.
+WORK_COLS = 6
 
 #: Entries of the tone table, indexed by sqrt of the tone-mapped value (fine enough that the
 #: nearest entry is the correctly rounded 8-bit value within 0.1 of a level).
@@ -914,14 +958,18 @@ def render_views(
     grid_x0, grid_z0, cell, heights, cell_top, block_top, global_top,
     cell_prim_start, cell_prims, prims,
     cell_seg_start, cell_segs, segs,
-    look, lut, out_rgb, out_depth,
+    look, lut, work, out_rgb, out_depth,
 ):
     """Render V views: ``world_from_cams`` (V, 4, 4) into ``out_rgb`` (V, H, W, 3) uint8, ``out_depth`` (V, H, W).
 
     ``row_order`` (V * H,) lists ``view * H + row`` in the order the parallel loop hands out work
     (interleaved so that threads get a mix of cheap sky rows and costly ground rows). Pixel
     (u, v) looks along ``R @ ((u - cx) / fx, (v - cy) / fy, 1)``; ``out_depth`` is its z-depth
-    in metres, 0 where the ray meets only sky.
+    in metres, 0 where the ray meets only sky. ``work`` (V * H, WORK_COLS) float64 is scratch
+    space, one row per image row (its content on entry does not matter).
+
+    Speed: the shading helpers are inlined into this loop and the world's arrays are borrowed
+    (:func:`_borrowed`), so no pixel pays numba's atomic reference counting for its arguments.
     """
     n_views = out_rgb.shape[0]
     height = out_rgb.shape[1]
@@ -930,6 +978,19 @@ def render_views(
     nx_cells = heights.shape[1] - 1
     pix = 1.0 / math.sqrt(fx * fy)
     exposure = look[L_EXPOSURE]
+    # the caller owns these for the whole call
+    heights = _borrowed(heights)
+    cell_top = _borrowed(cell_top)
+    block_top = _borrowed(block_top)
+    cell_prim_start = _borrowed(cell_prim_start)
+    cell_prims = _borrowed(cell_prims)
+    prims = _borrowed(prims)
+    cell_seg_start = _borrowed(cell_seg_start)
+    cell_segs = _borrowed(cell_segs)
+    segs = _borrowed(segs)
+    look = _borrowed(look)
+    lut = _borrowed(lut)
+    rows = _borrowed(work)
     for job in nb.prange(n_views * height):
         vr = row_order[job]
         view = vr // height
@@ -938,9 +999,9 @@ def render_views(
         ox = pose[0, 3]
         oy = pose[1, 3]
         oz = pose[2, 3]
-        rgb = np.empty(3)
-        scratch = np.empty(3)
-        stamp = np.zeros(prims.shape[0], dtype=np.int64)
+        rgb = rows[job, 0:3]
+        scratch = rows[job, 3:6]
+        stamp = np.zeros(prims.shape[0], dtype=np.int64)  # used inline only
         yc = (row - cy) / fy
         for col in range(width):
             xc = (col - cx) / fx

@@ -65,6 +65,7 @@ class Renderer:
         cam = self.camera
         rgb = np.empty((len(poses), cam.height, cam.width, 3), dtype=np.uint8)
         depth = np.empty((len(poses), cam.height, cam.width), dtype=np.float32)
+        work = np.empty((len(poses) * cam.height, K.WORK_COLS))
         previous = numba.get_num_threads()
         threads = previous if self.threads is None else max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS))
         jobs = len(poses) * cam.height
@@ -72,7 +73,7 @@ class Renderer:
         order = np.concatenate([np.arange(k, jobs, threads) for k in range(threads)]).astype(np.int64)
         numba.set_num_threads(threads)
         try:
-            K.render_views(poses, cam.fx, cam.fy, cam.cx, cam.cy, order, *self._args, self._lut, rgb, depth)
+            K.render_views(poses, cam.fx, cam.fy, cam.cx, cam.cy, order, *self._args, self._lut, work, rgb, depth)
         finally:
             numba.set_num_threads(previous)
         return rgb, depth
