@@ -92,3 +92,29 @@ def test_save_descriptors_rejects_bad_input(tmp_path):
         load_describer(tmp_path / "model.onnx")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_describer(tmp_path / "missing.pt")
+
+
+def test_cli_vocabulary_describe_and_eval(sequence, tmp_path, capsys):
+    vocab = tmp_path / "vocab.npz"
+    assert main(["place", "vocabulary", "--sequence", str(sequence), "--out", str(vocab), "--words", "16",
+                 "--orb-features", "100", "--every", "2"]) == 0
+    assert BowVocabulary.load(vocab).code_dim == 16
+    # The vocabulary's own size (608x160 by default) decides how the frames are read.
+    out = tmp_path / "D.npy"
+    assert main(["place", "describe", "--sequence", str(sequence), "--out", str(out), "--model", str(vocab),
+                 "--every", "3", "--no-progress"]) == 0
+    assert np.load(tmp_path / "D.frames.npy").tolist() == [0, 3, 6, 9]
+    assert np.load(out).shape == (4, 16)
+    capsys.readouterr()
+    assert main(["eval", "place", "--descriptors", str(out), "--poses", str(sequence / "poses.txt"),
+                 "--exclude", "1", "--json"]) == 0
+    assert "auc" in json.loads(capsys.readouterr().out)
+
+
+def test_cli_describe_without_a_model_says_what_to_do(sequence, tmp_path, capsys, monkeypatch):
+    import dslam.place.describe as describe_module
+
+    monkeypatch.setattr(describe_module, "SHIPPED_PLACE_MODEL", tmp_path / "none.pt")
+    assert main(["place", "describe", "--sequence", str(sequence), "--out", str(tmp_path / "D.npy")]) == 2
+    err = capsys.readouterr().err
+    assert "--model" in err and "none.pt" in err

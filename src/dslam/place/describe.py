@@ -24,12 +24,17 @@ from typing import Protocol
 import numpy as np
 
 __all__ = [
+    "SHIPPED_PLACE_MODEL",
     "ImageDescriber",
     "describe_sequence",
     "describe_sequence_to_file",
     "load_describer",
     "save_descriptors",
+    "train_vocabulary_from_sequences",
 ]
+
+#: Where the shipped place recogniser lives (inside the package, with its JSON card beside it).
+SHIPPED_PLACE_MODEL = Path(__file__).resolve().parent.parent / "weights" / "netvlad.pt"
 
 
 class ImageDescriber(Protocol):
@@ -131,3 +136,28 @@ def describe_sequence_to_file(
     describer = load_describer(model_path)
     codes, frames = describe_sequence(sequence_dir, describer, every=every, batch=batch, camera=camera, progress=progress)
     return save_descriptors(out_path, codes, frames)
+
+
+def train_vocabulary_from_sequences(
+    sequence_dirs: list[str | Path],
+    config: "BowConfig | None" = None,
+    every: int = 5,
+    seed: int = 0,
+    camera: str = "auto",
+) -> "BowVocabulary":
+    """Learn an ORB bag-of-words vocabulary from every ``every``-th left image of the sequences.
+
+    Images are read at ``config``'s size (608x160 by default), as :func:`describe_sequence` will
+    read them. Train on sequences that are not evaluated with the vocabulary.
+    """
+    from dslam.data.kitti import KittiSequence
+    from dslam.place.bow import BowConfig, BowVocabulary
+
+    config = config or BowConfig()
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    images = []
+    for folder in sequence_dirs:
+        sequence = KittiSequence.open(folder, camera=camera, size=(config.width, config.height), load_right=False)
+        images.extend(sequence.frame(i).left for i in range(0, len(sequence), every))
+    return BowVocabulary.train(images, config, seed=seed)
