@@ -6,6 +6,9 @@
     stages are skipped. ``--steps`` sets every stage's step count (smoke runs).
 ``dslam train vo --data DIR [DIR ...] --stage 1|2|3 --run-dir DIR [options]``
     One stage on given sequence folders, every option of :class:`dslam.train.trainer.TrainConfig`.
+``dslam train place --data DIR [DIR ...] --run-dir DIR [options]``
+    NetVLAD training (:mod:`dslam.train.place`): positives and negatives from positions, triplet
+    loss with hard negatives; writes ``RUN_DIR/netvlad.pt`` with PCA whitening and its card.
 ``dslam train render-data --recipe NAME --out DIR``
     Only the rendering (skips finished sequences); prints the folders.
 ``dslam train recipes``
@@ -25,6 +28,13 @@ VO_DESCRIPTION = (
     "all stages) or --data with --stage (one stage on your folders). A run folder holds config.json, "
     "command.txt, git.txt, log.jsonl (every loss term per step), validation.jsonl, checkpoints/, final.pt "
     "and posenet.pt; --resume continues from its latest checkpoint. See docs/training.md."
+)
+
+PLACE_DESCRIPTION = (
+    "Train the NetVLAD place recognizer (encoder + VLAD layer, k-means initialised) with the triplet loss, "
+    "weakly supervised by positions: positives within --pos-radius (other robots or revisits), hard negatives "
+    "beyond --neg-radius mined from a descriptor cache. At the end PCA whitening is fitted and RUN_DIR/netvlad.pt "
+    "is written with a JSON card. The run folder holds config.json, command.txt, git.txt, log.jsonl, checkpoints/."
 )
 
 
@@ -77,6 +87,33 @@ def register(subparsers) -> None:
     one.add_argument("--validate-every", type=int, default=1000, help="steps between validations, 0 = at the end only (default 1000)")
     one.add_argument("--validation-frames", type=int, default=200, help="frames of each validation sequence (default 200)")
     vo.set_defaults(func=run_train_vo)
+
+    place = sub.add_parser("place", help="train the NetVLAD place recognizer on sequences with positions",
+                           description=PLACE_DESCRIPTION)
+    place.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
+                       help="training sequence folders (KITTI layout with poses.txt; world_from_origin.txt is used)")
+    place.add_argument("--run-dir", required=True, type=Path, help="run folder (netvlad.pt is written there)")
+    place.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in the run folder")
+    place.add_argument("--steps", type=int, default=1000, help="training steps (default 1000)")
+    place.add_argument("--encoder", choices=("light_vgg", "vgg16_conv5"), default="light_vgg",
+                       help="encoder CNN (default light_vgg)")
+    place.add_argument("--size", type=image_size, default=(608, 160), metavar="WxH",
+                       help="image size of the recognizer (default 608x160)")
+    place.add_argument("--clusters", type=int, default=64, help="NetVLAD clusters K (default 64)")
+    place.add_argument("--dim", type=int, default=128, help="code length after PCA whitening (default 128)")
+    place.add_argument("--batch", type=int, default=4, help="queries per step (default 4)")
+    place.add_argument("--lr", type=float, default=1e-5, help="Adam learning rate (default 1e-5)")
+    place.add_argument("--margin", type=float, default=0.1, help="triplet margin on squared distances (default 0.1)")
+    place.add_argument("--pos-radius", type=float, default=6.0, help="positives within this many metres (default 6)")
+    place.add_argument("--neg-radius", type=float, default=25.0, help="negatives beyond this many metres (default 25)")
+    place.add_argument("--exclude-frames", type=int, default=10,
+                       help="same-sequence frames this close in index are never positives (default 10)")
+    place.add_argument("--refresh-every", type=int, default=250, help="steps between descriptor-cache refreshes (default 250)")
+    place.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
+    place.add_argument("--seed", type=int, default=0, help="seed of initialisation, query order and mining (default 0)")
+    place.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    place.add_argument("--no-progress", action="store_true", help="no progress bar")
+    place.set_defaults(func=run_train_place)
 
     render = sub.add_parser("render-data", help="render a recipe's simulated sequences (skips finished ones)",
                             description="Render the training and validation sequences of a recipe into OUT/NAME "
@@ -148,6 +185,25 @@ def run_train_vo(args: argparse.Namespace) -> int:
     for report in result.validation:
         shown = {k: v for k, v in report.items() if k != "sequence" and isinstance(v, float)}
         print(f"  validation {report['sequence']}: " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+    return 0
+
+
+def run_train_place(args: argparse.Namespace) -> int:
+    from dslam.models.encoders import encoder_preset
+    from dslam.models.netvlad import PlaceConfig
+    from dslam.train.place import PlaceTrainConfig, train_place
+
+    width, height = args.size
+    model = PlaceConfig(encoder=encoder_preset(args.encoder), height=height, width=width,
+                        num_clusters=args.clusters, dim=args.dim)
+    config = PlaceTrainConfig(
+        data=tuple(str(p) for p in args.data), model=model, steps=args.steps, batch_size=args.batch,
+        learning_rate=args.lr, margin=args.margin, pos_radius_m=args.pos_radius, neg_radius_m=args.neg_radius,
+        exclude_frames=args.exclude_frames, refresh_every=args.refresh_every,
+        checkpoint_every=args.checkpoint_every, seed=args.seed, num_threads=args.threads,
+    )
+    result = train_place(config, args.run_dir, resume=args.resume, command=sys.argv, progress=not args.no_progress)
+    print(f"netvlad: {result.step} steps in {result.run_dir}, final loss {result.final_loss:.4g}; model {result.model_file}")
     return 0
 
 

@@ -1,0 +1,488 @@
+"""Weakly supervised NetVLAD training on simulated sequences (``dslam train place``).
+
+As in NetVLAD (Arandjelovic et al., CVPR 2016), positions stand in for labels: a frame's
+*potential positives* are frames taken within ``pos_radius_m`` of it, its *negatives* frames
+taken farther than ``neg_radius_m``. Positions are camera centres of ``poses.txt``, moved into
+the common world frame with ``world_from_origin.txt`` when a sequence has one, so another
+robot's frames of the same street are positives too.
+
+Positives (:class:`PlaceDataset`)
+---------------------------------
+Frames of the same sequence within ``exclude_frames`` of the query are never positives (they are
+the previous and next frames, not a revisit). A query with no positive left (a sequence that never
+revisits a place and shares no street with another robot) falls back to frames of its own
+sequence at ``fallback_min_m`` (3 m) to ``pos_radius_m`` from it, whatever their frame gap, so
+that such data still trains something; ``PlaceDataset.fallback_queries`` counts them.
+
+Loss and mining
+---------------
+For a query ``q`` with best positive ``p`` (the potential positive closest to ``q`` in descriptor
+space) and mined negatives ``n_j``, on L2-normalised NetVLAD vectors (before PCA)::
+
+    L(q) = sum_j max(0, ||v_q - v_p||^2 + margin - ||v_q - v_n_j||^2)
+
+The step loss is the mean of ``L(q)`` over the batch's queries. The best positive and the
+hard negatives are chosen with a *cache*: the descriptors of every training frame, recomputed
+with the current weights every ``refresh_every`` steps. For each query, ``negative_pool``
+negatives are drawn (seeded by seed, step and query) and the ``num_negatives`` closest to the query
+in the cache are used.
+
+Run folder
+----------
+``config.json``, ``command.txt``, ``git.txt`` as :func:`dslam.train.trainer.train` writes them;
+``log.jsonl`` with one record per step (every loss term) and one per cache refresh
+(``"event": "cache_refresh"``); ``checkpoints/step_NNNNNNN.pt`` (model, optimiser, RNG state and
+the weights the current cache was computed with, so a resumed run rebuilds the same cache and
+repeats an uninterrupted run); at the end ``netvlad.pt`` (the :class:`PlaceRecognizer` with PCA
+whitening fitted on the training descriptors) and its JSON card ``netvlad.json``.
+
+Example::
+
+    config = PlaceTrainConfig(data=("data/grid1101_r0_w1101", "data/grid1101_r1_w1101"), steps=2000)
+    result = train_place(config, "runs/netvlad")
+    recognizer = PlaceRecognizer.load(result.model_file)
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.spatial import cKDTree
+
+from dslam.models.encoders import LIGHT_VGG, ConvEncoder
+from dslam.models.netvlad import NetVLAD, PCAWhitening, PlaceConfig, PlaceRecognizer
+from dslam.train.trainer import (
+    _append_jsonl,
+    _git_state,
+    _rng_state,
+    _set_rng_state,
+    batch_indices,
+    latest_checkpoint,
+    make_deterministic,
+)
+
+__all__ = [
+    "PLACE_CHECKPOINT_FORMAT",
+    "PlaceDataset",
+    "PlaceTrainConfig",
+    "PlaceTrainResult",
+    "PlaceTrainer",
+    "train_place",
+    "triplet_margin_loss",
+]
+
+PLACE_CHECKPOINT_FORMAT = "dslam-place-checkpoint-v1"
+
+
+@dataclass(frozen=True)
+class PlaceTrainConfig:
+    """Everything that decides a NetVLAD training run.
+
+    ``data``: KITTI-layout sequence folders with ``poses.txt``. ``model``: the recognizer
+    (encoder, image size, K, PCA ``dim``). Mining: ``pos_radius_m``, ``neg_radius_m``,
+    ``exclude_frames``, ``fallback_min_m`` (module docstring), ``num_negatives`` hardest of
+    ``negative_pool`` drawn negatives, cache rebuilt every ``refresh_every`` steps. Optimiser:
+    Adam, ``learning_rate``, ``batch_size`` queries a step, ``margin`` on squared distances.
+    ``init_images``: frames whose encoder features seed k-means. ``num_threads``: torch threads
+    (changes the last bits of results, so it is free on resume).
+    """
+
+    data: tuple[str, ...]
+    model: PlaceConfig = field(default_factory=lambda: PlaceConfig(encoder=LIGHT_VGG))
+    steps: int = 1000
+    batch_size: int = 4
+    learning_rate: float = 1e-5
+    margin: float = 0.1
+    pos_radius_m: float = 6.0
+    neg_radius_m: float = 25.0
+    exclude_frames: int = 10
+    fallback_min_m: float = 3.0
+    num_negatives: int = 10
+    negative_pool: int = 1000
+    refresh_every: int = 250
+    init_images: int = 200
+    seed: int = 0
+    num_threads: int = 1
+    checkpoint_every: int = 250
+    keep_checkpoints: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.data:
+            raise ValueError("PlaceTrainConfig: no training sequences given")
+        if not 0 < self.fallback_min_m < self.pos_radius_m < self.neg_radius_m:
+            raise ValueError(
+                "PlaceTrainConfig: need 0 < fallback_min_m < pos_radius_m < neg_radius_m, got "
+                f"{self.fallback_min_m}, {self.pos_radius_m}, {self.neg_radius_m}"
+            )
+        for name in ("steps", "batch_size", "num_negatives", "negative_pool", "refresh_every", "init_images",
+                     "num_threads", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PlaceTrainConfig: {name} must be at least 1, got {getattr(self, name)}")
+        if self.exclude_frames < 0 or not self.margin > 0 or not self.learning_rate > 0:
+            raise ValueError("PlaceTrainConfig: exclude_frames must be >= 0, margin and learning_rate positive")
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "PlaceTrainConfig":
+        return cls(**dict(values, data=tuple(values["data"]), model=PlaceConfig.from_dict(values["model"])))
+
+
+def _positions_in_world(poses: np.ndarray, world_from_origin: np.ndarray | None) -> np.ndarray:
+    """``(N, 4, 4)`` ``origin_from_cam`` poses -> ``(N, 3)`` camera centres in the common world frame."""
+    if world_from_origin is not None:
+        poses = world_from_origin[None] @ poses
+    return poses[:, :3, 3].copy()
+
+
+class PlaceDataset:
+    """Frames of several sequences, their positions, potential positives and negatives.
+
+    Attributes: ``positions`` ``(N, 3)`` camera centres (common world frame), ``sequence_ids``
+    ``(N,)`` and ``frame_ids`` ``(N,)`` of each global frame index, ``queries`` ``(Q,)`` global
+    indices of frames with at least one positive and one negative, ``fallback_queries`` how many
+    of them use the same-sequence fallback. :meth:`image` reads a frame as ``(3, H, W)`` float32
+    in [0, 1] at the model size.
+    """
+
+    def __init__(self, folders: Sequence[str | Path], size: tuple[int, int], pos_radius_m: float = 6.0,
+                 neg_radius_m: float = 25.0, exclude_frames: int = 10, fallback_min_m: float = 3.0) -> None:
+        from dslam.data.kitti import KittiSequence
+
+        self.sequences = []
+        positions, sequence_ids, frame_ids = [], [], []
+        for number, folder in enumerate(folders):
+            sequence = KittiSequence.open(folder, size=size, load_right=False)
+            if sequence.poses is None:
+                raise ValueError(f"{folder}: a place-training sequence needs positions (poses.txt)")
+            self.sequences.append(sequence)
+            positions.append(_positions_in_world(sequence.poses, sequence.world_from_origin))
+            sequence_ids.append(np.full(len(sequence), number, dtype=np.int64))
+            frame_ids.append(np.arange(len(sequence), dtype=np.int64))
+        self.positions = np.concatenate(positions)
+        self.sequence_ids = np.concatenate(sequence_ids)
+        self.frame_ids = np.concatenate(frame_ids)
+        self.pos_radius_m, self.neg_radius_m = pos_radius_m, neg_radius_m
+        self.exclude_frames, self.fallback_min_m = exclude_frames, fallback_min_m
+        tree = cKDTree(self.positions)
+        near = tree.query_ball_point(self.positions, pos_radius_m, return_sorted=True)
+        not_far = tree.query_ball_point(self.positions, neg_radius_m, return_sorted=True)
+        count = len(self.positions)
+        self._positives: list[np.ndarray] = []
+        self._negatives: list[np.ndarray] = []
+        fallback = 0
+        for index in range(count):
+            candidates = np.asarray(near[index], dtype=np.int64)
+            same = self.sequence_ids[candidates] == self.sequence_ids[index]
+            gap = np.abs(self.frame_ids[candidates] - self.frame_ids[index])
+            positives = candidates[~same | (gap > exclude_frames)]
+            if len(positives) == 0:
+                distance = np.linalg.norm(self.positions[candidates] - self.positions[index], axis=1)
+                positives = candidates[same & (distance >= fallback_min_m)]
+                fallback += int(len(positives) > 0)
+            mask = np.ones(count, dtype=bool)
+            mask[not_far[index]] = False
+            self._positives.append(positives)
+            self._negatives.append(np.flatnonzero(mask))
+        usable = [i for i in range(count) if len(self._positives[i]) and len(self._negatives[i])]
+        self.queries = np.asarray(usable, dtype=np.int64)
+        self.fallback_queries = sum(
+            1 for i in usable
+            if not np.any((self.sequence_ids[self._positives[i]] != self.sequence_ids[i])
+                          | (np.abs(self.frame_ids[self._positives[i]] - self.frame_ids[i]) > exclude_frames))
+        )
+        if len(self.queries) == 0:
+            raise ValueError(
+                f"no frame of {[str(f) for f in folders]} has both a positive (within {pos_radius_m} m) and a "
+                f"negative (beyond {neg_radius_m} m): the sequences are too short or never move far enough"
+            )
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def positives(self, index: int) -> np.ndarray:
+        """Global indices of the potential positives of frame ``index`` (see the module docstring)."""
+        return self._positives[index]
+
+    def negatives(self, index: int) -> np.ndarray:
+        """Global indices of the frames farther than ``neg_radius_m`` from frame ``index``."""
+        return self._negatives[index]
+
+    def image(self, index: int) -> torch.Tensor:
+        """Frame ``index`` as ``(3, H, W)`` float32 in [0, 1] at the model size."""
+        sequence = self.sequences[int(self.sequence_ids[index])]
+        left = sequence.frame(int(self.frame_ids[index])).left
+        return torch.from_numpy(np.ascontiguousarray(left.transpose(2, 0, 1))).float().div_(255.0)
+
+    def images(self, indices: Sequence[int] | np.ndarray) -> torch.Tensor:
+        """``(B, 3, H, W)`` float32 frames."""
+        return torch.stack([self.image(int(i)) for i in indices])
+
+
+def triplet_margin_loss(query: torch.Tensor, positive: torch.Tensor, negatives: torch.Tensor,
+                        margin: float) -> dict[str, torch.Tensor]:
+    """NetVLAD's triplet ranking loss on squared distances of unit vectors.
+
+    ``query`` ``(B, F)``, ``positive`` ``(B, F)``, ``negatives`` ``(B, M, F)``. Returns ``total``
+    (mean over queries of the sum over negatives of the hinge), ``d2_positive`` and
+    ``d2_negative`` (mean squared distances) and ``active_fraction`` (triplets with a positive hinge).
+    """
+    d2_positive = (query - positive).pow(2).sum(dim=1)  # (B,)
+    d2_negative = (query[:, None] - negatives).pow(2).sum(dim=2)  # (B, M)
+    hinge = F.relu(d2_positive[:, None] + margin - d2_negative)
+    return {
+        "total": hinge.sum(dim=1).mean(),
+        "d2_positive": d2_positive.mean().detach(),
+        "d2_negative": d2_negative.mean().detach(),
+        "active_fraction": (hinge > 0).float().mean().detach(),
+    }
+
+
+@dataclass(frozen=True)
+class PlaceTrainResult:
+    """What :func:`train_place` wrote: the run folder, the recognizer file, the step reached, the last loss."""
+
+    run_dir: Path
+    model_file: Path
+    step: int
+    final_loss: float
+
+
+class PlaceTrainer:
+    """Encoder + NetVLAD, the Adam optimiser, the descriptor cache and one training step."""
+
+    def __init__(self, config: PlaceTrainConfig, dataset: PlaceDataset, initialise: bool = True) -> None:
+        self.config, self.dataset = config, dataset
+        make_deterministic(config.seed)
+        self.encoder = ConvEncoder(config.model.encoder)
+        if initialise:
+            rng = np.random.default_rng([config.seed, 1])
+            count = min(config.init_images, len(dataset))
+            picked = np.sort(rng.choice(len(dataset), count, replace=False))
+            with torch.no_grad():
+                features = torch.cat([self.encoder(self.dataset.images(picked[i : i + 8]))
+                                      for i in range(0, count, 8)])
+            self.vlad = NetVLAD.init_from_features(features, config.model.num_clusters, seed=config.seed)
+        else:
+            self.vlad = NetVLAD(config.model.num_clusters, config.model.encoder.out_channels)
+        self.optimizer = torch.optim.Adam(list(self.encoder.parameters()) + list(self.vlad.parameters()),
+                                          lr=config.learning_rate)
+        self.step = 0
+        self.cache: torch.Tensor | None = None
+        self.cache_weights: dict | None = None
+
+    def _model_state(self) -> dict:
+        return {"encoder": {k: v.clone() for k, v in self.encoder.state_dict().items()},
+                "vlad": {k: v.clone() for k, v in self.vlad.state_dict().items()}}
+
+    @torch.no_grad()
+    def descriptors(self, indices: np.ndarray, batch: int = 8) -> torch.Tensor:
+        """``(len(indices), K*D)`` NetVLAD vectors of frames ``indices`` with the current weights."""
+        return torch.cat([self.vlad(self.encoder(self.dataset.images(indices[i : i + batch])))
+                          for i in range(0, len(indices), batch)])
+
+    def refresh_cache(self) -> float:
+        """Recompute the descriptors of every frame; returns the seconds it took."""
+        tick = time.perf_counter()
+        self.cache = self.descriptors(np.arange(len(self.dataset)))
+        self.cache_weights = self._model_state()
+        return time.perf_counter() - tick
+
+    def rebuild_cache(self, weights: dict) -> None:
+        """The cache as computed with ``weights`` (a resumed run's last refresh), current weights kept."""
+        current = self._model_state()
+        self.encoder.load_state_dict(weights["encoder"])
+        self.vlad.load_state_dict(weights["vlad"])
+        self.refresh_cache()
+        self.encoder.load_state_dict(current["encoder"])
+        self.vlad.load_state_dict(current["vlad"])
+
+    def mine(self, query: int) -> tuple[int, np.ndarray]:
+        """``(best positive, (num_negatives,) hardest negatives)`` of global frame ``query`` from the cache."""
+        config, cache = self.config, self.cache
+        positives = self.dataset.positives(query)
+        best = int(positives[torch.argmin((cache[positives] - cache[query]).pow(2).sum(dim=1))])
+        negatives = self.dataset.negatives(query)
+        rng = np.random.default_rng([config.seed, self.step, query])
+        if len(negatives) > config.negative_pool:
+            negatives = rng.choice(negatives, config.negative_pool, replace=False)
+        distance = (cache[negatives] - cache[query]).pow(2).sum(dim=1)
+        hardest = torch.argsort(distance)[: config.num_negatives].numpy()
+        chosen = negatives[hardest]
+        if len(chosen) < config.num_negatives:  # fewer negatives than asked: repeat the hardest ones
+            chosen = np.resize(chosen, config.num_negatives)
+        return best, chosen
+
+    def train_step(self) -> dict[str, float]:
+        """One Adam step on ``batch_size`` queries of the step's seeded permutation; every loss term."""
+        config = self.config
+        _, slots = batch_indices(self.step, len(self.dataset.queries), config.batch_size, config.seed)
+        queries = self.dataset.queries[slots]
+        mined = [self.mine(int(q)) for q in queries]
+        order = np.concatenate([[q, p, *n] for q, (p, n) in zip(queries, mined)])
+        vectors = self.vlad(self.encoder(self.dataset.images(order)))
+        vectors = vectors.view(len(queries), 2 + config.num_negatives, -1)
+        terms = triplet_margin_loss(vectors[:, 0], vectors[:, 1], vectors[:, 2:], config.margin)
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        self.optimizer.step()
+        self.step += 1
+        return {key: float(value.detach()) for key, value in terms.items()}
+
+    def state(self) -> dict:
+        return {
+            "format": PLACE_CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "step": self.step,
+            "encoder": self.encoder.state_dict(),
+            "vlad": self.vlad.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "cache_weights": self.cache_weights,
+            "rng": _rng_state(),
+        }
+
+    def load_state(self, checkpoint: dict) -> None:
+        self.encoder.load_state_dict(checkpoint["encoder"])
+        self.vlad.load_state_dict(checkpoint["vlad"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        self.step = int(checkpoint["step"])
+        _set_rng_state(checkpoint["rng"])
+        if checkpoint["cache_weights"] is not None and self.step % self.config.refresh_every != 0:
+            self.rebuild_cache(checkpoint["cache_weights"])
+
+    @torch.no_grad()
+    def recognizer(self) -> PlaceRecognizer:
+        """The trained encoder and VLAD layer with PCA whitening fitted on every training frame's vector."""
+        pca = None
+        if self.config.model.dim is not None:
+            vectors = self.descriptors(np.arange(len(self.dataset)))
+            pca = PCAWhitening.fit(vectors, self.config.model.dim, self.config.model.pca_eps)
+        return PlaceRecognizer(self.config.model, self.encoder, self.vlad, pca).eval()
+
+
+def _load_place_checkpoint(path: Path) -> dict:
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle, zip and runtime errors for files that are not checkpoints
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+    if not isinstance(content, dict) or content.get("format") != PLACE_CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a dslam place-training checkpoint (format {PLACE_CHECKPOINT_FORMAT})")
+    return content
+
+
+def _truncate_log(path: Path, last_step: int) -> None:
+    """Keep step records up to ``last_step`` and refresh records before it (a resume redoes the rest)."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        record = json.loads(line) if line else None
+        if record is None:
+            continue
+        limit = last_step if record.get("event") is None else last_step - 1
+        if record.get("step", 0) <= limit:
+            kept.append(line)
+    path.write_text("".join(line + "\n" for line in kept))
+
+
+def _check_resumable(run_dir: Path, config: PlaceTrainConfig) -> None:
+    stored_path = run_dir / "config.json"
+    if not stored_path.is_file():
+        return
+    stored = PlaceTrainConfig.from_dict(json.loads(stored_path.read_text())).to_dict()
+    free = ("steps", "num_threads")
+    changed = sorted(k for k, v in stored.items() if k not in free and config.to_dict()[k] != v)
+    if changed:
+        raise ValueError(f"{stored_path}: this run folder was started with another configuration (differs in "
+                         f"{changed}); only the steps and the thread count may change on resume")
+
+
+def _save_checkpoint(trainer: PlaceTrainer, folder: Path, keep: int) -> Path:
+    path = folder / f"step_{trainer.step:07d}.pt"
+    partial = path.with_suffix(".pt.partial")
+    torch.save(trainer.state(), partial)
+    partial.replace(path)
+    for old in sorted(folder.glob("step_*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = False,
+                command: Sequence[str] | None = None, progress: bool = True) -> PlaceTrainResult:
+    """Train ``config`` in ``run_dir`` (files: module docstring) and save the recognizer with PCA.
+
+    Test-route folders are refused (:func:`dslam.train.recipes.check_training_folder`).
+    ``resume=True`` continues from the latest checkpoint (``steps`` and ``num_threads`` may
+    change); a folder that already holds a run is refused otherwise.
+    """
+    from tqdm import tqdm
+
+    from dslam.train.recipes import check_training_folder
+
+    for folder in config.data:
+        check_training_folder(folder)
+    run_dir = Path(run_dir)
+    checkpoints, log_path = run_dir / "checkpoints", run_dir / "log.jsonl"
+    previous = latest_checkpoint(run_dir)
+    if resume:
+        _check_resumable(run_dir, config)
+    elif previous is not None or (run_dir / "config.json").is_file():
+        raise ValueError(f"{run_dir}: already holds a training run (resume it, or choose a new run folder)")
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    command_line = " ".join(command if command is not None else sys.argv)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.num_threads)
+    try:
+        dataset = PlaceDataset(config.data, (config.model.width, config.model.height), config.pos_radius_m,
+                               config.neg_radius_m, config.exclude_frames, config.fallback_min_m)
+        resuming = resume and previous is not None
+        trainer = PlaceTrainer(config, dataset, initialise=not resuming)
+        if resuming:
+            trainer.load_state(_load_place_checkpoint(previous))
+            _truncate_log(log_path, trainer.step)
+        (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+        stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        with (run_dir / "command.txt").open("a") as handle:
+            handle.write(f"{stamp} {command_line}\n")
+        _append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **_git_state()})
+
+        terms: dict[str, float] = {}
+        bar = tqdm(total=config.steps, initial=trainer.step, disable=not progress, unit="step",
+                   desc="netvlad", dynamic_ncols=True)
+        with bar:
+            while trainer.step < config.steps:
+                if trainer.step % config.refresh_every == 0 or trainer.cache is None:
+                    seconds = trainer.refresh_cache()
+                    _append_jsonl(log_path, {"step": trainer.step, "event": "cache_refresh",
+                                             "frames": len(dataset), "seconds": seconds})
+                tick = time.perf_counter()
+                terms = trainer.train_step()
+                _append_jsonl(log_path, {"step": trainer.step, "s_per_step": time.perf_counter() - tick, **terms})
+                bar.update(1)
+                bar.set_postfix({"L": f"{terms['total']:.4g}", "act": f"{terms['active_fraction']:.2f}"},
+                                refresh=False)
+                if trainer.step % config.checkpoint_every == 0 or trainer.step == config.steps:
+                    _save_checkpoint(trainer, checkpoints, config.keep_checkpoints)
+        if not terms and log_path.is_file():  # nothing left to train: report the logged last loss
+            steps_logged = [json.loads(line) for line in log_path.read_text().splitlines() if line]
+            terms = next((r for r in reversed(steps_logged) if "total" in r), {})
+        final_loss = float(terms.get("total", float("nan")))
+        recognizer = trainer.recognizer()
+        card = {"command": command_line, "data": list(config.data), "steps": trainer.step, "seed": config.seed,
+                "final_loss": final_loss, "queries": len(dataset.queries), "frames": len(dataset),
+                "fallback_queries": dataset.fallback_queries, "train_config": config.to_dict(), **_git_state()}
+        model_file = recognizer.save(run_dir / "netvlad.pt", card)
+        return PlaceTrainResult(run_dir, model_file, trainer.step, final_loss)
+    finally:
+        torch.set_num_threads(threads)
+
