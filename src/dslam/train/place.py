@@ -59,15 +59,8 @@ from scipy.spatial import cKDTree
 
 from dslam.models.encoders import LIGHT_VGG, ConvEncoder
 from dslam.models.netvlad import NetVLAD, PCAWhitening, PlaceConfig, PlaceRecognizer
-from dslam.train.trainer import (
-    _append_jsonl,
-    _git_state,
-    _rng_state,
-    _set_rng_state,
-    batch_indices,
-    latest_checkpoint,
-    make_deterministic,
-)
+from dslam.train.runs import append_jsonl, git_state, rng_state, set_rng_state
+from dslam.train.trainer import batch_indices, latest_checkpoint, make_deterministic
 
 __all__ = [
     "PLACE_CHECKPOINT_FORMAT",
@@ -347,7 +340,7 @@ class PlaceTrainer:
             "vlad": self.vlad.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "cache_weights": self.cache_weights,
-            "rng": _rng_state(),
+            "rng": rng_state(),
         }
 
     def load_state(self, checkpoint: dict) -> None:
@@ -355,7 +348,7 @@ class PlaceTrainer:
         self.vlad.load_state_dict(checkpoint["vlad"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.step = int(checkpoint["step"])
-        _set_rng_state(checkpoint["rng"])
+        set_rng_state(checkpoint["rng"])
         if checkpoint["cache_weights"] is not None and self.step % self.config.refresh_every != 0:
             self.rebuild_cache(checkpoint["cache_weights"])
 
@@ -454,7 +447,7 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
         stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         with (run_dir / "command.txt").open("a") as handle:
             handle.write(f"{stamp} {command_line}\n")
-        _append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **_git_state()})
+        append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **git_state()})
 
         terms: dict[str, float] = {}
         bar = tqdm(total=config.steps, initial=trainer.step, disable=not progress, unit="step",
@@ -463,11 +456,11 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
             while trainer.step < config.steps:
                 if trainer.step % config.refresh_every == 0 or trainer.cache is None:
                     seconds = trainer.refresh_cache()
-                    _append_jsonl(log_path, {"step": trainer.step, "event": "cache_refresh",
+                    append_jsonl(log_path, {"step": trainer.step, "event": "cache_refresh",
                                              "frames": len(dataset), "seconds": seconds})
                 tick = time.perf_counter()
                 terms = trainer.train_step()
-                _append_jsonl(log_path, {"step": trainer.step, "s_per_step": time.perf_counter() - tick, **terms})
+                append_jsonl(log_path, {"step": trainer.step, "s_per_step": time.perf_counter() - tick, **terms})
                 bar.update(1)
                 bar.set_postfix({"L": f"{terms['total']:.4g}", "act": f"{terms['active_fraction']:.2f}"},
                                 refresh=False)
@@ -480,7 +473,7 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
         recognizer = trainer.recognizer()
         card = {"command": command_line, "data": list(config.data), "steps": trainer.step, "seed": config.seed,
                 "final_loss": final_loss, "queries": len(dataset.queries), "frames": len(dataset),
-                "fallback_queries": dataset.fallback_queries, "train_config": config.to_dict(), **_git_state()}
+                "fallback_queries": dataset.fallback_queries, "train_config": config.to_dict(), **git_state()}
         model_file = recognizer.save(run_dir / "netvlad.pt", card)
         return PlaceTrainResult(run_dir, model_file, trainer.step, final_loss)
     finally:

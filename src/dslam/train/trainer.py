@@ -39,7 +39,6 @@ from __future__ import annotations
 import datetime
 import json
 import random
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -57,6 +56,7 @@ from dslam.models import DepthEncoderFeatures, DepthNet, DepthNetConfig, PoseNet
 from dslam.models import pose_vec_to_matrix
 from dslam.train.dataset import ColourJitter, StereoTemporalDataset
 from dslam.train.losses import LossWeights, ReconstructionViews, ScaleMode, depth_vo_feat_loss
+from dslam.train.runs import append_jsonl, git_state, rng_state, set_rng_state
 from dslam.train.warping import resize_intrinsics
 
 __all__ = [
@@ -220,42 +220,6 @@ def batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> tu
     return epoch, order[slot * batch_size : (slot + 1) * batch_size]
 
 
-def _git_state() -> dict:
-    """Commit and working-tree state of the repository holding this file (or 'unknown')."""
-    where = Path(__file__).resolve().parent
-
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return done.stdout.strip() if done.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": commit or "unknown", "dirty": bool(status) if status is not None else None}
-
-
-def _rng_state() -> dict:
-    kind, keys, position, has_gauss, cached = np.random.get_state()
-    return {
-        "python": random.getstate(),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(position),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-        "torch": torch.get_rng_state(),
-    }
-
-
-def _set_rng_state(state: dict) -> None:
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    saved = state["numpy"]
-    np.random.set_state(
-        (saved["kind"], saved["keys"].numpy().astype(np.uint32), saved["pos"], saved["has_gauss"], saved["cached_gaussian"])
-    )
-    torch.set_rng_state(state["torch"])
-
-
 def _load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -354,7 +318,7 @@ class Trainer:
             "pose_config": None if self.pose_net is None else json.loads(json.dumps(asdict(self.pose_net.config))),
             "feature_net": None if self.feature_net is None else self.feature_net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "rng": _rng_state(),
+            "rng": rng_state(),
         }
 
     def load_state(self, checkpoint: dict, source: str) -> None:
@@ -366,7 +330,7 @@ class Trainer:
             self.feature_net.load_state_dict(checkpoint["feature_net"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.step = int(checkpoint["step"])
-        _set_rng_state(checkpoint["rng"])
+        set_rng_state(checkpoint["rng"])
 
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One Adam step on a collated batch of :class:`StereoTemporalDataset` samples.
@@ -526,11 +490,6 @@ def export_pose_net(checkpoint_path: str | Path, out_path: str | Path, card: dic
     return out_path
 
 
-def _append_jsonl(path: Path, record: dict) -> None:
-    with path.open("a") as handle:
-        handle.write(json.dumps(record, allow_nan=True) + "\n")
-
-
 def _truncate_log(path: Path, last_step: int) -> None:
     """Drop log lines past ``last_step`` (written after the checkpoint a run resumes from)."""
     if not path.is_file():
@@ -598,7 +557,7 @@ def train(
         stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         with (run_dir / "command.txt").open("a") as handle:
             handle.write(f"{stamp} {' '.join(command if command is not None else sys.argv)}\n")
-        _append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **_git_state()})
+        append_jsonl(run_dir / "git.txt", {"time": stamp, "start_step": trainer.step, **git_state()})
 
         validation: list[dict] = []
         bar = tqdm(total=config.steps, initial=trainer.step, disable=not progress, unit="step",
@@ -611,7 +570,7 @@ def train(
                 tick = time.perf_counter()
                 terms = trainer.train_step(batch)
                 seconds = time.perf_counter() - tick
-                _append_jsonl(log_path, {"step": trainer.step, "epoch": epoch, "s_per_step": seconds, **terms})
+                append_jsonl(log_path, {"step": trainer.step, "epoch": epoch, "s_per_step": seconds, **terms})
                 bar.update(1)
                 if trainer.step % config.log_every == 0 or trainer.step == config.steps:
                     bar.set_postfix({_short(k): f"{v:.4g}" for k, v in terms.items()}, refresh=False)
@@ -621,13 +580,13 @@ def train(
                 if config.validation and (periodic or trainer.step == config.steps):
                     validation = _validate(trainer, config)
                     for report in validation:
-                        _append_jsonl(validation_path, {"step": trainer.step, **report})
+                        append_jsonl(validation_path, {"step": trainer.step, **report})
         final = run_dir / "final.pt"
         torch.save(trainer.state(), final)
         pose_file = None
         if trainer.pose_net is not None:
             card = {"command": " ".join(command if command is not None else sys.argv), "data": list(config.data),
-                    **_git_state(), "validation": validation}
+                    **git_state(), "validation": validation}
             pose_file = export_pose_net(final, run_dir / "posenet.pt", card)
         return TrainResult(run_dir, final, pose_file, trainer.step, tuple(validation))
     finally:
