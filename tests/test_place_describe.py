@@ -8,22 +8,16 @@ import pytest
 import torch
 
 from dslam.cli import main
-from dslam.models.encoders import EncoderConfig
-from dslam.models.netvlad import PlaceConfig, PlaceRecognizer
+from dslam.models.netvlad import PlaceRecognizer
 from dslam.place.bow import BowConfig, BowVocabulary
 from dslam.place.describe import describe_sequence, describe_sequence_to_file, load_describer, save_descriptors
 from dslam.sim import build_world, grid_routes, kitti_camera, render_sequence
+from tiny_models import TINY_HEIGHT, TINY_PLACE_CONFIG, TINY_WIDTH
 
 torch.set_num_threads(1)
 
-WIDTH, HEIGHT = 160, 48
-CONFIG = PlaceConfig(
-    encoder=EncoderConfig(name="tiny", stages=((8,), (16,)), first_stride=2),
-    height=HEIGHT,
-    width=WIDTH,
-    num_clusters=4,
-    dim=3,
-)
+WIDTH, HEIGHT = TINY_WIDTH, TINY_HEIGHT
+CONFIG = TINY_PLACE_CONFIG
 
 
 @pytest.fixture(scope="module")
