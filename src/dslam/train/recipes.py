@@ -243,6 +243,33 @@ RECIPES: dict[str, Recipe] = {
             StageRecipe(stage=3, steps=10_000, strides=(1, 2, 4, 8), learning_rate=5e-5),
         ),
     ),
+    "sim-s1": Recipe(
+        name="sim-s1",
+        description=(
+            "A session-sized model: what one 3-hour session on a 2-core machine can train (about 1.5 h at one "
+            "thread). Training: KITTI routes 01, 03, 04, 06, 07 in full and the first 1,500 frames of 02 and 08, "
+            "each in its own world, and a three-robot street grid (9,175 frames); validation: a street grid of its "
+            "own seed and world. Depth and losses at 416x128 in every stage; the pose net at 608x160."
+        ),
+        train=(
+            _kitti("01", 1001),
+            _kitti("02", 1002, (0, 1500), suffix="_0-1500"),
+            _kitti("03", 1003),
+            _kitti("04", 1004),
+            _kitti("06", 1006),
+            _kitti("07", 1007),
+            _kitti("08", 1008, (0, 1500), suffix="_0-1500"),
+            *_grid(1101, 3, 600, 1101),
+        ),
+        validation=_grid(1201, 1, 300, 1201),
+        stages=(
+            StageRecipe(stage=1, steps=1200, depth_size=(416, 128), checkpoint_every=200, validate_every=600),
+            StageRecipe(stage=2, steps=2500, depth_size=(416, 128), strides=(1, 2, 4, 8),
+                        checkpoint_every=200, validate_every=500),
+            StageRecipe(stage=3, steps=500, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=5e-5,
+                        checkpoint_every=100, validate_every=250),
+        ),
+    ),
     "smoke": Recipe(
         name="smoke",
         description=(
