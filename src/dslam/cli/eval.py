@@ -12,6 +12,10 @@
     Loop-closure PR figures (see :mod:`dslam.eval.place` for the protocol). ``D.npy`` is (M, D)
     float; row k is frame ``D.frames.npy[k]`` when that file exists beside it, else frame k.
     Ground truth: poses within ``--radius`` metres, or the pair list given by ``--pairs``.
+
+``dslam eval relative-pose --sequence DIR [--model POSENET] [--distances 1 2 ... 8]``
+    The pose CNN on frame pairs a chosen distance apart (both orders), errors against the ground
+    truth per displacement (see :mod:`dslam.eval.relative_pose`): the wide baselines the server meets.
 """
 from __future__ import annotations
 
@@ -72,6 +76,69 @@ def register(subparsers) -> None:
     place.add_argument("--json", action="store_true", help="print one JSON object")
     place.add_argument("--plot", type=Path, metavar="DIR", help="write the PR figure (PNG + JSON) here")
     place.set_defaults(func=run_place)
+
+    _register_relative(sub)
+
+
+RELATIVE_DESCRIPTION = (
+    "Run the pose CNN on frame pairs of one sequence whose camera centres are a chosen distance apart "
+    "(forward and backward), and report translation and rotation errors against the displacement."
+)
+
+
+def _register_relative(sub) -> None:
+    rel = sub.add_parser("relative-pose", help="pose-CNN errors against displacement (wide baselines)",
+                         description=RELATIVE_DESCRIPTION)
+    rel.add_argument("--sequence", required=True, type=Path, help="sequence folder (KITTI layout, with poses)")
+    rel.add_argument("--model", type=Path, help="pose-net file (default: the shipped weights)")
+    rel.add_argument("--distances", type=float, nargs="+", default=[1, 2, 3, 4, 5, 6, 7, 8], metavar="M",
+                     help="displacements in metres to draw pairs at (default 1..8)")
+    rel.add_argument("--per-distance", type=int, default=40, help="pairs per displacement (default 40)")
+    rel.add_argument("--tolerance", type=float, default=0.25, help="metres around each displacement (default 0.25)")
+    rel.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
+    rel.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    rel.add_argument("--json", action="store_true", help="print one JSON object")
+    rel.set_defaults(func=run_relative_pose)
+
+
+def run_relative_pose(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from dslam.eval.relative_pose import pairs_by_displacement, relative_pose_errors, summarise_by_displacement
+    from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between
+
+    torch.set_num_threads(args.threads)
+    net = load_pose_net(args.model)
+    sequence = open_sequence_for(net, args.sequence)
+    if sequence.poses is None:
+        raise ValueError(f"{args.sequence}: no ground-truth poses to compare with")
+    pairs = pairs_by_displacement(sequence.poses, args.distances, args.per_distance, args.tolerance, seed=args.seed)
+    if len(pairs) == 0:
+        raise ValueError(f"{args.sequence}: no frame pairs at displacements {args.distances} m")
+    cache: dict[int, np.ndarray] = {}
+
+    def image(index: int) -> np.ndarray:
+        if index not in cache:
+            cache[index] = sequence.frame(index).left
+        return cache[index]
+
+    errors = relative_pose_errors(sequence.poses, pairs, lambda i, j: pose_between(net, image(i), image(j)))
+    half = float(np.median(np.diff(sorted(args.distances)))) / 2 if len(args.distances) > 1 else 0.5
+    edges = [d - half for d in sorted(args.distances)] + [sorted(args.distances)[-1] + half]
+    bins = summarise_by_displacement(errors, edges)
+    report = {"sequence": str(args.sequence), "model": str(args.model or "shipped"), "pairs": int(len(pairs)),
+              "bins": [b.to_dict() for b in bins]}
+    if args.json:
+        print(json.dumps(report, allow_nan=False))
+        return 0
+    print(f"{args.sequence}: {len(pairs)} pairs (forward and backward)")
+    print(f"  {'displacement m':>15} {'pairs':>5} {'t err m':>8} {'t err %':>8} {'p90 %':>6} {'r err deg':>9} {'p90 deg':>7}")
+    for b in bins:
+        print(f"  {b.low_m:6.2f}-{b.high_m:<6.2f}  {b.pairs:5d} {b.median_translation_error_m:8.3f} "
+              f"{100 * b.median_relative_translation_error:8.1f} {100 * b.p90_relative_translation_error:6.1f} "
+              f"{b.median_rotation_error_deg:9.2f} {b.p90_rotation_error_deg:7.2f}")
+    return 0
 
 
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:

@@ -35,6 +35,7 @@ __all__ = [
     "NoShippedWeightsError",
     "load_pose_net",
     "open_sequence_for",
+    "pose_between",
     "pose_config_from_dict",
     "run_cnn_vo",
 ]
@@ -95,6 +96,27 @@ def open_sequence_for(pose_net: PoseNet, path: str | Path, camera: str = "auto")
     """Open a sequence folder with its left images resized to ``pose_net``'s input size."""
     config = pose_net.config
     return KittiSequence.open(path, camera=camera, size=(config.width, config.height), load_right=False)
+
+
+def pose_between(pose_net: PoseNet, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+    """``cam_a_from_cam_b`` (4x4, metric) predicted by ``pose_net`` for two RGB images at its input size.
+
+    The same call as one step of :func:`run_cnn_vo` (``a`` the earlier frame there); the server
+    uses it on two robots' frames at a place match.
+    """
+    config = pose_net.config
+    for name, image in (("image_a", image_a), ("image_b", image_b)):
+        if image.shape[:2] != (config.height, config.width):
+            raise ValueError(f"pose_between: {name} is {image.shape[1]}x{image.shape[0]}, "
+                             f"the pose net takes {config.width}x{config.height}")
+    was_training = pose_net.training
+    pose_net.eval()
+    try:
+        with torch.inference_mode():
+            stacked = torch.cat([image_to_tensor(image_a), image_to_tensor(image_b)], dim=0)[None]
+            return pose_vec_to_matrix(pose_net(stacked))[0].double().numpy()
+    finally:
+        pose_net.train(was_training)
 
 
 @dataclass(frozen=True, eq=False)
