@@ -68,6 +68,22 @@ def test_positions_are_in_the_common_world_frame(dataset, folders):
     assert np.allclose(dataset.positions[dataset.sequence_ids == 1], expected)
 
 
+def test_frames_of_different_worlds_are_never_the_same_place(folders, tmp_path):
+    # robot 0's drive again, in another world: the same coordinates, another city
+    other = tmp_path / "robot0_other_world"
+    shutil.copytree(folders[0], other)
+    info = json.loads((other / "sim.json").read_text())
+    (other / "sim.json").write_text(json.dumps(info | {"world_seed": info["world_seed"] + 1}))
+    mixed = PlaceDataset((folders[0], other), (WIDTH, HEIGHT), pos_radius_m=6.0, neg_radius_m=25.0, exclude_frames=10)
+    assert set(np.unique(mixed.world_ids).tolist()) == {0, 1}
+    for query in range(len(mixed)):
+        assert np.all(mixed.world_ids[mixed.positives(query)] == mixed.world_ids[query])
+        other_world = np.flatnonzero(mixed.world_ids != mixed.world_ids[query])
+        assert set(other_world.tolist()) <= set(mixed.negatives(query).tolist())
+    same = PlaceDataset((folders[0], folders[0]), (WIDTH, HEIGHT), pos_radius_m=6.0, neg_radius_m=25.0, exclude_frames=10)
+    assert np.all(same.world_ids == 0)  # one world twice: its frames are positives of each other
+
+
 def test_triplet_loss_is_the_hinge_on_squared_distances():
     query = torch.tensor([[1.0, 0.0]])
     positive = torch.tensor([[0.8, 0.6]])  # d2 = 0.04 + 0.36 = 0.4

@@ -4,7 +4,9 @@ As in NetVLAD (Arandjelovic et al., CVPR 2016), positions stand in for labels: a
 *potential positives* are frames taken within ``pos_radius_m`` of it, its *negatives* frames
 taken farther than ``neg_radius_m``. Positions are camera centres of ``poses.txt``, moved into
 the common world frame with ``world_from_origin.txt`` when a sequence has one, so another
-robot's frames of the same street are positives too.
+robot's frames of the same street are positives too. Sequences rendered in different worlds
+(``world_seed`` of their ``sim.json``; a folder without one is a world of its own) never share
+a place, whatever their coordinates: a frame of another world is always a negative.
 
 Positives (:class:`PlaceDataset`)
 ---------------------------------
@@ -130,6 +132,23 @@ class PlaceTrainConfig:
         return cls(**dict(values, data=tuple(values["data"]), model=PlaceConfig.from_dict(values["model"])))
 
 
+def _world_key(folder: str | Path) -> str:
+    """Which world a sequence shows: its simulator world seed, or (real data) the folder itself."""
+    info = Path(folder) / "sim.json"
+    if info.is_file():
+        try:
+            seed = json.loads(info.read_text()).get("world_seed")
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{info}: not valid JSON ({err})") from None
+        if seed is not None:
+            return f"sim-world-{int(seed)}"
+    return f"folder-{Path(folder).resolve()}"
+
+
+#: Distance between worlds in the neighbour search: frames of two worlds are never within it.
+_WORLD_SEPARATION_M = 1.0e7
+
+
 def _positions_in_world(poses: np.ndarray, world_from_origin: np.ndarray | None) -> np.ndarray:
     """``(N, 4, 4)`` ``origin_from_cam`` poses -> ``(N, 3)`` camera centres in the common world frame."""
     if world_from_origin is not None:
@@ -140,7 +159,8 @@ def _positions_in_world(poses: np.ndarray, world_from_origin: np.ndarray | None)
 class PlaceDataset:
     """Frames of several sequences, their positions, potential positives and negatives.
 
-    Attributes: ``positions`` ``(N, 3)`` camera centres (common world frame), ``sequence_ids``
+    Attributes: ``positions`` ``(N, 3)`` camera centres (common world frame), ``world_ids`` ``(N,)``
+    the world each frame shows (see the module docstring), ``sequence_ids``
     ``(N,)`` and ``frame_ids`` ``(N,)`` of each global frame index, ``queries`` ``(Q,)`` global
     indices of frames with at least one positive and one negative, ``fallback_queries`` how many
     of them use the same-sequence fallback. :meth:`image` reads a frame as ``(3, H, W)`` float32
@@ -152,7 +172,8 @@ class PlaceDataset:
         from dslam.data.kitti import KittiSequence
 
         self.sequences = []
-        positions, sequence_ids, frame_ids = [], [], []
+        positions, sequence_ids, frame_ids, world_ids = [], [], [], []
+        worlds: dict[str, int] = {}
         for number, folder in enumerate(folders):
             sequence = KittiSequence.open(folder, size=size, load_right=False)
             if sequence.poses is None:
@@ -161,14 +182,17 @@ class PlaceDataset:
             positions.append(_positions_in_world(sequence.poses, sequence.world_from_origin))
             sequence_ids.append(np.full(len(sequence), number, dtype=np.int64))
             frame_ids.append(np.arange(len(sequence), dtype=np.int64))
+            world_ids.append(np.full(len(sequence), worlds.setdefault(_world_key(folder), len(worlds)), np.int64))
         self.positions = np.concatenate(positions)
+        self.world_ids = np.concatenate(world_ids)
         self.sequence_ids = np.concatenate(sequence_ids)
         self.frame_ids = np.concatenate(frame_ids)
         self.pos_radius_m, self.neg_radius_m = pos_radius_m, neg_radius_m
         self.exclude_frames, self.fallback_min_m = exclude_frames, fallback_min_m
-        tree = cKDTree(self.positions)
-        near = tree.query_ball_point(self.positions, pos_radius_m, return_sorted=True)
-        not_far = tree.query_ball_point(self.positions, neg_radius_m, return_sorted=True)
+        separated = self.positions + (self.world_ids[:, None] * _WORLD_SEPARATION_M) * np.array([1.0, 0.0, 0.0])
+        tree = cKDTree(separated)
+        near = tree.query_ball_point(separated, pos_radius_m, return_sorted=True)
+        not_far = tree.query_ball_point(separated, neg_radius_m, return_sorted=True)
         count = len(self.positions)
         self._positives: list[np.ndarray] = []
         self._negatives: list[np.ndarray] = []
