@@ -1,0 +1,906 @@
+"""The binary messages robots and the server exchange, and their strict codec.
+
+Wire format (version 1, little-endian)
+--------------------------------------
+Every message is one fixed 29-byte header, the robot id, then a type-specific payload::
+
+    offset size  field
+    0      2     magic            b"DS"
+    2      1     version          1 (:data:`WIRE_VERSION`)
+    3      1     type             :class:`MessageType`
+    4      1     robot id length  n, 1..32
+    5      4     seq              uint32, the sender's sequence number (see below)
+    9      4     frame            uint32, frame index (0 for types without a frame)
+    13     8     time_s           float64, seconds (see below), finite and >= 0
+    21     4     payload length   uint32, bytes after the robot id
+    25     4     crc32            zlib.crc32 over bytes [0, 25) and everything after the header
+    29     n     robot id         ASCII, ``[a-z0-9_-]{1,32}``
+    29+n   ...   payload
+
+The robot id is the robot the message is *about* (its subject), whoever sends it: the
+producer of an :class:`Odometry`, :class:`PlaceCode`, :class:`ImageReply` or
+:class:`Heartbeat`; the robot whose image an :class:`ImageRequest` asks for; the robot whose
+data an :class:`Ack` acknowledges; the robot a :class:`MapUpdate` places in the common frame.
+It travels as a length-prefixed string so that ids stay readable in key expressions
+(``dslam/robot/<id>/...``) while costing only their own length (2 bytes for ``"r0"``).
+
+``seq`` is a per-robot counter of the agent's data messages (odometry, place codes,
+heartbeats), starting at 1, so that the server can de-duplicate by ``(robot, seq)`` and
+acknowledge the highest contiguous number (an :class:`Ack` of 0 means "nothing yet"). The
+server numbers its own messages (map updates, acks, image requests) with its own counter.
+``time_s`` is the capture time of the frame (the sequence's clock, ``times.txt``) for
+messages that carry a frame, and the sender's clock (UNIX seconds) for the others.
+
+The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
+bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
+
+Decoding
+--------
+:func:`decode` checks, in this order: size limit, fixed header present, magic, version,
+type, robot-id length, declared payload size, total length, checksum, robot id, time, then
+the payload of the type (structure, enum values, ranges, finiteness). Any failure raises a
+subclass of :class:`MessageError` (itself a ``ValueError``) whose text names the message type
+and the field, and whose :attr:`MessageError.reason` is a short stable tag for counting.
+Nothing else is raised for any ``bytes`` input; the property tests and the fuzz benchmark
+(``benchmarks/bench_comm.py``) check that.
+
+Constructing a message validates it too (same exceptions), so an invalid message can neither
+be built nor encoded.
+"""
+from __future__ import annotations
+
+import enum
+import io
+import math
+import re
+import struct
+import warnings
+import zlib
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from dslam.geometry import is_se3, se3_from_vec6, vec6_from_se3
+
+__all__ = [
+    "DEFAULT_LIMITS",
+    "HEADER_BYTES",
+    "MAGIC",
+    "MAX_ABS_TRANSLATION_M",
+    "MESSAGE_CLASSES",
+    "ROBOT_ID_PATTERN",
+    "WIRE_VERSION",
+    "Ack",
+    "BadMagic",
+    "ChecksumMismatch",
+    "CodeEncoding",
+    "DecodeLimits",
+    "Header",
+    "Heartbeat",
+    "ImageDecodeError",
+    "ImageFormat",
+    "ImageReply",
+    "ImageRequest",
+    "InvalidField",
+    "LengthMismatch",
+    "MapUpdate",
+    "Message",
+    "MessageError",
+    "MessageType",
+    "NonFiniteValue",
+    "Odometry",
+    "OversizedMessage",
+    "PlaceCode",
+    "TruncatedMessage",
+    "UnknownMessageType",
+    "UnsupportedVersion",
+    "decode",
+    "decode_header",
+    "encode",
+    "validate_robot_id",
+]
+
+MAGIC = b"DS"
+WIRE_VERSION = 1
+#: Versions this decoder reads.
+SUPPORTED_VERSIONS = frozenset({WIRE_VERSION})
+
+# magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
+_HEADER = struct.Struct("<2sBBBIIdII")
+HEADER_BYTES = _HEADER.size  # 29
+_CRC_OFFSET = HEADER_BYTES - 4
+
+#: Robot ids: lower-case ASCII letters, digits, ``_`` and ``-``, 1 to 32 characters.
+ROBOT_ID_PATTERN = re.compile(r"[a-z0-9_-]{1,32}")
+_UINT32_MAX = 2**32 - 1
+
+
+# --------------------------------------------------------------------------------------------
+# errors
+
+
+class MessageError(ValueError):
+    """A message that cannot be decoded (or built); ``reason`` is a short tag for counting."""
+
+    reason: ClassVar[str] = "invalid"
+
+
+class TruncatedMessage(MessageError):
+    """Fewer bytes than the header or the declared payload needs."""
+
+    reason = "truncated"
+
+
+class BadMagic(MessageError):
+    """The first two bytes are not :data:`MAGIC`: not a dslam message."""
+
+    reason = "bad_magic"
+
+
+class UnsupportedVersion(MessageError):
+    """A wire version this decoder does not read."""
+
+    reason = "unsupported_version"
+
+
+class UnknownMessageType(MessageError):
+    """A type byte that names no :class:`MessageType`."""
+
+    reason = "unknown_type"
+
+
+class OversizedMessage(MessageError):
+    """More bytes (or elements) than the :class:`DecodeLimits` allow."""
+
+    reason = "oversized"
+
+
+class LengthMismatch(MessageError):
+    """The bytes present disagree with the lengths the message declares (e.g. trailing bytes)."""
+
+    reason = "length_mismatch"
+
+
+class ChecksumMismatch(MessageError):
+    """The CRC-32 in the header does not match the bytes: corrupted in transit."""
+
+    reason = "bad_checksum"
+
+
+class NonFiniteValue(MessageError):
+    """A NaN or infinity where a finite number is required (pose, code, time)."""
+
+    reason = "non_finite"
+
+
+class InvalidField(MessageError):
+    """A field outside its range (robot id, enum value, rotation angle, sizes, ordering)."""
+
+    reason = "invalid_field"
+
+
+class ImageDecodeError(MessageError):
+    """The compressed image of an :class:`ImageReply` does not decode to what it declares."""
+
+    reason = "bad_image"
+
+
+# --------------------------------------------------------------------------------------------
+# enums and limits
+
+
+class MessageType(enum.IntEnum):
+    """The type byte of the header."""
+
+    ODOMETRY = 1
+    PLACE_CODE = 2
+    IMAGE_REQUEST = 3
+    IMAGE_REPLY = 4
+    MAP_UPDATE = 5
+    ACK = 6
+    HEARTBEAT = 7
+
+    @property
+    def label(self) -> str:
+        """Lower-case name used in traffic logs and error counts (``"place_code"``)."""
+        return self.name.lower()
+
+
+class CodeEncoding(enum.IntEnum):
+    """How a :class:`PlaceCode` travels: ``FLOAT16`` (2 bytes per value) or ``INT8`` (1 byte
+    per value plus one float32 scale, ``value = int8 * scale``, symmetric, ``scale = max|x| / 127``)."""
+
+    FLOAT16 = 1
+    INT8 = 2
+
+
+class ImageFormat(enum.IntEnum):
+    """Compression of an :class:`ImageReply` (both through OpenCV): baseline JPEG or lossy WebP."""
+
+    JPEG = 1
+    WEBP = 2
+
+    @property
+    def extension(self) -> str:
+        return {ImageFormat.JPEG: ".jpg", ImageFormat.WEBP: ".webp"}[self]
+
+    @property
+    def pil_format(self) -> str:
+        return {ImageFormat.JPEG: "JPEG", ImageFormat.WEBP: "WEBP"}[self]
+
+
+@dataclass(frozen=True)
+class DecodeLimits:
+    """What :func:`decode` accepts at most; anything larger raises :class:`OversizedMessage`.
+
+    The defaults fit a 608x160 image with a wide margin and a map update with 20,000 poses.
+    """
+
+    max_message_bytes: int = 2 * 1024 * 1024
+    max_code_dim: int = 4096
+    max_image_width: int = 4096
+    max_image_height: int = 4096
+    max_image_pixels: int = 4096 * 2048
+    max_map_poses: int = 20_000
+
+
+DEFAULT_LIMITS = DecodeLimits()
+
+#: Largest translation component (m) of any pose, built or decoded: finite garbage such as
+#: 1e30 is rejected before it reaches a pose graph.
+MAX_ABS_TRANSLATION_M = 1e6
+
+#: Tolerance on the rotation angle (rad) above pi, for float32 rounding of a canonical rotvec.
+_ANGLE_SLACK = 1e-5
+
+
+# --------------------------------------------------------------------------------------------
+# field validation (shared by construction and decoding)
+
+
+def validate_robot_id(robot: object, where: str = "robot id") -> str:
+    """``robot`` if it matches :data:`ROBOT_ID_PATTERN`, else :class:`InvalidField` naming it."""
+    if not isinstance(robot, str) or ROBOT_ID_PATTERN.fullmatch(robot) is None:
+        raise InvalidField(f"{where}: {robot!r} is not a robot id (1-32 characters of a-z, 0-9, '_', '-')")
+    return robot
+
+
+def _check_uint(where: str, value: object, maximum: int = _UINT32_MAX, minimum: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidField(f"{where}: expected an integer, got {type(value).__name__}")
+    if not minimum <= int(value) <= maximum:
+        raise InvalidField(f"{where}: {int(value)} outside [{minimum}, {maximum}]")
+    return int(value)
+
+
+def _check_time(where: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InvalidField(f"{where}: expected a number of seconds, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise NonFiniteValue(f"{where}: {value} is not finite")
+    if value < 0.0:
+        raise InvalidField(f"{where}: {value} s is negative")
+    return value
+
+
+def _check_finite(where: str, array: np.ndarray) -> None:
+    if not np.all(np.isfinite(array)):
+        bad = int(np.flatnonzero(~np.isfinite(array.reshape(-1)))[0])
+        raise NonFiniteValue(f"{where}: non-finite value {array.reshape(-1)[bad]} at element {bad}")
+
+
+def _check_vec6(where: str, vec6: np.ndarray) -> None:
+    """A pose 6-vector from the wire: finite, translation bounded, rotation angle in [0, pi]."""
+    _check_finite(where, vec6)
+    if np.max(np.abs(vec6[:3])) > MAX_ABS_TRANSLATION_M:
+        raise InvalidField(f"{where}: translation {vec6[:3].tolist()} beyond {MAX_ABS_TRANSLATION_M:g} m")
+    angle = float(np.linalg.norm(vec6[3:].astype(np.float64)))
+    if angle > math.pi + _ANGLE_SLACK:
+        raise InvalidField(f"{where}: rotation angle {angle:.6g} rad outside [0, pi]")
+
+
+def _check_pose(where: str, pose: object) -> np.ndarray:
+    """A 4x4 rigid transform given by a caller: (4, 4), finite, orthonormal rotation."""
+    matrix = np.asarray(pose, dtype=np.float64)
+    if matrix.shape != (4, 4):
+        raise InvalidField(f"{where}: expected a (4, 4) transform, got shape {matrix.shape}")
+    _check_finite(where, matrix)
+    if not is_se3(matrix, atol=1e-5):
+        raise InvalidField(f"{where}: not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    if np.max(np.abs(matrix[:3, 3])) > MAX_ABS_TRANSLATION_M:
+        raise InvalidField(f"{where}: translation beyond {MAX_ABS_TRANSLATION_M:g} m")
+    return matrix
+
+
+def _set(obj: object, name: str, value: object) -> None:
+    object.__setattr__(obj, name, value)
+
+
+# --------------------------------------------------------------------------------------------
+# the messages
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Message:
+    """Fields every message has (they travel in the header).
+
+    Attributes:
+        robot: the robot the message is about (see the module docstring), ``[a-z0-9_-]{1,32}``.
+        seq: the sender's sequence number, uint32.
+        time_s: seconds, finite, >= 0: the frame's capture time for messages with a frame,
+            else the sender's clock.
+    """
+
+    TYPE: ClassVar[MessageType]
+    #: Whether the header's frame field carries this type's ``frame`` (else it must be 0).
+    HAS_FRAME: ClassVar[bool] = False
+
+    robot: str
+    seq: int = 0
+    time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        validate_robot_id(self.robot, f"{name}.robot")
+        _set(self, "seq", _check_uint(f"{name}.seq", self.seq))
+        _set(self, "time_s", _check_time(f"{name}.time_s", self.time_s))
+        if self.HAS_FRAME:
+            _set(self, "frame", _check_uint(f"{name}.frame", getattr(self, "frame")))
+
+    @property
+    def header_frame(self) -> int:
+        return int(getattr(self, "frame")) if self.HAS_FRAME else 0
+
+    def _payload(self) -> bytes:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Odometry(Message):
+    """The VO result of one frame: the motion since the previous frame, and optionally the pose.
+
+    Attributes:
+        frame: index of the frame (``cam``); the previous frame is ``frame - 1``.
+        cam_prev_from_cam: (4, 4) motion from this frame's camera to the previous one's
+            (``world_from_cam = world_from_cam_prev @ cam_prev_from_cam``). Sent as 6 float32
+            (translation in metres, axis-angle in radians): 24 bytes, about 1e-7 relative error.
+        world_from_cam: optional (4, 4) pose of this frame in the robot's own odometry frame
+            (first frame = identity), sent as 6 float64 (48 bytes) so that it stays exact over
+            kilometres.
+
+    Payload: ``flags`` (uint8, bit 0 = pose present), 6 float32, [6 float64]: 25 or 73 bytes.
+    """
+
+    TYPE = MessageType.ODOMETRY
+    HAS_FRAME = True
+
+    frame: int
+    cam_prev_from_cam: np.ndarray
+    world_from_cam: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "cam_prev_from_cam", _check_pose("Odometry.cam_prev_from_cam", self.cam_prev_from_cam))
+        if self.world_from_cam is not None:
+            _set(self, "world_from_cam", _check_pose("Odometry.world_from_cam", self.world_from_cam))
+
+    def _payload(self) -> bytes:
+        flags = 1 if self.world_from_cam is not None else 0
+        out = struct.pack("<B", flags) + vec6_from_se3(self.cam_prev_from_cam).astype("<f4").tobytes()
+        if self.world_from_cam is not None:
+            out += vec6_from_se3(self.world_from_cam).astype("<f8").tobytes()
+        return out
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PlaceCode(Message):
+    """A place descriptor of one frame (128-D NetVLAD + PCA code, or any dimension up to the limit).
+
+    Attributes:
+        frame: the frame the code describes.
+        code: (D,) float32. After decoding, the values the receiver reconstructs (float16
+            values, or ``int8 * scale``), not the sender's exact floats.
+        encoding: :class:`CodeEncoding`. Payload: ``encoding`` (uint8), ``D`` (uint16), then
+            ``D`` float16 (2D bytes), or one float32 scale and ``D`` int8 (D + 4 bytes).
+    """
+
+    TYPE = MessageType.PLACE_CODE
+    HAS_FRAME = True
+
+    frame: int
+    code: np.ndarray
+    encoding: CodeEncoding = CodeEncoding.FLOAT16
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        try:
+            encoding = CodeEncoding(self.encoding)
+        except ValueError:
+            raise InvalidField(f"PlaceCode.encoding: {self.encoding!r} is not a CodeEncoding") from None
+        _set(self, "encoding", encoding)
+        code = np.asarray(self.code)
+        if code.ndim != 1 or not 1 <= code.shape[0] <= 65535:
+            raise InvalidField(f"PlaceCode.code: expected a (D,) vector with 1 <= D <= 65535, got shape {code.shape}")
+        if not np.issubdtype(code.dtype, np.number) or np.iscomplexobj(code):
+            raise InvalidField(f"PlaceCode.code: expected real numbers, got dtype {code.dtype}")
+        code = code.astype(np.float32)
+        _check_finite("PlaceCode.code", code)
+        if encoding is CodeEncoding.FLOAT16 and np.max(np.abs(code)) > np.finfo(np.float16).max:
+            raise InvalidField(f"PlaceCode.code: values beyond the float16 range ({np.finfo(np.float16).max:g})")
+        code.setflags(write=False)
+        _set(self, "code", code)
+
+    def _payload(self) -> bytes:
+        head = struct.pack("<BH", int(self.encoding), self.code.shape[0])
+        if self.encoding is CodeEncoding.FLOAT16:
+            return head + self.code.astype("<f2").tobytes()
+        peak = float(np.max(np.abs(self.code)))
+        scale = np.float32(peak / 127.0) if peak > 0 else np.float32(1.0)
+        if not scale > 0:  # peak so small that peak / 127 underflows float32
+            scale = np.float32(np.finfo(np.float32).smallest_subnormal)
+        quantized = np.clip(np.rint(self.code / scale), -127, 127).astype(np.int8)
+        return head + struct.pack("<f", scale) + quantized.tobytes()
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ImageRequest(Message):
+    """The server asks ``robot`` for the image of ``frame``, compressed as stated.
+
+    Payload: ``image_format`` (uint8), ``quality`` (uint8, 1..100): 2 bytes.
+    """
+
+    TYPE = MessageType.IMAGE_REQUEST
+    HAS_FRAME = True
+
+    frame: int
+    image_format: ImageFormat = ImageFormat.JPEG
+    quality: int = 75
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "image_format", _check_format("ImageRequest.image_format", self.image_format))
+        _set(self, "quality", _check_uint("ImageRequest.quality", self.quality, 100, 1))
+
+    def _payload(self) -> bytes:
+        return struct.pack("<BB", int(self.image_format), self.quality)
+
+
+def _check_format(where: str, value: object) -> ImageFormat:
+    try:
+        return ImageFormat(value)
+    except ValueError:
+        raise InvalidField(f"{where}: {value!r} is not an ImageFormat") from None
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ImageReply(Message):
+    """The image of ``frame`` of ``robot``, compressed with OpenCV.
+
+    Attributes:
+        frame: the frame.
+        image: (H, W, 3) RGB or (H, W) gray, uint8; H, W <= 65535. After decoding: the
+            decompressed pixels.
+        image_format, quality: the compression (quality 1..100, OpenCV's scale for both).
+        compressed: the compressed stream. Leave it empty: construction compresses ``image``;
+            :func:`decode` sets it to the bytes received (so re-encoding never recompresses).
+
+    Payload: ``image_format`` (uint8), ``quality`` (uint8), width, height (uint16),
+    channels (uint8, 1 or 3), then the compressed stream.
+    """
+
+    TYPE = MessageType.IMAGE_REPLY
+    HAS_FRAME = True
+
+    frame: int
+    image: np.ndarray
+    image_format: ImageFormat = ImageFormat.JPEG
+    quality: int = 75
+    compressed: bytes = field(default=b"", repr=False)
+
+    def __post_init__(self) -> None:
+        import cv2
+
+        super().__post_init__()
+        _set(self, "image_format", _check_format("ImageReply.image_format", self.image_format))
+        _set(self, "quality", _check_uint("ImageReply.quality", self.quality, 100, 1))
+        image = np.asarray(self.image)
+        if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+            raise InvalidField(f"ImageReply.image: expected (H, W) or (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if not (1 <= image.shape[0] <= 65535 and 1 <= image.shape[1] <= 65535):
+            raise InvalidField(f"ImageReply.image: size {image.shape[1]}x{image.shape[0]} outside 1..65535")
+        image = np.ascontiguousarray(image)
+        image.setflags(write=False)
+        _set(self, "image", image)
+        if not self.compressed:
+            bgr = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+            flag = cv2.IMWRITE_JPEG_QUALITY if self.image_format is ImageFormat.JPEG else cv2.IMWRITE_WEBP_QUALITY
+            ok, stream = cv2.imencode(self.image_format.extension, bgr, [flag, self.quality])
+            if not ok:
+                raise InvalidField(f"ImageReply.image: OpenCV could not encode it as {self.image_format.name}")
+            _set(self, "compressed", stream.tobytes())
+        else:
+            _set(self, "compressed", bytes(self.compressed))
+
+    @property
+    def channels(self) -> int:
+        return 1 if self.image.ndim == 2 else 3
+
+    def _payload(self) -> bytes:
+        height, width = self.image.shape[:2]
+        return (
+            struct.pack("<BBHHB", int(self.image_format), self.quality, width, height, self.channels) + self.compressed
+        )
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MapUpdate(Message):
+    """Where the server places ``robot`` in the common (world) frame, version ``version``.
+
+    Attributes:
+        version: the server's map version counter (uint32), increasing with every change;
+            a receiver keeps the update with the highest version.
+        anchored: whether ``robot`` has entered the common frame (at its first verified
+            inter-robot loop; the first robot is anchored by definition). When ``False``,
+            ``world_from_origin`` is the identity and means nothing.
+        world_from_origin: (4, 4) transform from the robot's odometry origin (its first frame)
+            to the common frame, 6 float64 on the wire.
+        frames: (N,) strictly increasing frame indices of the corrected poses (may be empty).
+        world_from_cam: (N, 4, 4) corrected poses of those frames in the common frame.
+
+    Payload: ``version`` (uint32), ``flags`` (uint8, bit 0 = anchored), 6 float64,
+    ``N`` (uint32), then N times (frame uint32, 6 float64): 57 + 52 N bytes.
+    """
+
+    TYPE = MessageType.MAP_UPDATE
+
+    version: int
+    anchored: bool
+    world_from_origin: np.ndarray
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    world_from_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "version", _check_uint("MapUpdate.version", self.version))
+        _set(self, "anchored", bool(self.anchored))
+        _set(self, "world_from_origin", _check_pose("MapUpdate.world_from_origin", self.world_from_origin))
+        frames = np.asarray(self.frames)
+        if frames.ndim != 1 or (frames.size and not np.issubdtype(frames.dtype, np.integer)):
+            raise InvalidField(f"MapUpdate.frames: expected (N,) integers, got {frames.shape} {frames.dtype}")
+        frames = frames.astype(np.int64)
+        if frames.size and (frames.min() < 0 or frames.max() > _UINT32_MAX):
+            raise InvalidField(f"MapUpdate.frames: frame indices outside [0, {_UINT32_MAX}]")
+        if np.any(np.diff(frames) <= 0):
+            raise InvalidField("MapUpdate.frames: frame indices are not strictly increasing")
+        poses = np.asarray(self.world_from_cam, dtype=np.float64)
+        if poses.shape != (len(frames), 4, 4):
+            raise InvalidField(f"MapUpdate.world_from_cam: expected ({len(frames)}, 4, 4), got {poses.shape}")
+        for i, pose in enumerate(poses):
+            _check_pose(f"MapUpdate.world_from_cam[{i}]", pose)
+        frames.setflags(write=False)
+        poses.setflags(write=False)
+        _set(self, "frames", frames)
+        _set(self, "world_from_cam", poses)
+
+    def _payload(self) -> bytes:
+        parts = [
+            struct.pack("<IB", self.version, 1 if self.anchored else 0),
+            vec6_from_se3(self.world_from_origin).astype("<f8").tobytes(),
+            struct.pack("<I", len(self.frames)),
+        ]
+        if len(self.frames):
+            rows = np.zeros(len(self.frames), dtype=_MAP_POSE_DTYPE)
+            rows["frame"] = self.frames
+            rows["vec6"] = [vec6_from_se3(pose) for pose in self.world_from_cam]
+            parts.append(rows.tobytes())
+        return b"".join(parts)
+
+
+_MAP_POSE_DTYPE = np.dtype([("frame", "<u4"), ("vec6", "<f8", (6,))])
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Ack(Message):
+    """The server has every data message of ``robot`` with ``seq <= acked_seq`` (0: none yet).
+
+    Payload: ``acked_seq`` (uint32), 4 bytes.
+    """
+
+    TYPE = MessageType.ACK
+
+    acked_seq: int
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "acked_seq", _check_uint("Ack.acked_seq", self.acked_seq))
+
+    def _payload(self) -> bytes:
+        return struct.pack("<I", self.acked_seq)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Heartbeat(Message):
+    """An agent is alive: ``frame`` is its latest processed frame, ``last_seq`` the highest
+    sequence number it has sent (so the server can spot a gap before the next data arrives).
+
+    Payload: ``last_seq`` (uint32), 4 bytes.
+    """
+
+    TYPE = MessageType.HEARTBEAT
+    HAS_FRAME = True
+
+    frame: int
+    last_seq: int
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "last_seq", _check_uint("Heartbeat.last_seq", self.last_seq))
+
+    def _payload(self) -> bytes:
+        return struct.pack("<I", self.last_seq)
+
+
+MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
+    cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat)
+}
+
+
+# --------------------------------------------------------------------------------------------
+# encoding
+
+
+def encode(message: Message) -> bytes:
+    """The wire bytes of ``message`` (header, robot id, payload; see the module docstring)."""
+    if not isinstance(message, Message) or type(message) not in MESSAGE_CLASSES.values():
+        raise TypeError(f"encode: expected a dslam message, got {type(message).__name__}")
+    robot = message.robot.encode("ascii")
+    payload = message._payload()
+    head = _HEADER.pack(
+        MAGIC, WIRE_VERSION, int(message.TYPE), len(robot), message.seq, message.header_frame,
+        message.time_s, len(payload), 0,
+    )
+    crc = zlib.crc32(payload, zlib.crc32(robot, zlib.crc32(head[:_CRC_OFFSET])))
+    return head[:_CRC_OFFSET] + struct.pack("<I", crc) + robot + payload
+
+
+# --------------------------------------------------------------------------------------------
+# decoding
+
+
+@dataclass(frozen=True)
+class Header:
+    """The checked header of a message (:func:`decode_header`); ``payload_offset`` is where
+    the payload starts in the bytes."""
+
+    version: int
+    message_type: MessageType
+    robot: str
+    seq: int
+    frame: int
+    time_s: float
+    payload_bytes: int
+    payload_offset: int
+
+
+def decode_header(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_LIMITS) -> Header:
+    """Check the framing of ``data`` (everything up to and including the checksum and robot id).
+
+    Raises a :class:`MessageError` subclass for anything wrong; see the module docstring.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InvalidField(f"message: expected bytes, got {type(data).__name__}")
+    data = bytes(data)
+    if len(data) > limits.max_message_bytes:
+        raise OversizedMessage(f"message: {len(data)} bytes exceed the limit of {limits.max_message_bytes}")
+    if len(data) < HEADER_BYTES:
+        raise TruncatedMessage(f"message: {len(data)} bytes, shorter than the {HEADER_BYTES}-byte header")
+    magic, version, type_byte, robot_len, seq, frame, time_s, payload_len, crc = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise BadMagic(f"message: magic {magic!r} is not {MAGIC!r} (not a dslam message)")
+    if version not in SUPPORTED_VERSIONS:
+        raise UnsupportedVersion(f"message: wire version {version} (this decoder reads {sorted(SUPPORTED_VERSIONS)})")
+    try:
+        kind = MessageType(type_byte)
+    except ValueError:
+        raise UnknownMessageType(f"message: unknown type {type_byte}") from None
+    name = MESSAGE_CLASSES[kind].__name__
+    if not 1 <= robot_len <= 32:
+        raise InvalidField(f"{name}: robot id length {robot_len} outside 1..32")
+    expected = HEADER_BYTES + robot_len + payload_len
+    if expected > limits.max_message_bytes:
+        raise OversizedMessage(f"{name}: declares {expected} bytes, beyond the limit of {limits.max_message_bytes}")
+    if len(data) < expected:
+        raise TruncatedMessage(f"{name}: {len(data)} bytes, but the header declares {expected}")
+    if len(data) > expected:
+        raise LengthMismatch(f"{name}: {len(data) - expected} bytes after the declared end ({expected} bytes)")
+    actual = zlib.crc32(data[HEADER_BYTES:], zlib.crc32(data[:_CRC_OFFSET]))
+    if actual != crc:
+        raise ChecksumMismatch(f"{name}: CRC-32 {actual:08x} of the bytes does not match the header's {crc:08x}")
+    try:
+        robot = data[HEADER_BYTES : HEADER_BYTES + robot_len].decode("ascii")
+    except UnicodeDecodeError:
+        raise InvalidField(f"{name}.robot: not ASCII") from None
+    validate_robot_id(robot, f"{name}.robot")
+    _check_time(f"{name}.time_s", time_s)
+    if not MESSAGE_CLASSES[kind].HAS_FRAME and frame != 0:
+        raise InvalidField(f"{name}: header frame {frame} must be 0 for a message without a frame")
+    return Header(version, kind, robot, seq, frame, time_s, payload_len, HEADER_BYTES + robot_len)
+
+
+def decode(data: bytes | bytearray | memoryview, limits: DecodeLimits = DEFAULT_LIMITS) -> Message:
+    """The message in ``data``; raises a :class:`MessageError` subclass (and nothing else) when
+    ``data`` is not a valid message under ``limits``."""
+    header = decode_header(data, limits)
+    payload = bytes(data)[header.payload_offset :]
+    common = {"robot": header.robot, "seq": header.seq, "time_s": header.time_s}
+    reader = _PayloadReader(payload, MESSAGE_CLASSES[header.message_type].__name__)
+    message = _DECODERS[header.message_type](reader, header, common, limits)
+    reader.finish()
+    return message
+
+
+class _PayloadReader:
+    """Reads fixed-size fields off a payload, raising :class:`TruncatedMessage` when short."""
+
+    def __init__(self, payload: bytes, name: str):
+        self.payload = payload
+        self.name = name
+        self.offset = 0
+
+    def take(self, size: int, what: str) -> bytes:
+        if self.offset + size > len(self.payload):
+            raise TruncatedMessage(
+                f"{self.name}: payload ends at {len(self.payload)} bytes, {what} needs {self.offset + size}"
+            )
+        chunk = self.payload[self.offset : self.offset + size]
+        self.offset += size
+        return chunk
+
+    def unpack(self, fmt: str, what: str) -> tuple:
+        return struct.unpack(fmt, self.take(struct.calcsize(fmt), what))
+
+    def array(self, dtype: str | np.dtype, count: int, what: str) -> np.ndarray:
+        dt = np.dtype(dtype)
+        return np.frombuffer(self.take(dt.itemsize * count, what), dtype=dt, count=count)
+
+    def rest(self) -> bytes:
+        chunk = self.payload[self.offset :]
+        self.offset = len(self.payload)
+        return chunk
+
+    def finish(self) -> None:
+        if self.offset != len(self.payload):
+            raise LengthMismatch(
+                f"{self.name}: payload is {len(self.payload)} bytes, its fields take {self.offset}"
+            )
+
+
+def _pose_from_wire(where: str, vec6: np.ndarray) -> np.ndarray:
+    _check_vec6(where, vec6)
+    return se3_from_vec6(vec6.astype(np.float64))
+
+
+def _decode_odometry(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Odometry:
+    (flags,) = r.unpack("<B", "flags")
+    if flags & ~1:
+        raise InvalidField(f"Odometry: unknown flag bits {flags:#04x}")
+    relative = _pose_from_wire("Odometry.cam_prev_from_cam", r.array("<f4", 6, "cam_prev_from_cam"))
+    absolute = None
+    if flags & 1:
+        absolute = _pose_from_wire("Odometry.world_from_cam", r.array("<f8", 6, "world_from_cam"))
+    return Odometry(**common, frame=h.frame, cam_prev_from_cam=relative, world_from_cam=absolute)
+
+
+def _decode_place_code(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> PlaceCode:
+    encoding_byte, dim = r.unpack("<BH", "encoding and dimension")
+    try:
+        encoding = CodeEncoding(encoding_byte)
+    except ValueError:
+        raise InvalidField(f"PlaceCode.encoding: unknown code encoding {encoding_byte}") from None
+    if not 1 <= dim <= limits.max_code_dim:
+        kind = OversizedMessage if dim > limits.max_code_dim else InvalidField
+        raise kind(f"PlaceCode: dimension {dim} outside 1..{limits.max_code_dim}")
+    if encoding is CodeEncoding.FLOAT16:
+        code = r.array("<f2", dim, "the float16 code").astype(np.float32)
+    else:
+        (scale,) = r.unpack("<f", "scale")
+        if not math.isfinite(scale):
+            raise NonFiniteValue(f"PlaceCode.scale: {scale} is not finite")
+        if scale <= 0.0:
+            raise InvalidField(f"PlaceCode.scale: {scale} must be positive")
+        code = r.array("<i1", dim, "the int8 code").astype(np.float32) * np.float32(scale)
+    _check_finite("PlaceCode.code", code)  # float16 inf/NaN, or int8 * a huge scale
+    return PlaceCode(**common, frame=h.frame, code=code, encoding=encoding)
+
+
+def _decode_image_request(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> ImageRequest:
+    fmt, quality = r.unpack("<BB", "image format and quality")
+    return ImageRequest(**common, frame=h.frame, image_format=_check_format("ImageRequest.image_format", fmt),
+                        quality=quality)
+
+
+def _decode_image_reply(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> ImageReply:
+    import cv2
+
+    fmt_byte, quality, width, height, channels = r.unpack("<BBHHB", "image description")
+    fmt = _check_format("ImageReply.image_format", fmt_byte)
+    if channels not in (1, 3):
+        raise InvalidField(f"ImageReply: {channels} channels (1 or 3)")
+    if width == 0 or height == 0:
+        raise InvalidField(f"ImageReply: empty image size {width}x{height}")
+    if width > limits.max_image_width or height > limits.max_image_height or width * height > limits.max_image_pixels:
+        raise OversizedMessage(
+            f"ImageReply: {width}x{height} beyond the limits ({limits.max_image_width}x{limits.max_image_height}, "
+            f"{limits.max_image_pixels} pixels)"
+        )
+    stream = r.rest()
+    if not stream:
+        raise TruncatedMessage("ImageReply: no compressed image after the description")
+    _check_stream_size(stream, fmt, width, height)
+    flags = cv2.IMREAD_GRAYSCALE if channels == 1 else cv2.IMREAD_COLOR
+    image = cv2.imdecode(np.frombuffer(stream, dtype=np.uint8), flags)
+    expected_shape = (height, width) if channels == 1 else (height, width, 3)
+    if image is None or image.shape != expected_shape or image.dtype != np.uint8:
+        got = "nothing" if image is None else f"{image.shape} {image.dtype}"
+        raise ImageDecodeError(f"ImageReply: the {fmt.name} stream decodes to {got}, declared {expected_shape} uint8")
+    if channels == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return ImageReply(**common, frame=h.frame, image=image, image_format=fmt, quality=quality, compressed=stream)
+
+
+def _check_stream_size(stream: bytes, fmt: ImageFormat, width: int, height: int) -> None:
+    """Read the stream's own header (Pillow, no pixel decoding) and check it says ``fmt`` at
+    ``width`` x ``height``, so that a stream claiming a huge size is never decompressed."""
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(io.BytesIO(stream), formats=[fmt.pil_format]) as img:
+                size = img.size
+    except Exception as err:  # noqa: BLE001 - Pillow raises many types for corrupt headers
+        raise ImageDecodeError(f"ImageReply: not a readable {fmt.name} stream ({type(err).__name__})") from None
+    if size != (width, height):
+        raise ImageDecodeError(f"ImageReply: the {fmt.name} stream is {size[0]}x{size[1]}, declared {width}x{height}")
+
+
+def _decode_map_update(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> MapUpdate:
+    version, flags = r.unpack("<IB", "version and flags")
+    if flags & ~1:
+        raise InvalidField(f"MapUpdate: unknown flag bits {flags:#04x}")
+    world_from_origin = _pose_from_wire("MapUpdate.world_from_origin", r.array("<f8", 6, "world_from_origin"))
+    (count,) = r.unpack("<I", "pose count")
+    if count > limits.max_map_poses:
+        raise OversizedMessage(f"MapUpdate: {count} poses beyond the limit of {limits.max_map_poses}")
+    rows = r.array(_MAP_POSE_DTYPE, count, f"{count} poses")
+    frames = rows["frame"].astype(np.int64)
+    if np.any(np.diff(frames) <= 0):
+        raise InvalidField("MapUpdate.frames: frame indices are not strictly increasing")
+    poses = np.empty((count, 4, 4))
+    for i, vec6 in enumerate(rows["vec6"]):
+        poses[i] = _pose_from_wire(f"MapUpdate.world_from_cam[{i}] (frame {frames[i]})", vec6)
+    return MapUpdate(**common, version=version, anchored=bool(flags & 1), world_from_origin=world_from_origin,
+                     frames=frames, world_from_cam=poses)
+
+
+def _decode_ack(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Ack:
+    (acked,) = r.unpack("<I", "acked_seq")
+    return Ack(**common, acked_seq=acked)
+
+
+def _decode_heartbeat(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Heartbeat:
+    (last_seq,) = r.unpack("<I", "last_seq")
+    return Heartbeat(**common, frame=h.frame, last_seq=last_seq)
+
+
+_DECODERS = {
+    MessageType.ODOMETRY: _decode_odometry,
+    MessageType.PLACE_CODE: _decode_place_code,
+    MessageType.IMAGE_REQUEST: _decode_image_request,
+    MessageType.IMAGE_REPLY: _decode_image_reply,
+    MessageType.MAP_UPDATE: _decode_map_update,
+    MessageType.ACK: _decode_ack,
+    MessageType.HEARTBEAT: _decode_heartbeat,
+}
