@@ -1,0 +1,328 @@
+"""The multi-robot pose graph (GTSAM 4.3): odometry chains, loop factors, GNC outlier rejection.
+
+Frames and names
+----------------
+Each robot ``r`` reports odometry in its own frame: ``origin_r_from_cam[f]`` (N, 4, 4), the first
+pose the identity. The *common frame* is the anchor robot's origin (the first robot, unless told
+otherwise). The result gives every joined robot's ``common_from_robot_origin`` and its poses
+``common_from_cam[f]``. A loop ``a_from_b`` maps points of robot b's camera at ``frame_b`` to
+robot a's camera at ``frame_a``.
+
+The graph
+---------
+* **Nodes**: one ``Pose3`` ``common_from_cam`` per keyframe of each joined robot (frames with a
+  place code, the loop endpoints, the first and the last frame); poses between keyframes move
+  with the keyframe before them (``common_from_cam[f] = common_from_cam[k] @ inv(origin_from_cam[k]) @
+  origin_from_cam[f]``), which keeps the graph N times smaller when a code is sent every N frames.
+* **Odometry**: a ``BetweenFactorPose3`` between consecutive keyframes ``k < k'`` with the
+  measured ``inv(origin_from_cam[k]) @ origin_from_cam[k']`` and a diagonal Gaussian noise model of
+  ``sigma * sqrt(k' - k)`` (a random walk of ``odometry_sigma_translation_m`` = 5 cm and
+  ``odometry_sigma_rotation_deg`` = 0.2 deg per frame: a pessimistic bound on a monocular CNN VO
+  at 10 Hz, 5 % of a 1 m step; too tight a model would make true loops look like outliers).
+* **Loops**: a ``BetweenFactorPose3`` ``a_from_b`` with ``loop_sigma_translation_m`` = 0.5 m and
+  ``loop_sigma_rotation_deg`` = 2 deg (the pose CNN across two passes is far less accurate than
+  frame to frame).
+* **Gauge**: a tight prior (1e-6) on the anchor's first pose at the identity.
+* **Joining**: a robot enters the common frame with its first verified loop to a robot already
+  in it (breadth-first over the loops, in the order given); its initial estimate comes from that
+  loop. Before that it is *not in the graph*: its odometry alone says nothing about where it is in
+  the common frame, and a loose prior there would only add unobservable variables to every
+  optimisation (its own map stays its raw odometry). A joined robot gets a very loose prior
+  (``join_prior_sigma_m`` = 1e4 m, 1e2 rad: information 1e-8, no pull on the solution) on its first
+  keyframe at its initial estimate, only to keep the system well posed if GNC turns its loops off.
+* **Robustness**: graduated non-convexity with the truncated-least-squares loss
+  (``GncLMOptimizer``, ``GncLMParams(LevenbergMarquardtParams())``, ``setLossType(TLS)``) with the
+  priors and odometry factors as known inliers, so only loop factors can be switched off. The TLS
+  threshold is the chi-square quantile of ``gnc_inlier_probability`` = 0.99 for 6 degrees of
+  freedom (``setInlierCostThresholdsAtProbability``). A loop whose final weight is below 0.5 is an
+  outlier: TLS weights end at 0 or 1, and a factor at weight 0 has no effect, so a wrong loop
+  cannot bend the map. A robot all of whose loops into the common frame end as outliers is
+  reported as not joined.
+* **Updates**: :func:`optimise_pose_graph` rebuilds and re-optimises the whole graph (batch); the
+  server calls it after each new verified loop (rare next to frames) and chains new odometry onto
+  the last solution in between. ``docs/server.md`` has the measured cost.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dslam.geometry import se3_inverse
+from dslam.server.index import RobotId
+
+__all__ = ["GraphConfig", "LoopConstraint", "PoseGraphResult", "optimise_pose_graph"]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Noise models and robust-estimation settings of :func:`optimise_pose_graph` (module docstring)."""
+
+    odometry_sigma_translation_m: float = 0.05
+    odometry_sigma_rotation_deg: float = 0.2
+    loop_sigma_translation_m: float = 0.5
+    loop_sigma_rotation_deg: float = 2.0
+    robust: str = "gnc"
+    gnc_inlier_probability: float = 0.99
+    inlier_weight: float = 0.5
+    join_prior_sigma_m: float = 1e4
+    join_prior_sigma_rad: float = 1e2
+
+    def __post_init__(self) -> None:
+        if self.robust not in ("gnc", "none"):
+            raise ValueError(f"GraphConfig: robust must be 'gnc' or 'none', got {self.robust!r}")
+        if not 0.0 < self.gnc_inlier_probability < 1.0:
+            raise ValueError(f"GraphConfig: gnc_inlier_probability must be in (0, 1), got {self.gnc_inlier_probability}")
+        sigmas = (
+            self.odometry_sigma_translation_m,
+            self.odometry_sigma_rotation_deg,
+            self.loop_sigma_translation_m,
+            self.loop_sigma_rotation_deg,
+            self.join_prior_sigma_m,
+            self.join_prior_sigma_rad,
+        )
+        if min(sigmas) <= 0:
+            raise ValueError(f"GraphConfig: every sigma must be positive, got {sigmas}")
+
+
+@dataclass(frozen=True, eq=False)
+class LoopConstraint:
+    """A verified loop: ``a_from_b`` (4, 4) between robot a's ``frame_a`` and robot b's ``frame_b``."""
+
+    robot_a: RobotId
+    frame_a: int
+    robot_b: RobotId
+    frame_b: int
+    a_from_b: np.ndarray
+
+    @property
+    def inter_robot(self) -> bool:
+        return self.robot_a != self.robot_b
+
+
+@dataclass(frozen=True, eq=False)
+class PoseGraphResult:
+    """The merged map.
+
+    ``anchor``: the robot whose origin is the common frame. ``joined``: robots in the common frame
+    (anchor first). ``common_from_robot_origin[r]`` (4, 4) and ``common_from_cam[r]`` (N_r, 4, 4)
+    for each joined robot; ``keyframes[r]`` the frames that were graph nodes.
+    ``loop_weights`` (L,): the GNC weight of each input loop (1 without robust estimation), NaN
+    for loops left out of the graph (``loop_in_graph`` False: a robot not joined, or a frame
+    beyond the odometry received). ``loop_inlier`` (L,) bool: in the graph with weight >=
+    ``inlier_weight``. ``optimise_time_ms``: graph building and optimisation.
+    ``error_initial`` / ``error_final``: the graph's weighted error before and after.
+    """
+
+    anchor: RobotId
+    joined: tuple[RobotId, ...]
+    common_from_robot_origin: dict[RobotId, np.ndarray]
+    common_from_cam: dict[RobotId, np.ndarray]
+    keyframes: dict[RobotId, np.ndarray]
+    loop_weights: np.ndarray
+    loop_in_graph: np.ndarray
+    loop_inlier: np.ndarray
+    optimise_time_ms: float
+    error_initial: float = float("nan")
+    error_final: float = float("nan")
+    not_joined: tuple[RobotId, ...] = field(default=())
+
+
+def _noise(sigma_rotation_rad: float, sigma_translation_m: float):
+    import gtsam
+
+    # GTSAM's Pose3 tangent order: rotation (rx, ry, rz) first, then translation.
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sigma_rotation_rad), np.full(3, sigma_translation_m)])
+
+
+def _join_order(
+    anchor: RobotId, robots: Sequence[RobotId], loops: Sequence[LoopConstraint], usable: np.ndarray
+) -> dict[RobotId, int | None]:
+    """Robots reachable from the anchor through usable inter-robot loops -> the loop that joined them."""
+    joined: dict[RobotId, int | None] = {anchor: None}
+    changed = True
+    while changed:  # breadth-first in loop order; a handful of robots, a few hundred loops
+        changed = False
+        for number, loop in enumerate(loops):
+            if not usable[number] or not loop.inter_robot:
+                continue
+            a_in, b_in = loop.robot_a in joined, loop.robot_b in joined
+            if a_in != b_in:
+                joined[loop.robot_b if a_in else loop.robot_a] = number
+                changed = True
+    return {robot: joined[robot] for robot in robots if robot in joined}
+
+
+def _keyframes(count: int, given: np.ndarray | None, loop_frames: list[int]) -> np.ndarray:
+    frames = np.arange(count) if given is None else np.asarray(given, dtype=np.int64)
+    frames = frames[(frames >= 0) & (frames < count)]
+    return np.unique(np.r_[frames, loop_frames, 0, count - 1]).astype(np.int64)
+
+
+def optimise_pose_graph(
+    trajectories: Mapping[RobotId, np.ndarray],
+    loops: Sequence[LoopConstraint],
+    config: GraphConfig = GraphConfig(),
+    keyframes: Mapping[RobotId, np.ndarray] | None = None,
+    anchor: RobotId | None = None,
+    initial_common_from_robot_origin: Mapping[RobotId, np.ndarray] | None = None,
+) -> PoseGraphResult:
+    """Merge robots' odometry with loops into one map (see the module docstring).
+
+    ``trajectories``: robot -> ``origin_from_cam`` (N, 4, 4), row f = frame f. ``loops``: verified
+    loops (any order; a loop naming a robot or frame not in ``trajectories`` waits outside the
+    graph). ``keyframes``: robot -> frames to make graph nodes (default: every frame).
+    ``anchor``: the robot that defines the common frame (default: the first of ``trajectories``).
+    ``initial_common_from_robot_origin``: a previous solution to start from (robots not in it are
+    placed through their joining loop).
+    """
+    import gtsam
+
+    tick = time.perf_counter()
+    robots = list(trajectories)
+    if not robots:
+        raise ValueError("optimise_pose_graph: no trajectories")
+    anchor = robots[0] if anchor is None else anchor
+    if anchor not in trajectories:
+        raise ValueError(f"optimise_pose_graph: anchor {anchor!r} has no trajectory")
+    poses = {robot: np.asarray(trajectories[robot], dtype=float) for robot in robots}
+    for robot, stack in poses.items():
+        if stack.ndim != 3 or stack.shape[1:] != (4, 4) or len(stack) == 0:
+            raise ValueError(f"optimise_pose_graph: trajectory of {robot!r} must be (N, 4, 4), got {stack.shape}")
+    usable = np.array(
+        [
+            loop.robot_a in poses
+            and loop.robot_b in poses
+            and 0 <= loop.frame_a < len(poses[loop.robot_a])
+            and 0 <= loop.frame_b < len(poses[loop.robot_b])
+            for loop in loops
+        ],
+        dtype=bool,
+    )
+    joined_by = _join_order(anchor, robots, loops, usable)
+    in_graph = np.array([usable[n] and loop.robot_a in joined_by and loop.robot_b in joined_by for n, loop in enumerate(loops)], dtype=bool)
+
+    slot = {robot: number for number, robot in enumerate(joined_by)}
+    nodes: dict[RobotId, np.ndarray] = {}
+    for robot in joined_by:
+        loop_frames = [loop.frame_a for loop, used in zip(loops, in_graph) if used and loop.robot_a == robot]
+        loop_frames += [loop.frame_b for loop, used in zip(loops, in_graph) if used and loop.robot_b == robot]
+        given = None if keyframes is None or robot not in keyframes else keyframes[robot]
+        nodes[robot] = _keyframes(len(poses[robot]), given, loop_frames)
+
+    def key(robot: RobotId, frame: int) -> int:
+        return (slot[robot] << 32) | int(frame)
+
+    # Initial placement: previous solution, else through the joining loop (joined_by is in BFS order).
+    common_from_origin: dict[RobotId, np.ndarray] = {anchor: np.eye(4)}
+    initial = dict(initial_common_from_robot_origin or {})
+    for robot, loop_number in joined_by.items():
+        if robot == anchor:
+            continue
+        if robot in initial:
+            common_from_origin[robot] = np.asarray(initial[robot], dtype=float)
+            continue
+        loop = loops[loop_number]
+        if loop.robot_b == robot:
+            other, other_frame, own_frame, other_from_own = loop.robot_a, loop.frame_a, loop.frame_b, loop.a_from_b
+        else:
+            other, other_frame, own_frame, other_from_own = loop.robot_b, loop.frame_b, loop.frame_a, se3_inverse(loop.a_from_b)
+        common_from_other_cam = common_from_origin[other] @ poses[other][other_frame]
+        common_from_origin[robot] = common_from_other_cam @ other_from_own @ se3_inverse(poses[robot][own_frame])
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    known_inliers: list[int] = []
+    loop_factor_of: dict[int, int] = {}
+    odometry_sigma_rot = np.radians(config.odometry_sigma_rotation_deg)
+    for robot in joined_by:
+        frames = nodes[robot]
+        for frame in frames:
+            values.insert(key(robot, frame), gtsam.Pose3(common_from_origin[robot] @ poses[robot][frame]))
+        first = frames[0]
+        if robot == anchor:
+            prior_noise = _noise(1e-6, 1e-6)
+        else:
+            prior_noise = _noise(config.join_prior_sigma_rad, config.join_prior_sigma_m)
+        known_inliers.append(graph.size())
+        graph.add(gtsam.PriorFactorPose3(key(robot, first), gtsam.Pose3(common_from_origin[robot] @ poses[robot][first]), prior_noise))
+        for start, stop in zip(frames[:-1], frames[1:]):
+            steps = np.sqrt(stop - start)
+            measured = se3_inverse(poses[robot][start]) @ poses[robot][stop]
+            known_inliers.append(graph.size())
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    key(robot, start),
+                    key(robot, stop),
+                    gtsam.Pose3(measured),
+                    _noise(odometry_sigma_rot * steps, config.odometry_sigma_translation_m * steps),
+                )
+            )
+    loop_noise = _noise(np.radians(config.loop_sigma_rotation_deg), config.loop_sigma_translation_m)
+    for number, loop in enumerate(loops):
+        if in_graph[number]:
+            loop_factor_of[number] = graph.size()
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    key(loop.robot_a, loop.frame_a), key(loop.robot_b, loop.frame_b), gtsam.Pose3(loop.a_from_b), loop_noise
+                )
+            )
+
+    error_initial = float(graph.error(values))
+    weights = np.full(len(loops), np.nan)
+    if config.robust == "gnc" and loop_factor_of:
+        params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(known_inliers)
+        optimizer = gtsam.GncLMOptimizer(graph, values, params)
+        optimizer.setInlierCostThresholdsAtProbability(config.gnc_inlier_probability)
+        result = optimizer.optimize()
+        factor_weights = np.asarray(optimizer.getWeights())
+        for number, factor in loop_factor_of.items():
+            weights[number] = factor_weights[factor]
+        # The weighted error: a factor switched off by GNC contributes nothing.
+        error_final = float(sum(factor_weights[i] * graph.at(i).error(result) for i in range(graph.size())))
+    else:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+        for number in loop_factor_of:
+            weights[number] = 1.0
+        error_final = float(graph.error(result))
+    inlier = np.nan_to_num(weights, nan=0.0) >= config.inlier_weight
+
+    # A robot joined only through loops that ended as outliers is not in the common frame.
+    connected = {anchor}
+    changed = True
+    while changed:
+        changed = False
+        for number, loop in enumerate(loops):
+            if inlier[number] and loop.inter_robot and (loop.robot_a in connected) != (loop.robot_b in connected):
+                connected |= {loop.robot_a, loop.robot_b}
+                changed = True
+    joined = tuple(robot for robot in joined_by if robot in connected)
+
+    out_origin: dict[RobotId, np.ndarray] = {}
+    out_poses: dict[RobotId, np.ndarray] = {}
+    for robot in joined:
+        frames = nodes[robot]
+        raw = poses[robot]
+        corrected_keys = np.stack([result.atPose3(key(robot, frame)).matrix() for frame in frames])
+        corrections = corrected_keys @ se3_inverse(raw[frames])  # common_from_origin seen at each keyframe
+        owner = np.searchsorted(frames, np.arange(len(raw)), side="right") - 1
+        out_poses[robot] = corrections[owner] @ raw
+        out_origin[robot] = corrections[0]
+    return PoseGraphResult(
+        anchor=anchor,
+        joined=joined,
+        common_from_robot_origin=out_origin,
+        common_from_cam=out_poses,
+        keyframes={robot: nodes[robot] for robot in joined},
+        loop_weights=weights,
+        loop_in_graph=in_graph & np.isin(np.arange(len(loops)), list(loop_factor_of)),
+        loop_inlier=inlier,
+        optimise_time_ms=(time.perf_counter() - tick) * 1e3,
+        error_initial=error_initial,
+        error_final=error_final,
+        not_joined=tuple(robot for robot in robots if robot not in joined),
+    )

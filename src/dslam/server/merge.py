@@ -1,0 +1,587 @@
+"""The map server's logic without a transport (:class:`MapServer`), and the offline merge.
+
+The live server (``dslam server``, an adapter that only moves messages) and ``dslam merge``
+run this same code: messages go in as method calls, requests and map updates come out as
+return values.
+
+Message flow
+------------
+* :meth:`MapServer.on_odometry` ``(robot, frame, prev_from_cur, time_s)``: robot's motion
+  ``cam_{frame-1}_from_cam_frame`` (ignored for frame 0, the robot's origin). Frames may arrive
+  out of order; the trajectory grows over the contiguous prefix ``0..n-1``.
+* :meth:`MapServer.on_code` ``(robot, frame, code)`` -> ``[ImageRequest, ...]``: the code goes
+  into the index (:class:`~dslam.server.candidates.CandidateDetector`); each new loop candidate
+  asks for the two images it needs (those not already held or asked for).
+* :meth:`MapServer.on_image` ``(robot, frame, image)`` -> ``[MapUpdate, ...]``: when both images
+  of a pending candidate are in, the pair is verified (:func:`~dslam.server.verify.verify_candidate`);
+  a verified loop enters the pose graph, which is re-optimised
+  (:func:`~dslam.server.graph.optimise_pose_graph`); every joined robot then gets a map update.
+
+**Images are kept only while a pending candidate needs them**: an image that no pending
+candidate asked for is dropped on arrival, and each image is released as soon as the last
+candidate that needed it is decided (:meth:`MapServer.held_images` says what is held).
+
+State for tests and reports: :attr:`MapServer.loops` (one :class:`LoopRecord` per candidate, with
+its status and reason), :meth:`MapServer.summary`, :attr:`MapServer.map` (the last
+:class:`~dslam.server.graph.PoseGraphResult`).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from dslam.geometry import PinholeCamera, is_se3, se3_inverse
+from dslam.server.candidates import CandidateConfig, CandidateDetector, LoopCandidate
+from dslam.server.graph import GraphConfig, LoopConstraint, PoseGraphResult, optimise_pose_graph
+from dslam.server.index import RobotId
+from dslam.server.verify import DepthFn, PoseEstimator, Verification, VerifyConfig, verify_candidate
+
+__all__ = [
+    "ImageRequest",
+    "LoopRecord",
+    "LoopStatus",
+    "MapServer",
+    "MapUpdate",
+    "RobotInput",
+    "ServerConfig",
+    "load_codes",
+    "merge_offline",
+    "run_merge",
+    "write_merge_outputs",
+]
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything :class:`MapServer` decides with.
+
+    ``code_dim``: length of the place codes. ``max_pending``: candidates waiting for images at
+    most; more are dropped (a robot that never answers cannot make the server hoard images).
+    ``anchor``: the robot whose origin is the common frame (default: the first robot heard from).
+    """
+
+    code_dim: int = 128
+    candidates: CandidateConfig = CandidateConfig()
+    verify: VerifyConfig = VerifyConfig()
+    graph: GraphConfig = GraphConfig()
+    max_pending: int = 16
+    anchor: RobotId | None = None
+
+
+@dataclass(frozen=True)
+class ImageRequest:
+    """The server needs robot ``robot``'s left image of frame ``frame``."""
+
+    robot: RobotId
+    frame: int
+
+
+class LoopStatus(str, Enum):
+    """Where a candidate stands: waiting for images, verified (in the graph as an inlier),
+    rejected by verification, verified but switched off by GNC (outlier), or dropped unverified."""
+
+    PENDING = "pending"
+    VERIFIED = "verified"
+    REJECTED = "rejected"
+    OUTLIER = "outlier"
+    DROPPED = "dropped"
+
+
+@dataclass
+class LoopRecord:
+    """One loop candidate and what became of it.
+
+    ``reason``: why it has its status (a verification check, ``"gnc weight 0.00"``, ...);
+    ``verification``: the numbers of the check (None until verified); ``weight``: its GNC weight
+    in the last optimisation (NaN when not in the graph).
+    """
+
+    number: int
+    candidate: LoopCandidate
+    status: LoopStatus = LoopStatus.PENDING
+    reason: str = "waiting for images"
+    verification: Verification | None = None
+    weight: float = float("nan")
+
+    @property
+    def needs(self) -> tuple[tuple[RobotId, int], tuple[RobotId, int]]:
+        c = self.candidate
+        return (c.robot_a, c.frame_a), (c.robot_b, c.frame_b)
+
+    def to_dict(self) -> dict:
+        c = self.candidate
+        out = {
+            "number": self.number,
+            "robot_a": c.robot_a,
+            "frame_a": c.frame_a,
+            "robot_b": c.robot_b,
+            "frame_b": c.frame_b,
+            "inter_robot": c.inter_robot,
+            "code_distance": c.distance,
+            "support": c.support,
+            "direction": c.direction,
+            "status": self.status.value,
+            "reason": self.reason,
+            "weight": None if self.weight != self.weight else self.weight,
+        }
+        if self.verification is not None:
+            out["verification"] = self.verification.to_dict()
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class MapUpdate:
+    """What the server tells a robot after a re-optimisation.
+
+    ``common_from_robot_origin`` (4, 4): where the robot's odometry frame sits in the common
+    frame. ``keyframes`` (K,) and ``common_from_cam`` (K, 4, 4): the corrected poses of the
+    graph's nodes of this robot. ``version``: counts the optimisations (increasing).
+    """
+
+    robot: RobotId
+    version: int
+    common_from_robot_origin: np.ndarray
+    keyframes: np.ndarray
+    common_from_cam: np.ndarray
+
+
+@dataclass
+class _RobotState:
+    origin_from_cam: list[np.ndarray] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
+    waiting: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+    code_frames: list[int] = field(default_factory=list)
+
+
+class MapServer:
+    """The server's algorithms behind three message handlers (see the module docstring).
+
+    ``estimate``: the relative-pose estimator ``estimate(img_a, img_b) -> a_from_b`` (the pose
+    CNN); ``depth`` and ``camera``: for the photometric check (optional; one camera for all
+    robots, at the size of the images sent).
+    """
+
+    def __init__(
+        self,
+        estimate: PoseEstimator,
+        config: ServerConfig = ServerConfig(),
+        depth: DepthFn | None = None,
+        camera: PinholeCamera | None = None,
+    ) -> None:
+        self.config = config
+        self.estimate = estimate
+        self.depth = depth
+        self.camera = camera
+        self.detector = CandidateDetector(config.code_dim, config.candidates)
+        self.loops: list[LoopRecord] = []
+        self.map: PoseGraphResult | None = None
+        self.version = 0
+        self.unrequested_images = 0
+        self._anchor: RobotId | None = config.anchor
+        self._robots: dict[RobotId, _RobotState] = {}
+        self._images: dict[tuple[RobotId, int], np.ndarray] = {}
+        self._requested: set[tuple[RobotId, int]] = set()
+        self._constraints: list[tuple[int, LoopConstraint]] = []  # (record number, loop)
+        self._in_last_graph: set[int] = set()
+
+    # -- messages -------------------------------------------------------------------------
+
+    def _robot(self, robot: RobotId) -> _RobotState:
+        if robot not in self._robots:
+            self._robots[robot] = _RobotState()
+            if self._anchor is None:
+                self._anchor = robot
+        return self._robots[robot]
+
+    def on_odometry(self, robot: RobotId, frame: int, prev_from_cur: np.ndarray, time_s: float) -> list[MapUpdate]:
+        """Record ``cam_{frame-1}_from_cam_frame`` of ``robot``; returns map updates when a verified
+        loop that was waiting for this odometry can now enter the graph (usually none)."""
+        state = self._robot(robot)
+        frame = int(frame)
+        prev_from_cur = np.asarray(prev_from_cur, dtype=float)
+        if frame < 0:
+            raise ValueError(f"odometry of robot {robot!r}: frame must be >= 0, got {frame}")
+        if frame > 0 and not is_se3(prev_from_cur, atol=1e-4):
+            raise ValueError(f"odometry of robot {robot!r} frame {frame}: not a rigid transform")
+        if frame < len(state.origin_from_cam) or frame in state.waiting:
+            raise ValueError(f"odometry of robot {robot!r} frame {frame} received twice")
+        state.waiting[frame] = (prev_from_cur, float(time_s))
+        before = len(state.origin_from_cam)
+        while len(state.origin_from_cam) in state.waiting:
+            step, stamp = state.waiting.pop(len(state.origin_from_cam))
+            pose = np.eye(4) if not state.origin_from_cam else state.origin_from_cam[-1] @ step
+            state.origin_from_cam.append(pose)
+            state.times_s.append(stamp)
+        grown = range(before, len(state.origin_from_cam))
+        unlocked = any(
+            number not in self._in_last_graph
+            and any(r == robot and f in grown for r, f in ((loop.robot_a, loop.frame_a), (loop.robot_b, loop.frame_b)))
+            for number, loop in self._constraints
+        )
+        return self._optimise() if unlocked else []
+
+    def on_code(self, robot: RobotId, frame: int, code: np.ndarray) -> list[ImageRequest]:
+        """Add a place code; returns the images the new loop candidates need."""
+        state = self._robot(robot)
+        frame = int(frame)
+        candidates = self.detector.add_code(robot, frame, code)
+        state.code_frames.append(frame)
+        requests: list[ImageRequest] = []
+        for candidate in candidates:
+            record = LoopRecord(len(self.loops), candidate)
+            self.loops.append(record)
+            if self.pending_count() > self.config.max_pending:
+                record.status, record.reason = LoopStatus.DROPPED, f"more than {self.config.max_pending} candidates pending"
+                continue
+            for key in record.needs:
+                if key not in self._images and key not in self._requested:
+                    self._requested.add(key)
+                    requests.append(ImageRequest(*key))
+        return requests
+
+    def on_image(self, robot: RobotId, frame: int, image: np.ndarray) -> list[MapUpdate]:
+        """Take a requested image; verify the candidates it completes; re-optimise on a new loop."""
+        key = (robot, int(frame))
+        pending = [record for record in self.loops if record.status is LoopStatus.PENDING]
+        if not any(key in record.needs for record in pending):
+            self.unrequested_images += 1
+            return []
+        self._requested.discard(key)
+        self._images[key] = np.asarray(image)
+        accepted = False
+        for record in pending:
+            if key not in record.needs or not all(need in self._images for need in record.needs):
+                continue
+            (key_a, key_b) = record.needs
+            result = verify_candidate(
+                self._images[key_a], self._images[key_b], self.estimate, self.config.verify, self.depth, self.camera
+            )
+            record.verification = result
+            if result.accepted:
+                record.status, record.reason = LoopStatus.VERIFIED, "verified, waiting for odometry"
+                c = record.candidate
+                self._constraints.append((record.number, LoopConstraint(c.robot_a, c.frame_a, c.robot_b, c.frame_b, result.a_from_b)))
+                accepted = True
+            else:
+                record.status, record.reason = LoopStatus.REJECTED, f"verification: {result.reason}"
+        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
+        for held in list(self._images):
+            if held not in still_needed:
+                del self._images[held]
+        return self._optimise() if accepted else []
+
+    # -- the map ----------------------------------------------------------------------------
+
+    def _optimise(self) -> list[MapUpdate]:
+        trajectories = {robot: np.stack(state.origin_from_cam) for robot, state in self._robots.items() if state.origin_from_cam}
+        if self._anchor not in trajectories or not self._constraints:
+            return []
+        trajectories = {self._anchor: trajectories.pop(self._anchor), **trajectories}
+        keyframes = {robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()}
+        numbers = [number for number, _ in self._constraints]
+        previous = self.map.common_from_robot_origin if self.map is not None else None
+        result = optimise_pose_graph(
+            trajectories,
+            [loop for _, loop in self._constraints],
+            self.config.graph,
+            keyframes=keyframes,
+            anchor=self._anchor,
+            initial_common_from_robot_origin=previous,
+        )
+        self.map = result
+        self.version += 1
+        self._in_last_graph = {number for number, used in zip(numbers, result.loop_in_graph) if used}
+        for number, weight, used, inlier in zip(numbers, result.loop_weights, result.loop_in_graph, result.loop_inlier):
+            record = self.loops[number]
+            record.weight = float(weight)
+            if not used:
+                record.status, record.reason = LoopStatus.VERIFIED, "verified, not in the graph yet (robot not joined or odometry missing)"
+            elif inlier:
+                record.status, record.reason = LoopStatus.VERIFIED, f"verified, gnc weight {weight:.2f}"
+            else:
+                record.status, record.reason = LoopStatus.OUTLIER, f"gnc weight {weight:.2f}"
+        return [
+            MapUpdate(
+                robot,
+                self.version,
+                result.common_from_robot_origin[robot],
+                result.keyframes[robot],
+                result.common_from_cam[robot][result.keyframes[robot]],
+            )
+            for robot in result.joined
+        ]
+
+    def trajectory(self, robot: RobotId) -> np.ndarray:
+        """(N, 4, 4) ``origin_from_cam`` of ``robot``: its odometry as received (contiguous frames)."""
+        return np.stack(self._robots[robot].origin_from_cam)
+
+    def common_trajectory(self, robot: RobotId) -> np.ndarray | None:
+        """(N, 4, 4) ``common_from_cam`` of every frame received from ``robot``, or None when it
+        is not in the common frame. Frames after the last optimisation are chained onto its last
+        corrected pose with the robot's odometry."""
+        if self.map is None or robot not in self.map.joined:
+            return None
+        raw = self.trajectory(robot)
+        corrected = self.map.common_from_cam[robot]
+        done = len(corrected)
+        if done >= len(raw):
+            return corrected[: len(raw)]
+        correction = corrected[-1] @ se3_inverse(raw[done - 1])
+        return np.concatenate([corrected, correction @ raw[done:]])
+
+    @property
+    def robots(self) -> tuple[RobotId, ...]:
+        return tuple(self._robots)
+
+    @property
+    def anchor(self) -> RobotId | None:
+        return self._anchor
+
+    def pending_count(self) -> int:
+        return sum(record.status is LoopStatus.PENDING for record in self.loops)
+
+    def held_images(self) -> set[tuple[RobotId, int]]:
+        """The (robot, frame) images held now (only those pending candidates need)."""
+        return set(self._images)
+
+    def summary(self) -> dict:
+        """Counts for reports: codes, candidates, verified / rejected (by reason) / outlier loops."""
+        statuses = Counter(record.status.value for record in self.loops)
+        inter = [record for record in self.loops if record.candidate.inter_robot]
+        reasons = Counter(record.reason for record in self.loops if record.status in (LoopStatus.REJECTED, LoopStatus.DROPPED))
+        return {
+            "robots": list(self._robots),
+            "anchor": self._anchor,
+            "codes": self.detector.stats.codes,
+            "code_matches": self.detector.stats.matches,
+            "matches_without_support": self.detector.stats.unsupported,
+            "candidates": len(self.loops),
+            "inter_robot_candidates": len(inter),
+            "loops_by_status": {status.value: statuses.get(status.value, 0) for status in LoopStatus},
+            "inter_robot_loops_verified": sum(record.status is LoopStatus.VERIFIED for record in inter),
+            "inter_robot_loops_rejected": sum(record.status in (LoopStatus.REJECTED, LoopStatus.OUTLIER) for record in inter),
+            "rejection_reasons": dict(reasons),
+            "images_held": len(self._images),
+            "unrequested_images": self.unrequested_images,
+            "optimisations": self.version,
+            "last_optimise_ms": None if self.map is None else self.map.optimise_time_ms,
+            "joined": [] if self.map is None else list(self.map.joined),
+        }
+
+
+# ------------------------------------------------------------------------------------------
+# Offline merge
+
+
+@dataclass(frozen=True, eq=False)
+class RobotInput:
+    """One robot's recorded run: odometry ``origin_from_cam`` (N, 4, 4) (row f = frame f), place
+    codes (M, D) with their frames (M,), optional timestamps (N,) seconds (default ``f / 10``)."""
+
+    origin_from_cam: np.ndarray
+    codes: np.ndarray
+    code_frames: np.ndarray
+    timestamps_s: np.ndarray | None = None
+
+
+def merge_offline(
+    robots: Mapping[RobotId, RobotInput],
+    images: Callable[[RobotId, int], np.ndarray],
+    estimate: PoseEstimator,
+    config: ServerConfig = ServerConfig(),
+    depth: DepthFn | None = None,
+    camera: PinholeCamera | None = None,
+) -> MapServer:
+    """Replay recorded runs through a :class:`MapServer` as if the robots drove at the same time.
+
+    Frame ``t`` of every robot (in the order of ``robots``) is sent at step ``t``: odometry
+    first, then the code if the frame has one; each image request is answered at once with
+    ``images(robot, frame)``. The first robot is the anchor unless ``config.anchor`` says
+    otherwise. Returns the server, holding the merged map (``server.map``) and the loop records.
+    """
+    if not robots:
+        raise ValueError("merge_offline: no robots")
+    for robot, run in robots.items():
+        poses = np.asarray(run.origin_from_cam)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+            raise ValueError(f"robot {robot!r}: odometry must be (N, 4, 4), got {poses.shape}")
+        frames = np.asarray(run.code_frames)
+        if len(frames) != len(run.codes) or (frames.size and (frames.min() < 0 or frames.max() >= len(poses))):
+            raise ValueError(
+                f"robot {robot!r}: {len(run.codes)} codes need as many frames in 0..{len(poses) - 1}, got {frames.size} "
+                f"frames{'' if not frames.size else f' in {frames.min()}..{frames.max()}'}"
+            )
+        if run.codes.ndim != 2 or run.codes.shape[1] != config.code_dim:
+            raise ValueError(f"robot {robot!r}: codes must be (M, {config.code_dim}), got {run.codes.shape}")
+    anchor = config.anchor if config.anchor is not None else next(iter(robots))
+    if anchor not in robots:
+        raise ValueError(f"merge_offline: anchor {anchor!r} is not one of the robots {list(robots)}")
+    server = MapServer(estimate, replace(config, anchor=anchor), depth=depth, camera=camera)
+    code_rows = {robot: {int(f): row for row, f in enumerate(run.code_frames)} for robot, run in robots.items()}
+    steps = {robot: se3_inverse(run.origin_from_cam[:-1]) @ run.origin_from_cam[1:] for robot, run in robots.items()}
+    for t in range(max(len(run.origin_from_cam) for run in robots.values())):
+        for robot, run in robots.items():
+            if t >= len(run.origin_from_cam):
+                continue
+            stamp = float(run.timestamps_s[t]) if run.timestamps_s is not None else t / 10.0
+            server.on_odometry(robot, t, np.eye(4) if t == 0 else steps[robot][t - 1], stamp)
+            if t in code_rows[robot]:
+                for request in server.on_code(robot, t, run.codes[code_rows[robot][t]]):
+                    server.on_image(request.robot, request.frame, images(request.robot, request.frame))
+    return server
+
+
+def load_codes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(codes (M, D) float32, frames (M,) int64)`` from ``D.npy`` and ``D.frames.npy``
+    (what ``dslam place describe`` writes); without ``D.frames.npy`` row k is frame k."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"codes file not found: {path}")
+    codes = np.load(path, allow_pickle=False)
+    if codes.ndim != 2 or not np.issubdtype(codes.dtype, np.floating):
+        raise ValueError(f"{path}: codes must be an (M, D) float array, got {codes.shape} {codes.dtype}")
+    frames_path = path.with_suffix(".frames.npy")
+    frames = np.load(frames_path, allow_pickle=False) if frames_path.is_file() else np.arange(len(codes))
+    if frames.shape != (len(codes),) or not np.issubdtype(frames.dtype, np.integer):
+        raise ValueError(f"{frames_path}: need ({len(codes)},) integer frame indices, got {frames.shape} {frames.dtype}")
+    return codes.astype(np.float32, copy=False), frames.astype(np.int64, copy=False)
+
+
+def write_merge_outputs(
+    server: MapServer,
+    out_dir: str | Path,
+    ground_truth: Mapping[RobotId, np.ndarray] | None = None,
+) -> dict:
+    """Write the merged map of ``server`` to ``out_dir`` and return the summary written.
+
+    Files: ``<robot>.txt`` (KITTI poses of every frame in the common frame, joined robots only),
+    ``loops.json`` (every candidate with its status, reason, verification numbers and GNC
+    weight), ``merge.json`` (the summary, each joined robot's ``common_from_robot_origin`` and,
+    with ground truth, the ATE figures), ``merged.png`` (top-down view, with ``merged.json``).
+    ``ground_truth``: robot -> ``world_from_cam`` (N, 4, 4) in one world shared by all robots;
+    then ``ate_merged_m`` is the ATE of all joined robots' poses under one SE(3) alignment and
+    ``ate_single_m[r]`` that of robot r's raw odometry aligned on its own (SE(3) too).
+    """
+    from dslam.data.trajectory import write_kitti_poses
+    from dslam.eval.plots import save_json, save_trajectory_figure
+    from dslam.eval.trajectory import Alignment, ate
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = server.summary()
+    merged: dict[RobotId, np.ndarray] = {}
+    for robot in server.robots:
+        poses = server.common_trajectory(robot)
+        if poses is not None:
+            merged[robot] = poses
+            write_kitti_poses(out_dir / f"{robot}.txt", poses)
+    summary["trajectories"] = {str(robot): f"{robot}.txt" for robot in merged}
+    summary["common_from_robot_origin"] = {} if server.map is None else server.map.common_from_robot_origin
+    figure_truth = None
+    if ground_truth is not None:
+        single = {str(robot): ate(ground_truth[robot][: len(server.trajectory(robot))], server.trajectory(robot), Alignment.SE3).rmse_m for robot in server.robots if robot in ground_truth}
+        summary["ate_single_m"] = single
+        with_truth = [robot for robot in merged if robot in ground_truth]
+        if with_truth:
+            reference = np.concatenate([ground_truth[robot][: len(merged[robot])] for robot in with_truth])
+            estimate = np.concatenate([merged[robot] for robot in with_truth])
+            result = ate(reference, estimate, Alignment.SE3)
+            summary["ate_merged_m"] = result.rmse_m
+            summary["ate_merged_robots"] = with_truth
+            common_from_world = se3_inverse(result.alignment.ref_from_est)
+            figure_truth = {f"{robot} truth": common_from_world @ ground_truth[robot] for robot in with_truth}
+    save_json(out_dir / "loops.json", {"loops": [record.to_dict() for record in server.loops]})
+    save_json(out_dir / "merge.json", summary)
+    if merged:
+        save_trajectory_figure(
+            out_dir / "merged.png",
+            {str(robot): poses for robot, poses in merged.items()},
+            figure_truth,
+            title=f"merged map ({summary['inter_robot_loops_verified']} inter-robot loops verified)",
+        )
+    return summary
+
+
+def run_merge(
+    trajectory_paths: Mapping[str, str | Path],
+    code_paths: Mapping[str, str | Path],
+    sequence_dirs: Mapping[str, str | Path],
+    out_dir: str | Path,
+    pose_net_path: str | Path | None = None,
+    depth_net_path: str | Path | None = None,
+    config: ServerConfig = ServerConfig(),
+    camera_kind: str = "auto",
+    estimate: PoseEstimator | None = None,
+) -> dict:
+    """``dslam merge``: read the robots' files, merge them offline, write the outputs.
+
+    Robots are named by the keys (the same set in all three mappings; the first is the anchor).
+    Trajectories are KITTI poses files (``dslam vo run`` output), codes ``D.npy`` with
+    ``D.frames.npy`` (``dslam place describe``), sequences KITTI-layout folders whose left images
+    are sent on request. ``estimate=None`` loads the pose net (``pose_net_path``, default the
+    shipped weights; :class:`~dslam.vo.cnn.NoShippedWeightsError` when there are none) and reads
+    images at its input size; a given ``estimate`` gets the images at their native size.
+    ``depth_net_path``: a training checkpoint whose depth net enables the photometric check.
+    Ground truth for the ATE figures comes from the sequences' poses when all have them (moved
+    into one world by their ``world_from_origin.txt`` when all have that file). Returns the summary.
+    """
+    from dslam.data.kitti import KittiSequence
+    from dslam.data.trajectory import read_kitti_poses
+
+    names = list(trajectory_paths)
+    for label, mapping in (("codes", code_paths), ("sequences", sequence_dirs)):
+        if set(mapping) != set(names):
+            raise ValueError(f"robots differ: trajectories name {sorted(names)}, {label} name {sorted(mapping)}")
+    image_size = None
+    depth = None
+    if estimate is None:
+        from dslam.server.verify import estimator_from_pose_net
+        from dslam.vo.cnn import load_pose_net
+
+        net = load_pose_net(pose_net_path)
+        estimate = estimator_from_pose_net(net)
+        image_size = (net.config.width, net.config.height)
+    if depth_net_path is not None:
+        from dslam.server.verify import depth_from_depth_net, load_depth_net
+
+        depth = depth_from_depth_net(load_depth_net(depth_net_path))
+    sequences = {name: KittiSequence.open(sequence_dirs[name], camera=camera_kind, size=image_size, load_right=False) for name in names}
+    robots: dict[str, RobotInput] = {}
+    for name in names:
+        poses = read_kitti_poses(trajectory_paths[name]).poses
+        if len(poses) > len(sequences[name]):
+            raise ValueError(
+                f"robot {name}: {trajectory_paths[name]} has {len(poses)} poses, the sequence {sequence_dirs[name]} only {len(sequences[name])} frames"
+            )
+        codes, frames = load_codes(code_paths[name])
+        keep = frames < len(poses)
+        robots[name] = RobotInput(poses, codes[keep], frames[keep], sequences[name].timestamps_s[: len(poses)])
+    dims = {name: run.codes.shape[1] for name, run in robots.items()}
+    if len(set(dims.values())) != 1:
+        raise ValueError(f"codes of different lengths: {dims}")
+    config = replace(config, code_dim=next(iter(dims.values())))
+
+    def image(robot: str, frame: int) -> np.ndarray:
+        return sequences[robot].frame(frame).left
+
+    camera = sequences[names[0]].camera
+    server = merge_offline(robots, image, estimate, config, depth=depth, camera=camera)
+    ground_truth = None
+    if all(sequences[name].poses is not None for name in names):
+        shared = all(sequences[name].world_from_origin is not None for name in names)
+        ground_truth = {
+            name: (sequences[name].world_from_origin if shared else np.eye(4)) @ sequences[name].poses for name in names
+        }
+    summary = write_merge_outputs(server, out_dir, ground_truth)
+    summary["ground_truth"] = (
+        None if ground_truth is None else ("world_from_origin.txt @ poses.txt" if shared else "poses.txt, assumed to share one world")
+    )
+    from dslam.eval.plots import save_json
+
+    save_json(Path(out_dir) / "merge.json", summary)
+    return summary

@@ -1,0 +1,83 @@
+"""dslam.server.candidates: sequences of matching places become candidates, lone matches do not."""
+import numpy as np
+import pytest
+
+from dslam.server.candidates import CandidateConfig, CandidateDetector
+from dslam.server.synthetic import PlaceCodeModel, polyline_route
+
+EVERY = 5
+SQUARE = np.array([[0, 0], [0, 200], [100, 200], [100, 0], [0, 0]], float)
+
+
+def _feed(detector, streams, every=EVERY):
+    """Feed {robot: (frames, codes)} interleaved by frame; return all candidates."""
+    out = []
+    events = sorted((int(f), order, robot, code) for order, (robot, (frames, codes)) in enumerate(streams.items()) for f, code in zip(frames, codes))
+    for frame, _, robot, code in events:
+        out += detector.add_code(robot, frame, code)
+    return out
+
+
+def test_two_robots_on_one_street_give_one_candidate_per_place():
+    rng = np.random.default_rng(0)
+    model = PlaceCodeModel.random(rng)
+    route = polyline_route(SQUARE)
+    frames0 = np.arange(0, 600, EVERY)
+    frames1 = np.arange(0, 250, EVERY)  # robot 1 drives route 302..552 while robot 0 drives 0..600
+    streams = {
+        "R0": (frames0, model.codes(route[frames0], rng)),
+        "R1": (frames1, model.codes(route[frames1 + 302], rng)),
+    }
+    detector = CandidateDetector(128)
+    candidates = _feed(detector, streams)
+    assert candidates
+    for c in candidates:
+        assert {c.robot_a, c.robot_b} == {"R0", "R1"}
+        frame_r0, frame_r1 = (c.frame_a, c.frame_b) if c.robot_a == "R0" else (c.frame_b, c.frame_a)
+        assert abs(frame_r0 - (frame_r1 + 302)) <= 5, c  # the same place
+        assert c.direction == 1 and c.support >= detector.config.min_support
+    # One per place: candidates at least min_separation_frames apart.
+    firsts = sorted(c.frame_a if c.robot_a == "R0" else c.frame_b for c in candidates)
+    assert np.all(np.diff(firsts) >= detector.config.min_separation_frames)
+    assert 3 <= len(candidates) <= 250 // detector.config.min_separation_frames + 1
+
+
+def test_a_single_coincidental_match_is_rejected():
+    rng = np.random.default_rng(1)
+    model = PlaceCodeModel.random(rng)
+    route = polyline_route(SQUARE)
+    frames = np.arange(0, 200, EVERY)
+    codes0 = model.codes(route[frames], rng)
+    # Robot 1 drives elsewhere (x offset 500 m) but one of its codes equals robot 0's frame 100.
+    elsewhere = route[frames].copy()
+    elsewhere[:, 0, 3] += 500.0
+    codes1 = model.codes(elsewhere, rng)
+    codes1[10] = codes0[20]
+    detector = CandidateDetector(128)
+    assert _feed(detector, {"R0": (frames, codes0), "R1": (frames, codes1)}) == []
+    assert detector.stats.matches >= 1 and detector.stats.unsupported >= 1
+
+
+def test_opposite_direction_and_intra_robot_loops():
+    rng = np.random.default_rng(2)
+    model = PlaceCodeModel.random(rng, heading_weight_m=0.0)  # codes that ignore the heading
+    there = polyline_route(np.array([[0, 0], [0, 300]], float))
+    back = polyline_route(np.array([[0, 300], [0, 0]], float))
+    route = np.concatenate([there, back[1:]])
+    frames = np.arange(0, len(route), EVERY)
+    codes = model.codes(route[frames], rng)
+    detector = CandidateDetector(128)
+    candidates = _feed(detector, {"R0": (frames, codes)})
+    assert candidates and all(c.robot_a == c.robot_b == "R0" and c.direction == -1 for c in candidates)
+    for c in candidates:
+        assert abs(c.frame_a - c.frame_b) >= detector.config.exclusion_frames
+        assert abs(route[c.frame_a][2, 3] - route[c.frame_b][2, 3]) <= 6.0  # same place, driven back
+    off = CandidateDetector(128, CandidateConfig(intra_robot=False))
+    assert _feed(off, {"R0": (frames, codes)}) == []
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match="max_distance"):
+        CandidateConfig(max_distance=0.0)
+    with pytest.raises(ValueError, match="max_speed_ratio"):
+        CandidateConfig(max_speed_ratio=0.5)

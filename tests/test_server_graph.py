@@ -1,0 +1,96 @@
+"""dslam.server.graph: two drifting robots merged by loops; GNC switches false loops off."""
+import numpy as np
+import pytest
+
+from dslam.eval.trajectory import ate
+from dslam.geometry import relative_se3, rotation_angle, se3_from_vec6
+from dslam.server.graph import GraphConfig, LoopConstraint, optimise_pose_graph
+from dslam.server.synthetic import drifting_odometry, polyline_route
+
+SQUARE = np.array([[0, 0], [0, 200], [100, 200], [100, 0], [0, 0]], float)
+OFFSET = 300  # robot 1 starts half-way round the 600 m loop
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    route = polyline_route(SQUARE)[:-1]  # 600 poses, the last one before the start
+    truth = {"R0": route, "R1": np.roll(route, -OFFSET, axis=0)}
+    odometry = {name: drifting_odometry(poses, rng) for name, poses in truth.items()}
+    true_loops = []
+    for frame_b in range(0, 600, 30):
+        frame_a = (frame_b + OFFSET) % 600
+        noise = se3_from_vec6(np.r_[rng.normal(0, 0.1, 3), rng.normal(0, 0.005, 3)])
+        true_loops.append(LoopConstraint("R0", frame_a, "R1", frame_b, relative_se3(truth["R0"][frame_a], truth["R1"][frame_b]) @ noise))
+    false_loops = [
+        LoopConstraint("R0", 400, "R1", 10, se3_from_vec6([3.0, 0.0, 1.0, 0.0, 0.2, 0.0])),
+        LoopConstraint("R1", 200, "R0", 35, se3_from_vec6([-2.0, 0.0, 4.0, 0.0, -0.1, 0.0])),
+    ]
+    keyframes = {name: np.arange(0, 600, 5) for name in truth}
+    return truth, odometry, true_loops, false_loops, keyframes
+
+
+def _merged_ate(result, truth):
+    estimate = np.concatenate([result.common_from_cam[name] for name in truth])
+    reference = np.concatenate([truth[name] for name in truth])
+    return ate(reference, estimate).rmse_m
+
+
+def test_merging_reduces_drift_and_rejects_false_loops(scene):
+    truth, odometry, true_loops, false_loops, keyframes = scene
+    raw = {name: ate(truth[name], odometry[name]).rmse_m for name in truth}
+    clean = optimise_pose_graph(odometry, true_loops, keyframes=keyframes)
+    dirty = optimise_pose_graph(odometry, true_loops + false_loops, keyframes=keyframes)
+    assert clean.joined == dirty.joined == ("R0", "R1")
+    merged = _merged_ate(dirty, truth)
+    assert merged < 0.5 * min(raw.values()), (merged, raw)  # one common alignment beats each robot alone
+    np.testing.assert_array_equal(dirty.loop_weights[-2:], [0.0, 0.0])
+    assert np.all(dirty.loop_weights[:-2] > 0.99) and dirty.loop_inlier.tolist() == [True] * 20 + [False] * 2
+    # The false loops do not move the map.
+    for name in truth:
+        shift = np.linalg.norm(dirty.common_from_cam[name][:, :3, 3] - clean.common_from_cam[name][:, :3, 3], axis=1)
+        assert shift.max() < 1e-3, (name, shift.max())
+    # Without robust estimation the same false loops ruin it: the test above can fail.
+    plain = optimise_pose_graph(odometry, true_loops + false_loops, GraphConfig(robust="none"), keyframes=keyframes)
+    assert _merged_ate(plain, truth) > 3 * merged
+
+
+def test_common_frame_is_the_anchors_origin(scene):
+    truth, odometry, true_loops, _, keyframes = scene
+    result = optimise_pose_graph(odometry, true_loops, keyframes=keyframes)
+    np.testing.assert_allclose(result.common_from_robot_origin["R0"], np.eye(4), atol=1e-6)
+    # Robot 1's origin, seen from robot 0's origin: the true relative pose of their first frames.
+    expected = relative_se3(truth["R0"][0], truth["R1"][0])
+    found = result.common_from_robot_origin["R1"]
+    # (224 m away; a convention error would miss by hundreds of metres, drift leaves a few)
+    assert np.linalg.norm(found[:3, 3] - expected[:3, 3]) < 4.0
+    assert np.degrees(rotation_angle(found[:3, :3].T @ expected[:3, :3])) < 3.0
+    # Every frame is corrected, not only the keyframes, and the keyframes hold the loop ends.
+    assert result.common_from_cam["R1"].shape == (600, 4, 4)
+    assert set(result.keyframes["R0"]) >= {loop.frame_a for loop in true_loops}
+
+
+def test_a_robot_joins_at_its_first_inter_robot_loop(scene):
+    truth, odometry, true_loops, _, keyframes = scene
+    intra = LoopConstraint("R1", 599, "R1", 0, relative_se3(truth["R1"][599], truth["R1"][0]))
+    alone = optimise_pose_graph(odometry, [intra], keyframes=keyframes)
+    assert alone.joined == ("R0",) and alone.not_joined == ("R1",)
+    assert np.isnan(alone.loop_weights[0]) and not alone.loop_in_graph[0]
+    np.testing.assert_allclose(alone.common_from_cam["R0"], odometry["R0"], atol=1e-6)  # nothing to correct
+    joined = optimise_pose_graph(odometry, [intra, true_loops[0]], keyframes=keyframes)
+    assert joined.joined == ("R0", "R1") and joined.loop_in_graph.all()
+    # A loop beyond the odometry received waits outside the graph.
+    late = LoopConstraint("R0", 900, "R1", 0, np.eye(4))
+    waiting = optimise_pose_graph(odometry, [true_loops[0], late], keyframes=keyframes)
+    assert waiting.loop_in_graph.tolist() == [True, False]
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="no trajectories"):
+        optimise_pose_graph({}, [])
+    with pytest.raises(ValueError, match="anchor"):
+        optimise_pose_graph({"R0": np.tile(np.eye(4), (3, 1, 1))}, [], anchor="R9")
+    with pytest.raises(ValueError, match="robust"):
+        GraphConfig(robust="cauchy")
+    with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
+        optimise_pose_graph({"R0": np.eye(4)}, [])
