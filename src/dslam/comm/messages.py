@@ -296,9 +296,11 @@ def _check_vec6(where: str, vec6: np.ndarray) -> None:
     _check_finite(where, vec6)
     if np.max(np.abs(vec6[:3])) > MAX_ABS_TRANSLATION_M:
         raise InvalidField(f"{where}: translation {vec6[:3].tolist()} beyond {MAX_ABS_TRANSLATION_M:g} m")
-    angle = float(np.linalg.norm(vec6[3:].astype(np.float64)))
+    rotvec = vec6[3:].astype(np.float64)
+    # components first: the norm of huge finite values would overflow
+    angle = math.inf if np.max(np.abs(rotvec)) > math.pi + _ANGLE_SLACK else float(np.linalg.norm(rotvec))
     if angle > math.pi + _ANGLE_SLACK:
-        raise InvalidField(f"{where}: rotation angle {angle:.6g} rad outside [0, pi]")
+        raise InvalidField(f"{where}: rotation vector {rotvec.tolist()} has an angle outside [0, pi] rad")
 
 
 def _check_pose(where: str, pose: object) -> np.ndarray:
@@ -810,7 +812,8 @@ def _decode_place_code(r: _PayloadReader, h: Header, common: dict, limits: Decod
             raise NonFiniteValue(f"PlaceCode.scale: {scale} is not finite")
         if scale <= 0.0:
             raise InvalidField(f"PlaceCode.scale: {scale} must be positive")
-        code = r.array("<i1", dim, "the int8 code").astype(np.float32) * np.float32(scale)
+        with np.errstate(over="ignore"):  # int8 * a huge scale overflows to inf, caught below
+            code = r.array("<i1", dim, "the int8 code").astype(np.float32) * np.float32(scale)
     _check_finite("PlaceCode.code", code)  # float16 inf/NaN, or int8 * a huge scale
     return PlaceCode(**common, frame=h.frame, code=code, encoding=encoding)
 
