@@ -76,6 +76,20 @@ def test_opposite_direction_and_intra_robot_loops():
     assert _feed(off, {"R0": (frames, codes)}) == []
 
 
+def test_synthetic_codes_behave_like_place_codes():
+    rng = np.random.default_rng(4)
+    model = PlaceCodeModel.random(rng)
+    route = polyline_route(SQUARE)
+    codes = model.codes(route, rng)
+    again = model.codes(route, rng)  # a second pass, other noise
+    same_place = np.sum(codes[:200] * again[:200], axis=1)
+    far = np.sum(codes[:200] * again[300:500], axis=1)
+    assert np.median(same_place) > 0.85 and np.median(far) < 0.2
+    turned = route[:200].copy()
+    turned[:, :3, :3] = turned[:, :3, :3] @ np.diag([-1.0, 1.0, -1.0])  # turned 180 deg about y: facing back
+    assert np.median(np.sum(codes[:200] * model.codes(turned, rng), axis=1)) < 0.3
+
+
 def test_config_is_checked():
     with pytest.raises(ValueError, match="max_distance"):
         CandidateConfig(max_distance=0.0)

@@ -50,6 +50,12 @@ def test_merging_reduces_drift_and_rejects_false_loops(scene):
     for name in truth:
         shift = np.linalg.norm(dirty.common_from_cam[name][:, :3, 3] - clean.common_from_cam[name][:, :3, 3], axis=1)
         assert shift.max() < 1e-3, (name, shift.max())
+    # GNC ran only where a loop did not fit, and skipping it on the clean graph changed nothing.
+    assert dirty.ran_gnc and not clean.ran_gnc
+    forced = optimise_pose_graph(odometry, true_loops, GraphConfig(gnc_when_needed=False), keyframes=keyframes)
+    assert forced.ran_gnc and np.all(forced.loop_weights > 0.99)
+    for name in truth:
+        np.testing.assert_allclose(forced.common_from_cam[name][:, :3, 3], clean.common_from_cam[name][:, :3, 3], atol=1e-3)
     # Without robust estimation the same false loops ruin it: the test above can fail.
     plain = optimise_pose_graph(odometry, true_loops + false_loops, GraphConfig(robust="none"), keyframes=keyframes)
     assert _merged_ate(plain, truth) > 3 * merged
@@ -68,6 +74,16 @@ def test_common_frame_is_the_anchors_origin(scene):
     # Every frame is corrected, not only the keyframes, and the keyframes hold the loop ends.
     assert result.common_from_cam["R1"].shape == (600, 4, 4)
     assert set(result.keyframes["R0"]) >= {loop.frame_a for loop in true_loops}
+
+
+def test_warm_start_from_a_previous_solution_gives_the_same_map(scene):
+    truth, odometry, true_loops, false_loops, keyframes = scene
+    first = optimise_pose_graph(odometry, true_loops[:10], keyframes=keyframes)
+    cold = optimise_pose_graph(odometry, true_loops + false_loops, keyframes=keyframes)
+    warm = optimise_pose_graph(odometry, true_loops + false_loops, keyframes=keyframes, initial_common_from_cam=first.common_from_cam)
+    np.testing.assert_array_equal(warm.loop_inlier, cold.loop_inlier)
+    for name in truth:
+        np.testing.assert_allclose(warm.common_from_cam[name][:, :3, 3], cold.common_from_cam[name][:, :3, 3], atol=1e-3)
 
 
 def test_a_robot_joins_at_its_first_inter_robot_loop(scene):

@@ -152,6 +152,20 @@ def test_message_flow_requests_images_and_keeps_none(scene):
     assert [u.robot for u in updates] == ["R0", "R1"] and all(u.version == 1 for u in updates)
     np.testing.assert_allclose(updates[0].common_from_robot_origin, np.eye(4), atol=1e-6)
     assert updates[1].common_from_cam.shape == (len(updates[1].keyframes), 4, 4)
+    # A robot that stops answering: its pending candidates are dropped and nothing is held.
+    before = len(server.loops)
+    for row in range(len(r0.code_frames)):
+        frame = int(r0.code_frames[row])
+        if server.pending_count() or frame > 400:
+            break
+        if frame > server.loops[-1].candidate.frame_a:
+            pending = server.on_code("R0", frame, r0.codes[row])
+            if pending:
+                server.on_image(pending[0].robot, pending[0].frame, token(pending[0].robot, pending[0].frame))
+    assert len(server.loops) > before and server.pending_count() == 1 and len(server.held_images()) == 1
+    assert server.cancel_pending("R1", reason="R1 timed out") == 1
+    assert server.pending_count() == 0 and server.held_images() == set()
+    assert server.loops[-1].status is LoopStatus.DROPPED and server.loops[-1].reason == "R1 timed out"
     # New odometry after the optimisation is chained onto the corrected poses.
     server.on_odometry("R1", 401, steps["R1"][400], 40.1)
     assert server.common_trajectory("R1").shape == (402, 4, 4)

@@ -38,9 +38,13 @@ The graph
   outlier: TLS weights end at 0 or 1, and a factor at weight 0 has no effect, so a wrong loop
   cannot bend the map. A robot all of whose loops into the common frame end as outliers is
   reported as not joined.
-* **Updates**: :func:`optimise_pose_graph` rebuilds and re-optimises the whole graph (batch); the
-  server calls it after each new verified loop (rare next to frames) and chains new odometry onto
-  the last solution in between. ``docs/server.md`` has the measured cost.
+  GNC runs only when needed: Levenberg-Marquardt first; if every loop factor's cost there is
+  under its TLS threshold, all weights are 1 and that is GNC's answer too, so the graduated
+  scheme (several times slower) runs only when some loop does not fit.
+* **Updates**: :func:`optimise_pose_graph` rebuilds and re-optimises the whole graph (batch),
+  warm-started from the previous solution; the server calls it after each new verified loop
+  (rare next to frames) and chains new odometry onto the last solution in between.
+  ``docs/server.md`` has the measured cost.
 """
 from __future__ import annotations
 
@@ -58,7 +62,12 @@ __all__ = ["GraphConfig", "LoopConstraint", "PoseGraphResult", "optimise_pose_gr
 
 @dataclass(frozen=True)
 class GraphConfig:
-    """Noise models and robust-estimation settings of :func:`optimise_pose_graph` (module docstring)."""
+    """Noise models and robust-estimation settings of :func:`optimise_pose_graph` (module docstring).
+
+    ``gnc_when_needed``: solve by Levenberg-Marquardt first and run GNC only when some loop's
+    cost there exceeds the TLS threshold (else all weights are 1 and GNC would return the same
+    solution); False always runs GNC.
+    """
 
     odometry_sigma_translation_m: float = 0.05
     odometry_sigma_rotation_deg: float = 0.2
@@ -67,6 +76,7 @@ class GraphConfig:
     robust: str = "gnc"
     gnc_inlier_probability: float = 0.99
     inlier_weight: float = 0.5
+    gnc_when_needed: bool = True
     join_prior_sigma_m: float = 1e4
     join_prior_sigma_rad: float = 1e2
 
@@ -114,6 +124,7 @@ class PoseGraphResult:
     beyond the odometry received). ``loop_inlier`` (L,) bool: in the graph with weight >=
     ``inlier_weight``. ``optimise_time_ms``: graph building and optimisation.
     ``error_initial`` / ``error_final``: the graph's weighted error before and after.
+    ``ran_gnc``: whether the graduated scheme ran (see ``GraphConfig.gnc_when_needed``).
     """
 
     anchor: RobotId
@@ -127,6 +138,7 @@ class PoseGraphResult:
     optimise_time_ms: float
     error_initial: float = float("nan")
     error_final: float = float("nan")
+    ran_gnc: bool = False
     not_joined: tuple[RobotId, ...] = field(default=())
 
 
@@ -167,7 +179,7 @@ def optimise_pose_graph(
     config: GraphConfig = GraphConfig(),
     keyframes: Mapping[RobotId, np.ndarray] | None = None,
     anchor: RobotId | None = None,
-    initial_common_from_robot_origin: Mapping[RobotId, np.ndarray] | None = None,
+    initial_common_from_cam: Mapping[RobotId, np.ndarray] | None = None,
 ) -> PoseGraphResult:
     """Merge robots' odometry with loops into one map (see the module docstring).
 
@@ -175,8 +187,9 @@ def optimise_pose_graph(
     loops (any order; a loop naming a robot or frame not in ``trajectories`` waits outside the
     graph). ``keyframes``: robot -> frames to make graph nodes (default: every frame).
     ``anchor``: the robot that defines the common frame (default: the first of ``trajectories``).
-    ``initial_common_from_robot_origin``: a previous solution to start from (robots not in it are
-    placed through their joining loop).
+    ``initial_common_from_cam``: a previous solution to start from, robot -> (M, 4, 4) poses of
+    frames 0..M-1 (later frames are chained on with the odometry; robots not in it are placed
+    through their joining loop).
     """
     import gtsam
 
@@ -215,22 +228,28 @@ def optimise_pose_graph(
     def key(robot: RobotId, frame: int) -> int:
         return (slot[robot] << 32) | int(frame)
 
-    # Initial placement: previous solution, else through the joining loop (joined_by is in BFS order).
+    # Initial placement: the previous solution, else through the joining loop (joined_by is in BFS order).
+    previous = {robot: np.asarray(stack, dtype=float) for robot, stack in (initial_common_from_cam or {}).items()}
     common_from_origin: dict[RobotId, np.ndarray] = {anchor: np.eye(4)}
-    initial = dict(initial_common_from_robot_origin or {})
     for robot, loop_number in joined_by.items():
-        if robot == anchor:
-            continue
-        if robot in initial:
-            common_from_origin[robot] = np.asarray(initial[robot], dtype=float)
-            continue
-        loop = loops[loop_number]
-        if loop.robot_b == robot:
-            other, other_frame, own_frame, other_from_own = loop.robot_a, loop.frame_a, loop.frame_b, loop.a_from_b
-        else:
-            other, other_frame, own_frame, other_from_own = loop.robot_b, loop.frame_b, loop.frame_a, se3_inverse(loop.a_from_b)
-        common_from_other_cam = common_from_origin[other] @ poses[other][other_frame]
-        common_from_origin[robot] = common_from_other_cam @ other_from_own @ se3_inverse(poses[robot][own_frame])
+        if robot in previous and len(previous[robot]):
+            common_from_origin[robot] = previous[robot][0] @ se3_inverse(poses[robot][0])
+        elif robot != anchor:
+            loop = loops[loop_number]
+            if loop.robot_b == robot:
+                other, other_frame, own_frame, other_from_own = loop.robot_a, loop.frame_a, loop.frame_b, loop.a_from_b
+            else:
+                other, other_frame, own_frame, other_from_own = loop.robot_b, loop.frame_b, loop.frame_a, se3_inverse(loop.a_from_b)
+            common_from_other_cam = common_from_origin[other] @ poses[other][other_frame]
+            common_from_origin[robot] = common_from_other_cam @ other_from_own @ se3_inverse(poses[robot][own_frame])
+
+    def initial_pose(robot: RobotId, frame: int) -> np.ndarray:
+        if robot in previous and len(previous[robot]):
+            known = previous[robot]
+            if frame < len(known):
+                return known[frame]
+            return known[-1] @ se3_inverse(poses[robot][len(known) - 1]) @ poses[robot][frame]
+        return common_from_origin[robot] @ poses[robot][frame]
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -240,14 +259,14 @@ def optimise_pose_graph(
     for robot in joined_by:
         frames = nodes[robot]
         for frame in frames:
-            values.insert(key(robot, frame), gtsam.Pose3(common_from_origin[robot] @ poses[robot][frame]))
+            values.insert(key(robot, frame), gtsam.Pose3(initial_pose(robot, frame)))
         first = frames[0]
-        if robot == anchor:
-            prior_noise = _noise(1e-6, 1e-6)
+        if robot == anchor:  # the common frame is the anchor's origin
+            prior_noise, prior_pose = _noise(1e-6, 1e-6), poses[robot][first]
         else:
-            prior_noise = _noise(config.join_prior_sigma_rad, config.join_prior_sigma_m)
+            prior_noise, prior_pose = _noise(config.join_prior_sigma_rad, config.join_prior_sigma_m), initial_pose(robot, first)
         known_inliers.append(graph.size())
-        graph.add(gtsam.PriorFactorPose3(key(robot, first), gtsam.Pose3(common_from_origin[robot] @ poses[robot][first]), prior_noise))
+        graph.add(gtsam.PriorFactorPose3(key(robot, first), gtsam.Pose3(prior_pose), prior_noise))
         for start, stop in zip(frames[:-1], frames[1:]):
             steps = np.sqrt(stop - start)
             measured = se3_inverse(poses[robot][start]) @ poses[robot][stop]
@@ -272,20 +291,29 @@ def optimise_pose_graph(
 
     error_initial = float(graph.error(values))
     weights = np.full(len(loops), np.nan)
+    lm_params = gtsam.LevenbergMarquardtParams()
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params).optimize()
+    ran_gnc = False
     if config.robust == "gnc" and loop_factor_of:
-        params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
+        params = gtsam.GncLMParams(lm_params)
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known_inliers)
         optimizer = gtsam.GncLMOptimizer(graph, values, params)
         optimizer.setInlierCostThresholdsAtProbability(config.gnc_inlier_probability)
-        result = optimizer.optimize()
-        factor_weights = np.asarray(optimizer.getWeights())
+        thresholds = np.asarray(optimizer.getInlierCostThresholds())
+        # When every loop already fits under the TLS threshold at the least-squares optimum, that
+        # optimum is GNC's answer too (all weights 1); only otherwise run the graduated scheme.
+        if not config.gnc_when_needed or any(graph.at(f).error(result) > thresholds[f] for f in loop_factor_of.values()):
+            result = optimizer.optimize()
+            ran_gnc = True
+            factor_weights = np.asarray(optimizer.getWeights())
+        else:
+            factor_weights = np.ones(graph.size())
         for number, factor in loop_factor_of.items():
             weights[number] = factor_weights[factor]
         # The weighted error: a factor switched off by GNC contributes nothing.
         error_final = float(sum(factor_weights[i] * graph.at(i).error(result) for i in range(graph.size())))
     else:
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
         for number in loop_factor_of:
             weights[number] = 1.0
         error_final = float(graph.error(result))
@@ -324,5 +352,6 @@ def optimise_pose_graph(
         optimise_time_ms=(time.perf_counter() - tick) * 1e3,
         error_initial=error_initial,
         error_final=error_final,
+        ran_gnc=ran_gnc,
         not_joined=tuple(robot for robot in robots if robot not in joined),
     )

@@ -270,10 +270,21 @@ class MapServer:
             else:
                 record.status, record.reason = LoopStatus.REJECTED, f"verification: {result.reason}"
         still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
-        for held in list(self._images):
-            if held not in still_needed:
-                del self._images[held]
+        self._images = {key: image for key, image in self._images.items() if key in still_needed}
         return self._optimise() if accepted else []
+
+    def cancel_pending(self, robot: RobotId | None = None, reason: str = "cancelled") -> int:
+        """Drop the pending candidates (all, or those that need an image of ``robot``), e.g. when a
+        robot stops answering image requests; their images are released. Returns how many."""
+        dropped = 0
+        for record in self.loops:
+            if record.status is LoopStatus.PENDING and (robot is None or any(r == robot for r, _ in record.needs)):
+                record.status, record.reason = LoopStatus.DROPPED, reason
+                dropped += 1
+        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
+        self._images = {key: image for key, image in self._images.items() if key in still_needed}
+        self._requested &= still_needed
+        return dropped
 
     # -- the map ----------------------------------------------------------------------------
 
@@ -284,14 +295,14 @@ class MapServer:
         trajectories = {self._anchor: trajectories.pop(self._anchor), **trajectories}
         keyframes = {robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()}
         numbers = [number for number, _ in self._constraints]
-        previous = self.map.common_from_robot_origin if self.map is not None else None
+        previous = self.map.common_from_cam if self.map is not None else None
         result = optimise_pose_graph(
             trajectories,
             [loop for _, loop in self._constraints],
             self.config.graph,
             keyframes=keyframes,
             anchor=self._anchor,
-            initial_common_from_robot_origin=previous,
+            initial_common_from_cam=previous,
         )
         self.map = result
         self.version += 1
