@@ -268,21 +268,31 @@ class Trainer:
     loads ``init_from`` / ``features_from``; a resumed run skips that, its checkpoint holds every
     weight); :meth:`load_state` / :meth:`state` move its full state through a checkpoint.
     :func:`train` drives it over a run folder.
+
+    ``pose_net``: a pose net to train instead of a fresh :class:`PoseNet` (stages 2 and 3), with
+    its ``config`` at ``pose_size`` and ``forward`` giving ``(B, 6)`` pose vectors; e.g. the
+    fixed-point net of :mod:`dslam.quant.finetune`. It keeps the weights it has (``init_from``
+    then sets the depth net only); a resumed run loads the checkpoint's into it.
     """
 
-    def __init__(self, config: TrainConfig, initialise: bool = True) -> None:
+    def __init__(self, config: TrainConfig, initialise: bool = True, pose_net: torch.nn.Module | None = None) -> None:
         self.config = config
         stage = config.stage_kind
         make_deterministic(config.seed)
         depth_width, depth_height = config.depth_size
         self.depth_net = DepthNet(DepthNetConfig(height=depth_height, width=depth_width))
-        self.pose_net: PoseNet | None = None
+        self.pose_net: torch.nn.Module | None = None
+        if pose_net is not None and not stage.uses_pose:
+            raise ValueError("Trainer: a pose net was given to a stage-1 run, which trains depth only")
         if stage.uses_pose:
             pose_width, pose_height = config.pose_size
-            self.pose_net = PoseNet(PoseNetConfig(height=pose_height, width=pose_width))
+            if pose_net is not None and (pose_net.config.width, pose_net.config.height) != config.pose_size:
+                raise ValueError(f"Trainer: the given pose net takes {pose_net.config.width}x{pose_net.config.height}, "
+                                 f"the config's pose_size is {pose_width}x{pose_height}")
+            self.pose_net = pose_net if pose_net is not None else PoseNet(PoseNetConfig(height=pose_height, width=pose_width))
         self.feature_net: DepthEncoderFeatures | None = None
         if config.init_from and initialise:
-            self._load_weights(_load_checkpoint(config.init_from), config.init_from)
+            self._load_weights(_load_checkpoint(config.init_from), config.init_from, load_pose=pose_net is None)
         if stage is Stage.FEATURES:
             frozen = DepthNet(self.depth_net.config)
             if initialise:
@@ -298,10 +308,10 @@ class Trainer:
     def _nets(self) -> list[torch.nn.Module]:
         return [net for net in (self.depth_net, self.pose_net, self.feature_net) if net is not None]
 
-    def _load_weights(self, checkpoint: dict, source: str) -> None:
+    def _load_weights(self, checkpoint: dict, source: str, load_pose: bool = True) -> None:
         try:
             self.depth_net.load_state_dict(checkpoint["depth_net"])
-            if self.pose_net is not None and checkpoint.get("pose_net") is not None:
+            if load_pose and self.pose_net is not None and checkpoint.get("pose_net") is not None:
                 self.pose_net.load_state_dict(checkpoint["pose_net"])
         except RuntimeError as err:
             raise ValueError(f"{source}: weights do not fit this run's nets ({err})") from None
@@ -518,6 +528,7 @@ def train(
     resume: bool = False,
     command: Sequence[str] | None = None,
     progress: bool = True,
+    pose_net: torch.nn.Module | None = None,
 ) -> TrainResult:
     """Train ``config`` in ``run_dir`` (see the module docstring for the files) and return what it wrote.
 
@@ -525,7 +536,7 @@ def train(
     and ``num_threads`` changed, which makes the results differ in the last bits; any other
     change of the config is refused); without a checkpoint it starts afresh. A run
     folder that already holds a run is refused unless resuming. ``command`` is recorded in
-    ``command.txt`` (default ``sys.argv``).
+    ``command.txt`` (default ``sys.argv``). ``pose_net``: see :class:`Trainer`.
     """
     from tqdm import tqdm
 
@@ -548,7 +559,7 @@ def train(
     try:
         dataset = StereoTemporalDataset(config.data, size=config.load_size, strides=config.strides,
                                         jitter=config.jitter, seed=config.seed)
-        trainer = Trainer(config, initialise=not (resume and previous is not None))
+        trainer = Trainer(config, initialise=not (resume and previous is not None), pose_net=pose_net)
         if resume and previous is not None:
             trainer.load_state(_load_checkpoint(previous), str(previous))
             _truncate_log(log_path, trainer.step)
