@@ -421,12 +421,14 @@ def _decode_or_message_error(data: bytes) -> None:
     assert decode(encode(out)).TYPE == out.TYPE  # whatever decodes re-encodes
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a numeric warning on bad input counts as a bug
 @given(st.binary(max_size=400))
 @settings(max_examples=400, deadline=None)
 def test_arbitrary_bytes_never_crash(data):
     _decode_or_message_error(data)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a numeric warning on bad input counts as a bug
 @given(st.binary(max_size=120))
 @settings(max_examples=300, deadline=None)
 def test_bytes_after_a_valid_header_prefix_never_crash(tail):
@@ -437,6 +439,7 @@ def test_bytes_after_a_valid_header_prefix_never_crash(tail):
 _CORPUS = sample_messages(np.random.default_rng(123))
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a numeric warning on bad input counts as a bug
 @given(st.integers(0, len(_CORPUS) - 1), st.integers(0, 2**32 - 1), st.booleans())
 @settings(max_examples=400, deadline=None)
 def test_mutated_messages_never_crash(index, seed, refresh_framing):
@@ -451,6 +454,7 @@ def test_corpus_is_valid_and_covers_every_type():
     assert {m.TYPE for m in decoded} == set(MessageType)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a numeric warning on bad input counts as a bug
 def test_fuzzer_finds_no_crash_and_reaches_the_payload_decoders():
     report = run_fuzz(3000, seed=5)
     assert report.n_crashes == 0, report.crashes[:3]

@@ -56,12 +56,13 @@ import re
 import struct
 import warnings
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 
-from dslam.geometry import is_se3, se3_from_vec6, vec6_from_se3
+from scipy.spatial.transform import Rotation
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -253,6 +254,8 @@ MAX_ABS_TRANSLATION_M = 1e6
 
 #: Tolerance on the rotation angle (rad) above pi, for float32 rounding of a canonical rotvec.
 _ANGLE_SLACK = 1e-5
+#: Tolerance of the rigid-transform check on given poses (orthonormality, det, last row).
+_RIGID_ATOL = 1e-5
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,29 +294,86 @@ def _check_finite(where: str, array: np.ndarray) -> None:
         raise NonFiniteValue(f"{where}: non-finite value {array.reshape(-1)[bad]} at element {bad}")
 
 
-def _check_vec6(where: str, vec6: np.ndarray) -> None:
-    """A pose 6-vector from the wire: finite, translation bounded, rotation angle in [0, pi]."""
-    _check_finite(where, vec6)
-    if np.max(np.abs(vec6[:3])) > MAX_ABS_TRANSLATION_M:
-        raise InvalidField(f"{where}: translation {vec6[:3].tolist()} beyond {MAX_ABS_TRANSLATION_M:g} m")
-    rotvec = vec6[3:].astype(np.float64)
+def _check_vec6s(where: str, vec6s: np.ndarray, name: Callable[[int], str] | None = None) -> None:
+    """(N, 6) pose vectors from the wire: finite, translation bounded, rotation angle in [0, pi].
+
+    The first bad row is named ``name(i)`` (default: ``where`` for one row, else ``where[i]``).
+    """
+    if name is None:
+        name = (lambda i: where) if len(vec6s) == 1 else (lambda i: f"{where}[{i}]")
+    finite = np.isfinite(vec6s)  # before any cast: casting a signalling NaN raises FE_INVALID
+    if not finite.all():
+        i, j = (int(k[0]) for k in np.nonzero(~finite))
+        raise NonFiniteValue(f"{name(i)}: non-finite value {vec6s[i, j]} at element {j}")
+    values = vec6s.astype(np.float64)
+    too_far = np.abs(values[:, :3]).max(axis=1) > MAX_ABS_TRANSLATION_M
+    if too_far.any():
+        i = int(np.argmax(too_far))
+        raise InvalidField(f"{name(i)}: translation {values[i, :3].tolist()} beyond {MAX_ABS_TRANSLATION_M:g} m")
+    rotvecs = values[:, 3:]
     # components first: the norm of huge finite values would overflow
-    angle = math.inf if np.max(np.abs(rotvec)) > math.pi + _ANGLE_SLACK else float(np.linalg.norm(rotvec))
-    if angle > math.pi + _ANGLE_SLACK:
-        raise InvalidField(f"{where}: rotation vector {rotvec.tolist()} has an angle outside [0, pi] rad")
+    huge = np.abs(rotvecs).max(axis=1) > math.pi + _ANGLE_SLACK
+    angles = np.where(huge, np.inf, np.linalg.norm(np.where(huge[:, None], 0.0, rotvecs), axis=1))
+    if (angles > math.pi + _ANGLE_SLACK).any():
+        i = int(np.argmax(angles > math.pi + _ANGLE_SLACK))
+        raise InvalidField(f"{name(i)}: rotation vector {rotvecs[i].tolist()} has an angle outside [0, pi] rad")
+
+
+def _poses_from_vec6s(vec6s: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) transforms of (N, 6) ``[t, rotvec]`` rows (scipy's Rodrigues, vectorised)."""
+    values = np.array(vec6s, dtype=np.float64).reshape(-1, 6)  # a writable copy: scipy refuses read-only
+    out = np.zeros((len(values), 4, 4))
+    if len(values):
+        out[:, :3, :3] = Rotation.from_rotvec(values[:, 3:]).as_matrix()
+    out[:, :3, 3] = values[:, :3]
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def _vec6s_from_poses(poses: np.ndarray) -> np.ndarray:
+    """(N, 6) ``[t, rotvec]`` (angle in [0, pi]) of (N, 4, 4) rigid transforms."""
+    poses = np.array(poses, dtype=np.float64).reshape(-1, 4, 4)  # a writable copy: scipy refuses read-only
+    out = np.zeros((len(poses), 6))
+    if len(poses):
+        out[:, 3:] = Rotation.from_matrix(poses[:, :3, :3]).as_rotvec()
+    out[:, :3] = poses[:, :3, 3]
+    return out
+
+
+def _check_poses(where: str, poses: object, single: bool = False) -> np.ndarray:
+    """(N, 4, 4) rigid transforms given by a caller (one (4, 4) when ``single``): finite,
+    orthonormal rotation with det +1, last row 0 0 0 1, translation bounded. The first bad
+    one is named ``where[i]``."""
+    stack = np.asarray(poses, dtype=np.float64)
+    if single and stack.shape != (4, 4):
+        raise InvalidField(f"{where}: expected a (4, 4) transform, got shape {stack.shape}")
+    if not single and (stack.ndim != 3 or stack.shape[1:] != (4, 4)):
+        raise InvalidField(f"{where}: expected (N, 4, 4) transforms, got shape {stack.shape}")
+    flat = stack.reshape(-1, 4, 4)
+
+    def name(i: int) -> str:
+        return where if single else f"{where}[{i}]"
+
+    finite = np.isfinite(flat).all(axis=(1, 2))
+    if not finite.all():
+        raise NonFiniteValue(f"{name(int(np.argmin(finite)))}: non-finite value in the transform")
+    rot = flat[:, :3, :3]
+    orthonormal = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2), initial=0.0) <= _RIGID_ATOL
+    proper = np.abs(np.linalg.det(rot) - 1.0) <= _RIGID_ATOL if len(rot) else np.ones(0, bool)
+    last_row = np.abs(flat[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1, initial=0.0) <= _RIGID_ATOL
+    rigid = orthonormal & proper & last_row
+    if not rigid.all():
+        raise InvalidField(f"{name(int(np.argmin(rigid)))}: not a rigid transform (rotation not orthonormal "
+                           "with det +1, or last row not 0 0 0 1)")
+    too_far = np.abs(flat[:, :3, 3]).max(axis=1, initial=0.0) > MAX_ABS_TRANSLATION_M
+    if too_far.any():
+        raise InvalidField(f"{name(int(np.argmax(too_far)))}: translation beyond {MAX_ABS_TRANSLATION_M:g} m")
+    return stack
 
 
 def _check_pose(where: str, pose: object) -> np.ndarray:
-    """A 4x4 rigid transform given by a caller: (4, 4), finite, orthonormal rotation."""
-    matrix = np.asarray(pose, dtype=np.float64)
-    if matrix.shape != (4, 4):
-        raise InvalidField(f"{where}: expected a (4, 4) transform, got shape {matrix.shape}")
-    _check_finite(where, matrix)
-    if not is_se3(matrix, atol=1e-5):
-        raise InvalidField(f"{where}: not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
-    if np.max(np.abs(matrix[:3, 3])) > MAX_ABS_TRANSLATION_M:
-        raise InvalidField(f"{where}: translation beyond {MAX_ABS_TRANSLATION_M:g} m")
-    return matrix
+    """One (4, 4) rigid transform given by a caller (see :func:`_check_poses`)."""
+    return _check_poses(where, pose, single=True)
 
 
 def _set(obj: object, name: str, value: object) -> None:
@@ -390,9 +450,9 @@ class Odometry(Message):
 
     def _payload(self) -> bytes:
         flags = 1 if self.world_from_cam is not None else 0
-        out = struct.pack("<B", flags) + vec6_from_se3(self.cam_prev_from_cam).astype("<f4").tobytes()
+        out = struct.pack("<B", flags) + _vec6s_from_poses(self.cam_prev_from_cam).astype("<f4").tobytes()
         if self.world_from_cam is not None:
-            out += vec6_from_se3(self.world_from_cam).astype("<f8").tobytes()
+            out += _vec6s_from_poses(self.world_from_cam).astype("<f8").tobytes()
         return out
 
 
@@ -579,8 +639,7 @@ class MapUpdate(Message):
         poses = np.asarray(self.world_from_cam, dtype=np.float64)
         if poses.shape != (len(frames), 4, 4):
             raise InvalidField(f"MapUpdate.world_from_cam: expected ({len(frames)}, 4, 4), got {poses.shape}")
-        for i, pose in enumerate(poses):
-            _check_pose(f"MapUpdate.world_from_cam[{i}]", pose)
+        _check_poses("MapUpdate.world_from_cam", poses)
         frames.setflags(write=False)
         poses.setflags(write=False)
         _set(self, "frames", frames)
@@ -589,13 +648,13 @@ class MapUpdate(Message):
     def _payload(self) -> bytes:
         parts = [
             struct.pack("<IB", self.version, 1 if self.anchored else 0),
-            vec6_from_se3(self.world_from_origin).astype("<f8").tobytes(),
+            _vec6s_from_poses(self.world_from_origin).astype("<f8").tobytes(),
             struct.pack("<I", len(self.frames)),
         ]
         if len(self.frames):
             rows = np.zeros(len(self.frames), dtype=_MAP_POSE_DTYPE)
             rows["frame"] = self.frames
-            rows["vec6"] = [vec6_from_se3(pose) for pose in self.world_from_cam]
+            rows["vec6"] = _vec6s_from_poses(self.world_from_cam)
             parts.append(rows.tobytes())
         return b"".join(parts)
 
@@ -780,8 +839,8 @@ class _PayloadReader:
 
 
 def _pose_from_wire(where: str, vec6: np.ndarray) -> np.ndarray:
-    _check_vec6(where, vec6)
-    return se3_from_vec6(vec6.astype(np.float64))
+    _check_vec6s(where, vec6.reshape(1, 6))
+    return _poses_from_vec6s(vec6)[0]
 
 
 def _decode_odometry(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Odometry:
@@ -805,7 +864,9 @@ def _decode_place_code(r: _PayloadReader, h: Header, common: dict, limits: Decod
         kind = OversizedMessage if dim > limits.max_code_dim else InvalidField
         raise kind(f"PlaceCode: dimension {dim} outside 1..{limits.max_code_dim}")
     if encoding is CodeEncoding.FLOAT16:
-        code = r.array("<f2", dim, "the float16 code").astype(np.float32)
+        half = r.array("<f2", dim, "the float16 code")
+        _check_finite("PlaceCode.code", half)  # before the cast (signalling NaNs)
+        code = half.astype(np.float32)
     else:
         (scale,) = r.unpack("<f", "scale")
         if not math.isfinite(scale):
@@ -881,9 +942,9 @@ def _decode_map_update(r: _PayloadReader, h: Header, common: dict, limits: Decod
     frames = rows["frame"].astype(np.int64)
     if np.any(np.diff(frames) <= 0):
         raise InvalidField("MapUpdate.frames: frame indices are not strictly increasing")
-    poses = np.empty((count, 4, 4))
-    for i, vec6 in enumerate(rows["vec6"]):
-        poses[i] = _pose_from_wire(f"MapUpdate.world_from_cam[{i}] (frame {frames[i]})", vec6)
+    _check_vec6s("MapUpdate.world_from_cam", rows["vec6"].reshape(-1, 6),
+                 lambda i: f"MapUpdate.world_from_cam[{i}] (frame {frames[i]})")
+    poses = _poses_from_vec6s(rows["vec6"])
     return MapUpdate(**common, version=version, anchored=bool(flags & 1), world_from_origin=world_from_origin,
                      frames=frames, world_from_cam=poses)
 
