@@ -344,7 +344,7 @@ def _check_poses(where: str, poses: object, single: bool = False) -> np.ndarray:
     """(N, 4, 4) rigid transforms given by a caller (one (4, 4) when ``single``): finite,
     orthonormal rotation with det +1, last row 0 0 0 1, translation bounded. The first bad
     one is named ``where[i]``."""
-    stack = np.asarray(poses, dtype=np.float64)
+    stack = np.array(poses, dtype=np.float64)  # a copy, made read-only below: messages are immutable
     if single and stack.shape != (4, 4):
         raise InvalidField(f"{where}: expected a (4, 4) transform, got shape {stack.shape}")
     if not single and (stack.ndim != 3 or stack.shape[1:] != (4, 4)):
@@ -368,6 +368,7 @@ def _check_poses(where: str, poses: object, single: bool = False) -> np.ndarray:
     too_far = np.abs(flat[:, :3, 3]).max(axis=1, initial=0.0) > MAX_ABS_TRANSLATION_M
     if too_far.any():
         raise InvalidField(f"{name(int(np.argmax(too_far)))}: translation beyond {MAX_ABS_TRANSLATION_M:g} m")
+    stack.setflags(write=False)
     return stack
 
 

@@ -56,6 +56,7 @@ from dslam.comm.traffic import MALFORMED, UNKNOWN_ROBOT, TrafficLog
 
 __all__ = [
     "ErrorLog",
+    "ErrorRecord",
     "Inbox",
     "Subscription",
     "Transport",
