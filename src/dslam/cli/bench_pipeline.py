@@ -46,6 +46,8 @@ def register(bench_subparsers) -> None:
                         help="safety margin of the schedule: each right-hand side of eqs. 2-4 times (1 + margin) (default 0.1)")
     parser.add_argument("--statistic", choices=("p95", "median"), default="p95",
                         help="which windowed stage-time statistic the scheduler plans with (default p95)")
+    parser.add_argument("--max-in-flight", type=int, default=4,
+                        help="frames the pipeline may hold before the camera must wait and frames count as late (default 4)")
     parser.add_argument("--periods", type=int, default=3, help="NetVLAD periods drawn in the timeline (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drive and of random weights (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -63,6 +65,7 @@ def _run(args: argparse.Namespace) -> int:
         render_frames=args.render_frames, backend=args.backend, precision=args.precision,
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
+        max_in_flight=args.max_in_flight,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

@@ -59,7 +59,8 @@ class PipelineBenchConfig:
     else torch), ``'torch'`` (float) or ``'onnxruntime'``; ``precision``: ``'int8'`` or
     ``'fp32'`` (ONNX Runtime only). ``threads``: torch intra-op threads during the run.
     ``margin`` / ``statistic``: of the schedule (see :mod:`dslam.runtime.schedule`).
-    ``timeline_periods``: NetVLAD periods drawn in the timeline.
+    ``timeline_periods``: NetVLAD periods drawn in the timeline. ``max_in_flight``: frames the
+    pipeline may hold before the camera must wait (its buffer, see :mod:`dslam.runtime.pipeline`).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -77,6 +78,7 @@ class PipelineBenchConfig:
     statistic: Literal["median", "p95"] = "p95"
     seed: int = 0
     timeline_periods: int = 3
+    max_in_flight: int = 4
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -133,6 +135,8 @@ class PipelineBenchmark:
             "T2_p95_ms": self.times_p95.t2_ms,
             "T3_p95_ms": self.times_p95.t3_ms,
             "Tf_ms": self.config.frame_period_ms,
+            "T0_p95_frame_periods": self.times_p95.t0_ms / self.config.frame_period_ms,
+            "max_in_flight": self.config.max_in_flight,
             "N": self.n,
             "N_from_medians": self.n_from_medians.n,
             "N_binding": [eq.value for eq in self.n_from_medians.binding],
@@ -227,7 +231,10 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
             backend=backend, precision=precision, seed=config.seed,
         )
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
-        pipeline = Pipeline(source, stages, PipelineConfig(schedule=schedule, realtime=True, buffer_outputs=False))
+        pipeline_config = PipelineConfig(
+            schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False
+        )
+        pipeline = Pipeline(source, stages, pipeline_config)
         report = pipeline.run()
     finally:
         torch.set_num_threads(previous_threads)
@@ -246,7 +253,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     tag = f"{config.encoder}_{config.fps:g}fps"
     png = save_timeline(
         out_dir / f"timeline_{tag}.png", report, periods=config.timeline_periods,
-        title=f"pipeline, {config.encoder} encoder, {backend} {precision}, {config.fps:g} fps: N = {report.final_n}",
+        title=f"pipeline, {config.encoder} encoder, {backend} {precision}, {config.fps:g} fps (N = {report.final_n} at the end)",
     )
     return PipelineBenchmark(
         config=config,
@@ -307,6 +314,11 @@ def format_table(result: PipelineBenchmark) -> str:
         "CPU use per thread (share of one core): "
         + ", ".join(f"{name} {share:.0%}" for name, share in data["cpu_use"].items()),
     ]
+    if data["T0_p95_frame_periods"] > data["max_in_flight"] - 1:
+        lines.append(
+            f"the place CNN holds the accelerator for {data['T0_p95_frame_periods']:.1f} frame periods (p95), longer than "
+            f"the {data['max_in_flight']}-frame camera buffer lasts: frames arriving meanwhile are late whatever N is"
+        )
     if data["budget_smaller_N"] is not None:
         budget = data["budget_smaller_N"]
         lines.append(

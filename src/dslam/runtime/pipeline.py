@@ -226,7 +226,8 @@ class StageEvent:
 
     ``thread``: one of :data:`THREADS`; ``job``: ``read`` (camera), ``pose_cnn`` / ``place_cnn``
     (accelerator), ``pre`` / ``post`` (host VO), ``vlad_pca`` (host NetVLAD). ``ready_s``: when
-    the job could have started (its input was queued, or the frame was due); ``start_s`` /
+    the job could have started (its input was queued; for a read, when the camera began it, as
+    it reads each frame ahead of its due time); ``start_s`` /
     ``end_s``: when it ran (s since the pipeline started); ``cpu_ms``: this thread's CPU time
     during the job (``time.thread_time``).
     """
@@ -602,8 +603,8 @@ class Pipeline:
             if item is _END:
                 producers_done += 1
             elif isinstance(item, PipelineError):
-                self.join()
-                raise item  # join raises first; kept for clarity
+                self.join()  # waits for the other threads to stop, then raises this error
+                raise item  # not reached
             else:
                 yield item
         self.join()
@@ -720,8 +721,8 @@ class Pipeline:
                 raise error from err
             return value, (time.perf_counter() - tick) * 1e3
 
-        first = self.source.read(0)
-        second = self.source.read(1 % len(self.source))
+        first, _ = timed("camera", "read", lambda: self.source.read(0))
+        second, _ = timed("camera", "read", lambda: self.source.read(1 % len(self.source)))
         samples: dict[Stage, list[float]] = {stage: [] for stage in Stage}
         for run in range(self.config.calibration_runs + 1):
             prev_input, pre_a = timed("host_vo", "pre", lambda: stages.preprocess(first))
@@ -757,16 +758,19 @@ class Pipeline:
     # -- thread bodies ---------------------------------------------------------------------------
 
     def _camera(self, log: _ThreadLog) -> None:
+        """Read each frame ahead of its due time, wait for it, hand it over (counting it late)."""
         period_s = self.config.frame_period_ms / 1e3
         tolerance_s = self.config.tolerance_ms / 1e3
         realtime = self.config.realtime
-        first_due_s = self._now()  # frame 0 is due when the camera starts
+        first_due_s = 0.0
         for index in range(len(self.source)):
             if self._stop.is_set():
                 break
-            due_s = first_due_s + index * period_s if realtime else self._now()
-            image, _ = log.run("read", index, due_s, lambda i=index: self.source.read(i))
+            image, read = log.run("read", index, self._now(), lambda i=index: self.source.read(i))
+            if index == 0:
+                first_due_s = read.end_s  # the camera's clock starts with its first image
             if realtime:
+                due_s = first_due_s + index * period_s
                 wait_s = due_s - self._now()
                 if wait_s > 0 and self._stop.wait(wait_s):
                     break

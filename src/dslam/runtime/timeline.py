@@ -81,11 +81,12 @@ def plot_timeline(
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=3, fontsize="small", frameon=False)
 
 
-def timeline_window(report: PipelineReport, periods: int = 3) -> tuple[float, float]:
+def timeline_window(report: PipelineReport, periods: int = 3, max_frame_periods: int = 40) -> tuple[float, float]:
     """``(start_s, end_s)``: ``periods`` NetVLAD periods from a place frame in the middle of the run.
 
     The window starts at the arrival of the middle place frame and ends ``periods`` place frames
-    later (or, near the end of the run, ``periods * N * T_f`` later).
+    later (or, near the end of the run, ``periods * N * T_f`` later), but at most
+    ``max_frame_periods`` frame periods after its start, so that bars stay readable for a large N.
     """
     if periods < 1:
         raise ValueError(f"timeline_window: periods must be >= 1, got {periods}")
@@ -105,6 +106,7 @@ def timeline_window(report: PipelineReport, periods: int = 3) -> tuple[float, fl
         end = start + periods * report.final_n * period_s
     if not np.isfinite(start):
         raise ValueError("timeline_window: the middle frame never arrived (the run stopped early)")
+    end = min(end, start + max_frame_periods * period_s)
     return float(start), float(max(end, start + period_s))
 
 
@@ -121,7 +123,7 @@ def save_timeline(path: str | Path, report: PipelineReport, periods: int = 3, ti
     fig = Figure(figsize=(11, 3.6), layout="constrained")
     ax = fig.add_subplot()
     plot_timeline(ax, report.events, start, end, arrivals_s=report.arrival_s)
-    ax.set_title(title or f"pipeline timeline: N = {report.final_n}, T_f = {report.frame_period_ms:g} ms")
+    ax.set_title(title or f"pipeline timeline: T_f = {report.frame_period_ms:g} ms, N = {report.final_n} at the end of the run")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     shown = [
