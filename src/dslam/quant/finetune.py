@@ -100,8 +100,8 @@ class FinetuneResult:
     run_dir: Path
     plan: FixedPointPlan
     pose_net_file: Path
-    int8_onnx: Path
-    int8_card: Path
+    int8_onnx: Path | None
+    int8_card: Path | None
     step: int
     validation: tuple[dict, ...]
 
@@ -151,8 +151,13 @@ def finetune_pose_net(
     resume: bool = False,
     command: Sequence[str] | None = None,
     progress: bool = True,
+    export: bool = True,
 ) -> FinetuneResult:
-    """Fixed-point fine-tuning of ``config.pose_model`` in ``out_dir`` (module docstring)."""
+    """Fixed-point fine-tuning of ``config.pose_model`` in ``out_dir`` (module docstring).
+
+    ``export=False`` skips the ONNX files at the end (``int8_onnx`` / ``int8_card`` are then
+    ``None``), for a run that will be resumed before its net is used.
+    """
     from dslam.quant.ptq import write_model_files
     from dslam.runtime.models import POSE_STEM
     from dslam.train.trainer import train
@@ -183,6 +188,8 @@ def finetune_pose_net(
     fixed = QuantPoseNet.from_float(float_net, plan)
     result = train(train_config, out_dir, resume=resume, command=command, progress=progress, pose_net=fixed)
 
+    if not export:
+        return FinetuneResult(out_dir, plan, result.pose_net_file, None, None, result.step, result.validation)
     tuned = load_quant_pose_net(result.pose_net_file)
     check_inputs = next(iter(calibration_batches(config.data, 4, pose_size, pairs=True, batch=4)))
     card = {

@@ -344,7 +344,7 @@ def save_quant_pose_net(
     torch.save({"format": QUANT_POSE_FORMAT, "pose_net": net.state_dict(), "pose_config": pose_config}, path)
     full_card = dict(card or {}, model="fixed-point pose net (8-bit, power-of-two scales)", config=pose_config,
                      fixed_point=(plan or held).to_dict())
-    path.with_suffix(".json").write_text(json.dumps(full_card, indent=2, sort_keys=True) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(full_card, indent=2) + "\n")
     return path
 
 

@@ -105,7 +105,7 @@ def _sha256(path: Path) -> str:
 
 
 def _write_card(path: Path, card: dict) -> Path:
-    path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    path.write_text(json.dumps(card, indent=2) + "\n")
     return path
 
 
