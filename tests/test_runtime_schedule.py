@@ -212,3 +212,10 @@ def test_scheduler_config_checks():
     with pytest.raises(ValueError, match="patience"):
         SchedulerConfig(frame_period_ms=50.0, patience=0)
     assert math.isclose(SchedulerConfig(frame_period_ms=50.0).margin, 0.1)
+
+
+def test_scheduler_runs_netvlad_as_rarely_as_n_max_allows():
+    scheduler = AdaptiveScheduler(SchedulerConfig(frame_period_ms=50.0, n_max=5, window=2, min_samples=1))
+    feed(scheduler, PAPER_TIMES, 2)
+    assert scheduler.update(0.0) == 5
+    assert not scheduler.solution.feasible and "N = 8" in scheduler.solution.reason

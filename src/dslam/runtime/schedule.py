@@ -42,7 +42,7 @@ import logging
 import math
 import threading
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from enum import Enum
 from typing import Literal
 
@@ -497,9 +497,8 @@ class AdaptiveScheduler:
                 if not self._infeasible_logged:
                     logger.warning("schedule at t=%.3f s: %s; N stays %d", now_s, solution.reason, self._n)
                     self._infeasible_logged = True
-                if config.n_max is not None and solution.n_per_inequality and all(
-                    value is not None for value in solution.n_per_inequality.values()
-                ):
+                vo_keeps_up = all(value is not None for value in solution.n_per_inequality.values())
+                if config.n_max is not None and vo_keeps_up:
                     # NetVLAD needs more than n_max: run it as rarely as allowed
                     self._set(now_s, config.n_max, times, solution.reason)
                 self._down = None
