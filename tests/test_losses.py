@@ -154,8 +154,11 @@ def test_smoothness_zero_for_constant_positive_otherwise():
     varying = [0.1 + torch.rand(2, 1, HEIGHT >> s, WIDTH >> s) for s in range(4)]
     value = smoothness_loss(varying, image)
     assert value > 0.0
-    # Mean normalisation: scaling the inverse depth does not change the term.
-    assert torch.allclose(smoothness_loss([5.0 * d for d in varying], image), value)
+    # The paper's term is on the metric inverse depth: it scales with it ...
+    assert torch.allclose(smoothness_loss([5.0 * d for d in varying], image), 5.0 * value)
+    # ... while monodepth2's mean-normalised variant does not.
+    normalised = smoothness_loss(varying, image, normalise=True)
+    assert torch.allclose(smoothness_loss([5.0 * d for d in varying], image, normalise=True), normalised)
 
 
 def test_smoothness_is_cheaper_across_image_edges():

@@ -19,6 +19,9 @@ convolution, both with ReLU; level ``l`` has resolution ``1 / 2**(l+1)``. Decode
 coarsest level up, 3x3 conv + ELU, nearest upsampling x2, concatenation with the encoder map of
 that resolution (skip connection), 3x3 conv + ELU; inverse-depth heads (3x3 conv + sigmoid) on the
 four finest decoder levels. No batch norm, so train and eval modes compute the same function.
+The heads' biases start at the sigmoid value of ``init_depth`` (10 m): a net that starts at the
+mid-range sigmoid would predict about 1 m everywhere, a stereo disparity of a third of the
+image width, where the photometric loss has no useful gradient.
 The input size must be a multiple of 32.
 
 Default widths (encoder 16-32-64-128-256, decoder 128-64-32-16-8; 1.97 M parameters) are sized
@@ -31,6 +34,7 @@ features of the paper's feature-reconstruction loss (see :class:`DepthEncoderFea
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -59,6 +63,7 @@ class DepthNetConfig:
     ``decoder_channels``: channels of the five decoder levels (coarsest first).
     ``min_depth`` / ``max_depth``: range of the predicted depth in metres.
     ``num_scales``: number of inverse-depth outputs (finest first), at most the decoder levels.
+    ``init_depth``: the depth (m) every pixel has before training (the heads' initial bias).
     """
 
     height: int = 160
@@ -69,6 +74,7 @@ class DepthNetConfig:
     min_depth: float = 0.5
     max_depth: float = 100.0
     num_scales: int = 4
+    init_depth: float = 10.0
 
     def __post_init__(self) -> None:
         if len(self.encoder_channels) != len(self.decoder_channels):
@@ -83,6 +89,9 @@ class DepthNetConfig:
             )
         if not 0.0 < self.min_depth < self.max_depth:
             raise ValueError(f"DepthNetConfig: need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if not self.min_depth < self.init_depth < self.max_depth:
+            raise ValueError(f"DepthNetConfig: init_depth must lie in ({self.min_depth}, {self.max_depth}), "
+                             f"got {self.init_depth}")
         if not 1 <= self.num_scales <= len(self.decoder_channels):
             raise ValueError(
                 f"DepthNetConfig: num_scales must be in 1..{len(self.decoder_channels)}, got {self.num_scales}"
@@ -186,6 +195,11 @@ class DepthNet(nn.Module):
             nn.Sequential(_conv(config.decoder_channels[num_levels - 1 - s], 1), nn.Sigmoid())
             for s in range(config.num_scales)
         )
+        low, high = config.inv_depth_range
+        sigma = (1.0 / config.init_depth - low) / (high - low)
+        with torch.no_grad():
+            for head in self.heads:
+                head[0].bias.fill_(math.log(sigma / (1.0 - sigma)))
 
     def forward(self, images: torch.Tensor) -> DepthNetOutput:
         """``(B, C, H, W)`` in [0, 1] -> :class:`DepthNetOutput` (see there for shapes)."""

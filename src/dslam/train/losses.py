@@ -13,8 +13,13 @@
   extractor, at the feature resolution (intrinsics scaled), with an L1 error (as in the paper; the
   SSIM constants assume intensities in [0, 1], which features are not). Uses the finest inverse
   depth, area-resized to the feature resolution.
-* ``L_ds`` (smoothness): edge-aware first-order smoothness of the mean-normalised inverse depth,
-  weighted ``1 / 2**s`` at scale ``s`` and averaged over scales.
+* ``L_ds`` (smoothness): edge-aware first-order smoothness of the inverse depth (in 1/m, as the
+  paper writes it), weighted ``1 / 2**s`` at scale ``s`` and averaged over scales. Stereo fixes
+  the scale, so the term needs no normalisation. Monodepth2 divides the inverse depth by its mean
+  (against a shrinking scale in monocular training) with a weight of 1e-3; with the paper's
+  weight of 10 that normalised term outweighs the photometric one by an order of magnitude and
+  flattens the depth map (measured: a stage-1 run of 1,200 steps predicted 1.005 m everywhere).
+  ``normalise=True`` keeps that variant for experiments.
 
 Pixels that project outside the source image (or behind its camera) are masked out of the
 reconstruction terms. All images are floats in [0, 1], ``(B, C, H, W)``.
@@ -189,14 +194,14 @@ def feature_reconstruction_loss(
     return masked_mean(error, valid)
 
 
-def edge_aware_smoothness(inv_depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """Edge-aware smoothness of one scale: ``mean |d_x d*| exp(-|d_x I|) + mean |d_y d*| exp(-|d_y I|)``.
+def edge_aware_smoothness(inv_depth: torch.Tensor, image: torch.Tensor, normalise: bool = False) -> torch.Tensor:
+    """Edge-aware smoothness of one scale: ``mean |d_x d| exp(-|d_x I|) + mean |d_y d| exp(-|d_y I|)``.
 
-    ``inv_depth``: ``(B, 1, h, w)``; ``image``: ``(B, C, h, w)``. ``d*`` is the inverse depth divided
-    by its per-image mean, so the term does not reward shrinking the scale. Scalar; 0 for constant
-    inverse depth.
+    ``inv_depth``: ``(B, 1, h, w)`` in 1/m; ``image``: ``(B, C, h, w)``. With ``normalise`` the
+    inverse depth is first divided by its per-image mean (monodepth2's variant, scale-free).
+    Scalar; 0 for constant inverse depth.
     """
-    normalised = inv_depth / inv_depth.mean(dim=(2, 3), keepdim=True).clamp(min=1e-7)
+    normalised = inv_depth / inv_depth.mean(dim=(2, 3), keepdim=True).clamp(min=1e-7) if normalise else inv_depth
     grad_x = (normalised[..., :, 1:] - normalised[..., :, :-1]).abs()
     grad_y = (normalised[..., 1:, :] - normalised[..., :-1, :]).abs()
     image_grad_x = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(dim=1, keepdim=True)
@@ -204,7 +209,7 @@ def edge_aware_smoothness(inv_depth: torch.Tensor, image: torch.Tensor) -> torch
     return (grad_x * torch.exp(-image_grad_x)).mean() + (grad_y * torch.exp(-image_grad_y)).mean()
 
 
-def smoothness_loss(inv_depths: Sequence[torch.Tensor], image: torch.Tensor) -> torch.Tensor:
+def smoothness_loss(inv_depths: Sequence[torch.Tensor], image: torch.Tensor, normalise: bool = False) -> torch.Tensor:
     """Mean over scales ``s`` of ``edge_aware_smoothness(inv_depths[s], image at that scale) / 2**s``.
 
     ``inv_depths[s]``: ``(B, 1, H / 2**s, W / 2**s)``; ``image``: ``(B, C, H, W)``, area-resized.
@@ -213,7 +218,7 @@ def smoothness_loss(inv_depths: Sequence[torch.Tensor], image: torch.Tensor) -> 
     for scale, inv_depth in enumerate(inv_depths):
         size = tuple(inv_depth.shape[-2:])
         scaled_image = image if size == tuple(image.shape[-2:]) else F.interpolate(image, size=size, mode="area")
-        terms.append(edge_aware_smoothness(inv_depth, scaled_image) / 2**scale)
+        terms.append(edge_aware_smoothness(inv_depth, scaled_image, normalise) / 2**scale)
     return torch.stack(terms).mean()
 
 
