@@ -194,13 +194,24 @@ def test_map_update_round_trip(common, version, anchored, world_from_origin, n_p
 @given(headers(), uint32, uint32)
 @settings(max_examples=50, deadline=None)
 def test_ack_and_heartbeat_round_trip(common, number, frame_index):
-    for message in (Ack(**common, acked_seq=number), Heartbeat(**common, frame=frame_index, last_seq=number)):
+    for message in (Ack(**common, acked_seq=number), Heartbeat(**common, frame=frame_index, last_seq=number),
+                    Heartbeat(**common, frame=frame_index, last_seq=number, finished=True)):
         data = encode(message)
         out = decode(data)
         assert type(out) is type(message)
         assert (out.robot, out.seq, out.time_s, out.header_frame) == (
             message.robot, message.seq, message.time_s, message.header_frame)
         assert encode(out) == data
+        if isinstance(message, Heartbeat):
+            assert out.finished == message.finished
+
+
+def test_heartbeat_flags_are_strict():
+    heartbeat_type = int(MessageType.HEARTBEAT)
+    assert decode(frame(heartbeat_type, struct.pack("<IB", 5, 1))).finished is True
+    assert decode(frame(heartbeat_type, struct.pack("<IB", 5, 0))).finished is False
+    with pytest.raises(InvalidField, match="unknown bits"):
+        decode(frame(heartbeat_type, struct.pack("<IB", 5, 0x81)))
 
 
 def test_header_names_type_and_robot():

@@ -685,9 +685,12 @@ class Ack(Message):
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Heartbeat(Message):
     """An agent is alive: ``frame`` is its latest processed frame, ``last_seq`` the highest
-    sequence number it has sent (so the server can spot a gap before the next data arrives).
+    sequence number it has sent (so the server can spot a gap before the next data arrives),
+    ``finished`` that its camera has stopped: ``last_seq`` is final, nothing more will come
+    (the agent still answers image requests until the server lets it go).
 
-    Payload: ``last_seq`` (uint32), 4 bytes.
+    Payload: ``last_seq`` (uint32), ``flags`` (uint8, bit 0 = finished; other bits must be 0):
+    5 bytes.
     """
 
     TYPE = MessageType.HEARTBEAT
@@ -695,13 +698,15 @@ class Heartbeat(Message):
 
     frame: int
     last_seq: int
+    finished: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _set(self, "last_seq", _check_uint("Heartbeat.last_seq", self.last_seq))
+        _set(self, "finished", bool(self.finished))
 
     def _payload(self) -> bytes:
-        return struct.pack("<I", self.last_seq)
+        return struct.pack("<IB", self.last_seq, 1 if self.finished else 0)
 
 
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
@@ -956,8 +961,10 @@ def _decode_ack(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits
 
 
 def _decode_heartbeat(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Heartbeat:
-    (last_seq,) = r.unpack("<I", "last_seq")
-    return Heartbeat(**common, frame=h.frame, last_seq=last_seq)
+    last_seq, flags = r.unpack("<IB", "last_seq and flags")
+    if flags & ~1:
+        raise InvalidField(f"Heartbeat.flags: unknown bits set in {flags:#04x} (only bit 0, finished, is defined)")
+    return Heartbeat(**common, frame=h.frame, last_seq=last_seq, finished=bool(flags & 1))
 
 
 _DECODERS = {
