@@ -5,11 +5,13 @@ a code every 5 frames, 128-D synthetic codes from :mod:`dslam.server.synthetic`,
 routes overlap and the candidate logic sees real matches). The index is filled with
 ``--codes`` codes per robot through the full path (:meth:`CandidateDetector.add_code`), then
 ``--probe`` more codes per robot are timed one by one; the target is a median <= 10 ms with
-8 x 5,000 codes in the index. faiss runs on one thread.
+8 x 5,000 codes in the index. faiss runs on one thread. Wall time and the thread's CPU time are
+both reported: on a shared machine the wall time includes waiting for a core.
 
 Pose graph: two robots on a 200 x 100 m loop with drifting odometry, ``--graph-frames`` frames
-each, keyframes every 5 frames, 20 true and 3 false inter-robot loops: one batch GNC/TLS
-optimisation (what the server runs after each verified loop) and plain LM for comparison.
+each, keyframes every 5 frames, 20 true and 3 false inter-robot loops: one batch optimisation
+(what the server runs after each verified loop) with the false loops (GNC/TLS runs), with the
+true loops only (LM alone suffices, GNC skipped; and GNC forced), and plain LM for comparison.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py          # table
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --json   # one JSON object
@@ -46,12 +48,17 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
     detector = CandidateDetector(dim=128)
     fill_ms: list[float] = []
     probe_ms: list[float] = []
+    probe_cpu_ms: list[float] = []
     for row in range(codes + probe):
         for robot, stream in enumerate(streams):
-            tick = time.perf_counter()
+            tick, tick_cpu = time.perf_counter(), time.thread_time()
             detector.add_code(f"R{robot}", row * CODE_EVERY, stream[row])
             elapsed = (time.perf_counter() - tick) * 1e3
-            (fill_ms if row < codes else probe_ms).append(elapsed)
+            if row < codes:
+                fill_ms.append(elapsed)
+            else:
+                probe_ms.append(elapsed)
+                probe_cpu_ms.append((time.thread_time() - tick_cpu) * 1e3)
     stats = detector.stats
     return {
         "robots": robots,
@@ -61,6 +68,8 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
         "per_code_ms_median": statistics.median(probe_ms),
         "per_code_ms_p90": float(np.percentile(probe_ms, 90)),
         "per_code_ms_max": max(probe_ms),
+        "per_code_cpu_ms_median": statistics.median(probe_cpu_ms),
+        "per_code_cpu_ms_p90": float(np.percentile(probe_cpu_ms, 90)),
         "fill_per_code_ms_median": statistics.median(fill_ms),
         "matches": stats.matches,
         "matches_without_support": stats.unsupported,
@@ -86,13 +95,24 @@ def bench_graph(frames: int, seed: int) -> dict:
         loops.append(LoopConstraint("R0", frame_a, "R1", frame_b, se3_from_vec6(np.r_[rng.uniform(-5, 5, 3), 0, rng.uniform(-0.5, 0.5), 0])))
     keyframes = {name: np.arange(0, frames, CODE_EVERY) for name in truth}
     out = {"frames_per_robot": frames, "nodes": 2 * len(keyframes["R0"]), "loops_true": 20, "loops_false": 3}
-    for robust in ("gnc", "none"):
-        times = []
+    cases = {
+        "gnc_with_false_loops": (loops, GraphConfig()),
+        "true_loops_gnc_skipped": (loops[:20], GraphConfig()),
+        "true_loops_gnc_forced": (loops[:20], GraphConfig(gnc_when_needed=False)),
+        "lm_with_false_loops": (loops, GraphConfig(robust="none")),
+    }
+    for name, (case_loops, config) in cases.items():
+        times, cpu_times = [], []
         for _ in range(3):
-            result = optimise_pose_graph(trajectories, loops, GraphConfig(robust=robust), keyframes=keyframes)
+            tick_cpu = time.process_time()  # all threads (GTSAM may use TBB)
+            result = optimise_pose_graph(trajectories, case_loops, config, keyframes=keyframes)
+            cpu_times.append((time.process_time() - tick_cpu) * 1e3)
             times.append(result.optimise_time_ms)
-        out[f"{robust}_ms_median"] = statistics.median(times)
-        out[f"{robust}_false_loops_weight"] = result.loop_weights[20:].tolist()
+        out[f"{name}_ms_median"] = statistics.median(times)
+        out[f"{name}_cpu_ms_median"] = statistics.median(cpu_times)
+        out[f"{name}_ran_gnc"] = result.ran_gnc
+    result = optimise_pose_graph(trajectories, loops, GraphConfig(), keyframes=keyframes)
+    out["false_loop_weights"] = result.loop_weights[20:].tolist()
     return out
 
 
@@ -115,11 +135,16 @@ def main() -> None:
     print(f"per incoming code, {codes['robots']} robots x {codes['codes_per_robot_in_index']} codes in the index "
           f"({codes['probe_codes']} codes timed): median {codes['per_code_ms_median']:.2f} ms, "
           f"p90 {codes['per_code_ms_p90']:.2f} ms, max {codes['per_code_ms_max']:.2f} ms (target <= 10 ms median)")
+    print(f"  CPU time of this thread per code: median {codes['per_code_cpu_ms_median']:.2f} ms, p90 {codes['per_code_cpu_ms_p90']:.2f} ms "
+          "(the wall figure includes waiting for the CPU on a loaded machine)")
     print(f"  while filling: median {codes['fill_per_code_ms_median']:.2f} ms; matches {codes['matches']}, "
           f"unsupported {codes['matches_without_support']}, candidates {codes['candidates']}, duplicates suppressed {codes['suppressed_duplicates']}")
     print(f"pose graph, {graph['nodes']} nodes, {graph['loops_true']} true + {graph['loops_false']} false loops: "
-          f"GNC/TLS {graph['gnc_ms_median']:.0f} ms (false-loop weights {graph['gnc_false_loops_weight']}), "
-          f"LM {graph['none_ms_median']:.0f} ms")
+          f"GNC/TLS {graph['gnc_with_false_loops_ms_median']:.0f} ms (false-loop weights {graph['false_loop_weights']}); "
+          f"plain LM {graph['lm_with_false_loops_ms_median']:.0f} ms")
+    print(f"  true loops only: {graph['true_loops_gnc_skipped_ms_median']:.0f} ms (LM, GNC not needed), "
+          f"{graph['true_loops_gnc_forced_ms_median']:.0f} ms with GNC forced")
+    print("  CPU ms: " + ", ".join(f"{k[:-len('_cpu_ms_median')]} {v:.0f}" for k, v in graph.items() if k.endswith("_cpu_ms_median")))
     print(f"load average before {load_before[0]:.2f}, after {report['loadavg_after'][0]:.2f} (2 cores)")
 
 
