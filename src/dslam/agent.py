@@ -1,0 +1,299 @@
+"""One robot as a process: the per-robot pipeline publishing over Zenoh, images served on request.
+
+An :class:`Agent` runs :class:`dslam.runtime.pipeline.Pipeline` over its camera (a sequence in
+KITTI layout, paced at the camera rate) and sends what the paper's robots send:
+
+* every frame: its VO result, :class:`~dslam.comm.Odometry` (the relative pose
+  ``cam_prev_from_cam``, 56 bytes) on ``dslam/robot/<id>/odom``;
+* every N frames: its place code, :class:`~dslam.comm.PlaceCode` (128-D float16 by default) on
+  ``dslam/robot/<id>/code``;
+* a :class:`~dslam.comm.Heartbeat` every ``heartbeat_s`` (the last sequence number sent);
+* on request only: the left image of a frame at 608x160 (JPEG or WebP, as the request asks),
+  answered by a queryable on ``dslam/robot/<id>/image``.
+
+It listens to its acknowledgements (``dslam/robot/<id>/ack``) and map updates
+(``dslam/map/<id>``): where the server has placed it in the common frame.
+
+Every data message goes through an outbox until the server acknowledges it; after a reconnect
+(or when acknowledgements stall) the unacknowledged messages are sent again, and the server
+drops the duplicates by sequence number. At the end of the sequence the agent sends a finished
+heartbeat and keeps answering image requests until the server acknowledges it (see
+:mod:`dslam.server.node`), or ``release_timeout_s`` passes.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dslam.comm import KEYS, Ack, CodeEncoding, Heartbeat, ImageReply, ImageRequest, MapUpdate, Message, Odometry, PlaceCode
+from dslam.comm.transport import Transport, TransportConfig
+
+__all__ = ["Agent", "AgentConfig"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Settings of one robot.
+
+    ``robot``: its id (``[a-z0-9_-]{1,32}``). ``sequence``: its camera (KITTI layout).
+    ``transport``: Zenoh endpoints (default: connect to ``tcp/127.0.0.1:7447``, scouting off).
+    ``fps``: camera rate; ``realtime``: pace the camera (False: as fast as possible).
+    ``frames``: frames to run (default: the whole sequence). ``encoder``: place encoder preset.
+    ``backend`` / ``precision``: how the CNNs run (ONNX Runtime int8 by default).
+    ``pose_model`` / ``place_model``: model files (default: the shipped ones).
+    ``allow_random_weights``: run even when no trained weights ship (timing tests only).
+    ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4).
+    ``code_encoding``: float16 or int8 codes. ``server_wait_s``: how long to wait for the server
+    before starting. ``resend_after_s``: resend unacknowledged messages older than this.
+    ``release_timeout_s``: after the last frame, how long to wait for the server to let go.
+    ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
+    """
+
+    robot: str
+    sequence: Path
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig.connecting(7447))
+    fps: float = 20.0
+    realtime: bool = True
+    frames: int | None = None
+    encoder: str = "light_vgg"
+    backend: str = "onnxruntime"
+    precision: str = "int8"
+    pose_model: Path | None = None
+    place_model: Path | None = None
+    allow_random_weights: bool = False
+    fixed_n: int | None = None
+    code_encoding: CodeEncoding = CodeEncoding.FLOAT16
+    heartbeat_s: float = 1.0
+    server_wait_s: float = 30.0
+    resend_after_s: float = 3.0
+    release_timeout_s: float = 120.0
+    out_dir: Path | None = None
+
+
+class _Outbox:
+    """Data messages not yet acknowledged, oldest first, with the time each was last sent."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pending: OrderedDict[int, tuple[Message, float]] = OrderedDict()
+        self.resent = 0
+
+    def add(self, message: Message, sent_s: float) -> None:
+        with self._lock:
+            self._pending[message.seq] = (message, sent_s)
+
+    def acknowledge(self, acked_seq: int) -> None:
+        with self._lock:
+            for seq in [s for s in self._pending if s <= acked_seq]:
+                del self._pending[seq]
+
+    def due(self, now_s: float, older_than_s: float) -> list[Message]:
+        with self._lock:
+            due = [m for m, sent in self._pending.values() if now_s - sent >= older_than_s]
+            for message in due:
+                self._pending[message.seq] = (message, now_s)
+            self.resent += len(due)
+            return due
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+
+def pipeline_figures(report) -> dict:
+    """Table I of one run: median and p95 of T0..T3 (ms), T_f, the final N, late frames, VO latency."""
+    figures: dict = {}
+    for stage, stats in report.stage_stats().items():
+        figures[f"{stage.value}_ms"] = None if stats is None else stats.median_ms
+        figures[f"{stage.value}_p95_ms"] = None if stats is None else stats.p95_ms
+    latency = report.vo_latency_ms[np.isfinite(report.vo_latency_ms)]
+    figures.update({
+        "Tf_ms": report.frame_period_ms,
+        "N": report.final_n,
+        "N_changes": len(report.changes),
+        "late_frames": len(report.late_frames),
+        "codes": int(len(report.code_frames)),
+        "vo_latency_median_ms": float(np.median(latency)) if latency.size else None,
+        "vo_latency_p95_ms": float(np.percentile(latency, 95)) if latency.size else None,
+        "cpu_use": report.cpu_use,
+        "wall_s": report.wall_s,
+    })
+    return figures
+
+
+class Agent:
+    """One robot: pipeline + transport. :meth:`run` blocks until the run is over."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        from dslam.data.kitti import NETWORK_INPUT_SIZE, KittiSequence
+
+        self.config = config
+        self.sequence = KittiSequence.open(config.sequence, load_right=False, size=NETWORK_INPUT_SIZE)
+        self._seq = 0
+        self._seq_lock = threading.Lock()
+        self.outbox = _Outbox()
+        self.acked_seq = 0
+        self.map_update: MapUpdate | None = None
+        self.images_served = 0
+        self._acked = threading.Condition()
+        self.transport: Transport | None = None
+
+    # -- messages ---------------------------------------------------------------------------
+
+    def _next_seq(self) -> int:
+        with self._seq_lock:
+            self._seq += 1
+            return self._seq
+
+    def _send(self, message: Message, keep: bool = True) -> None:
+        assert self.transport is not None
+        self.transport.publish(message)
+        if keep:
+            self.outbox.add(message, time.monotonic())
+
+    def _on_ack(self, message: Message, key: str) -> None:
+        if isinstance(message, Ack):
+            with self._acked:
+                self.acked_seq = max(self.acked_seq, message.acked_seq)
+                self._acked.notify_all()
+            self.outbox.acknowledge(message.acked_seq)
+
+    def _on_map(self, message: Message, key: str) -> None:
+        if isinstance(message, MapUpdate) and (self.map_update is None or message.version >= self.map_update.version):
+            self.map_update = message
+
+    def _serve_image(self, request: Message, key: str) -> ImageReply | None:
+        if not isinstance(request, ImageRequest) or request.robot != self.config.robot:
+            return None
+        if not 0 <= request.frame < len(self.sequence):
+            return None  # an error reply: the asker learns at once that the frame does not exist
+        image = self.sequence.frame(request.frame).left
+        self.images_served += 1
+        return ImageReply(robot=self.config.robot, time_s=request.time_s, frame=request.frame, image=image,
+                          image_format=request.image_format, quality=request.quality)
+
+    # -- the run ----------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Connect, run the pipeline over the sequence while publishing, wait for the server's
+        release, write the outputs. Returns the report (also ``out_dir/agent.json``)."""
+        from dslam.runtime.pipeline import CodeOutput, Pipeline, PipelineConfig, PoseOutput, SequenceSource, build_stages
+        from dslam.runtime.schedule import SchedulerConfig
+
+        config = self.config
+        stages = build_stages(encoder=config.encoder, pose_model=config.pose_model, place_model=config.place_model,
+                              backend=config.backend, precision=config.precision)
+        if stages.description.get("random_weights") and not config.allow_random_weights:
+            raise ValueError(f"robot {config.robot}: no trained weights for {stages.description['random_weights']} "
+                             "(ship them, pass --pose-model / --place-model, or --allow-random-weights for timing runs)")
+        period_s = 1.0 / config.fps
+        with Transport(config.transport) as transport:
+            self.transport = transport
+            transport.subscribe(KEYS.ack(config.robot), self._on_ack)
+            transport.subscribe(KEYS.map(config.robot), self._on_map)
+            transport.serve(KEYS.image(config.robot), self._serve_image)
+            if not transport.wait_for_subscribers(KEYS.odom(config.robot), timeout_s=config.server_wait_s):
+                raise ValueError(f"robot {config.robot}: no server subscribed to {KEYS.odom(config.robot)} within "
+                                 f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
+
+            def on_output(output) -> None:
+                if isinstance(output, PoseOutput):
+                    motion = np.eye(4) if output.cam_prev_from_cam is None else output.cam_prev_from_cam
+                    self._send(Odometry(robot=config.robot, seq=self._next_seq(), time_s=output.frame * period_s,
+                                        frame=output.frame, cam_prev_from_cam=motion))
+                elif isinstance(output, CodeOutput):
+                    self._send(PlaceCode(robot=config.robot, seq=self._next_seq(), time_s=output.frame * period_s,
+                                         frame=output.frame, code=output.code, encoding=config.code_encoding))
+
+            source = SequenceSource.open(config.sequence, frames=config.frames)
+            pipeline_config = PipelineConfig(
+                schedule=SchedulerConfig(frame_period_ms=1e3 * period_s, fixed_n=config.fixed_n),
+                realtime=config.realtime, buffer_outputs=False,
+            )
+            pipeline = Pipeline(source, stages, pipeline_config, on_output=on_output, cam0_from_left=source.cam0_from_left)
+            stop_heartbeats = threading.Event()
+            frame_box = [0]
+
+            def heartbeats() -> None:
+                while not stop_heartbeats.wait(config.heartbeat_s):
+                    for message in self.outbox.due(time.monotonic(), config.resend_after_s):
+                        transport.publish(message)
+                    transport.publish(Heartbeat(robot=config.robot, seq=0, time_s=time.time() % 1e6,
+                                                frame=frame_box[0], last_seq=self._seq))
+
+            beat = threading.Thread(target=heartbeats, name=f"agent-{config.robot}-heartbeat", daemon=True)
+            beat.start()
+            try:
+                report = pipeline.run()
+            finally:
+                stop_heartbeats.set()
+                beat.join()
+            frame_box[0] = report.frames - 1
+            released = self._finish(transport, report.frames - 1)
+            self.transport = None
+            traffic = transport.traffic
+            summary = self._report(report, released, traffic)
+        return summary
+
+    def _finish(self, transport: Transport, last_frame: int) -> bool:
+        """Send the finished heartbeat (again, with the unacknowledged messages, until the server
+        acknowledges it); True when the server released the robot in time."""
+        seq = self._next_seq()  # the finished heartbeat carries its own seq as last_seq: nothing follows it
+        final = Heartbeat(robot=self.config.robot, seq=seq, time_s=time.time() % 1e6, frame=last_frame,
+                          last_seq=seq, finished=True)
+        deadline = time.monotonic() + self.config.release_timeout_s
+        self._send(final)
+        with self._acked:
+            while self.acked_seq < final.seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    log.warning("robot %s: the server did not release it within %.0f s",
+                                self.config.robot, self.config.release_timeout_s)
+                    return False
+                if not self._acked.wait(timeout=min(remaining, self.config.resend_after_s)):
+                    for message in self.outbox.due(time.monotonic(), self.config.resend_after_s):
+                        transport.publish(message)
+        return True
+
+    def _report(self, report, released: bool, traffic) -> dict:
+        config = self.config
+        summary = {
+            "robot": config.robot,
+            "sequence": str(config.sequence),
+            "frames": report.frames,
+            "released": released,
+            "last_seq": self._seq,
+            "acked_seq": self.acked_seq,
+            "resent": self.outbox.resent,
+            "unacknowledged": len(self.outbox),
+            "images_served": self.images_served,
+            "anchored": bool(self.map_update is not None and self.map_update.anchored),
+            "map_version": None if self.map_update is None else self.map_update.version,
+            "pipeline": pipeline_figures(report),
+            "stages": report.stages,
+            "traffic": traffic.totals(),
+        }
+        if config.out_dir is not None:
+            from dslam.data.trajectory import write_kitti_poses
+
+            out = Path(config.out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            write_kitti_poses(out / "odometry.txt", report.world_from_cam)
+            np.save(out / "codes.npy", report.codes)
+            np.save(out / "codes.frames.npy", report.code_frames)
+            traffic.save(out / "traffic.json")
+            if self.map_update is not None:
+                (out / "map_update.json").write_text(json.dumps({
+                    "version": self.map_update.version, "anchored": self.map_update.anchored,
+                    "world_from_origin": self.map_update.world_from_origin.tolist()}, indent=1))
+            (out / "agent.json").write_text(json.dumps(summary, indent=1, default=str))
+        return summary

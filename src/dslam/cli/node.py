@@ -1,0 +1,140 @@
+"""`dslam server` and `dslam agent`: the two roles of the multi-robot system, one process each.
+
+``dslam server --listen tcp/127.0.0.1:PORT --out DIR [--expect-robots K]``
+    The map server (:mod:`dslam.server.node`): place-code index, loop candidates, images on
+    request, the pose CNN on each pair, the robust pose graph; writes the merged trajectories,
+    loops, traffic and a summary into DIR when every expected robot has finished (or on Ctrl-C).
+
+``dslam agent --robot ID --sequence DIR --connect tcp/127.0.0.1:PORT [--out DIR] [--serve ...]``
+    One robot (:mod:`dslam.agent`): the 4-thread pipeline over its camera, odometry every frame,
+    a place code every N frames, images when the server asks. ``--serve`` runs the server inside
+    this agent (a robot acting as the central agent): it listens on ``--listen`` as well.
+
+Zenoh runs with explicit endpoints only: multicast and gossip scouting are off.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+from pathlib import Path
+
+
+def _endpoint_list(values: list[str] | None) -> tuple[str, ...]:
+    return tuple(values or ())
+
+
+def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) -> None:
+    parser.add_argument("--listen", action="append", required=listen_required, metavar="ENDPOINT",
+                        help="Zenoh endpoint to accept robots on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--expect-robots", type=int, metavar="K",
+                        help="finish when K robots have finished (default: run until Ctrl-C)")
+    parser.add_argument("--pose-model", type=Path, help="pose-net file for the relative poses (default: the shipped weights)")
+    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="jpeg", help="image encoding asked of the robots (default jpeg)")
+    parser.add_argument("--image-quality", type=int, default=75, help="image quality asked of the robots, 1-100 (default 75)")
+    parser.add_argument("--timeout", type=float, help="give up after this many seconds and write what there is")
+
+
+def register(subparsers) -> None:
+    server = subparsers.add_parser("server", help="run the map server (merges the robots' trajectories)",
+                                   description="Run the map server: it finds where the robots' paths meet, "
+                                               "asks for the two images, estimates the relative pose with the pose "
+                                               "CNN and merges the trajectories in a robust pose graph.")
+    _add_server_options(server, listen_required=True)
+    server.add_argument("--connect", action="append", metavar="ENDPOINT", help="also connect to this endpoint (repeatable)")
+    server.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode (default peer)")
+    server.add_argument("--out", required=True, type=Path, help="output folder (merged trajectories, loops, traffic, summary)")
+    server.set_defaults(func=run_server)
+
+    agent = subparsers.add_parser("agent", help="run one robot (VO + place codes over Zenoh)",
+                                  description="Run one robot: the per-robot pipeline over a KITTI-layout sequence, "
+                                              "publishing odometry every frame and a place code every N frames, "
+                                              "serving images when the server asks.")
+    agent.add_argument("--robot", required=True, help="robot id ([a-z0-9_-], at most 32 characters)")
+    agent.add_argument("--sequence", required=True, type=Path, help="the robot's camera: a KITTI-layout sequence folder")
+    agent.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="server endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; required unless --serve)")
+    agent.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)")
+    agent.add_argument("--out", type=Path, help="write the robot's trajectory, codes, pipeline report and traffic here")
+    agent.add_argument("--fps", type=float, default=20.0, help="camera rate (default 20)")
+    agent.add_argument("--offline", action="store_true", help="run as fast as possible instead of at the camera rate")
+    agent.add_argument("--frames", type=int, help="frames to run (default: the whole sequence)")
+    agent.add_argument("--encoder", choices=("light_vgg", "vgg16_conv5"), default="light_vgg", help="place encoder (default light_vgg)")
+    agent.add_argument("--precision", choices=("int8", "fp32"), default="int8", help="CNN precision (default int8)")
+    agent.add_argument("--backend", choices=("onnxruntime", "torch"), default="onnxruntime",
+                       help="how the CNNs run (default onnxruntime; torch runs fp32 only)")
+    agent.add_argument("--place-model", type=Path, help="NetVLAD model file (default: the shipped one)")
+    agent.add_argument("--n", type=int, dest="fixed_n", help="fixed NetVLAD period N (default: chosen online, eqs. 2-4)")
+    agent.add_argument("--code", choices=("float16", "int8"), default="float16", help="place-code encoding on the wire (default float16)")
+    agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
+    agent.add_argument("--release-timeout", type=float, default=120.0,
+                       help="seconds to wait for the server's release after the last frame (default 120)")
+    agent.add_argument("--serve", action="store_true", help="also run the server in this process (a robot as the central agent)")
+    agent.add_argument("--server-out", type=Path, help="with --serve: the server's output folder (default OUT/server)")
+    _add_server_options(agent, listen_required=False)
+    agent.set_defaults(func=run_agent)
+
+
+def _server_node(args: argparse.Namespace, transport, out: Path):
+    from dslam.comm import ImageFormat
+    from dslam.server.node import ServerNode, ServerNodeConfig, pose_cnn_estimator
+
+    if not 1 <= args.image_quality <= 100:
+        raise ValueError(f"--image-quality must be in 1..100, got {args.image_quality}")
+    config = ServerNodeConfig(transport=transport, out_dir=out, expect_robots=args.expect_robots,
+                              image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
+                              image_quality=args.image_quality)
+    return ServerNode(config, pose_cnn_estimator(args.pose_model))
+
+
+def run_server(args: argparse.Namespace) -> int:
+    from dslam.comm.transport import TransportConfig
+
+    transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect))
+    node = _server_node(args, transport, args.out)
+    print(f"dslam server: listening on {', '.join(transport.listen)}; outputs in {args.out}", flush=True)
+    try:
+        summary = node.run(timeout_s=args.timeout)
+    except KeyboardInterrupt:
+        node.stop()
+        summary = node.write_outputs()
+    print(json.dumps({k: summary[k] for k in ("robots", "codes", "candidates", "inter_robot_loops_verified",
+                                              "inter_robot_loops_rejected", "joined")}, default=str))
+    return 0
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    from dslam.agent import Agent, AgentConfig
+    from dslam.comm import CodeEncoding
+    from dslam.comm.transport import TransportConfig
+
+    if not args.serve and not args.connect:
+        raise ValueError("--connect is required (the server's endpoint), unless --serve runs the server here")
+    if args.serve and not args.listen:
+        raise ValueError("--serve needs --listen (where the other robots connect)")
+    server_thread = node = None
+    if args.serve:
+        out = args.server_out or (args.out or Path("agent_out")) / "server"
+        server_transport = TransportConfig(mode="peer", listen=_endpoint_list(args.listen))
+        node = _server_node(args, server_transport, out)
+        server_thread = threading.Thread(target=node.run, kwargs={"timeout_s": args.timeout}, name="server", daemon=True)
+        server_thread.start()
+        connect = tuple(endpoint for endpoint in _endpoint_list(args.listen))
+    else:
+        connect = _endpoint_list(args.connect)
+    config = AgentConfig(
+        robot=args.robot, sequence=args.sequence, transport=TransportConfig(mode=args.mode, connect=connect),
+        fps=args.fps, realtime=not args.offline, frames=args.frames, encoder=args.encoder, backend=args.backend,
+        precision=args.precision, pose_model=args.pose_model, place_model=args.place_model,
+        allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
+        code_encoding=CodeEncoding.INT8 if args.code == "int8" else CodeEncoding.FLOAT16,
+        release_timeout_s=args.release_timeout, out_dir=args.out,
+    )
+    summary = Agent(config).run()
+    if server_thread is not None:
+        server_thread.join(timeout=args.release_timeout)
+    figures = summary["pipeline"]
+    print(json.dumps({"robot": summary["robot"], "frames": summary["frames"], "released": summary["released"],
+                      "N": figures["N"], "late_frames": figures["late_frames"], "images_served": summary["images_served"],
+                      "anchored": summary["anchored"]}))
+    return 0 if summary["released"] else 1
