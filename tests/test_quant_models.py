@@ -143,3 +143,12 @@ def test_calibration_frames_are_spread_over_sequences():
     assert pairs == [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
     with pytest.raises(ValueError, match="no frame pairs"):
         spread_frames([1], 10, pairs=True)
+
+
+def test_building_leaves_the_callers_generator_alone():
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    QuantPoseNet(POSE_CONFIG)
+    QuantEncoder(ENCODER)
+    assert torch.equal(torch.rand(3), expected)

@@ -46,7 +46,7 @@ import torch
 from brevitas.quant import Int32Bias
 from torch import nn
 
-from dslam.models.encoders import IMAGENET_MEAN, IMAGENET_STD, ConvEncoder, EncoderConfig
+from dslam.models.encoders import ConvEncoder, EncoderConfig
 from dslam.models.pose_net import INPUT_MEAN, PoseNet, PoseNetConfig, pose_vec_to_matrix
 from dslam.models.spec import TensorSpec
 from dslam.quant.plan import FixedPointPlan, TensorFixedPoint
@@ -209,6 +209,10 @@ class QuantPoseNet(_FixedPointModel):
             TensorSpec("image_pair", ("B", config.input_channels, config.height, config.width),
                        "frame 1 then frame 2 stacked on channels, floats in [0, 1]"),
         )
+        with torch.random.fork_rng(devices=[]):  # the layers' throwaway initialisation leaves the caller's RNG
+            self._build(config)
+
+    def _build(self, config: PoseNetConfig) -> None:
         shape = PoseNet(config)  # float layers give the shapes; its weights are not used
         self.input_quant = qnn.QuantIdentity(act_quant=FixedPointInt8Act, return_quant_tensor=True)
         points = [QuantPoint("input", "input_quant", "act_quant", FixedPointInt8Act, "encoder.0", "input")]
@@ -278,6 +282,10 @@ class QuantEncoder(_FixedPointModel):
         super().__init__()
         self.config = config
         self.input_specs = (TensorSpec("images", ("B", config.in_channels, "H", "W"), "RGB images, floats in [0, 1]"),)
+        with torch.random.fork_rng(devices=[]):  # the layers' throwaway initialisation leaves the caller's RNG
+            self._build(config)
+
+    def _build(self, config: EncoderConfig) -> None:
         shape = ConvEncoder(config)
         self.register_buffer("mean", shape.mean.clone(), persistent=False)
         self.register_buffer("std", shape.std.clone(), persistent=False)
