@@ -5,8 +5,8 @@ a code every 5 frames, 128-D synthetic codes from :mod:`dslam.server.synthetic`,
 routes overlap and the candidate logic sees real matches). The index is filled with
 ``--codes`` codes per robot through the full path (:meth:`CandidateDetector.add_code`), then
 ``--probe`` more codes per robot are timed one by one; the target is a median <= 10 ms with
-8 x 5,000 codes in the index. faiss runs on one thread. Wall time and the thread's CPU time are
-both reported: on a shared machine the wall time includes waiting for a core.
+8 x 5,000 codes in the index. faiss runs on one thread. Graph timings are reported as wall time
+and as the process's CPU time (on a shared machine the wall time includes waiting for a core).
 
 Pose graph: two robots on a 200 x 100 m loop with drifting odometry, ``--graph-frames`` frames
 each, keyframes every 5 frames, 20 true and 3 false inter-robot loops: one batch optimisation
@@ -48,17 +48,14 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
     detector = CandidateDetector(dim=128)
     fill_ms: list[float] = []
     probe_ms: list[float] = []
-    probe_cpu_ms: list[float] = []
     for row in range(codes + probe):
         for robot, stream in enumerate(streams):
-            tick, tick_cpu = time.perf_counter(), time.thread_time()
+            # perf_counter only: it needs no system call (a CPU-time clock does, and on a loaded
+            # machine a niced process can lose the core at any system call).
+            tick = time.perf_counter()
             detector.add_code(f"R{robot}", row * CODE_EVERY, stream[row])
             elapsed = (time.perf_counter() - tick) * 1e3
-            if row < codes:
-                fill_ms.append(elapsed)
-            else:
-                probe_ms.append(elapsed)
-                probe_cpu_ms.append((time.thread_time() - tick_cpu) * 1e3)
+            (fill_ms if row < codes else probe_ms).append(elapsed)
     stats = detector.stats
     return {
         "robots": robots,
@@ -68,8 +65,6 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
         "per_code_ms_median": statistics.median(probe_ms),
         "per_code_ms_p90": float(np.percentile(probe_ms, 90)),
         "per_code_ms_max": max(probe_ms),
-        "per_code_cpu_ms_median": statistics.median(probe_cpu_ms),
-        "per_code_cpu_ms_p90": float(np.percentile(probe_cpu_ms, 90)),
         "fill_per_code_ms_median": statistics.median(fill_ms),
         "matches": stats.matches,
         "matches_without_support": stats.unsupported,
@@ -135,8 +130,6 @@ def main() -> None:
     print(f"per incoming code, {codes['robots']} robots x {codes['codes_per_robot_in_index']} codes in the index "
           f"({codes['probe_codes']} codes timed): median {codes['per_code_ms_median']:.2f} ms, "
           f"p90 {codes['per_code_ms_p90']:.2f} ms, max {codes['per_code_ms_max']:.2f} ms (target <= 10 ms median)")
-    print(f"  CPU time of this thread per code: median {codes['per_code_cpu_ms_median']:.2f} ms, p90 {codes['per_code_cpu_ms_p90']:.2f} ms "
-          "(the wall figure includes waiting for the CPU on a loaded machine)")
     print(f"  while filling: median {codes['fill_per_code_ms_median']:.2f} ms; matches {codes['matches']}, "
           f"unsupported {codes['matches_without_support']}, candidates {codes['candidates']}, duplicates suppressed {codes['suppressed_duplicates']}")
     print(f"pose graph, {graph['nodes']} nodes, {graph['loops_true']} true + {graph['loops_false']} false loops: "

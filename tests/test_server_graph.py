@@ -101,6 +101,23 @@ def test_a_robot_joins_at_its_first_inter_robot_loop(scene):
     assert waiting.loop_in_graph.tolist() == [True, False]
 
 
+def test_a_robot_can_join_through_another_that_joined_later_in_the_list():
+    rng = np.random.default_rng(11)
+    route = polyline_route(SQUARE)[:-1]
+    truth = {"R0": route, "R1": np.roll(route, -300, axis=0), "R2": np.roll(route, -150, axis=0)}
+    odometry = {name: drifting_odometry(poses, rng) for name, poses in truth.items()}
+
+    def loop(robot_a, frame_a, robot_b, frame_b):
+        return LoopConstraint(robot_a, frame_a, robot_b, frame_b, relative_se3(truth[robot_a][frame_a], truth[robot_b][frame_b]))
+
+    # R1 only meets R2, and R2 only meets R0: R1 joins through R2, listed after it.
+    loops = [loop("R2", f, "R1", (f + 450) % 600) for f in range(0, 600, 40)]
+    loops += [loop("R0", (f + 150) % 600, "R2", f) for f in range(0, 600, 40)]
+    result = optimise_pose_graph(odometry, loops, keyframes={name: np.arange(0, 600, 5) for name in truth})
+    assert set(result.joined) == {"R0", "R1", "R2"} and result.joined[0] == "R0"
+    assert _merged_ate(result, truth) < 0.5 * min(ate(truth[n], odometry[n]).rmse_m for n in truth)
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="no trajectories"):
         optimise_pose_graph({}, [])

@@ -152,7 +152,8 @@ def _noise(sigma_rotation_rad: float, sigma_translation_m: float):
 def _join_order(
     anchor: RobotId, robots: Sequence[RobotId], loops: Sequence[LoopConstraint], usable: np.ndarray
 ) -> dict[RobotId, int | None]:
-    """Robots reachable from the anchor through usable inter-robot loops -> the loop that joined them."""
+    """Robots reachable from the anchor through usable inter-robot loops -> the loop that joined them
+    (None for the anchor), in the order they joined."""
     joined: dict[RobotId, int | None] = {anchor: None}
     changed = True
     while changed:  # breadth-first in loop order; a handful of robots, a few hundred loops
@@ -164,7 +165,7 @@ def _join_order(
             if a_in != b_in:
                 joined[loop.robot_b if a_in else loop.robot_a] = number
                 changed = True
-    return {robot: joined[robot] for robot in robots if robot in joined}
+    return joined  # in joining order: each robot after the one it joined through
 
 
 def _keyframes(count: int, given: np.ndarray | None, loop_frames: list[int]) -> np.ndarray:
