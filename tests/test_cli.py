@@ -7,16 +7,25 @@ from dslam.cli import COMMAND_MODULES, build_parser, main
 from dslam.cli._args import frame_range, image_size
 
 
+def _command_names() -> list[str]:
+    parser = build_parser()
+    return list(next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices)
+
+
+COMMANDS = _command_names()
+
+
 def test_help_lists_every_subcommand(capsys):
     with pytest.raises(SystemExit) as info:
         main(["--help"])
     assert info.value.code == 0
     text = capsys.readouterr().out
-    for name in COMMAND_MODULES:
+    assert len(COMMANDS) >= len(COMMAND_MODULES)  # every module registers at least one command
+    for name in COMMANDS:
         assert name in text
 
 
-@pytest.mark.parametrize("name", COMMAND_MODULES)
+@pytest.mark.parametrize("name", COMMANDS)
 def test_every_subcommand_has_help_for_every_option(name, capsys):
     with pytest.raises(SystemExit) as info:
         main([name, "--help"])

@@ -35,8 +35,12 @@ def register(subparsers) -> None:
     run.add_argument(
         "--model",
         type=Path,
-        help="pose-net file for --method cnn: a training checkpoint or posenet.pt (default: the shipped weights)",
+        help="pose net for --method cnn: a .pt file (training checkpoint or posenet.pt, run in torch, fp32) or an "
+             ".onnx file (ONNX Runtime, int8 or fp32 as exported); default: the shipped ONNX model of --precision",
     )
+    run.add_argument("--precision", choices=("int8", "fp32"),
+                     help="with the shipped model: int8 (default) or fp32, both through ONNX Runtime; "
+                          "with a .pt --model: fp32 only (torch)")
     run.add_argument("--camera", choices=("auto", "color", "gray"), default="auto", help="which stereo pair to read (default auto: colour if present)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
@@ -60,14 +64,27 @@ def run_vo(args: argparse.Namespace) -> int:
         from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
 
         torch.set_num_threads(args.threads)
-        net = load_pose_net(args.model)
-        sequence = open_sequence_for(net, args.sequence, camera=args.camera)
-        result = run_cnn_vo(sequence, net, max_frames=args.max_frames)
-        poses, times_ms, model = result.world_from_cam, result.pair_time_ms, str(args.model or "shipped")
-        timing = "pose net per frame pair"
+        if args.model is not None and args.model.suffix == ".pt":
+            if args.precision == "int8":
+                raise ValueError(f"{args.model}: a .pt pose net runs in float (torch); for int8 pass an .onnx file made by "
+                                 "'dslam quantize vo', or leave --model out to use the shipped int8 model")
+            net = load_pose_net(args.model)
+            sequence = open_sequence_for(net, args.sequence, camera=args.camera)
+            result = run_cnn_vo(sequence, net, max_frames=args.max_frames)
+            model, timing = str(args.model), "pose net per frame pair (torch, fp32)"
+        else:
+            from dslam.runtime.models import load_pose_runner
+            from dslam.vo.cnn import run_runner_vo
+
+            precision = args.precision or "int8"
+            runner = load_pose_runner(precision, args.model, threads=args.threads)
+            sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
+            result = run_runner_vo(sequence, runner, max_frames=args.max_frames)
+            model, timing = runner.source, f"pose net per frame pair (ONNX Runtime, {runner.precision})"
+        poses, times_ms = result.world_from_cam, result.pair_time_ms
     else:
-        if args.model is not None:
-            raise ValueError("--model applies to --method cnn only")
+        if args.model is not None or args.precision is not None:
+            raise ValueError("--model and --precision apply to --method cnn only")
         from dslam.vo.classical import run_classical_vo
 
         sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)

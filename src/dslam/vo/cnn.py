@@ -38,6 +38,7 @@ __all__ = [
     "pose_between",
     "pose_config_from_dict",
     "run_cnn_vo",
+    "run_runner_vo",
 ]
 
 #: Where the shipped pose-net weights are looked for, and their JSON card.
@@ -182,6 +183,40 @@ def run_cnn_vo(
                 pair_time_ms[start:stop] = elapsed_ms / (stop - start)
     finally:
         pose_net.train(was_training)
+    left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
+    for index, motion in enumerate(motions):
+        left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
+    cam0_from_left = sequence.cam0_from_left
+    world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
+    return CnnVOResult(world_from_cam0, motions, pair_time_ms)
+
+
+def run_runner_vo(
+    sequence: KittiSequence,
+    runner,
+    max_frames: int | None = None,
+) -> CnnVOResult:
+    """:func:`run_cnn_vo` with the pose net in ONNX Runtime: ``runner(img_t, img_t1) -> (6,)``
+    ``cam_t_from_cam_{t+1}`` (a :class:`dslam.runtime.models.PoseRunner`, int8 or fp32), one pair
+    at a time as on the robot. ``sequence`` must deliver images at the runner's input size."""
+    from dslam.geometry import se3_from_vec6
+
+    width, height = runner.input_size
+    if sequence.size != (width, height):
+        raise ValueError(f"{sequence.path}: opened at size {sequence.size}, {runner.source} takes {width}x{height}")
+    count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
+    if count < 1:
+        raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+    motions = np.zeros((max(count - 1, 0), 4, 4))
+    pair_time_ms = np.zeros(max(count - 1, 0))
+    previous = sequence.frame(0).left
+    for index in range(1, count):
+        current = sequence.frame(index).left
+        tick = time.perf_counter()
+        pose_vec = runner(previous, current)
+        pair_time_ms[index - 1] = (time.perf_counter() - tick) * 1e3
+        motions[index - 1] = se3_from_vec6(np.asarray(pose_vec, dtype=float))
+        previous = current
     left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
     for index, motion in enumerate(motions):
         left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
