@@ -112,3 +112,19 @@ def test_cli_describe_without_a_model_says_what_to_do(sequence, tmp_path, capsys
     assert main(["place", "describe", "--sequence", str(sequence), "--out", str(tmp_path / "D.npy")]) == 2
     err = capsys.readouterr().err
     assert "--model" in err and "none.pt" in err
+
+
+def test_cli_describe_precisions_agree(sequence, recognizer, tmp_path):
+    """torch (float) and the encoder's fp32 ONNX file through ONNX Runtime give the same codes."""
+    from dslam.quant.export import export_fp32_onnx
+
+    model = recognizer.save(tmp_path / "netvlad.pt")
+    onnx_file = export_fp32_onnx(recognizer.encoder, torch.zeros(1, 3, HEIGHT, WIDTH), tmp_path / "encoder.fp32.onnx")
+    torch_out, onnx_out = tmp_path / "torch.npy", tmp_path / "onnx.npy"
+    assert main(["place", "describe", "--sequence", str(sequence), "--out", str(torch_out), "--model", str(model),
+                 "--precision", "torch", "--no-progress"]) == 0
+    assert main(["place", "describe", "--sequence", str(sequence), "--out", str(onnx_out), "--model", str(model),
+                 "--precision", "fp32", "--onnx", str(onnx_file), "--no-progress"]) == 0
+    assert np.allclose(np.load(torch_out), np.load(onnx_out), atol=1e-4)
+    assert main(["place", "describe", "--sequence", str(sequence), "--out", str(onnx_out), "--model", str(model),
+                 "--precision", "int8", "--onnx", str(tmp_path / "missing.onnx"), "--no-progress"]) == 2

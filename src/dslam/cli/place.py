@@ -23,6 +23,11 @@ def register(subparsers) -> None:
         "--model", type=Path, default=None,
         help="a NetVLAD recogniser (.pt) or a bag-of-words vocabulary (.npz); default: the shipped NetVLAD model",
     )
+    describe.add_argument("--precision", choices=("int8", "fp32", "torch"), default="int8",
+                          help="NetVLAD encoder: int8 (default) or fp32 through ONNX Runtime (the ONNX file of --onnx, "
+                               "else the shipped one of the model's encoder), or torch (float, no ONNX file needed); "
+                               "VLAD + PCA run in float on the host either way")
+    describe.add_argument("--onnx", type=Path, help="ONNX file of the NetVLAD encoder (default: the shipped one)")
     describe.add_argument("--batch", type=int, default=8, help="images per forward pass (default: 8)")
     describe.add_argument("--camera", choices=("auto", "color", "gray"), default="auto",
                           help="which stereo pair's left images to read (default: colour when present)")
@@ -57,11 +62,27 @@ def _describe(args: argparse.Namespace) -> int:
                 "recogniser (.pt) or a bag-of-words vocabulary made with `dslam place vocabulary` (.npz)"
             )
         model = SHIPPED_PLACE_MODEL
-    out = describe_sequence_to_file(
-        args.sequence, model, args.out, every=args.every, batch=args.batch, camera=args.camera,
-        progress=not args.no_progress,
-    )
-    print(f"wrote {out} and {out.with_suffix('.frames.npy').name} (model {model})")
+    if Path(model).suffix == ".npz" or args.precision == "torch":
+        if args.onnx is not None:
+            raise ValueError("--onnx goes with --precision int8 or fp32 and a NetVLAD model")
+        describer, how = model, "float, torch" if Path(model).suffix != ".npz" else "bag of words"
+    else:
+        from dslam.runtime.models import load_place_describer
+
+        describer = load_place_describer(args.precision, model=model, onnx_path=args.onnx)
+        how = f"encoder {describer.runner.source} ({args.precision}, ONNX Runtime), VLAD + PCA float"
+    if isinstance(describer, Path):
+        out = describe_sequence_to_file(
+            args.sequence, describer, args.out, every=args.every, batch=args.batch, camera=args.camera,
+            progress=not args.no_progress,
+        )
+    else:
+        from dslam.place.describe import describe_sequence, save_descriptors
+
+        codes, frames = describe_sequence(args.sequence, describer, every=args.every, batch=args.batch,
+                                          camera=args.camera, progress=not args.no_progress)
+        out = save_descriptors(args.out, codes, frames)
+    print(f"wrote {out} and {out.with_suffix('.frames.npy').name} (model {model}; {how})")
     return 0
 
 
