@@ -1,40 +1,74 @@
-"""The demo: the main job on the embedded simulator, end to end, in one call.
+"""The demo: the multi-robot system end to end on the embedded simulator, in one call.
 
-Stages (each returns what it wrote, and the scene is reused when it was rendered with the same
-settings):
+Stages (:func:`run_demo`):
 
-1. **Scene**: several robots' stereo sequences in KITTI layout, rendered by :mod:`dslam.sim`,
-   by default on procedural street-grid routes whose paths overlap; with ``route`` a KITTI
-   poses file whose route is split between the robots (as the paper splits KITTI 00).
-2. **Odometry** per robot, from its own camera. Until the CNN odometry ships, this is the
-   classical feature-based baseline (:mod:`dslam.vo.classical`, scale from stereo
-   triangulation), stated as such in the report.
-3. **Evaluation** per robot against the simulator's exact ground truth: ATE (SE(3)-aligned),
-   RPE per frame, and the KITTI odometry metric when a robot drives at least 100 m.
-4. **Figures and report**: the robots' trajectories in the common world frame (each estimate
-   anchored at its robot's true start, since no merging happens yet), per-length errors, a
-   rendered stereo pair with its depth, ``metrics.json`` and ``report.html``.
+1. **Scene** (:func:`render_scene`): the robots' stereo sequences in KITTI layout, rendered by
+   :mod:`dslam.sim`; by default procedural street-grid routes whose paths overlap, with
+   ``route`` a KITTI poses file split between the robots (as the paper splits KITTI 00). A scene
+   rendered with the same settings is reused.
+2. **Processes** (:func:`run_processes`): the map server and one agent per robot, each a separate
+   OS process (``python -m dslam server`` / ``agent``) on a free loopback port, with their logs in
+   ``out_dir/logs/``. While they run, a read-only Zenoh client of the server counts each robot's
+   odometry messages for the progress bars (the documented keys, as any logger would). When a
+   process fails, times out, or the demo is interrupted (Ctrl-C, SIGTERM, SIGHUP), every process
+   still running is stopped (SIGTERM to its process group, SIGKILL after a grace period) and the
+   failure is reported with the tail of its log (:class:`DemoProcessError`).
+3. **Evaluation** (:mod:`dslam.eval.report`) on the files the processes wrote: per-robot raw VO
+   ATE, merged-map ATE under one alignment, loops against the ground truth, traffic, bytes per
+   loop against Cieslewski et al., Table I.
+4. **Figures and report**: fig. 9 (merged map), fig. 10 (traffic), each robot's raw VO, a stereo
+   pair of the scene, ``metrics.json`` and ``report.html``.
+
+Layout of ``out_dir``: ``scene/`` (robot_K sequences), ``models/`` (the random pose net when no
+trained one ships), ``server/`` and ``agents/rK/`` (the processes' outputs), ``logs/``, then the
+report, its figures and ``metrics.json``.
 """
 from __future__ import annotations
 
-import html
 import json
+import os
+import signal
+import subprocess
+import sys
+import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
+__all__ = [
+    "DemoConfig",
+    "DemoProcessError",
+    "ManagedProcess",
+    "ProcessGroup",
+    "ProcessRun",
+    "WeightsChoice",
+    "choose_weights",
+    "render_scene",
+    "run_demo",
+    "run_processes",
+]
 
-__all__ = ["DemoConfig", "run_demo"]
+#: The line ``dslam server`` prints once its subscriptions are declared (see :mod:`dslam.cli.node`).
+SERVER_READY_LINE = "dslam server: listening on"
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     """Settings of one demo run.
 
-    ``frames_per_robot`` of ``None`` takes the preset of ``quick`` (120 frames) or of the full
-    demo (600 frames). ``route`` is a KITTI poses file to split among the robots instead of the
-    procedural grid. ``threads`` is the renderer's thread count (``None``: all cores).
+    Scene: ``frames_per_robot`` of ``None`` takes the preset of ``quick`` (120 frames) or of the
+    full demo (600 frames); ``overlap`` is the fraction of each grid path shared with another
+    robot; ``route`` a KITTI poses file to split among the robots instead of the grid, ``frames``
+    its ``(first, stop)`` range; ``size`` the rendered image size (the agents resize to 608x160);
+    ``threads`` the renderer's thread count (``None``: all cores).
+
+    Processes: ``fps`` the agents' camera rate, ``realtime`` pace the camera at it (False: as
+    fast as possible); ``backend`` / ``precision`` how the agents run their CNNs;
+    ``allow_random_weights`` run with random networks when no trained weights ship (the
+    numbers then only test the plumbing); ``fixed_n`` a fixed NetVLAD period for every agent
+    (``None``: each chooses N online, eqs. 2-4); ``image_format`` / ``image_quality`` what the server
+    asks for; ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
     """
 
     out_dir: Path
@@ -47,13 +81,50 @@ class DemoConfig:
     size: tuple[int, int] = (608, 160)
     seed: int = 7
     threads: int | None = None
+    fps: float = 20.0
+    realtime: bool = True
+    backend: str = "onnxruntime"
+    precision: str = "int8"
+    allow_random_weights: bool = False
+    fixed_n: int | None = None
+    image_format: str = "jpeg"
+    image_quality: int = 75
+    timeout_s: float | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.robots < 1:
+            raise ValueError(f"DemoConfig.robots must be at least 1, got {self.robots}")
+        if not self.fps > 0:
+            raise ValueError(f"DemoConfig.fps must be positive, got {self.fps}")
+        if self.backend not in ("onnxruntime", "torch"):
+            raise ValueError(f"DemoConfig.backend must be 'onnxruntime' or 'torch', got {self.backend!r}")
+        if self.precision not in ("int8", "fp32"):
+            raise ValueError(f"DemoConfig.precision must be 'int8' or 'fp32', got {self.precision!r}")
+        if self.backend == "torch" and self.precision != "fp32":
+            raise ValueError("the torch backend runs fp32 only: use --precision fp32 (int8 runs on onnxruntime)")
+        if self.fixed_n is not None and self.fixed_n < 1:
+            raise ValueError(f"DemoConfig.fixed_n must be at least 1, got {self.fixed_n}")
+        if self.image_format not in ("jpeg", "webp") or not 1 <= self.image_quality <= 100:
+            raise ValueError(f"DemoConfig: image format {self.image_format!r} quality {self.image_quality} "
+                             "(expected jpeg or webp, quality 1..100)")
 
     @property
     def n_frames(self) -> int:
         if self.frames_per_robot is not None:
             return self.frames_per_robot
         return 120 if self.quick else 600
+
+    @property
+    def robot_ids(self) -> list[str]:
+        """The robots' ids on the wire: ``r0``, ``r1``, ... (robot k drives ``scene/robot_k``)."""
+        return [f"r{k}" for k in range(self.robots)]
+
+    def process_timeout_s(self, frames_per_robot: int) -> float:
+        """The limit on the processes: ``timeout_s``, else 5 minutes plus ten times the camera time."""
+        if self.timeout_s is not None:
+            return float(self.timeout_s)
+        return 300.0 + 10.0 * frames_per_robot / self.fps
 
     def scene_key(self) -> dict:
         """The settings that decide the rendered scene (a scene with the same key is reused)."""
@@ -68,12 +139,8 @@ class DemoConfig:
         }
 
 
-@dataclass
-class _Timer:
-    stages_s: dict[str, float] = field(default_factory=dict)
-
-    def record(self, name: str, start: float) -> None:
-        self.stages_s[name] = round(time.perf_counter() - start, 3)
+# ------------------------------------------------------------------------------------------
+# Scene
 
 
 def render_scene(config: DemoConfig) -> list[Path]:
@@ -106,139 +173,463 @@ def render_scene(config: DemoConfig) -> list[Path]:
     return folders
 
 
-@dataclass(frozen=True, eq=False)
-class RobotResult:
-    """One robot's odometry and its errors; poses are in the robot's own frame (first = identity)."""
-
-    robot: int
-    folder: Path
-    gt_poses: np.ndarray
-    est_poses: np.ndarray
-    world_from_origin: np.ndarray
-    step_time_ms: np.ndarray
-    metrics: dict
+# ------------------------------------------------------------------------------------------
+# Weights
 
 
-def run_odometry(folder: Path, robot: int, progress: bool = True) -> RobotResult:
-    """Classical VO on one robot's sequence, evaluated against its ground truth."""
-    from dslam.data.kitti import KittiSequence
-    from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error
-    from dslam.eval.trajectory import ate, rpe
-    from dslam.vo.classical import run_classical_vo
+@dataclass(frozen=True)
+class WeightsChoice:
+    """Which networks the processes run: ``pose_model`` the pose-net file handed to the server
+    and the agents (``None``: the shipped one), ``random`` the parts without trained weights."""
 
-    sequence = KittiSequence.open(folder, load_right=True)
-    if sequence.poses is None:
-        raise ValueError(f"{folder}: the demo needs the ground-truth poses.txt the simulator writes")
-    result = run_classical_vo(sequence, progress=progress)
-    gt = sequence.poses
-    path_m = float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
-    metrics: dict = {
-        "method": "classical ORB VO, scale from stereo triangulation",
-        "frames": len(sequence),
-        "path_length_m": path_m,
-        "ate_m": ate(gt, result.world_from_cam, "se3").rmse_m,
-        "rpe": rpe(gt, result.world_from_cam, 1, "frames", "se3").to_dict(),
-        "vo_ms_per_frame_median": float(np.median(result.step_time_ms[1:])),
-        "vo_failures": result.n_failures,
-    }
-    try:
-        kitti = kitti_odometry_error(gt, result.world_from_cam)
-        metrics["kitti"] = kitti.to_dict()
-    except NoSegmentsError as err:
-        metrics["kitti"] = None
-        metrics["kitti_note"] = str(err)
-    world_from_origin = sequence.world_from_origin if sequence.world_from_origin is not None else np.eye(4)
-    return RobotResult(robot, folder, gt, result.world_from_cam, world_from_origin, result.step_time_ms, metrics)
+    pose_model: Path | None
+    random: tuple[str, ...]
+
+    def to_dict(self) -> dict:
+        return {"pose_model": "shipped" if self.pose_model is None else str(self.pose_model),
+                "random_weights": list(self.random)}
 
 
-def _write_figures(out: Path, folders: list[Path], results: list[RobotResult]) -> dict[str, str]:
-    from dslam.data.kitti import KittiSequence
-    from dslam.eval.plots import save_per_length_figure, save_trajectory_figure, save_stereo_figure
-    from dslam.eval.odometry import kitti_odometry_error
+def choose_weights(out_dir: Path, allow_random_weights: bool, seed: int = 0) -> WeightsChoice:
+    """The shipped weights, or (with ``allow_random_weights``) random ones for the missing parts.
 
-    figures = {}
-    estimates = {f"robot {r.robot} VO": r.world_from_origin @ r.est_poses for r in results}
-    ground_truth = {f"robot {r.robot} ground truth": r.world_from_origin @ r.gt_poses for r in results}
-    figures["trajectories"] = save_trajectory_figure(
-        out / "trajectories.png", estimates, ground_truth,
-        title="Robots in the common world frame (each VO anchored at its true start)",
-    ).name
-    with_kitti = {f"robot {r.robot}": kitti_odometry_error(r.gt_poses, r.est_poses) for r in results if r.metrics["kitti"]}
-    if with_kitti:
-        figures["per_length"] = save_per_length_figure(out / "per_length_errors.png", with_kitti).name
-    sequence = KittiSequence.open(folders[0], load_right=True, load_depth=True)
-    frame = sequence.frame(len(sequence) // 2)
-    figures["stereo"] = save_stereo_figure(out / "stereo_pair.png", frame.left, frame.right, frame.depth_m).name
-    return figures
+    The server and the agents must run the same pose net, so a random one is written once to
+    ``out_dir/models/random_pose.pt`` (seeded) and handed to all of them. Raises ``ValueError``
+    naming the missing weights otherwise.
+    """
+    from dslam.place.describe import SHIPPED_PLACE_MODEL
+    from dslam.vo.cnn import SHIPPED_WEIGHTS
+
+    missing = tuple(name for name, path in (("pose_net", SHIPPED_WEIGHTS), ("place_recognizer", SHIPPED_PLACE_MODEL))
+                    if not path.is_file())
+    if not missing:
+        return WeightsChoice(None, ())
+    if not allow_random_weights:
+        raise ValueError(
+            f"no trained weights ship for {', '.join(missing)} (expected {SHIPPED_WEIGHTS.parent}/): pass "
+            "--allow-random-weights to run the demo with random networks (it then tests the system's plumbing "
+            "and timing; its poses and loops mean nothing)")
+    pose_model = None
+    if "pose_net" in missing:
+        import torch
+
+        from dslam.models import PoseNet, PoseNetConfig
+
+        pose_model = Path(out_dir) / "models" / "random_pose.pt"
+        pose_model.parent.mkdir(parents=True, exist_ok=True)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = PoseNet(PoseNetConfig())
+        torch.save({"pose_net": net.state_dict(), "pose_config": asdict(PoseNetConfig())}, pose_model)
+    return WeightsChoice(pose_model, missing)
 
 
-def _report_html(metrics: dict, figures: dict[str, str]) -> str:
-    rows = []
-    for robot in metrics["robots"]:
-        kitti = robot["kitti"]
-        t_err = f"{kitti['t_err_pct']:.2f}" if kitti else "n/a (< 100 m)"
-        r_err = f"{kitti['r_err_deg_per_100m']:.2f}" if kitti else "n/a"
-        rows.append(
-            f"<tr><td>{robot['robot']}</td><td>{robot['frames']}</td><td>{robot['path_length_m']:.0f}</td>"
-            f"<td>{robot['ate_m']:.2f}</td><td>{t_err}</td><td>{r_err}</td>"
-            f"<td>{robot['vo_ms_per_frame_median']:.1f}</td><td>{robot['vo_failures']}</td></tr>"
-        )
-    images = "".join(
-        f'<figure><img src="{html.escape(name)}" alt="{html.escape(key)}"><figcaption>{html.escape(key)}</figcaption></figure>'
-        for key, name in figures.items()
-    )
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>dslam demo</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}}
-table{{border-collapse:collapse}}td,th{{border:1px solid #bbb;padding:4px 8px;text-align:right}}
-img{{max-width:100%}}figure{{margin:1.5em 0}}code{{background:#eee;padding:1px 4px}}</style></head>
-<body><h1>dslam demo</h1>
-<p>Scene: {html.escape(metrics['scene']['route'])} route, {metrics['scene']['robots']} robots,
-{metrics['scene']['size'][0]}x{metrics['scene']['size'][1]} images, seed {metrics['scene']['seed']}.
-Odometry: {html.escape(metrics['odometry_method'])}. Total time {metrics['time_s']['total']:.0f} s.</p>
-<table><tr><th>robot</th><th>frames</th><th>path [m]</th><th>ATE [m] (SE(3))</th><th>t_err [%]</th>
-<th>r_err [deg/100 m]</th><th>VO [ms/frame]</th><th>VO fallbacks</th></tr>{''.join(rows)}</table>
-{images}
-<p>All numbers are in <code>metrics.json</code>; each figure has its data in a JSON file of the same name.</p>
-</body></html>
-"""
+# ------------------------------------------------------------------------------------------
+# Processes
+
+
+class DemoProcessError(RuntimeError):
+    """A process of the demo failed or timed out; the message names it and quotes its log."""
+
+
+@dataclass(eq=False)
+class ManagedProcess:
+    """One child process: its name (``server``, ``agent r0``), command, log file and handle."""
+
+    name: str
+    args: list[str]
+    log_path: Path
+    popen: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def tail(self, lines: int = 25) -> str:
+        """The last ``lines`` lines of its log (progress-bar carriage returns folded)."""
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return "(no log)"
+        rows = [row.rsplit("\r", 1)[-1] for row in text.splitlines()]
+        return "\n".join(rows[-lines:]) or "(empty log)"
+
+    def describe_failure(self, what: str) -> str:
+        return f"{self.name} {what}; last lines of {self.log_path}:\n{self.tail()}"
+
+
+class ProcessGroup:
+    """Child processes started together and stopped together (a context manager).
+
+    Each child runs in its own session (so a Ctrl-C in the terminal reaches only this process,
+    which then stops the children in order) and writes stdout and stderr to its log file.
+    :meth:`stop_all` sends SIGTERM to each child's process group, waits ``grace_s`` seconds and
+    sends SIGKILL to what is left; leaving the ``with`` block calls it.
+    """
+
+    def __init__(self, env: dict[str, str] | None = None, grace_s: float = 5.0) -> None:
+        self.env = dict(os.environ if env is None else env)
+        self.grace_s = grace_s
+        self.processes: list[ManagedProcess] = []
+
+    def start(self, name: str, args: Sequence[str], log_path: Path) -> ManagedProcess:
+        log_path = Path(log_path)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with log_path.open("wb") as log:
+            popen = subprocess.Popen(list(args), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     env=self.env, start_new_session=True)
+        process = ManagedProcess(name, list(args), log_path, popen)
+        self.processes.append(process)
+        return process
+
+    def running(self) -> list[ManagedProcess]:
+        return [p for p in self.processes if p.popen.poll() is None]
+
+    def stop(self, process: ManagedProcess) -> None:
+        self._signal(process, signal.SIGTERM)
+        try:
+            process.popen.wait(timeout=self.grace_s)
+        except subprocess.TimeoutExpired:
+            self._signal(process, signal.SIGKILL)
+            process.popen.wait()
+
+    def stop_all(self) -> None:
+        """Stop every child still running (SIGTERM, then SIGKILL after ``grace_s``) and reap all."""
+        alive = self.running()
+        for process in alive:
+            self._signal(process, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        for process in alive:
+            try:
+                process.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._signal(process, signal.SIGKILL)
+                process.popen.wait()
+        for process in self.processes:
+            process.popen.poll()
+
+    @staticmethod
+    def _signal(process: ManagedProcess, signum: int) -> None:
+        try:
+            os.killpg(process.pid, signum)  # the child leads its own session and process group
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def __enter__(self) -> "ProcessGroup":
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop_all()
+
+
+class _Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP arrived: handled like Ctrl-C."""
+
+
+class _InterruptSignals:
+    """While active (main thread only), SIGTERM and SIGHUP raise :class:`_Interrupted`."""
+
+    SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
+
+    def __enter__(self) -> "_InterruptSignals":
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._raise)
+        return self
+
+    @staticmethod
+    def _raise(signum, _frame) -> None:
+        raise _Interrupted(f"signal {signal.Signals(signum).name}")
+
+    def __exit__(self, *_exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+
+class _ProgressMonitor:
+    """Frames per robot, counted from the odometry on the documented keys by a read-only Zenoh
+    client of the server (it publishes nothing), and which robots have received a map update."""
+
+    def __init__(self, endpoint: str, robots: Sequence[str]) -> None:
+        from dslam.comm import KEYS, Channel
+        from dslam.comm.transport import Transport, TransportConfig
+
+        self.frames = {robot: 0 for robot in robots}
+        self.in_map: set[str] = set()
+        self._lock = threading.Lock()
+        self.transport = Transport(TransportConfig(mode="client", connect=(endpoint,)))
+        self.transport.subscribe(KEYS.all_robots(Channel.ODOM), self._on_odometry)
+        self.transport.subscribe(KEYS.all_robots(Channel.MAP), self._on_map)
+
+    def _on_odometry(self, message, key: str) -> None:
+        with self._lock:
+            self.frames[message.robot] = max(self.frames.get(message.robot, 0), int(message.frame) + 1)
+
+    def _on_map(self, message, key: str) -> None:
+        with self._lock:
+            self.in_map.add(message.robot)
+
+    def snapshot(self) -> tuple[dict[str, int], set[str]]:
+        with self._lock:
+            return dict(self.frames), set(self.in_map)
+
+    def close(self) -> None:
+        self.transport.close()
+
+
+class _ProgressBars:
+    """One tqdm bar per robot (frames done), or one spinner with the elapsed time when no counts come."""
+
+    def __init__(self, robots: Sequence[str], frames: int, counted: bool, enabled: bool) -> None:
+        self.bars = {}
+        self.spinner = None
+        if not enabled:
+            return
+        from tqdm import tqdm
+
+        if counted:
+            self.bars = {robot: tqdm(total=frames, desc=f"robot {robot}", unit="frame", position=k, leave=True)
+                         for k, robot in enumerate(robots)}
+        else:
+            self.spinner = tqdm(desc="server + agents running", bar_format="{desc}: {elapsed}")
+
+    def update(self, frames: dict[str, int], in_map: set[str]) -> None:
+        for robot, bar in self.bars.items():
+            done = min(frames.get(robot, 0), bar.total)
+            if done != bar.n:
+                bar.update(done - bar.n)
+            if robot in in_map and not bar.postfix:
+                bar.set_postfix_str("in the common map")
+        if self.spinner is not None:
+            self.spinner.refresh()
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        if self.spinner is not None:
+            self.spinner.close()
+
+
+@dataclass
+class ProcessRun:
+    """What :func:`run_processes` did: the output folders, the port, each process's exit code and
+    log and process id, the frames the progress monitor saw per robot, the wall time."""
+
+    server_dir: Path
+    agent_dirs: dict[str, Path]
+    endpoint: str
+    exit_codes: dict[str, int] = field(default_factory=dict)
+    pids: dict[str, int] = field(default_factory=dict)
+    logs: dict[str, str] = field(default_factory=dict)
+    frames_seen: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"endpoint": self.endpoint, "exit_codes": self.exit_codes, "pids": self.pids, "logs": self.logs,
+                "frames_seen_by_monitor": self.frames_seen, "wall_s": self.wall_s}
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("OMP_NUM_THREADS", "1")  # three or more processes share the cores
+    return env
+
+
+def _wait_ready(group: ProcessGroup, server: ManagedProcess, deadline: float) -> None:
+    while SERVER_READY_LINE not in server.log_path.read_text(errors="replace"):
+        rc = server.popen.poll()
+        if rc is not None:
+            raise DemoProcessError(server.describe_failure(f"exited with code {rc} before it was ready"))
+        if time.monotonic() > deadline:
+            raise DemoProcessError(server.describe_failure("was not ready in time"))
+        time.sleep(0.1)
+
+
+def _start_server(group: ProcessGroup, config: DemoConfig, weights: WeightsChoice, out: Path, timeout_s: float,
+                  deadline: float, attempts: int = 3) -> tuple[ManagedProcess, str]:
+    """Start the server on a free loopback port and wait until it listens; a port taken between
+    choosing and binding it is retried with another."""
+    from dslam.comm.transport import free_tcp_port, loopback_endpoint
+
+    for attempt in range(attempts):
+        endpoint = loopback_endpoint(free_tcp_port())
+        args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
+                "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}",
+                "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
+        if weights.pose_model is not None:
+            args += ["--pose-model", str(weights.pose_model)]
+        server = group.start("server", args, out / "logs" / "server.log")
+        try:
+            _wait_ready(group, server, deadline)
+            return server, endpoint
+        except DemoProcessError:
+            port_taken = "address already in use" in server.tail(200).lower()
+            if not port_taken or attempt == attempts - 1:
+                raise
+            group.stop(server)
+    raise AssertionError("unreachable")
+
+
+def _agent_args(config: DemoConfig, weights: WeightsChoice, robot: str, folder: Path, endpoint: str,
+                out: Path, release_timeout_s: float) -> list[str]:
+    args = [sys.executable, "-m", "dslam", "agent", "--robot", robot, "--sequence", str(folder), "--connect", endpoint,
+            "--out", str(out / "agents" / robot), "--fps", f"{config.fps:g}", "--backend", config.backend,
+            "--precision", config.precision, "--release-timeout", f"{release_timeout_s:.0f}"]
+    if not config.realtime:
+        args.append("--offline")
+    if config.fixed_n is not None:
+        args += ["--n", str(config.fixed_n)]
+    if weights.pose_model is not None:
+        args += ["--pose-model", str(weights.pose_model)]
+    if weights.random:
+        args.append("--allow-random-weights")
+    return args
+
+
+def run_processes(config: DemoConfig, folders: Sequence[Path], weights: WeightsChoice) -> ProcessRun:
+    """Run the server and one agent per scene folder as OS processes until all have finished.
+
+    Raises :class:`DemoProcessError` (everything stopped first) when a process exits with an
+    error, the server is not ready in time, or ``config.process_timeout_s`` passes; a Ctrl-C,
+    SIGTERM or SIGHUP stops everything and propagates as ``KeyboardInterrupt``.
+    """
+    out = Path(config.out_dir)
+    robots = config.robot_ids[: len(folders)]
+    frames = max(len(list((Path(f) / "image_2").glob("*.png"))) for f in folders)
+    timeout_s = config.process_timeout_s(frames)
+    start = time.monotonic()
+    deadline = start + timeout_s
+    run = ProcessRun(out / "server", {robot: out / "agents" / robot for robot in robots}, endpoint="")
+    monitor = None
+    bars = None
+    with _InterruptSignals(), ProcessGroup(env=_child_env()) as group:
+        try:
+            server, run.endpoint = _start_server(group, config, weights, out, timeout_s, deadline)
+            try:
+                monitor = _ProgressMonitor(run.endpoint, robots)
+            except Exception as err:  # progress is a convenience: a spinner replaces the counts
+                print(f"dslam demo: no frame counts for the progress bars ({err})", file=sys.stderr)
+            agents = [group.start(f"agent {robot}", _agent_args(config, weights, robot, Path(folder), run.endpoint,
+                                                                out, timeout_s), out / "logs" / f"agent_{robot}.log")
+                      for robot, folder in zip(robots, folders)]
+            bars = _ProgressBars(robots, frames, counted=monitor is not None, enabled=config.progress)
+            for process in [server, *agents]:
+                run.logs[process.name] = str(process.log_path)
+                run.pids[process.name] = process.pid
+            while True:
+                if monitor is not None:
+                    bars.update(*monitor.snapshot())
+                else:
+                    bars.update({}, set())
+                for process in [server, *agents]:
+                    rc = process.popen.poll()
+                    if rc is not None and rc != 0:
+                        raise DemoProcessError(process.describe_failure(f"exited with code {rc}"))
+                if all(p.popen.poll() == 0 for p in [server, *agents]):
+                    break
+                if time.monotonic() > deadline:
+                    still = group.running()
+                    raise DemoProcessError(
+                        f"the processes did not finish within {timeout_s:.0f} s (still running: "
+                        f"{', '.join(p.name for p in still)})\n\n"
+                        + "\n\n".join(p.describe_failure("is still running") for p in still))
+                time.sleep(0.25)
+            run.exit_codes = {p.name: int(p.popen.returncode) for p in [server, *agents]}
+        finally:
+            if bars is not None:
+                bars.close()
+            if monitor is not None:
+                run.frames_seen = monitor.snapshot()[0]
+                monitor.close()
+    run.wall_s = round(time.monotonic() - start, 3)
+    return run
+
+
+# ------------------------------------------------------------------------------------------
+# The demo
+
+
+def _intro_html(metrics: dict) -> str:
+    import html
+
+    scene = metrics["scene"]
+    weights = metrics["weights"]
+    warning = ""
+    if weights["random_weights"]:
+        warning = (f'<p class="warn"><b>Random weights</b> for {html.escape(", ".join(weights["random_weights"]))}: '
+                   "no trained networks ship yet, so this run tests the system's plumbing, traffic and timing; "
+                   "its poses, codes and loops mean nothing.</p>")
+    route = "street-grid" if scene["route"] == "grid" else f"KITTI poses {scene['route']}"
+    run = metrics["run"]
+    times = metrics["time_s"]
+    return (f"<p>{scene['robots']} robots on a simulated {html.escape(route)} route "
+            f"({scene['size'][0]}x{scene['size'][1]} renders, seed {scene['seed']}), each an agent process at "
+            f"{run['fps']:g} fps ({html.escape(run['backend'])} {html.escape(run['precision'])}) talking to one server "
+            f"process over Zenoh on {html.escape(run['endpoint'])}. Times: scene {times['scene']:.0f} s, processes "
+            f"{times['run']:.0f} s, evaluation {times['evaluation']:.0f} s, total {times['total']:.0f} s.</p>{warning}")
 
 
 def run_demo(config: DemoConfig) -> dict:
-    """Run the demo; writes ``metrics.json``, ``report.html`` and figures in ``out_dir``; returns the metrics."""
+    """Run the demo (see the module docstring); returns the metrics also written to ``metrics.json``."""
+    from dslam.eval.plots import save_json
+    from dslam.eval.report import RobotFiles, RunFiles, evaluate_run, run_metrics, write_report_html
+
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    timer = _Timer()
+    times: dict[str, float] = {}
     start_total = time.perf_counter()
 
     start = time.perf_counter()
     folders = render_scene(config)
-    timer.record("scene", start)
+    times["scene"] = round(time.perf_counter() - start, 3)
 
     start = time.perf_counter()
-    results = [run_odometry(folder, k, progress=config.progress) for k, folder in enumerate(folders)]
-    timer.record("odometry", start)
-
-    from dslam.data.trajectory import write_kitti_poses
-    from dslam.eval.plots import save_json
-
-    for result in results:
-        write_kitti_poses(out / f"robot_{result.robot}_vo.txt", result.est_poses)
+    weights = choose_weights(out, config.allow_random_weights, seed=config.seed)
+    run = run_processes(config, folders, weights)
+    times["run"] = round(time.perf_counter() - start, 3)
 
     start = time.perf_counter()
-    figures = _write_figures(out, folders, results)
-    timer.record("figures", start)
-    timer.stages_s["total"] = round(time.perf_counter() - start_total, 3)
-
-    metrics = {
+    files = RunFiles(tuple(RobotFiles(robot, Path(folder), run.agent_dirs[robot])
+                           for robot, folder in zip(config.robot_ids, folders)), run.server_dir)
+    evaluation = evaluate_run(files, image_format=config.image_format, image_quality=config.image_quality)
+    figures = _write_figures(out, folders, evaluation, files)
+    metrics = run_metrics(evaluation)
+    times["evaluation"] = round(time.perf_counter() - start, 3)
+    times["total"] = round(time.perf_counter() - start_total, 3)
+    metrics.update({
         "scene": config.scene_key(),
-        "odometry_method": results[0].metrics["method"],
-        "robots": [dict(robot=r.robot, folder=str(r.folder), **r.metrics) for r in results],
-        "ate_single_m": [r.metrics["ate_m"] for r in results],
+        "weights": weights.to_dict(),
+        "run": {**run.to_dict(), "fps": config.fps, "realtime": config.realtime, "backend": config.backend,
+                "precision": config.precision, "image_format": config.image_format,
+                "image_quality": config.image_quality},
         "figures": figures,
-        "time_s": timer.stages_s,
+        "time_s": times,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-    }
+    })
     save_json(out / "metrics.json", metrics)
-    (out / "report.html").write_text(_report_html(metrics, figures))
+    write_report_html(out / "report.html", metrics, figures, intro=_intro_html(metrics))
     return metrics
+
+
+def _write_figures(out: Path, folders: Sequence[Path], evaluation, files) -> dict[str, str]:
+    """Write the report's figures; returns caption -> file name."""
+    from dslam.data.kitti import KittiSequence
+    from dslam.data.trajectory import read_kitti_poses
+    from dslam.eval.plots import save_stereo_figure
+    from dslam.eval.report import save_merged_map_figure, save_single_robot_figure, save_traffic_figure
+
+    figures = {
+        "Fig. 9: merged map of all robots with ground truth and inter-robot loops":
+            save_merged_map_figure(out / "fig9_merged_map.png", evaluation).name,
+        "Fig. 10: traffic over time by message type": save_traffic_figure(out / "fig10_traffic.png", evaluation.traffic).name,
+    }
+    odometry = {r.robot: read_kitti_poses(r.agent_dir / "odometry.txt").poses for r in files.robots}
+    figures["Each robot's raw VO, aligned on its own"] = save_single_robot_figure(
+        out / "single_robot_vo.png", evaluation, odometry).name
+    sequence = KittiSequence.open(folders[0], load_right=True, load_depth=True)
+    frame = sequence.frame(len(sequence) // 2)
+    figures["A rendered stereo pair of robot 0 with its depth"] = save_stereo_figure(
+        out / "stereo_pair.png", frame.left, frame.right, frame.depth_m).name
+    return figures

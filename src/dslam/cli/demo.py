@@ -1,7 +1,8 @@
-"""``dslam demo``: the main job on the embedded simulator (see :mod:`dslam.demo`)."""
+"""``dslam demo``: the multi-robot system end to end on the embedded simulator (see :mod:`dslam.demo`)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from dslam.cli._args import frame_range, image_size
@@ -10,16 +11,17 @@ from dslam.cli._args import frame_range, image_size
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo",
-        help="run the demo on the embedded simulator (render, odometry, evaluation, report)",
+        help="run the multi-robot demo on the embedded simulator (scene, server + agents, evaluation, report)",
         description=(
-            "Render a multi-robot scene in the simulator (or reuse one rendered with the same settings), "
-            "run each robot's odometry, evaluate it against the exact ground truth and write figures, "
-            "metrics.json and report.html into --out."
+            "Render a multi-robot scene in the simulator (or reuse one rendered with the same settings), start the map "
+            "server and one agent per robot as separate processes on a free loopback port, wait for them, then "
+            "evaluate the merged map, the loops and the traffic against the exact ground truth and write figures, "
+            "metrics.json and report.html into --out. Logs of the processes go to OUT/logs/."
         ),
     )
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default: out/demo)")
     parser.add_argument("--quick", action="store_true", help="a short scene (120 frames per robot) for a fast check")
-    parser.add_argument("--robots", type=int, default=2, help="number of robots (default: 2)")
+    parser.add_argument("--robots", type=int, default=2, help="number of robots, one agent process each (default: 2)")
     parser.add_argument(
         "--frames-per-robot", type=int, default=None,
         help="frames per robot on the grid route (default: 120 with --quick, else 600)",
@@ -33,41 +35,57 @@ def register(subparsers) -> None:
         "instead of the procedural grid",
     )
     parser.add_argument("--frames", type=frame_range, default=None, help="with --route: use poses A to B-1 only (A:B)")
-    parser.add_argument("--size", type=image_size, default=(608, 160), help="image size WIDTHxHEIGHT (default: 608x160)")
+    parser.add_argument("--size", type=image_size, default=(608, 160),
+                        help="rendered image size WIDTHxHEIGHT (default: 608x160; the agents resize to 608x160)")
     parser.add_argument("--seed", type=int, default=7, help="world and route seed (default: 7)")
     parser.add_argument("--threads", type=int, default=None, help="renderer threads (default: all cores)")
+    parser.add_argument("--fps", type=float, default=20.0, help="the agents' camera rate in frames per second (default: 20)")
+    parser.add_argument("--offline", action="store_true", help="agents run as fast as they can instead of at --fps")
+    parser.add_argument("--precision", choices=("int8", "fp32"), default="int8", help="the agents' CNN precision (default: int8)")
+    parser.add_argument("--backend", choices=("onnxruntime", "torch"), default="onnxruntime",
+                        help="how the agents run their CNNs (default: onnxruntime; torch runs fp32 only)")
+    parser.add_argument("--allow-random-weights", action="store_true",
+                        help="run with random networks when no trained weights ship (tests plumbing and timing only)")
+    parser.add_argument("--n", type=int, dest="fixed_n", default=None,
+                        help="fixed NetVLAD period N for every agent (default: each chooses N online, eqs. 2-4)")
+    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="jpeg",
+                        help="image compression the server asks the robots for (default: jpeg)")
+    parser.add_argument("--image-quality", type=int, default=75, help="image quality 1-100 (default: 75)")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="seconds the server and agents may take (default: 300 + 10 x frames / fps)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from dslam.demo import DemoConfig, run_demo
+    from dslam.demo import DemoConfig, DemoProcessError, run_demo
 
     if args.robots < 1:
         raise ValueError(f"--robots must be at least 1, got {args.robots}")
     if args.route is not None and not args.route.is_file():
         raise FileNotFoundError(f"--route: no such poses file: {args.route}")
+    if args.backend == "torch" and args.precision != "fp32":
+        raise ValueError("--backend torch runs fp32 only: add --precision fp32")
     config = DemoConfig(
-        out_dir=args.out,
-        quick=args.quick,
-        robots=args.robots,
-        frames_per_robot=args.frames_per_robot,
-        overlap=args.overlap,
-        route=args.route,
-        frames=args.frames,
-        size=args.size,
-        seed=args.seed,
-        threads=args.threads,
-        progress=not args.no_progress,
+        out_dir=args.out, quick=args.quick, robots=args.robots, frames_per_robot=args.frames_per_robot,
+        overlap=args.overlap, route=args.route, frames=args.frames, size=args.size, seed=args.seed,
+        threads=args.threads, fps=args.fps, realtime=not args.offline, backend=args.backend,
+        precision=args.precision, allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
+        image_format=args.image_format,
+        image_quality=args.image_quality, timeout_s=args.timeout, progress=not args.no_progress,
     )
-    metrics = run_demo(config)
+    try:
+        metrics = run_demo(config)
+    except DemoProcessError as err:
+        print(f"dslam demo: failed: {err}", file=sys.stderr)
+        return 1
     print(f"demo written to {args.out}/report.html ({metrics['time_s']['total']:.0f} s)")
-    for robot in metrics["robots"]:
-        kitti = robot["kitti"]
-        kitti_text = (
-            f"t_err {kitti['t_err_pct']:.2f} %, r_err {kitti['r_err_deg_per_100m']:.2f} deg/100 m"
-            if kitti else "KITTI metric n/a (< 100 m)"
-        )
-        print(f"  robot {robot['robot']}: {robot['frames']} frames, {robot['path_length_m']:.0f} m, "
-              f"ATE {robot['ate_m']:.2f} m, {kitti_text}")
+    if metrics["weights"]["random_weights"]:
+        print(f"  RANDOM weights for {', '.join(metrics['weights']['random_weights'])}: the numbers test the plumbing only")
+    merged = "n/a (no robot joined)" if metrics["ate_merged_m"] is None else f"{metrics['ate_merged_m']:.2f} m"
+    single = ", ".join(f"{r} {v:.2f} m" for r, v in metrics["ate_single_m"].items())
+    print(f"  ATE merged map {merged}; raw VO per robot {single}")
+    print(f"  inter-robot loops: {metrics['inter_robot_loops_verified']} verified, "
+          f"{metrics['inter_robot_loops_rejected']} rejected, {metrics['false_loops_accepted']} false accepted")
+    print(f"  traffic {metrics['bytes']['total'] / 1e3:.1f} kB; N per robot {metrics['N']}")
     return 0
