@@ -14,9 +14,18 @@ KITTI layout, paced at the camera rate) and sends what the paper's robots send:
 It listens to its acknowledgements (``dslam/robot/<id>/ack``) and map updates
 (``dslam/map/<id>``): where the server has placed it in the common frame.
 
-Every data message goes through an outbox until the server acknowledges it; after a reconnect
-(or when acknowledgements stall) the unacknowledged messages are sent again, and the server
-drops the duplicates by sequence number. At the end of the sequence the agent sends a finished
+Every data message goes through an outbox until the server acknowledges it (the server
+acknowledges only what it has committed to its store). Zenoh drops what is published while the
+link or the server is down, so every ``resend_after_s`` the messages still unacknowledged are
+sent again, until they are acknowledged (after a reconnect, or a server restart that restored
+its store); the server drops the duplicates by sequence number.
+
+Before its camera starts, the agent asks the server where it stands (:meth:`Agent.resume_point`):
+a new robot starts at frame 0; a robot restarted after a crash (its outbox lost with it) gets
+the highest sequence number the server has and the frame to replay from, numbers on from there
+and plays its camera again from that frame (the server drops the odometry and codes of frames it
+already has). Its ``odometry.txt`` then starts at that frame (``start_frame`` in ``agent.json``).
+At the end of the sequence the agent sends a finished
 heartbeat and keeps answering image requests until the server acknowledges it (see
 :mod:`dslam.server.node`), or ``release_timeout_s`` passes.
 """
@@ -38,6 +47,9 @@ from dslam.comm.transport import Transport, TransportConfig
 __all__ = ["Agent", "AgentConfig"]
 
 log = logging.getLogger(__name__)
+
+#: Serialises :func:`~dslam.runtime.pipeline.build_stages` between agents of one process (tests, benchmarks).
+_BUILD_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -130,6 +142,20 @@ def pipeline_figures(report) -> dict:
     return figures
 
 
+@dataclass(frozen=True, eq=False)
+class _OffsetSource:
+    """Frames ``start, start + 1, ...`` of ``source`` as frames ``0, 1, ...`` (a resumed run)."""
+
+    source: object  # dslam.runtime.pipeline.SequenceSource
+    start: int
+
+    def __len__(self) -> int:
+        return len(self.source) - self.start
+
+    def read(self, index: int) -> np.ndarray:
+        return self.source.read(self.start + index)
+
+
 class Agent:
     """One robot: pipeline + transport. :meth:`run` blocks until the run is over."""
 
@@ -146,6 +172,7 @@ class Agent:
         self.images_served = 0
         self._acked = threading.Condition()
         self.transport: Transport | None = None
+        self.start_frame = 0
 
     # -- messages ---------------------------------------------------------------------------
 
@@ -184,14 +211,16 @@ class Agent:
     # -- the run ----------------------------------------------------------------------------
 
     def run(self) -> dict:
-        """Connect, run the pipeline over the sequence while publishing, wait for the server's
-        release, write the outputs. Returns the report (also ``out_dir/agent.json``)."""
+        """Connect, ask the server where this robot stands (:meth:`resume_point`), run the pipeline
+        over the sequence from there while publishing, wait for the server's release, write the
+        outputs. Returns the report (also ``out_dir/agent.json``)."""
         from dslam.runtime.pipeline import CodeOutput, Pipeline, PipelineConfig, PoseOutput, SequenceSource, build_stages
         from dslam.runtime.schedule import SchedulerConfig
 
         config = self.config
-        stages = build_stages(encoder=config.encoder, pose_model=config.pose_model, place_model=config.place_model,
-                              backend=config.backend, precision=config.precision)
+        with _BUILD_LOCK:  # random-weight stages draw from torch's global generator: one agent at a time
+            stages = build_stages(encoder=config.encoder, pose_model=config.pose_model, place_model=config.place_model,
+                                  backend=config.backend, precision=config.precision)
         if stages.description.get("random_weights") and not config.allow_random_weights:
             raise ValueError(f"robot {config.robot}: no trained weights for {stages.description['random_weights']} "
                              "(ship them, pass --pose-model / --place-model, or --allow-random-weights for timing runs)")
@@ -204,24 +233,35 @@ class Agent:
             if not transport.wait_for_subscribers(KEYS.odom(config.robot), timeout_s=config.server_wait_s):
                 raise ValueError(f"robot {config.robot}: no server subscribed to {KEYS.odom(config.robot)} within "
                                  f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
+            resume = self.resume_point(transport)
+            full = SequenceSource.open(config.sequence, frames=config.frames)
+            self.start_frame = min(resume.frame, len(full) - 1)
+            with self._seq_lock:
+                self._seq = resume.last_seq
+            self._on_ack(Ack(robot=config.robot, acked_seq=resume.last_seq), KEYS.ack(config.robot))
+            start = self.start_frame
+            frame_box = [start]
 
             def on_output(output) -> None:
+                frame = start + output.frame
                 if isinstance(output, PoseOutput):
+                    if output.cam_prev_from_cam is None and frame > 0:
+                        return  # the first frame of a resumed run: its motion is already on the server
+                    frame_box[0] = frame
                     motion = np.eye(4) if output.cam_prev_from_cam is None else output.cam_prev_from_cam
-                    self._send(Odometry(robot=config.robot, seq=self._next_seq(), time_s=output.frame * period_s,
-                                        frame=output.frame, cam_prev_from_cam=motion))
+                    self._send(Odometry(robot=config.robot, seq=self._next_seq(), time_s=frame * period_s,
+                                        frame=frame, cam_prev_from_cam=motion))
                 elif isinstance(output, CodeOutput):
-                    self._send(PlaceCode(robot=config.robot, seq=self._next_seq(), time_s=output.frame * period_s,
-                                         frame=output.frame, code=output.code, encoding=config.code_encoding))
+                    self._send(PlaceCode(robot=config.robot, seq=self._next_seq(), time_s=frame * period_s,
+                                         frame=frame, code=output.code, encoding=config.code_encoding))
 
-            source = SequenceSource.open(config.sequence, frames=config.frames)
+            source = _OffsetSource(full, start)
             pipeline_config = PipelineConfig(
                 schedule=SchedulerConfig(frame_period_ms=1e3 * period_s, fixed_n=config.fixed_n),
                 realtime=config.realtime, buffer_outputs=False,
             )
-            pipeline = Pipeline(source, stages, pipeline_config, on_output=on_output, cam0_from_left=source.cam0_from_left)
+            pipeline = Pipeline(source, stages, pipeline_config, on_output=on_output, cam0_from_left=full.cam0_from_left)
             stop_heartbeats = threading.Event()
-            frame_box = [0]
 
             def heartbeats() -> None:
                 while not stop_heartbeats.wait(config.heartbeat_s):
@@ -237,12 +277,33 @@ class Agent:
             finally:
                 stop_heartbeats.set()
                 beat.join()
-            frame_box[0] = report.frames - 1
-            released = self._finish(transport, report.frames - 1)
+            released = self._finish(transport, start + report.frames - 1)
             self.transport = None
             traffic = transport.traffic
             summary = self._report(report, released, traffic)
         return summary
+
+    def resume_point(self, transport: Transport) -> Heartbeat:
+        """Ask the server where this robot stands (see :mod:`dslam.server.node`, "Resuming an
+        agent"): a Heartbeat whose ``last_seq`` is the highest sequence number the server has of
+        this robot and whose ``frame`` is where the camera must start again (0 for a new robot).
+        Retries until ``server_wait_s``; ``ValueError`` when the server never answers."""
+        config = self.config
+        key = KEYS.heartbeat(config.robot)
+        deadline = time.monotonic() + config.server_wait_s
+        ask = Heartbeat(robot=config.robot, seq=0, time_s=time.time() % 1e6, frame=0, last_seq=0)
+        while True:
+            remaining = deadline - time.monotonic()
+            if transport.wait_for_queryable(key, timeout_s=max(0.1, min(remaining, 5.0))):
+                reply = transport.request(key, ask, timeout_s=max(1.0, min(remaining, 15.0)), expect=Heartbeat)
+                if reply is not None:
+                    if reply.frame or reply.last_seq:
+                        log.info("robot %s: resuming at frame %d after seq %d", config.robot, reply.frame, reply.last_seq)
+                    return reply
+            if time.monotonic() >= deadline:
+                raise ValueError(f"robot {config.robot}: the server did not answer the resume query on {key} within "
+                                 f"{config.server_wait_s:.0f} s")
+            time.sleep(0.2)
 
     def _finish(self, transport: Transport, last_frame: int) -> bool:
         """Send the finished heartbeat (again, with the unacknowledged messages, until the server
@@ -270,6 +331,7 @@ class Agent:
             "robot": config.robot,
             "sequence": str(config.sequence),
             "frames": report.frames,
+            "start_frame": self.start_frame,
             "released": released,
             "last_seq": self._seq,
             "acked_seq": self.acked_seq,

@@ -5,10 +5,18 @@
     request, the pose CNN on each pair, the robust pose graph; writes the merged trajectories,
     loops, traffic and a summary into DIR when every expected robot has finished (or on Ctrl-C).
 
+    The server keeps its state in ``DIR/server.sqlite``; started again on the same DIR it
+    resumes where it stopped (``--fresh`` starts over).
+
 ``dslam agent --robot ID --sequence DIR --connect tcp/127.0.0.1:PORT [--out DIR] [--serve ...]``
     One robot (:mod:`dslam.agent`): the 4-thread pipeline over its camera, odometry every frame,
     a place code every N frames, images when the server asks. ``--serve`` runs the server inside
-    this agent (a robot acting as the central agent): it listens on ``--listen`` as well.
+    this agent (a robot acting as the central agent): it listens on ``--listen`` as well. A
+    restarted agent asks the server where it stopped and carries on from there.
+
+``dslam credentials --robots R0 R1 ... --out DIR``
+    Throwaway credentials (:mod:`dslam.comm.auth`): ``server.json`` + ``users.txt`` for
+    ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``.
 
 Zenoh runs with explicit endpoints only: multicast and gossip scouting are off.
 """
@@ -33,6 +41,10 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--image-format", choices=("jpeg", "webp"), default="jpeg", help="image encoding asked of the robots (default jpeg)")
     parser.add_argument("--image-quality", type=int, default=75, help="image quality asked of the robots, 1-100 (default 75)")
     parser.add_argument("--timeout", type=float, help="give up after this many seconds and write what there is")
+    parser.add_argument("--anchor", help="robot whose origin is the common frame (default: the first robot heard from)")
+    parser.add_argument("--fresh", action="store_true",
+                        help="start a new map even if the output folder holds a stored one (default: resume from it)")
+    parser.add_argument("--no-store", action="store_true", help="keep the state in memory only (no server.sqlite, no resume)")
 
 
 def register(subparsers) -> None:
@@ -43,7 +55,11 @@ def register(subparsers) -> None:
     _add_server_options(server, listen_required=True)
     server.add_argument("--connect", action="append", metavar="ENDPOINT", help="also connect to this endpoint (repeatable)")
     server.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode (default peer)")
-    server.add_argument("--out", required=True, type=Path, help="output folder (merged trajectories, loops, traffic, summary)")
+    server.add_argument("--out", required=True, type=Path,
+                        help="output folder (merged trajectories, loops, traffic, summary, and the store server.sqlite)")
+    server.add_argument("--credentials", type=Path, metavar="FILE",
+                        help="server credentials (server.json of 'dslam credentials'): only robots in its dictionary may "
+                             "join, each publishing under its own id only")
     server.set_defaults(func=run_server)
 
     agent = subparsers.add_parser("agent", help="run one robot (VO + place codes over Zenoh)",
@@ -69,28 +85,71 @@ def register(subparsers) -> None:
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
     agent.add_argument("--release-timeout", type=float, default=120.0,
                        help="seconds to wait for the server's release after the last frame (default 120)")
+    agent.add_argument("--credentials", type=Path, metavar="FILE",
+                       help="this robot's credentials (<robot>.json of 'dslam credentials'); its user must be --robot")
+    agent.add_argument("--resend-after", type=float, default=3.0,
+                       help="resend messages not acknowledged after this many seconds (default 3)")
+    agent.add_argument("--server-wait", type=float, default=30.0,
+                       help="seconds to wait for the server at start (default 30)")
     agent.add_argument("--serve", action="store_true", help="also run the server in this process (a robot as the central agent)")
     agent.add_argument("--server-out", type=Path, help="with --serve: the server's output folder (default OUT/server)")
     _add_server_options(agent, listen_required=False)
     agent.set_defaults(func=run_agent)
 
+    creds = subparsers.add_parser("credentials", help="generate throwaway credentials for a server and its robots",
+                                  description="Write random user/password credentials: server.json and users.txt for "
+                                              "'dslam server --credentials', one ROBOT.json per robot for 'dslam agent "
+                                              "--credentials' (files readable by their owner only). For demos and tests; "
+                                              "see the README for real deployments.")
+    creds.add_argument("--robots", nargs="+", required=True, metavar="ID", help="robot ids ([a-z0-9_-], at most 32 characters)")
+    creds.add_argument("--out", required=True, type=Path, help="folder for the credential files")
+    creds.set_defaults(func=run_credentials)
+
+
+def _auth_settings(path: Path | None, role: str, robot: str | None = None) -> dict[str, str]:
+    """Zenoh settings of the credentials in ``path`` (none without a file)."""
+    if path is None:
+        return {}
+    from dslam.comm.auth import load_credentials, transport_settings
+
+    credentials = load_credentials(path)
+    if credentials.role != role:
+        raise ValueError(f"--credentials {path}: these are {credentials.role} credentials, this is a {role}")
+    if robot is not None and credentials.user != robot:
+        raise ValueError(f"--credentials {path}: they log in as {credentials.user!r}, but --robot is {robot!r}")
+    return transport_settings(credentials)
+
 
 def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.comm import ImageFormat
-    from dslam.server.node import ServerNode, ServerNodeConfig, pose_cnn_estimator
+    from dslam.server.merge import ServerConfig
+    from dslam.server.node import STORE_FILE, ServerNode, ServerNodeConfig, pose_cnn_estimator
 
     if not 1 <= args.image_quality <= 100:
         raise ValueError(f"--image-quality must be in 1..100, got {args.image_quality}")
+    if args.fresh:
+        for suffix in ("", "-wal", "-shm"):
+            (out / (STORE_FILE + suffix)).unlink(missing_ok=True)
     config = ServerNodeConfig(transport=transport, out_dir=out, expect_robots=args.expect_robots,
+                              server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
                               image_quality=args.image_quality)
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 
+def run_credentials(args: argparse.Namespace) -> int:
+    from dslam.comm.auth import generate_credentials
+
+    paths = generate_credentials(args.out, args.robots)
+    print(json.dumps({name: str(path) for name, path in paths.items()}, indent=1))
+    return 0
+
+
 def run_server(args: argparse.Namespace) -> int:
     from dslam.comm.transport import TransportConfig
 
-    transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect))
+    transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect),
+                                extra=_auth_settings(args.credentials, "server"))
     node = _server_node(args, transport, args.out)
     print(f"dslam server: listening on {', '.join(transport.listen)}; outputs in {args.out}", flush=True)
     try:
@@ -99,7 +158,7 @@ def run_server(args: argparse.Namespace) -> int:
         node.stop()
         summary = node.write_outputs()
     print(json.dumps({k: summary[k] for k in ("robots", "codes", "candidates", "inter_robot_loops_verified",
-                                              "inter_robot_loops_rejected", "joined")}, default=str))
+                                              "inter_robot_loops_rejected", "joined", "restored")}, default=str))
     return 0
 
 
@@ -115,7 +174,7 @@ def run_agent(args: argparse.Namespace) -> int:
     server_thread = node = None
     if args.serve:
         out = args.server_out or (args.out or Path("agent_out")) / "server"
-        server_transport = TransportConfig(mode="peer", listen=_endpoint_list(args.listen))
+        server_transport = TransportConfig(mode="peer", listen=_endpoint_list(args.listen))  # in-process: no login
         node = _server_node(args, server_transport, out)
         server_thread = threading.Thread(target=node.run, kwargs={"timeout_s": args.timeout}, name="server", daemon=True)
         server_thread.start()
@@ -123,7 +182,9 @@ def run_agent(args: argparse.Namespace) -> int:
     else:
         connect = _endpoint_list(args.connect)
     config = AgentConfig(
-        robot=args.robot, sequence=args.sequence, transport=TransportConfig(mode=args.mode, connect=connect),
+        robot=args.robot, sequence=args.sequence,
+        transport=TransportConfig(mode=args.mode, connect=connect, extra=_auth_settings(args.credentials, "robot", args.robot)),
+        resend_after_s=args.resend_after, server_wait_s=args.server_wait,
         fps=args.fps, realtime=not args.offline, frames=args.frames, encoder=args.encoder, backend=args.backend,
         precision=args.precision, pose_model=args.pose_model, place_model=args.place_model,
         allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,

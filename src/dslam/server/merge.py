@@ -188,6 +188,7 @@ class MapServer:
         self._requested: set[tuple[RobotId, int]] = set()
         self._constraints: list[tuple[int, LoopConstraint]] = []  # (record number, loop)
         self._in_last_graph: set[int] = set()
+        self._warm_start: dict[RobotId, np.ndarray] | None = None  # poses of a restored map (restore_loops)
 
     # -- messages -------------------------------------------------------------------------
 
@@ -286,6 +287,54 @@ class MapServer:
         self._requested &= still_needed
         return dropped
 
+    def wanted_images(self) -> set[tuple[RobotId, int]]:
+        """The (robot, frame) images pending candidates still need and the server does not hold
+        (after :meth:`restore_loops`, what must be asked for again)."""
+        return {need for record in self.loops if record.status is LoopStatus.PENDING
+                for need in record.needs if need not in self._images}
+
+    def restore_loops(self, records: list[LoopRecord], version: int = 0,
+                      warm_start: Mapping[RobotId, np.ndarray] | None = None) -> list[MapUpdate]:
+        """Put back the decisions of a stored run after its codes and odometry were replayed.
+
+        ``records``: the stored loop records, by number; the replay must have produced the same
+        candidates (same robots and frames), else ``ValueError`` (the store does not belong to this
+        replay). Each record gets its stored status, reason, verification and weight; verified
+        loops (``verification.accepted``) become graph constraints again, without images and
+        without running the pose CNN. ``version``: the stored map version (updates continue above
+        it); ``warm_start``: the stored ``common_from_cam`` poses, the optimiser's starting point.
+        Returns the map updates of one optimisation over everything restored.
+        """
+        if len(records) > len(self.loops):
+            raise ValueError(f"restore_loops: the store has {len(records)} loop candidates, the replay produced "
+                             f"only {len(self.loops)} (the store does not match its codes)")
+        for stored in records:
+            record = self.loops[stored.number]
+            if record.candidate.key != stored.candidate.key:
+                raise ValueError(f"restore_loops: candidate {stored.number} is {stored.candidate.key} in the store "
+                                 f"but {record.candidate.key} in the replay")
+            record.status, record.reason = stored.status, stored.reason
+            record.verification, record.weight = stored.verification, stored.weight
+        self._constraints = [
+            (record.number, LoopConstraint(record.candidate.robot_a, record.candidate.frame_a,
+                                           record.candidate.robot_b, record.candidate.frame_b,
+                                           record.verification.a_from_b))
+            for record in self.loops
+            if record.verification is not None and record.verification.accepted
+        ]
+        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
+        self._images = {key: image for key, image in self._images.items() if key in still_needed}
+        self._requested &= still_needed
+        self.version = int(version)
+        self._warm_start = None if warm_start is None else {robot: np.asarray(p) for robot, p in warm_start.items()}
+        return self._optimise()
+
+    def optimise(self) -> list[MapUpdate]:
+        """Re-optimise the pose graph over every odometry frame received so far (e.g. once at the
+        end of a run, so that the final map does not depend on when the last loop arrived).
+        Returns the map updates, none when there is no verified loop."""
+        return self._optimise()
+
     # -- the map ----------------------------------------------------------------------------
 
     def _optimise(self) -> list[MapUpdate]:
@@ -295,7 +344,7 @@ class MapServer:
         trajectories = {self._anchor: trajectories.pop(self._anchor), **trajectories}
         keyframes = {robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()}
         numbers = [number for number, _ in self._constraints]
-        previous = self.map.common_from_cam if self.map is not None else None
+        previous = self.map.common_from_cam if self.map is not None else self._warm_start
         result = optimise_pose_graph(
             trajectories,
             [loop for _, loop in self._constraints],
@@ -348,6 +397,27 @@ class MapServer:
     @property
     def robots(self) -> tuple[RobotId, ...]:
         return tuple(self._robots)
+
+    def has_odometry(self, robot: RobotId, frame: int) -> bool:
+        """Whether odometry of ``robot``'s ``frame`` was received (in the trajectory or waiting for
+        earlier frames)."""
+        state = self._robots.get(robot)
+        return state is not None and (int(frame) < len(state.origin_from_cam) or int(frame) in state.waiting)
+
+    def has_code(self, robot: RobotId, frame: int) -> bool:
+        """Whether a place code of ``robot``'s ``frame`` was received."""
+        state = self._robots.get(robot)
+        return state is not None and int(frame) in state.code_frames
+
+    def frames_received(self, robot: RobotId) -> int:
+        """How many contiguous odometry frames (``0..n-1``) of ``robot`` the trajectory holds."""
+        state = self._robots.get(robot)
+        return 0 if state is None else len(state.origin_from_cam)
+
+    def code_frames(self, robot: RobotId) -> list[int]:
+        """The frames of ``robot`` with a place code, in arrival order."""
+        state = self._robots.get(robot)
+        return [] if state is None else list(state.code_frames)
 
     @property
     def anchor(self) -> RobotId | None:

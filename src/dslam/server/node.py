@@ -6,7 +6,8 @@ nothing else: every decision is :class:`MapServer`'s.
 Flow
 ----
 Subscriptions on ``dslam/robot/*/odom``, ``.../code`` and ``.../heartbeat`` feed one bounded
-inbox; one worker thread takes the messages in arrival order and calls the map server:
+inbox; one worker thread takes the messages in arrival order, in batches of at most
+``batch_max``, and calls the map server:
 
 * :class:`~dslam.comm.Odometry` -> :meth:`MapServer.on_odometry`;
 * :class:`~dslam.comm.PlaceCode` -> :meth:`MapServer.on_code`; each image the new candidates
@@ -15,19 +16,51 @@ inbox; one worker thread takes the messages in arrival order and calls the map s
   the candidates that needed it dropped (they are counted, never waited for forever);
 * every map update is published on ``dslam/map/<id>`` (:class:`~dslam.comm.MapUpdate`).
 
-Duplicates (same robot and sequence number, e.g. a resend after a reconnect) are dropped and
-counted. The worker acknowledges each robot's highest contiguous sequence number
-(:class:`~dslam.comm.Ack` on ``dslam/robot/<id>/ack``) after processing it, image requests
-included.
+Duplicates are dropped and counted: by ``(robot, seq)`` (a resend after a reconnect), and by
+``(robot, frame)`` for odometry and codes (a restarted agent that plays frames again under new
+sequence numbers). A duplicate is answered with the robot's current acknowledgement, so an agent
+whose acknowledgement was lost learns it.
+
+Durability and acknowledgements
+-------------------------------
+With ``store`` on (the default) every batch is written to ``out_dir/server.sqlite``
+(:mod:`dslam.server.store`) in one transaction, and only after that transaction has committed
+does the worker acknowledge each robot's highest contiguous sequence number
+(:class:`~dslam.comm.Ack` on ``dslam/robot/<id>/ack``). An acknowledged message is therefore on
+disk; an unacknowledged one stays in its agent's outbox and is sent again. A server started on
+a folder that holds a store resumes from it (:func:`~dslam.server.store.restore_map_server`):
+same map, same loop decisions, same duplicate filter; the images that pending candidates still
+need are asked for again when their robot is next heard from.
+
+Resuming an agent
+-----------------
+An agent starting (or restarting after a crash) asks the server where it stands: a query on
+``dslam/robot/<id>/heartbeat`` carrying a :class:`~dslam.comm.Heartbeat`. The worker answers,
+after committing what came before, with a Heartbeat whose ``last_seq`` is the highest sequence
+number it has processed from that robot (the agent numbers on from there; numbers below it that
+never arrived are given up, their content comes again from the replay) and whose ``frame`` is
+the last frame with a place code at or before the end of the robot's contiguous odometry (0 when
+there is none): the agent replays its camera from that frame, so that everything after it is
+sent again and nothing is missing, and the place-code schedule stays where it was.
+``finished`` says the server already has the robot's finished heartbeat.
 
 End of a run
 ------------
 An agent whose camera has stopped sends a finished :class:`~dslam.comm.Heartbeat` carrying its
 last sequence number. The server acknowledges that number only when it no longer needs the
 robot: every robot it expects (``expect_robots``) has finished, their messages are all processed
-and no candidate is pending. An agent leaves once its finished heartbeat is acknowledged. Then
-the server writes its outputs (:meth:`ServerNode.write_outputs`) and :meth:`ServerNode.run`
-returns.
+and no candidate is pending. Then it optimises the graph once more over all the odometry
+(:meth:`MapServer.optimise`, so the final map does not depend on when the last loop arrived),
+publishes the final map updates and releases the robots; an agent leaves once its finished
+heartbeat is acknowledged. Then the server writes its outputs (:meth:`ServerNode.write_outputs`)
+and :meth:`ServerNode.run` returns.
+
+Bad input
+---------
+Payloads that do not decode, or arrive under another robot's key, are rejected by the transport
+(counted in ``summary()["transport_errors"]`` by reason) and never reach the worker. A message
+the map refuses (``ValueError``) is counted in ``handler_errors``; any other exception in a
+handler is counted in ``internal_errors`` and logged with its traceback. Neither stops the server.
 """
 from __future__ import annotations
 
@@ -57,10 +90,14 @@ from dslam.comm import (
 )
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.server.merge import MapServer, ServerConfig
+from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
-__all__ = ["ServerNode", "ServerNodeConfig"]
+__all__ = ["STORE_FILE", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
 
 log = logging.getLogger(__name__)
+
+#: The store's file name inside ``out_dir``.
+STORE_FILE = "server.sqlite"
 
 
 @dataclass(frozen=True)
@@ -68,11 +105,15 @@ class ServerNodeConfig:
     """Settings of the server process.
 
     ``transport``: Zenoh endpoints (default: listen on ``tcp/127.0.0.1:7447``, scouting off).
-    ``out_dir``: where the outputs go. ``expect_robots``: finish after this many robots have
-    finished (``None``: run until :meth:`ServerNode.stop`). ``image_format`` / ``image_quality``:
-    what the server asks the robots to send. ``request_timeout_s``: how long an image request
-    may take. ``publish_poses``: include the corrected keyframe poses in map updates (else only
-    each robot's transform into the common frame). ``inbox_size``: messages waiting for the worker.
+    ``out_dir``: where the outputs (and the store) go. ``expect_robots``: finish after this many
+    robots have finished (``None``: run until :meth:`ServerNode.stop`). ``image_format`` /
+    ``image_quality``: what the server asks the robots to send. ``request_timeout_s``: how long
+    an image request may take. ``publish_poses``: include the corrected keyframe poses in map
+    updates (else only each robot's transform into the common frame). ``inbox_size``: messages
+    waiting for the worker. ``store``: persist the state in ``out_dir/server.sqlite`` and resume
+    from it (see the module docstring); ``store_config``: its durability setting.
+    ``batch_max``: messages processed per transaction (and per round of acknowledgements).
+    ``resume_timeout_s``: how long an agent's resume query may wait for the worker.
     """
 
     transport: TransportConfig = field(default_factory=lambda: TransportConfig.listening(7447))
@@ -84,6 +125,14 @@ class ServerNodeConfig:
     request_timeout_s: float = 5.0
     publish_poses: bool = True
     inbox_size: int = 100_000
+    store: bool = True
+    store_config: StoreConfig = StoreConfig()
+    batch_max: int = 64
+    resume_timeout_s: float = 10.0
+
+    @property
+    def store_path(self) -> Path:
+        return Path(self.out_dir) / STORE_FILE
 
 
 @dataclass
@@ -94,17 +143,39 @@ class _RobotProgress:
     duplicates: int = 0
     acked: int = 0
     released: bool = False
+    dirty: bool = False  # changed since the last store write
 
     def mark(self, seq: int) -> bool:
         """Record ``seq``; False when it was seen before."""
         if seq <= self.contiguous or seq in self.processed:
             self.duplicates += 1
+            self.dirty = True
             return False
         self.processed.add(seq)
         while self.contiguous + 1 in self.processed:
             self.contiguous += 1
             self.processed.discard(self.contiguous)
+        self.dirty = True
         return True
+
+    @property
+    def highest(self) -> int:
+        return max(self.contiguous, max(self.processed, default=0))
+
+    def row(self) -> RobotProgressRow:
+        return RobotProgressRow(self.contiguous, set(self.processed), self.finished_seq, self.duplicates)
+
+    @classmethod
+    def from_row(cls, row: RobotProgressRow) -> "_RobotProgress":
+        return cls(processed=set(row.processed), contiguous=row.contiguous_seq, finished_seq=row.finished_seq,
+                   duplicates=row.duplicates)
+
+
+@dataclass
+class _ResumeRequest:
+    robot: str
+    done: threading.Event = field(default_factory=threading.Event)
+    answer: Heartbeat | None = None
 
 
 class ServerNode:
@@ -117,18 +188,40 @@ class ServerNode:
     def __init__(self, config: ServerNodeConfig, estimate: Callable[[np.ndarray, np.ndarray], np.ndarray],
                  depth=None, camera=None) -> None:
         self.config = config
-        self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
-        self.transport = Transport(config.transport)
         self.progress: dict[str, _RobotProgress] = {}
+        self.store: ServerStore | None = None
+        self.restored: dict | None = None
+        if config.store:
+            self.store = ServerStore(config.store_path, config.store_config)
+            if self.store.empty:
+                self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
+            else:
+                tick = time.perf_counter()
+                self.map = restore_map_server(self.store, estimate, config.server, depth=depth, camera=camera)
+                self.progress = {robot: _RobotProgress.from_row(row) for robot, row in self.store.progress().items()}
+                self.restored = {"from": str(config.store_path), "inputs": self.store.counts(),
+                                 "loops": len(self.map.loops), "restore_ms": 1e3 * (time.perf_counter() - tick)}
+                log.info("server: resumed from %s (%s)", config.store_path, self.restored)
+        else:
+            self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
+        self._saved_loops: dict[int, tuple] = {record.number: self._loop_state(record) for record in self.map.loops}
+        self._refetch: set[tuple[str, int]] = self.map.wanted_images()  # asked again when the robot is heard
+        self._map_dirty = False
         self.image_requests = {"asked": 0, "answered": 0, "failed": 0}
         self.handler_errors: list[str] = []
+        self.internal_errors: list[str] = []
+        self.frame_duplicates: dict[str, int] = {}
+        self.resumes: dict[str, int] = {}
+        self.max_inbox = 0
         self._stop = threading.Event()
         self._done = threading.Event()
         self._started_s = time.time()
-        self._queue: queue.Queue[tuple[Message, str]] = queue.Queue(maxsize=config.inbox_size)
+        self._queue: queue.Queue[tuple[Message, str] | _ResumeRequest] = queue.Queue(maxsize=config.inbox_size)
         self.inbox_dropped = 0
+        self.transport = Transport(config.transport)
         for channel in (Channel.ODOM, Channel.CODE, Channel.HEARTBEAT):
             self.transport.subscribe(KEYS.all_robots(channel), self._enqueue)
+        self.transport.serve(KEYS.all_robots(Channel.HEARTBEAT), self._on_resume_query)
 
     def _enqueue(self, message: Message, key: str) -> None:
         """On Zenoh's thread: hand the message to the worker (never block Zenoh)."""
@@ -136,6 +229,18 @@ class ServerNode:
             self._queue.put_nowait((message, key))
         except queue.Full:
             self.inbox_dropped += 1
+
+    def _on_resume_query(self, request: Message, key: str) -> Heartbeat | None:
+        """On Zenoh's thread: an agent asks where it stands; the worker answers (module docstring)."""
+        if not isinstance(request, Heartbeat) or self._done.is_set():
+            return None
+        ticket = _ResumeRequest(request.robot)
+        try:
+            self._queue.put(ticket, timeout=self.config.resume_timeout_s)
+        except queue.Full:
+            return None
+        ticket.done.wait(self.config.resume_timeout_s)
+        return ticket.answer
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -149,44 +254,132 @@ class ServerNode:
 
     def run(self, timeout_s: float | None = None) -> dict:
         """Process messages until every expected robot is done (or :meth:`stop`, or ``timeout_s``);
-        write the outputs; close the transport. Returns the summary written to ``summary.json``."""
+        write the outputs; close the transport and the store. Returns the summary written to
+        ``summary.json``."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         try:
             while not self._stop.is_set():
                 if deadline is not None and time.monotonic() > deadline:
                     log.warning("server: timeout after %.0f s, writing what it has", timeout_s)
                     break
-                try:
-                    self._handle(*self._queue.get(timeout=0.1))
-                except queue.Empty:
-                    pass
+                self.step(wait_s=0.1)
                 if self._all_done():
+                    self._publish_updates(self.map.optimise())
+                    self._commit()
                     self._release_all()
                     break
             return self.write_outputs()
         finally:
             self._done.set()
             self.transport.close()
+            self._answer_waiting_resumes()
+            if self.store is not None:
+                self.store.close()
+
+    def step(self, wait_s: float = 0.0) -> int:
+        """Process one batch (waiting up to ``wait_s`` for its first item), commit it, acknowledge,
+        answer the resume queries it held. Returns the number of items processed."""
+        try:
+            first = self._queue.get(timeout=wait_s) if wait_s > 0 else self._queue.get_nowait()
+        except queue.Empty:
+            return 0
+        self.max_inbox = max(self.max_inbox, self._queue.qsize() + 1)
+        batch = [first]
+        while len(batch) < self.config.batch_max:
+            try:
+                batch.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        resumes = []
+        for item in batch:
+            if isinstance(item, _ResumeRequest):
+                resumes.append(item)
+            else:
+                self._handle(*item)
+        self._commit()
+        for robot, progress in self.progress.items():
+            self._acknowledge(robot, progress)
+        for ticket in resumes:
+            ticket.answer = self._resume(ticket.robot)
+            self._commit()
+            ticket.done.set()
+        return len(batch)
+
+    def _answer_waiting_resumes(self) -> None:
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(item, _ResumeRequest):
+                item.done.set()  # no answer: the agent gets an error reply
 
     # -- messages ---------------------------------------------------------------------------
 
     def _handle(self, message: Message, key: str) -> None:
-        progress = self.progress.setdefault(message.robot, _RobotProgress())
+        """Process one decoded message (no commit, no acknowledgement: see :meth:`step`)."""
+        progress = self.progress.setdefault(message.robot, _RobotProgress(dirty=True))
+        self._fetch_again(message.robot)
         if message.seq and not progress.mark(message.seq):
+            progress.acked = min(progress.acked, progress.contiguous - 1)  # answer the resend with an ack
             return
         try:
             if isinstance(message, Odometry):
-                updates = self.map.on_odometry(message.robot, message.frame, message.cam_prev_from_cam, message.time_s)
-                self._publish_updates(updates)
+                if self.map.has_odometry(message.robot, message.frame):
+                    self._frame_duplicate(message.robot)
+                else:
+                    updates = self.map.on_odometry(message.robot, message.frame, message.cam_prev_from_cam, message.time_s)
+                    if self.store is not None:
+                        self.store.add_odometry(message.robot, message.frame, message.seq, message.time_s,
+                                                message.cam_prev_from_cam)
+                    self._publish_updates(updates)
             elif isinstance(message, PlaceCode):
-                for request in self.map.on_code(message.robot, message.frame, message.code):
-                    self._fetch_image(request.robot, request.frame)
-            elif isinstance(message, Heartbeat) and message.finished:
-                progress.finished_seq = message.last_seq
-        except ValueError as err:  # a message the map refuses (e.g. odometry twice): counted, not fatal
+                if self.map.has_code(message.robot, message.frame):
+                    self._frame_duplicate(message.robot)
+                else:
+                    requests = self.map.on_code(message.robot, message.frame, message.code)
+                    if self.store is not None:
+                        self.store.add_code(message.robot, message.frame, message.seq, message.code)
+                    for request in requests:
+                        self._fetch_image(request.robot, request.frame)
+            elif isinstance(message, Heartbeat):
+                if message.finished:
+                    progress.finished_seq = message.last_seq
+                    progress.dirty = True
+                else:
+                    progress.acked = min(progress.acked, progress.contiguous - 1)  # repeat the ack now and then
+        except ValueError as err:  # a message the map refuses: counted, not fatal
             self.handler_errors.append(f"{type(message).__name__} of {message.robot} seq {message.seq}: {err}")
             log.warning("server: %s", self.handler_errors[-1])
-        self._acknowledge(message.robot, progress)
+        except Exception as err:  # noqa: BLE001 - one bad message must not stop the server
+            self.internal_errors.append(f"{type(message).__name__} of {message.robot} seq {message.seq}: "
+                                        f"{type(err).__name__}: {err}")
+            log.exception("server: handling %s failed", type(message).__name__)
+
+    def _frame_duplicate(self, robot: str) -> None:
+        self.frame_duplicates[robot] = self.frame_duplicates.get(robot, 0) + 1
+
+    def _resume(self, robot: str) -> Heartbeat:
+        """The answer to ``robot``'s resume query (module docstring); forgets its sequence gaps."""
+        progress = self.progress.setdefault(robot, _RobotProgress())
+        progress.contiguous = progress.highest
+        progress.processed.clear()
+        progress.dirty = True
+        progress.acked = min(progress.acked, progress.contiguous - 1)
+        end = self.map.frames_received(robot) - 1
+        start = max((f for f in self.map.code_frames(robot) if f <= end), default=0)
+        self.resumes[robot] = self.resumes.get(robot, 0) + 1
+        self._acknowledge(robot, progress)
+        return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
+                         last_seq=progress.contiguous, finished=progress.finished_seq is not None)
+
+    def _fetch_again(self, robot: str) -> None:
+        """After a restart: ask ``robot`` for the images its pending candidates still need."""
+        wanted = sorted(key for key in self._refetch if key[0] == robot)
+        for key in wanted:
+            self._refetch.discard(key)
+            if key in self.map.wanted_images():
+                self._fetch_image(*key)
 
     def _fetch_image(self, robot: str, frame: int) -> None:
         self.image_requests["asked"] += 1
@@ -204,6 +397,7 @@ class ServerNode:
 
     def _publish_updates(self, updates) -> None:
         for update in updates:
+            self._map_dirty = True
             poses = self.config.publish_poses
             message = MapUpdate(
                 robot=update.robot, time_s=time.time() - self._started_s, version=update.version, anchored=True,
@@ -212,6 +406,28 @@ class ServerNode:
                 world_from_cam=update.common_from_cam if poses else np.zeros((0, 4, 4)),
             )
             self.transport.publish(message)
+
+    @staticmethod
+    def _loop_state(record) -> tuple:
+        return (record.status, record.reason, None if record.weight != record.weight else record.weight,
+                record.verification is not None)
+
+    def _commit(self) -> None:
+        """Write what changed (loops, progress, map) and commit: from here on it may be acked."""
+        if self.store is None:
+            return
+        changed = [record for record in self.map.loops if self._saved_loops.get(record.number) != self._loop_state(record)]
+        if changed:
+            self.store.save_loops(changed)
+            self._saved_loops.update({record.number: self._loop_state(record) for record in changed})
+        for robot, progress in self.progress.items():
+            if progress.dirty:
+                self.store.save_progress(robot, progress.row())
+                progress.dirty = False
+        if self._map_dirty or changed:
+            self.store.save_map(self.map)
+            self._map_dirty = False
+        self.store.commit()
 
     def _acknowledge(self, robot: str, progress: _RobotProgress) -> None:
         limit = progress.contiguous
@@ -236,15 +452,21 @@ class ServerNode:
     # -- outputs ----------------------------------------------------------------------------
 
     def summary(self) -> dict:
-        """What the run did: the map server's counts, images, duplicates, errors, traffic."""
+        """What the run did: the map server's counts, images, duplicates, errors, store, traffic."""
         return {
             **self.map.summary(),
             "image_requests": dict(self.image_requests),
             "duplicates": {robot: p.duplicates for robot, p in self.progress.items()},
+            "frame_duplicates": dict(self.frame_duplicates),
+            "resumes": dict(self.resumes),
             "inbox_dropped": self.inbox_dropped,
-            "frames": {robot: len(self.map.trajectory(robot)) for robot in self.map.robots},
+            "max_inbox": self.max_inbox,
+            "frames": {robot: self.map.frames_received(robot) for robot in self.map.robots},
             "handler_errors": self.handler_errors[:100],
+            "internal_errors": self.internal_errors[:100],
             "transport_errors": self.transport.errors.to_dict(),
+            "store": None if self.store is None else {"path": str(self.config.store_path), "commits": self.store.commits},
+            "restored": self.restored,
             "traffic": self.transport.traffic.totals(),
         }
 
@@ -258,6 +480,8 @@ class ServerNode:
         out.mkdir(parents=True, exist_ok=True)
         transforms = {}
         for robot in self.map.robots:
+            if self.map.frames_received(robot) == 0:  # codes but no odometry yet
+                continue
             raw = self.map.trajectory(robot)
             write_kitti_poses(out / f"robot_{robot}_odometry.txt", raw)
             merged = self.map.common_trajectory(robot)

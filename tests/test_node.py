@@ -1,0 +1,249 @@
+"""The server/agent protocol on loopback: everything arrives, acks, release, outputs, duplicates,
+bad input, the store and resuming from it."""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dslam.comm import KEYS, Ack, Heartbeat, Odometry, PlaceCode, encode
+from dslam.comm.messages import HEADER_BYTES
+from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
+from dslam.geometry import se3_from_vec6
+from dslam.server.merge import ServerConfig
+from dslam.server.node import ServerNode, ServerNodeConfig
+from dslam.server.store import ServerStore
+from test_node_support import CODE_PERIOD, SCENE_FRAMES, node_assets  # noqa: F401 - fixture
+
+WAIT_S = 20.0
+
+
+def wait_until(condition, timeout_s: float = WAIT_S) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+def identity_estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+    return np.eye(4)
+
+
+def motion(frame: int) -> np.ndarray:
+    return np.eye(4) if frame == 0 else se3_from_vec6(np.array([0.0, 0.0, 0.5, 0.0, 0.01, 0.0]))
+
+
+class FakeRobot:
+    """A robot speaking the protocol by hand (no pipeline): numbered messages, acks collected."""
+
+    def __init__(self, robot: str, port: int) -> None:
+        self.robot = robot
+        self.transport = Transport(TransportConfig.connecting(port))
+        self.acks: list[int] = []
+        self.transport.subscribe(KEYS.ack(robot), lambda m, k: self.acks.append(m.acked_seq) if isinstance(m, Ack) else None)
+        assert self.transport.wait_for_subscribers(KEYS.odom(robot), WAIT_S)
+        self.seq = 0
+
+    def next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def odometry(self, frame: int, seq: int | None = None) -> Odometry:
+        message = Odometry(robot=self.robot, seq=self.next_seq() if seq is None else seq, time_s=frame / 10,
+                           frame=frame, cam_prev_from_cam=motion(frame))
+        self.transport.publish(message)
+        return message
+
+    def code(self, frame: int, code: np.ndarray) -> PlaceCode:
+        message = PlaceCode(robot=self.robot, seq=self.next_seq(), time_s=frame / 10, frame=frame, code=code)
+        self.transport.publish(message)
+        return message
+
+    def finish(self, frame: int) -> int:
+        seq = self.next_seq()
+        self.transport.publish(Heartbeat(robot=self.robot, seq=seq, time_s=1.0, frame=frame, last_seq=seq, finished=True))
+        return seq
+
+    def resume(self) -> Heartbeat | None:
+        return self.transport.request(KEYS.heartbeat(self.robot), Heartbeat(robot=self.robot, frame=0, last_seq=0),
+                                      timeout_s=WAIT_S, expect=Heartbeat)
+
+    def close(self) -> None:
+        self.transport.close()
+
+
+def start_server(out: Path, port: int, expect: int | None = 1, **kwargs) -> tuple[ServerNode, threading.Thread, dict]:
+    config = ServerNodeConfig(transport=TransportConfig.listening(port), out_dir=out, expect_robots=expect,
+                              server=ServerConfig(code_dim=8, anchor="r0"), **kwargs)
+    node = ServerNode(config, identity_estimate)
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(node.run(timeout_s=120)), daemon=True)
+    thread.start()
+    return node, thread, result
+
+
+def test_duplicates_dropped_acks_and_release(tmp_path):
+    port = free_tcp_port()
+    node, thread, result = start_server(tmp_path / "server", port)
+    robot = FakeRobot("r0", port)
+    try:
+        sent = [robot.odometry(frame) for frame in range(6)]
+        robot.transport.publish(sent[2])  # a resend: same seq
+        robot.odometry(3, seq=robot.next_seq())  # a replayed frame under a new seq (a restarted agent)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] >= 7)
+        finished = robot.finish(5)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished), robot.acks
+        thread.join(WAIT_S)
+        assert not thread.is_alive()
+    finally:
+        robot.close()
+    assert result["duplicates"] == {"r0": 1}
+    assert result["frame_duplicates"] == {"r0": 1}
+    assert result["frames"] == {"r0": 6}
+    assert max(robot.acks) == finished and robot.acks == sorted(robot.acks)
+    out = tmp_path / "server"
+    for name in ("robot_r0_odometry.txt", "summary.json", "loops.json", "traffic.json", "common_from_origin.json"):
+        assert (out / name).is_file(), name
+    with ServerStore(out / "server.sqlite") as store:
+        assert store.odometry_frames("r0").tolist() == list(range(6))
+        assert store.progress()["r0"].finished_seq == finished
+
+
+BAD_INPUTS = {
+    "truncated": lambda good: good[: HEADER_BYTES - 3],
+    "bad_checksum": lambda good: good[:-1] + bytes([good[-1] ^ 0xFF]),
+    "unsupported_version": lambda good: good[:2] + bytes([9]) + good[3:],
+    "bad_magic": lambda good: b"XX" + good[2:],
+    "oversized": lambda good: b"\0" * (2 * 1024 * 1024 + 1),
+}
+
+
+def nan_odometry() -> bytes:
+    """A well-framed odometry message whose rotation vector holds a NaN (CRC recomputed)."""
+    import struct
+    import zlib
+
+    data = bytearray(encode(Odometry(robot="r0", seq=99, frame=9, cam_prev_from_cam=np.eye(4))))
+    offset = HEADER_BYTES + 2 + 1 + 4 * 3  # robot id "r0", flags, tx ty tz
+    struct.pack_into("<f", data, offset, float("nan"))
+    crc = zlib.crc32(bytes(data[HEADER_BYTES:]), zlib.crc32(bytes(data[:25])))
+    struct.pack_into("<I", data, 25, crc)
+    return bytes(data)
+
+
+def test_bad_input_is_counted_and_the_server_keeps_running(tmp_path):
+    port = free_tcp_port()
+    node, thread, result = start_server(tmp_path / "server", port)
+    robot = FakeRobot("r0", port)
+    try:
+        robot.odometry(0)
+        good = encode(Odometry(robot="r0", seq=50, frame=1, cam_prev_from_cam=motion(1)))
+        for make in BAD_INPUTS.values():
+            robot.transport.publish_bytes(KEYS.odom("r0"), make(good))
+        robot.transport.publish_bytes(KEYS.odom("r0"), nan_odometry())
+        robot.transport.publish_bytes(KEYS.code("r0"), good)  # odometry on the code key
+        robot.transport.publish_bytes(KEYS.odom("r1"), good)  # r0's message under r1's key
+        for frame in range(1, 4):
+            robot.odometry(frame)
+        finished = robot.finish(3)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished)
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    counts = result["transport_errors"]["counts"]
+    for reason in (*BAD_INPUTS, "non_finite"):
+        assert counts.get(reason) == 1, (reason, counts)
+    assert counts.get("key_mismatch") == 2
+    assert result["frames"] == {"r0": 4}  # the good messages after the bad ones all went in
+    assert result["internal_errors"] == [] and result["handler_errors"] == []
+
+
+def test_server_restart_resumes_from_its_store(tmp_path):
+    out = tmp_path / "server"
+    port = free_tcp_port()
+    rng = np.random.default_rng(0)
+    codes = rng.normal(size=(20, 8)).astype(np.float32)
+    node, thread, _ = start_server(out, port, expect=None)
+    robot = FakeRobot("r0", port)
+    try:
+        for frame in range(10):
+            robot.odometry(frame)
+            if frame % 2 == 0:
+                robot.code(frame, codes[frame])
+        last = robot.seq
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == last)
+        # acknowledged means committed: a reader of the file sees all of it while the server runs
+        with ServerStore(out / "server.sqlite") as store:
+            assert store.counts() == {"odometry": {"r0": 10}, "codes": {"r0": 5}}
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    before = json.loads((out / "summary.json").read_text())
+
+    port = free_tcp_port()
+    node, thread, result = start_server(out, port)
+    robot = FakeRobot("r0", port)
+    try:
+        assert node.restored is not None and node.restored["inputs"]["odometry"] == {"r0": 10}
+        answer = robot.resume()
+        assert answer is not None and answer.last_seq == last and answer.frame == 8 and not answer.finished
+        robot.seq = answer.last_seq
+        robot.odometry(9)  # replayed after the resume: a frame duplicate
+        for frame in range(10, 12):
+            robot.odometry(frame)
+        finished = robot.finish(11)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished)
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    assert result["frames"] == {"r0": 12}
+    assert result["codes"] == before["codes"] == 5
+    assert result["frame_duplicates"] == {"r0": 1}
+    assert result["resumes"] == {"r0": 1}
+
+
+def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
+    from dslam.agent import Agent, AgentConfig
+
+    port = free_tcp_port()
+    out = tmp_path / "server"
+    config = ServerNodeConfig(transport=TransportConfig.listening(port), out_dir=out, expect_robots=2,
+                              server=ServerConfig(anchor="r0"))
+    from dslam.server.node import pose_cnn_estimator
+
+    node = ServerNode(config, pose_cnn_estimator(node_assets["server_pose"]))
+    server_result: dict = {}
+    server_thread = threading.Thread(target=lambda: server_result.update(node.run(timeout_s=180)), daemon=True)
+    server_thread.start()
+    agents = {
+        robot: Agent(AgentConfig(robot=robot, sequence=node_assets["scene"] / f"robot_{robot[1:]}",
+                                 transport=TransportConfig.connecting(port), realtime=False, backend="torch",
+                                 precision="fp32", pose_model=node_assets["drive_pose"], allow_random_weights=True,
+                                 fixed_n=CODE_PERIOD, out_dir=tmp_path / robot, resend_after_s=1.0))
+        for robot in ("r0", "r1")
+    }
+    reports: dict = {}
+    threads = [threading.Thread(target=lambda r=r, a=a: reports.update({r: a.run()}), daemon=True) for r, a in agents.items()]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(180)
+    server_thread.join(60)
+    assert set(reports) == {"r0", "r1"} and server_result
+    expected_codes = list(range(0, SCENE_FRAMES, CODE_PERIOD))
+    with ServerStore(out / "server.sqlite") as store:
+        for robot, report in reports.items():
+            assert report["released"] and report["unacknowledged"] == 0 and report["acked_seq"] == report["last_seq"]
+            assert store.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
+            assert store.code_frames(robot).tolist() == expected_codes
+            assert (tmp_path / robot / "odometry.txt").is_file() and (tmp_path / robot / "agent.json").is_file()
+    assert server_result["frames"] == {"r0": SCENE_FRAMES, "r1": SCENE_FRAMES}
+    assert server_result["internal_errors"] == [] and server_result["transport_errors"]["counts"] == {}
+    assert (out / "robot_r0_merged.txt").is_file()
