@@ -26,9 +26,9 @@ class Clock:
 
 def test_runs_alternate_and_warm_up_is_not_timed():
     calls: list[str] = []
-    times = time_side_by_side({"fp32": Clock("fp32", calls), "int8": Clock("int8", calls)}, None, runs=4, warmup=2)
+    wall, cpu = time_side_by_side({"fp32": Clock("fp32", calls), "int8": Clock("int8", calls)}, None, runs=4, warmup=2)
     assert calls == ["fp32", "int8"] * 2 + ["fp32", "int8", "int8", "fp32", "fp32", "int8", "int8", "fp32"]
-    assert [len(t) for t in times.values()] == [4, 4]
+    assert [len(t) for t in wall.values()] == [4, 4] and [len(t) for t in cpu.values()] == [4, 4]
     with pytest.raises(ValueError, match="runs"):
         time_side_by_side({}, None, runs=0, warmup=0)
 
@@ -48,6 +48,10 @@ def test_shipped_files_are_timed_at_each_thread_count(tmp_path):
         assert row["input_shape"] == (1, 6, 32, 64) and row["runs"] == 3
         assert row["ratio"] == pytest.approx(row["fp32_ms"] / row["int8_ms"])
         assert 0 < row["fp32_min_ms"] <= row["fp32_ms"] and 0 < row["int8_min_ms"] <= row["int8_ms"]
+        if row["threads"] == 1:  # the computing thread's CPU time never exceeds the wall time by much
+            assert 0 < row["int8_cpu_ms"] <= 1.5 * row["int8_ms"] and 0 < row["fp32_cpu_ms"]
+        else:
+            assert row["fp32_cpu_ms"] is None and row["int8_cpu_ms"] is None
     assert report["notes"] == [] and report["machine"]["cpu_count"] >= 1
     assert "posenet" in format_table(report)
     with pytest.raises(ValueError, match="unknown models"):

@@ -3,7 +3,8 @@
 For each model (pose net, light VGG place encoder, VGG-16 place encoder) the fp32 and the int8
 session run the same input in alternation (fp32 then int8, then int8 then fp32, ...), so that
 both see the same load on a shared machine; each figure is the median of ``runs`` timed runs
-after ``warmup`` untimed ones, at each thread count asked for. Batch 1, 608x160 (the shipped
+after ``warmup`` untimed ones, at each thread count asked for; at one thread the CPU time of
+the computing thread is reported too (:class:`ModelTiming`). Batch 1, 608x160 (the shipped
 models' size; random-init models are built at it).
 
 Models come from the package's weights folder (:data:`dslam.runtime.models.WEIGHTS_DIR`) when
@@ -34,7 +35,13 @@ NETWORK_SIZE = (608, 160)
 
 @dataclass(frozen=True)
 class ModelTiming:
-    """One model at one thread count: median (and fastest) latency in ms, ``ratio = fp32 / int8``."""
+    """One model at one thread count: median (and fastest) latency in ms, ``ratio = fp32 / int8``.
+
+    ``fp32_cpu_ms`` / ``int8_cpu_ms`` (one thread only, else ``None``): median CPU time of the
+    calling thread, on which ONNX Runtime computes when it has one intra-op thread. It leaves out
+    the time other processes held the core, so on a loaded machine it estimates the latency on a
+    core of one's own (cache and memory sharing still count).
+    """
 
     model: str
     source: str
@@ -46,6 +53,8 @@ class ModelTiming:
     fp32_min_ms: float
     int8_min_ms: float
     runs: int
+    fp32_cpu_ms: float | None = None
+    int8_cpu_ms: float | None = None
 
 
 def _random_models(name: str, folder: Path, seed: int) -> tuple[Path, Path]:
@@ -90,21 +99,26 @@ def model_files(name: str, weights_dir: str | Path | None, scratch: Path, seed: 
     return fp32, int8, "random-init"
 
 
-def time_side_by_side(runners: dict[str, object], batch: np.ndarray, runs: int, warmup: int) -> dict[str, list[float]]:
-    """Wall times (ms) of each runner's ``run(batch)``, interleaved, the order swapped every round."""
+def time_side_by_side(
+    runners: dict[str, object], batch: np.ndarray, runs: int, warmup: int
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """``(wall, cpu)``: wall times and calling-thread CPU times (ms) of each runner's ``run(batch)``,
+    interleaved, the order swapped every round."""
     if runs < 1 or warmup < 0:
         raise ValueError(f"runs must be >= 1 and warmup >= 0, got runs={runs}, warmup={warmup}")
     names = list(runners)
     for _ in range(warmup):
         for name in names:
             runners[name].run(batch)
-    times: dict[str, list[float]] = {name: [] for name in names}
+    wall: dict[str, list[float]] = {name: [] for name in names}
+    cpu: dict[str, list[float]] = {name: [] for name in names}
     for index in range(runs):
         for name in names if index % 2 == 0 else names[::-1]:
-            tick = time.perf_counter()
+            tick, cpu_tick = time.perf_counter(), time.thread_time()
             runners[name].run(batch)
-            times[name].append((time.perf_counter() - tick) * 1e3)
-    return times
+            wall[name].append((time.perf_counter() - tick) * 1e3)
+            cpu[name].append((time.thread_time() - cpu_tick) * 1e3)
+    return wall, cpu
 
 
 def _machine() -> dict:
@@ -152,11 +166,13 @@ def benchmark_models(
                            for precision, path in (("fp32", fp32_path), ("int8", int8_path))}
                 shape = (1, runners["fp32"].input_channels, runners["fp32"].height, runners["fp32"].width)
                 batch = (rng.integers(0, 256, size=shape) / 255.0).astype(np.float32)
-                times = time_side_by_side(runners, batch, runs, warmup)
+                times, cpu = time_side_by_side(runners, batch, runs, warmup)
                 fp32_ms, int8_ms = statistics.median(times["fp32"]), statistics.median(times["int8"])
+                one = count == 1  # one intra-op thread: ONNX Runtime computes on the calling thread
                 report["models"].append(asdict(ModelTiming(
                     name, source, count, shape, fp32_ms, int8_ms, fp32_ms / int8_ms,
                     min(times["fp32"]), min(times["int8"]), runs,
+                    statistics.median(cpu["fp32"]) if one else None, statistics.median(cpu["int8"]) if one else None,
                 )))
     report["machine"]["load_average_1m_after"] = os.getloadavg()[0]
     return report
@@ -164,10 +180,13 @@ def benchmark_models(
 
 def format_table(report: dict) -> str:
     """The report as a text table (one row per model and thread count)."""
-    lines = [f"{'model':<15} {'source':<12} {'threads':>7} {'fp32 ms':>9} {'int8 ms':>9} {'ratio':>6}"]
+    lines = [f"{'model':<15} {'source':<12} {'threads':>7} {'fp32 ms':>9} {'int8 ms':>9} {'ratio':>6} "
+             f"{'fp32 cpu':>9} {'int8 cpu':>9}"]
     for row in report["models"]:
+        cpu = "".join(f" {row[key]:>9.2f}" if row[key] is not None else f" {'':>9}"
+                      for key in ("fp32_cpu_ms", "int8_cpu_ms"))
         lines.append(f"{row['model']:<15} {row['source']:<12} {row['threads']:>7} {row['fp32_ms']:>9.2f} "
-                     f"{row['int8_ms']:>9.2f} {row['ratio']:>6.2f}")
+                     f"{row['int8_ms']:>9.2f} {row['ratio']:>6.2f}{cpu}")
     machine = report["machine"]
     lines.append(f"median of {report['settings']['runs']} runs after {report['settings']['warmup']} warm-up, "
                  f"{machine['cpu_count']} cores, load average {machine['load_average_1m_before']:.2f} before, "
