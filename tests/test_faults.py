@@ -1,0 +1,148 @@
+"""Fault tests with real processes on loopback: an agent killed mid-run and restarted, the server
+killed mid-run and restarted. Each must end with the same merged map as an undisturbed run and
+nothing missing from the server's store.
+
+Tolerance: the fault runs replay the same frames through the same deterministic nets, so the
+store must hold exactly the same odometry frames and code frames, and each robot's odometry as
+received must be the same (to 1e-9 m). The merged map is compared position by position in robot
+r0's frame (the anchor) after the final optimisation. It can differ only through the loop
+candidates: which frames of the overlap are matched depends on the order in which the two
+robots' codes reach the index, and that order changes when a process is killed and restarted.
+With the test's random-weight nets every verified loop says "the same place, identity pose",
+so a match shifted by k code periods shifts the other robot by k * N frames of travel. The bound
+is two code periods of travel, ``2 * N * 0.6 m`` (the drive net's 0.6 m per frame); the measured
+differences are in ``docs/reliability.md``.
+"""
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from dslam.comm.transport import free_tcp_port
+from dslam.server.store import ServerStore
+from test_node_support import (  # noqa: F401 - node_assets is a fixture
+    CODE_PERIOD,
+    SCENE_FRAMES,
+    agent_args,
+    map_difference_m,
+    node_assets,
+    server_args,
+    start,
+    stop_all,
+    store_contents,
+    summary,
+    wait_all,
+)
+
+pytestmark = pytest.mark.slow
+
+DRIVE_M_PER_FRAME = 0.6  # the forward motion of test_node_support.make_pose_nets' drive net
+MAP_TOLERANCE_M = 2 * CODE_PERIOD * DRIVE_M_PER_FRAME
+RUN_TIMEOUT_S = 240.0
+
+
+def expected_store() -> dict:
+    frames = list(range(SCENE_FRAMES))
+    codes = list(range(0, SCENE_FRAMES, CODE_PERIOD))
+    return {robot: {"odometry": frames, "codes": codes} for robot in ("r0", "r1")}
+
+
+def frames_stored(out, robot: str) -> int:
+    path = out / "server.sqlite"
+    if not path.is_file():
+        return 0
+    try:
+        with ServerStore(path) as store:
+            return len(store.odometry_frames(robot))
+    except Exception:  # noqa: BLE001 - the file may be mid-creation
+        return 0
+
+
+def wait_for_frames(out, robot: str, frames: int, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while frames_stored(out, robot) < frames:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the server never stored {frames} frames of {robot}")
+        time.sleep(0.2)
+
+
+def odometry_difference_m(out_a, out_b) -> float:
+    """Largest difference between the two runs' odometry as the server received it."""
+    from dslam.data.trajectory import read_kitti_poses
+
+    return max(float(np.abs(read_kitti_poses(out_a / f"robot_{r}_odometry.txt").poses
+                            - read_kitti_poses(out_b / f"robot_{r}_odometry.txt").poses).max()) for r in ("r0", "r1"))
+
+
+def run_undisturbed(tmp, assets) -> dict:
+    port = free_tcp_port()
+    processes = [start(server_args(port, tmp / "server", assets), tmp / "server.log")]
+    processes += [start(agent_args(robot, port, tmp / robot, assets), tmp / f"{robot}.log") for robot in ("r0", "r1")]
+    try:
+        assert wait_all(processes, RUN_TIMEOUT_S) == [0, 0, 0], (tmp / "server.log").read_text()[-2000:]
+    finally:
+        stop_all(processes)
+    return summary(tmp / "server")
+
+
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory, node_assets):  # noqa: F811
+    tmp = tmp_path_factory.mktemp("undisturbed")
+    result = run_undisturbed(tmp, node_assets)
+    assert store_contents(tmp / "server") == expected_store()
+    assert result["inter_robot_loops_verified"] >= 1, "the scene must merge for the comparison to mean something"
+    return tmp / "server", result
+
+
+def test_agent_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # noqa: F811
+    base_out, base = undisturbed
+    port = free_tcp_port()
+    out = tmp_path / "server"
+    server = start(server_args(port, out, node_assets), tmp_path / "server.log")
+    r1 = start(agent_args("r1", port, tmp_path / "r1", node_assets), tmp_path / "r1.log")
+    r0 = start(agent_args("r0", port, tmp_path / "r0", node_assets), tmp_path / "r0.log")
+    try:
+        wait_for_frames(out, "r0", SCENE_FRAMES // 2)
+        r0.send_signal(signal.SIGKILL)
+        r0.wait()
+        r0 = start(agent_args("r0", port, tmp_path / "r0", node_assets), tmp_path / "r0_restarted.log")
+        assert wait_all([r0, r1, server], RUN_TIMEOUT_S) == [0, 0, 0], (tmp_path / "server.log").read_text()[-2000:]
+    finally:
+        stop_all([server, r0, r1])
+    result = summary(out)
+    assert result["resumes"]["r0"] == 2  # the first start and the restart
+    assert store_contents(out) == expected_store()
+    difference = map_difference_m(base_out, out)
+    assert max(difference["r0"], difference["r1"]) <= MAP_TOLERANCE_M, difference
+    assert odometry_difference_m(base_out, out) < 1e-9
+    assert sorted(result["joined"]) == ["r0", "r1"]
+    assert result["internal_errors"] == []
+
+
+def test_server_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # noqa: F811
+    base_out, base = undisturbed
+    port = free_tcp_port()
+    out = tmp_path / "server"
+    server = start(server_args(port, out, node_assets), tmp_path / "server.log")
+    agents = [start(agent_args(robot, port, tmp_path / robot, node_assets), tmp_path / f"{robot}.log")
+              for robot in ("r0", "r1")]
+    try:
+        wait_for_frames(out, "r0", SCENE_FRAMES // 2)
+        server.send_signal(signal.SIGKILL)
+        server.wait()
+        time.sleep(2.0)  # the agents keep running and publishing into the void
+        server = start(server_args(port, out, node_assets), tmp_path / "server_restarted.log")
+        assert wait_all([*agents, server], RUN_TIMEOUT_S) == [0, 0, 0], (tmp_path / "server_restarted.log").read_text()[-2000:]
+    finally:
+        stop_all([server, *agents])
+    result = summary(out)
+    assert result["restored"] is not None
+    assert store_contents(out) == expected_store()
+    difference = map_difference_m(base_out, out)
+    assert max(difference["r0"], difference["r1"]) <= MAP_TOLERANCE_M, difference
+    assert odometry_difference_m(base_out, out) < 1e-9
+    assert sorted(result["joined"]) == ["r0", "r1"]
+    assert result["internal_errors"] == []
