@@ -33,16 +33,22 @@ from dslam.models.netvlad import PCAWhitening, PlaceRecognizer
 from dslam.place.describe import SHIPPED_PLACE_MODEL
 
 
-def vlad_vectors(recognizer: PlaceRecognizer, folder: Path, every: int, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Raw (L2-normalised) VLAD vectors of every ``every``-th left frame of ``folder``, and the frames."""
+def vlad_vectors(recognizer: PlaceRecognizer, folder: Path, every: int, batch: int = 8,
+                 runner=None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (L2-normalised) VLAD vectors of every ``every``-th left frame of ``folder``, and the frames.
+    ``runner``: an ONNX Runtime encoder (:func:`dslam.runtime.models.load_place_runner`) instead of
+    the recogniser's own float CNN."""
     sequence = KittiSequence.open(folder, size=recognizer.input_size, load_right=False)
     frames = np.arange(0, len(sequence), every)
     out = []
     with torch.inference_mode():
         for start in range(0, len(frames), batch):
             images = np.stack([sequence.frame(int(f)).left for f in frames[start:start + batch]])
-            tensor = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
-            out.append(recognizer.vlad_vectors(recognizer.cnn(tensor)).numpy())
+            if runner is not None:
+                features = torch.from_numpy(runner(images))
+            else:
+                features = recognizer.cnn(torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0))
+            out.append(recognizer.vlad_vectors(features).numpy())
     return np.concatenate(out), frames
 
 
@@ -52,6 +58,8 @@ def main() -> int:
     parser.add_argument("--train", type=Path, nargs="+", required=True, help="training sequences (for the 4096-D PCA and the BoW vocabulary)")
     parser.add_argument("--train-every", type=int, default=2, help="every n-th training frame (default 2)")
     parser.add_argument("--model", type=Path, default=SHIPPED_PLACE_MODEL, help="NetVLAD .pt (default: shipped)")
+    parser.add_argument("--onnx", type=Path, help="run the encoder from this ONNX file (e.g. the int8 one) instead of torch")
+    parser.add_argument("--label", default="", help="suffix of the curve names (e.g. ' int8')")
     parser.add_argument("--exclude", type=int, default=50, help="exclusion window in frames (default 50)")
     parser.add_argument("--no-bow", action="store_true", help="skip the bag-of-words baseline")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -59,20 +67,25 @@ def main() -> int:
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     recognizer = PlaceRecognizer.load(args.model).eval()
+    runner = None
+    if args.onnx is not None:
+        from dslam.runtime.models import load_place_runner
+
+        runner = load_place_runner("int8" if "int8" in args.onnx.name else "fp32", path=args.onnx)
 
     tick = time.perf_counter()
-    train = np.concatenate([vlad_vectors(recognizer, f, args.train_every)[0] for f in args.train])
-    test, frames = vlad_vectors(recognizer, args.test, 1)
+    train = np.concatenate([vlad_vectors(recognizer, f, args.train_every, runner=runner)[0] for f in args.train])
+    test, frames = vlad_vectors(recognizer, args.test, 1, runner=runner)
     describe_s = time.perf_counter() - tick
     dims = [d for d in (4096, 128) if d < min(len(train), train.shape[1])]
     descriptors = {}
     for dim in dims:
         pca = PCAWhitening.fit(torch.from_numpy(train), dim)
         with torch.inference_mode():
-            descriptors[f"NetVLAD {dim}-D (PCA on training frames)"] = pca(torch.from_numpy(test)).numpy()
+            descriptors[f"NetVLAD {dim}-D{args.label} (PCA on training frames)"] = pca(torch.from_numpy(test)).numpy()
     if recognizer.pca is not None:
         with torch.inference_mode():
-            descriptors[f"NetVLAD {recognizer.code_dim}-D (shipped code)"] = recognizer.pca(torch.from_numpy(test)).numpy()
+            descriptors[f"NetVLAD {recognizer.code_dim}-D{args.label} (shipped PCA)"] = recognizer.pca(torch.from_numpy(test)).numpy()
 
     if not args.no_bow:
         from dslam.place.describe import describe_sequence, train_vocabulary_from_sequences
