@@ -266,7 +266,7 @@ RECIPES: dict[str, Recipe] = {
             StageRecipe(stage=1, steps=1200, depth_size=(416, 128), checkpoint_every=200, validate_every=600),
             StageRecipe(stage=2, steps=2000, depth_size=(416, 128), strides=(1, 2, 4, 8),
                         checkpoint_every=200, validate_every=500),
-            StageRecipe(stage=3, steps=400, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=5e-5,
+            StageRecipe(stage=3, steps=200, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=5e-5,
                         checkpoint_every=100, validate_every=200),
         ),
     ),
