@@ -5,8 +5,10 @@ a code every 5 frames, 128-D synthetic codes from :mod:`dslam.server.synthetic`,
 routes overlap and the candidate logic sees real matches). The index is filled with
 ``--codes`` codes per robot through the full path (:meth:`CandidateDetector.add_code`), then
 ``--probe`` more codes per robot are timed one by one; the target is a median <= 10 ms with
-8 x 5,000 codes in the index. faiss runs on one thread. Graph timings are reported as wall time
-and as the process's CPU time (on a shared machine the wall time includes waiting for a core).
+8 x 5,000 codes in the index. faiss runs on one thread. Beside the wall times, the process's
+CPU time over the timed phase divided by the codes is printed (read once before and once after,
+since a niced process on a loaded machine can lose its core at any system call); graph timings
+likewise, per optimisation. On a shared machine the wall time includes waiting for a core.
 
 Pose graph: two robots on a 200 x 100 m loop with drifting odometry, ``--graph-frames`` frames
 each, keyframes every 5 frames, 20 true and 3 false inter-robot loops: one batch optimisation
@@ -48,7 +50,10 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
     detector = CandidateDetector(dim=128)
     fill_ms: list[float] = []
     probe_ms: list[float] = []
+    cpu_start = 0.0
     for row in range(codes + probe):
+        if row == codes:
+            cpu_start = time.process_time()
         for robot, stream in enumerate(streams):
             # perf_counter only: it needs no system call (a CPU-time clock does, and on a loaded
             # machine a niced process can lose the core at any system call).
@@ -56,6 +61,7 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
             detector.add_code(f"R{robot}", row * CODE_EVERY, stream[row])
             elapsed = (time.perf_counter() - tick) * 1e3
             (fill_ms if row < codes else probe_ms).append(elapsed)
+    probe_cpu_s = time.process_time() - cpu_start
     stats = detector.stats
     return {
         "robots": robots,
@@ -65,6 +71,7 @@ def bench_codes(robots: int, codes: int, probe: int, seed: int) -> dict:
         "per_code_ms_median": statistics.median(probe_ms),
         "per_code_ms_p90": float(np.percentile(probe_ms, 90)),
         "per_code_ms_max": max(probe_ms),
+        "per_code_cpu_ms_mean": probe_cpu_s * 1e3 / len(probe_ms),
         "fill_per_code_ms_median": statistics.median(fill_ms),
         "matches": stats.matches,
         "matches_without_support": stats.unsupported,
@@ -120,6 +127,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
+    if args.graph_frames < 400:
+        parser.error("--graph-frames must be at least 400 (robot 1 starts 300 frames along robot 0's route)")
+    if args.codes < 1 or args.probe < 1:
+        parser.error("--codes and --probe must be at least 1")
     load_before = os.getloadavg()
     codes = bench_codes(args.robots, args.codes, args.probe, args.seed)
     graph = bench_graph(args.graph_frames, args.seed)
@@ -130,6 +141,8 @@ def main() -> None:
     print(f"per incoming code, {codes['robots']} robots x {codes['codes_per_robot_in_index']} codes in the index "
           f"({codes['probe_codes']} codes timed): median {codes['per_code_ms_median']:.2f} ms, "
           f"p90 {codes['per_code_ms_p90']:.2f} ms, max {codes['per_code_ms_max']:.2f} ms (target <= 10 ms median)")
+    print(f"  CPU time per timed code (process CPU over the timed phase / codes): mean {codes['per_code_cpu_ms_mean']:.2f} ms "
+          "(the wall figures include waiting for a core on a loaded machine)")
     print(f"  while filling: median {codes['fill_per_code_ms_median']:.2f} ms; matches {codes['matches']}, "
           f"unsupported {codes['matches_without_support']}, candidates {codes['candidates']}, duplicates suppressed {codes['suppressed_duplicates']}")
     print(f"pose graph, {graph['nodes']} nodes, {graph['loops_true']} true + {graph['loops_false']} false loops: "
