@@ -3,8 +3,11 @@ by a veth pair shaped with ``tc netem`` (1 Mbit/s, 100 ms delay, 5 % loss, each 
 link cut for 30 s (100 % loss) while the robots are driving. The run must complete, the maps
 merge, nothing be missing from the server's store, and the traffic stay within the link.
 
+Where the kernel has no ``sch_netem`` (as on the machine this was written on) but has ``tbf``,
+the link is shaped to 1 Mbit/s by a token bucket only (no delay, no loss: nothing else in the
+image can add them) and the cut is the veth link set down for 30 s; the figures say which.
 Skips (with the reason) when not root, when ``ip``/``tc`` (Debian package ``iproute2``) are
-missing, or when namespaces or netem cannot be made (a container without the capability).
+missing, or when namespaces or neither qdisc can be made (a container without the capability).
 Only the namespaces created here are touched, and they are deleted at the end.
 """
 from __future__ import annotations
@@ -52,6 +55,39 @@ def netem(interface: str, ns: str, loss_percent: float, change: bool = False) ->
        "loss", f"{loss_percent}%", "rate", f"{RATE_BITS_S // 1000}kbit", ns=ns)
 
 
+def tbf(interface: str, ns: str) -> None:
+    sh("tc", "qdisc", "add", "dev", interface, "root", "tbf", "rate", f"{RATE_BITS_S // 1000}kbit", "burst", "4kb",
+       "latency", "400ms", ns=ns)
+
+
+class Link:
+    """The shaped veth pair: ``cut()`` and ``mend()`` the link; ``kind`` is ``"netem"`` or ``"tbf"``."""
+
+    ends = ((SERVER_IF, SERVER_NS), (ROBOT_IF, ROBOT_NS))
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+
+    def cut(self) -> None:
+        for interface, ns in self.ends:
+            if self.kind == "netem":
+                netem(interface, ns, 100, change=True)
+            else:
+                sh("ip", "link", "set", interface, "down", ns=ns)
+
+    def mend(self) -> None:
+        for interface, ns in self.ends:
+            if self.kind == "netem":
+                netem(interface, ns, LOSS_PERCENT, change=True)
+            else:
+                sh("ip", "link", "set", interface, "up", ns=ns)
+
+    def description(self) -> str:
+        if self.kind == "netem":
+            return f"netem {RATE_BITS_S // 1000} kbit/s, {DELAY_MS} ms, {LOSS_PERCENT} % loss each way"
+        return f"tbf {RATE_BITS_S // 1000} kbit/s each way (no sch_netem in this kernel: no delay, no loss)"
+
+
 def interface_bytes(interface: str, ns: str) -> tuple[int, int]:
     """(tx, rx) byte counters of ``interface`` in ``ns``."""
     stats = json.loads(sh("ip", "-s", "-j", "link", "show", "dev", interface, ns=ns).stdout)[0]["stats64"]
@@ -79,9 +115,15 @@ def namespaces():
         try:
             netem(SERVER_IF, SERVER_NS, LOSS_PERCENT)
             netem(ROBOT_IF, ROBOT_NS, LOSS_PERCENT)
-        except subprocess.CalledProcessError as err:
-            pytest.skip(f"tc netem unavailable (kernel module sch_netem?): {err.stderr.strip()}")
-        yield
+            kind = "netem"
+        except subprocess.CalledProcessError as netem_error:
+            try:
+                tbf(SERVER_IF, SERVER_NS)
+                tbf(ROBOT_IF, ROBOT_NS)
+                kind = "tbf"
+            except subprocess.CalledProcessError as err:
+                pytest.skip(f"neither tc netem ({netem_error.stderr.strip()}) nor tbf ({err.stderr.strip()}) available")
+        yield Link(kind)
     finally:
         for ns in (SERVER_NS, ROBOT_NS):
             sh("ip", "netns", "del", ns, check=False)
@@ -135,14 +177,12 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
             sample()
             time.sleep(0.5)
         cut_at_s = time.monotonic() - start_s
-        netem(ROBOT_IF, ROBOT_NS, 100, change=True)
-        netem(SERVER_IF, SERVER_NS, 100, change=True)
+        namespaces.cut()
         cut_end = time.monotonic() + CUT_S
         while time.monotonic() < cut_end:
             sample()
             time.sleep(0.5)
-        netem(ROBOT_IF, ROBOT_NS, LOSS_PERCENT, change=True)
-        netem(SERVER_IF, SERVER_NS, LOSS_PERCENT, change=True)
+        namespaces.mend()
         while any(process.poll() is None for process in [*agents, server]) and time.monotonic() - start_s < 400:
             sample()
             time.sleep(0.5)
@@ -168,6 +208,7 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
     assert max(peak.values()) <= 1.1 * RATE_BITS_S, peak
     agent_reports = {robot: json.loads((tmp_path / robot / "agent.json").read_text()) for robot in ("r0", "r1")}
     figures = {
+        "link": namespaces.description(), "cut_s": CUT_S,
         "cut_at_s": round(cut_at_s, 1), "wall_s": round(samples[-1][0], 1),
         "robots_sent_bytes": samples[-1][1], "server_sent_bytes": samples[-1][2],
         "peak_bits_s": {k: round(v) for k, v in peak.items()},
