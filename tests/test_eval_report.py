@@ -135,6 +135,7 @@ def test_check_loops_finds_the_false_loop_and_the_pose_errors():
     assert not by_number[4].inter_robot
     counts = summary.to_dict()
     assert counts["false_loops_accepted"] == 1 and counts["intra_robot_candidates"] == 1
+    assert counts["intra_robot_false_loops_accepted"] == 0
     # a stricter threshold turns the 1 m loop false as well
     assert check_loops(LOOPS, WORLD, false_distance_m=0.5).false_accepted == 2
     with pytest.raises(ValueError, match="frame 99"):
@@ -268,7 +269,7 @@ def test_evaluate_run_on_files(run_files, tmp_path):
                 image_message_bytes(run_files.robots[1].sequence, "r1", 1)[1])
     assert tuple(first["image_reply_bytes"]) == expected and first["image_request_bytes"] == [33, 33]
     assert payload["cieslewski"]["n_kp"] == 2000 and payload["cieslewski"]["orb_descriptors_bytes"] == 88_009
-    assert payload["all_image_traffic_per_verified_loop_bytes"] == pytest.approx((10_000 + 33) / 2)
+    assert payload["image_traffic_per_verified_loop_bytes"] == pytest.approx((10_000 + 33) / 3)  # loops 0, 1 and 4
 
     table = metrics["table1"]
     assert table["paper"] == {"T0_ms": 66.0, "T1_ms": 3.0, "T2_ms": 10.0, "T3_ms": 354.0, "N": 8, "fps": 20.0}

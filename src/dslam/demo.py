@@ -68,7 +68,7 @@ class DemoConfig:
     ``allow_random_weights`` run with random networks when no trained weights ship (the
     numbers then only test the plumbing); ``fixed_n`` a fixed NetVLAD period for every agent
     (``None``: each chooses N online, eqs. 2-4); ``image_format`` / ``image_quality`` what the server
-    asks for; ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
+    asks for (WebP 50: two images fit the issue's 15 KB per loop, see ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
     """
 
     out_dir: Path
@@ -87,8 +87,8 @@ class DemoConfig:
     precision: str = "int8"
     allow_random_weights: bool = False
     fixed_n: int | None = None
-    image_format: str = "jpeg"
-    image_quality: int = 75
+    image_format: str = "webp"
+    image_quality: int = 50
     timeout_s: float | None = None
     progress: bool = True
 
@@ -264,13 +264,16 @@ class ProcessGroup:
     Each child runs in its own session (so a Ctrl-C in the terminal reaches only this process,
     which then stops the children in order) and writes stdout and stderr to its log file.
     :meth:`stop_all` sends SIGTERM to each child's process group, waits ``grace_s`` seconds and
-    sends SIGKILL to what is left; leaving the ``with`` block calls it.
+    sends SIGKILL to what is left. Leaving the ``with`` block calls it, whatever the reason;
+    inside the block (in the main thread) SIGTERM and SIGHUP raise ``KeyboardInterrupt`` like
+    Ctrl-C, so a terminated parent unwinds and stops its children too.
     """
 
     def __init__(self, env: dict[str, str] | None = None, grace_s: float = 5.0) -> None:
         self.env = dict(os.environ if env is None else env)
         self.grace_s = grace_s
         self.processes: list[ManagedProcess] = []
+        self._previous_handlers: dict[int, object] = {}
 
     def start(self, name: str, args: Sequence[str], log_path: Path) -> ManagedProcess:
         log_path = Path(log_path)
@@ -286,6 +289,7 @@ class ProcessGroup:
         return [p for p in self.processes if p.popen.poll() is None]
 
     def stop(self, process: ManagedProcess) -> None:
+        """Stop one child (SIGTERM, SIGKILL after ``grace_s``) and reap it."""
         self._signal(process, signal.SIGTERM)
         try:
             process.popen.wait(timeout=self.grace_s)
@@ -315,36 +319,25 @@ class ProcessGroup:
         except (ProcessLookupError, PermissionError):
             pass
 
-    def __enter__(self) -> "ProcessGroup":
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.stop_all()
-
-
-class _Interrupted(KeyboardInterrupt):
-    """SIGTERM or SIGHUP arrived: handled like Ctrl-C."""
-
-
-class _InterruptSignals:
-    """While active (main thread only), SIGTERM and SIGHUP raise :class:`_Interrupted`."""
-
-    SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
-
-    def __enter__(self) -> "_InterruptSignals":
-        self._previous = {}
-        if threading.current_thread() is threading.main_thread():
-            for signum in self.SIGNALS:
-                self._previous[signum] = signal.signal(signum, self._raise)
-        return self
-
     @staticmethod
-    def _raise(signum, _frame) -> None:
-        raise _Interrupted(f"signal {signal.Signals(signum).name}")
+    def _interrupt(signum, _frame) -> None:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    def __enter__(self) -> "ProcessGroup":
+        if threading.current_thread() is threading.main_thread():
+            for name in ("SIGTERM", "SIGHUP"):
+                signum = getattr(signal, name, None)
+                if signum is not None:
+                    self._previous_handlers[signum] = signal.signal(signum, self._interrupt)
+        return self
 
     def __exit__(self, *_exc: object) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
+        try:
+            self.stop_all()
+        finally:
+            for signum, handler in self._previous_handlers.items():
+                signal.signal(signum, handler)
+            self._previous_handlers.clear()
 
 
 class _ProgressMonitor:
@@ -414,7 +407,9 @@ class _ProgressBars:
 @dataclass
 class ProcessRun:
     """What :func:`run_processes` did: the output folders, the port, each process's exit code and
-    log and process id, the frames the progress monitor saw per robot, the wall time."""
+    log and process id, the frames the progress monitor saw per robot; times in seconds from the
+    start: the server ready, each robot's first odometry seen, every agent finished, all done
+    (``wall_s``)."""
 
     server_dir: Path
     agent_dirs: dict[str, Path]
@@ -423,11 +418,16 @@ class ProcessRun:
     pids: dict[str, int] = field(default_factory=dict)
     logs: dict[str, str] = field(default_factory=dict)
     frames_seen: dict[str, int] = field(default_factory=dict)
+    server_ready_s: float | None = None
+    first_frame_s: dict[str, float] = field(default_factory=dict)
+    agents_done_s: float | None = None
     wall_s: float = 0.0
 
     def to_dict(self) -> dict:
         return {"endpoint": self.endpoint, "exit_codes": self.exit_codes, "pids": self.pids, "logs": self.logs,
-                "frames_seen_by_monitor": self.frames_seen, "wall_s": self.wall_s}
+                "frames_seen_by_monitor": self.frames_seen, "server_ready_s": self.server_ready_s,
+                "first_frame_s": self.first_frame_s,
+                "agents_done_s": self.agents_done_s, "wall_s": self.wall_s}
 
 
 def _child_env() -> dict[str, str]:
@@ -437,46 +437,37 @@ def _child_env() -> dict[str, str]:
     return env
 
 
-def _wait_ready(group: ProcessGroup, server: ManagedProcess, deadline: float) -> None:
+def _wait_ready(server: ManagedProcess, agents: Sequence[ManagedProcess], deadline: float) -> None:
+    """Return once the server has printed :data:`SERVER_READY_LINE`; raise if it exits, an agent
+    fails meanwhile, or the deadline passes."""
     while SERVER_READY_LINE not in server.log_path.read_text(errors="replace"):
         rc = server.popen.poll()
         if rc is not None:
             raise DemoProcessError(server.describe_failure(f"exited with code {rc} before it was ready"))
+        for agent in agents:
+            rc = agent.popen.poll()
+            if rc is not None and rc != 0:
+                raise DemoProcessError(agent.describe_failure(f"exited with code {rc}"))
         if time.monotonic() > deadline:
             raise DemoProcessError(server.describe_failure("was not ready in time"))
         time.sleep(0.1)
 
 
-def _start_server(group: ProcessGroup, config: DemoConfig, weights: WeightsChoice, out: Path, timeout_s: float,
-                  deadline: float, attempts: int = 3) -> tuple[ManagedProcess, str]:
-    """Start the server on a free loopback port and wait until it listens; a port taken between
-    choosing and binding it is retried with another."""
-    from dslam.comm.transport import free_tcp_port, loopback_endpoint
-
-    for attempt in range(attempts):
-        endpoint = loopback_endpoint(free_tcp_port())
-        args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
-                "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}",
-                "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
-        if weights.pose_model is not None:
-            args += ["--pose-model", str(weights.pose_model)]
-        server = group.start("server", args, out / "logs" / "server.log")
-        try:
-            _wait_ready(group, server, deadline)
-            return server, endpoint
-        except DemoProcessError:
-            port_taken = "address already in use" in server.tail(200).lower()
-            if not port_taken or attempt == attempts - 1:
-                raise
-            group.stop(server)
-    raise AssertionError("unreachable")
+def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out: Path, timeout_s: float) -> list[str]:
+    args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
+            "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}",
+            "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
+    if weights.pose_model is not None:
+        args += ["--pose-model", str(weights.pose_model)]
+    return args
 
 
 def _agent_args(config: DemoConfig, weights: WeightsChoice, robot: str, folder: Path, endpoint: str,
-                out: Path, release_timeout_s: float) -> list[str]:
+                out: Path, timeout_s: float) -> list[str]:
     args = [sys.executable, "-m", "dslam", "agent", "--robot", robot, "--sequence", str(folder), "--connect", endpoint,
             "--out", str(out / "agents" / robot), "--fps", f"{config.fps:g}", "--backend", config.backend,
-            "--precision", config.precision, "--release-timeout", f"{release_timeout_s:.0f}"]
+            "--precision", config.precision, "--server-wait", f"{timeout_s:.0f}",
+            "--release-timeout", f"{timeout_s:.0f}"]
     if not config.realtime:
         args.append("--offline")
     if config.fixed_n is not None:
@@ -488,9 +479,78 @@ def _agent_args(config: DemoConfig, weights: WeightsChoice, robot: str, folder: 
     return args
 
 
+def _start_all(group: ProcessGroup, config: DemoConfig, weights: WeightsChoice, robots: Sequence[str],
+               folders: Sequence[Path], out: Path, timeout_s: float, deadline: float,
+               attempts: int = 3) -> tuple[ManagedProcess, list[ManagedProcess], str]:
+    """Start the server on a free loopback port and the agents at once (they load their models
+    while the server loads its own, and wait for it), then wait until the server listens.
+
+    A port taken between choosing and binding it is retried with another one (everything
+    restarted). Returns ``(server, agents, endpoint)``.
+    """
+    from dslam.comm.transport import free_tcp_port, loopback_endpoint
+
+    for attempt in range(attempts):
+        endpoint = loopback_endpoint(free_tcp_port())
+        server = group.start("server", _server_args(config, weights, endpoint, out, timeout_s), out / "logs" / "server.log")
+        agents = [group.start(f"agent {robot}", _agent_args(config, weights, robot, Path(folder), endpoint, out, timeout_s),
+                              out / "logs" / f"agent_{robot}.log") for robot, folder in zip(robots, folders)]
+        try:
+            _wait_ready(server, agents, deadline)
+            return server, agents, endpoint
+        except DemoProcessError:
+            if (attempt == attempts - 1 or server.popen.poll() is None
+                    or "address already in use" not in server.tail(200).lower()):
+                raise
+            for process in (server, *agents):
+                group.stop(process)
+    raise AssertionError("unreachable")
+
+
+def _clear_outputs(out: Path) -> None:
+    """Remove the previous run's process outputs (``server/``, ``agents/``, ``logs/``): the server
+    resumes from a stored map in its folder, and stale trajectories would be evaluated."""
+    import shutil
+
+    for name in ("server", "agents", "logs"):
+        folder = out / name
+        if folder.is_dir():
+            shutil.rmtree(folder)
+
+
+def _watch(group: ProcessGroup, server: ManagedProcess, agents: list[ManagedProcess], monitor: _ProgressMonitor | None,
+           bars: _ProgressBars, run: ProcessRun, start: float, deadline: float, timeout_s: float) -> None:
+    """Poll the processes until all have exited with 0 (raise on a failure or at the deadline),
+    updating the progress bars and the run's timings."""
+    everyone = [server, *agents]
+    while True:
+        frames_now, in_map = monitor.snapshot() if monitor is not None else ({}, set())
+        bars.update(frames_now, in_map)
+        for robot, done in frames_now.items():
+            if done and robot not in run.first_frame_s:
+                run.first_frame_s[robot] = round(time.monotonic() - start, 3)
+        for process in everyone:
+            rc = process.popen.poll()
+            if rc is not None and rc != 0:
+                raise DemoProcessError(process.describe_failure(f"exited with code {rc}"))
+        if run.agents_done_s is None and all(p.popen.poll() == 0 for p in agents):
+            run.agents_done_s = round(time.monotonic() - start, 3)
+        if all(p.popen.poll() == 0 for p in everyone):
+            run.exit_codes = {p.name: int(p.popen.returncode) for p in everyone}
+            return
+        if time.monotonic() > deadline:
+            still = group.running()
+            raise DemoProcessError(
+                f"the processes did not finish within {timeout_s:.0f} s (still running: "
+                f"{', '.join(p.name for p in still)})\n\n"
+                + "\n\n".join(p.describe_failure("is still running") for p in still))
+        time.sleep(0.25)
+
+
 def run_processes(config: DemoConfig, folders: Sequence[Path], weights: WeightsChoice) -> ProcessRun:
     """Run the server and one agent per scene folder as OS processes until all have finished.
 
+    The previous run's ``server/``, ``agents/`` and ``logs/`` in ``out_dir`` are removed first.
     Raises :class:`DemoProcessError` (everything stopped first) when a process exits with an
     error, the server is not ready in time, or ``config.process_timeout_s`` passes; a Ctrl-C,
     SIGTERM or SIGHUP stops everything and propagates as ``KeyboardInterrupt``.
@@ -499,44 +559,25 @@ def run_processes(config: DemoConfig, folders: Sequence[Path], weights: WeightsC
     robots = config.robot_ids[: len(folders)]
     frames = max(len(list((Path(f) / "image_2").glob("*.png"))) for f in folders)
     timeout_s = config.process_timeout_s(frames)
+    _clear_outputs(out)
     start = time.monotonic()
     deadline = start + timeout_s
     run = ProcessRun(out / "server", {robot: out / "agents" / robot for robot in robots}, endpoint="")
     monitor = None
     bars = None
-    with _InterruptSignals(), ProcessGroup(env=_child_env()) as group:
+    with ProcessGroup(env=_child_env()) as group:
         try:
-            server, run.endpoint = _start_server(group, config, weights, out, timeout_s, deadline)
+            server, agents, run.endpoint = _start_all(group, config, weights, robots, folders, out, timeout_s, deadline)
+            run.server_ready_s = round(time.monotonic() - start, 3)
+            for process in (server, *agents):
+                run.logs[process.name] = str(process.log_path)
+                run.pids[process.name] = process.pid
             try:
                 monitor = _ProgressMonitor(run.endpoint, robots)
             except Exception as err:  # progress is a convenience: a spinner replaces the counts
                 print(f"dslam demo: no frame counts for the progress bars ({err})", file=sys.stderr)
-            agents = [group.start(f"agent {robot}", _agent_args(config, weights, robot, Path(folder), run.endpoint,
-                                                                out, timeout_s), out / "logs" / f"agent_{robot}.log")
-                      for robot, folder in zip(robots, folders)]
             bars = _ProgressBars(robots, frames, counted=monitor is not None, enabled=config.progress)
-            for process in [server, *agents]:
-                run.logs[process.name] = str(process.log_path)
-                run.pids[process.name] = process.pid
-            while True:
-                if monitor is not None:
-                    bars.update(*monitor.snapshot())
-                else:
-                    bars.update({}, set())
-                for process in [server, *agents]:
-                    rc = process.popen.poll()
-                    if rc is not None and rc != 0:
-                        raise DemoProcessError(process.describe_failure(f"exited with code {rc}"))
-                if all(p.popen.poll() == 0 for p in [server, *agents]):
-                    break
-                if time.monotonic() > deadline:
-                    still = group.running()
-                    raise DemoProcessError(
-                        f"the processes did not finish within {timeout_s:.0f} s (still running: "
-                        f"{', '.join(p.name for p in still)})\n\n"
-                        + "\n\n".join(p.describe_failure("is still running") for p in still))
-                time.sleep(0.25)
-            run.exit_codes = {p.name: int(p.popen.returncode) for p in [server, *agents]}
+            _watch(group, server, agents, monitor, bars, run, start, deadline, timeout_s)
         finally:
             if bars is not None:
                 bars.close()

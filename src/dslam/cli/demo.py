@@ -48,9 +48,10 @@ def register(subparsers) -> None:
                         help="run with random networks when no trained weights ship (tests plumbing and timing only)")
     parser.add_argument("--n", type=int, dest="fixed_n", default=None,
                         help="fixed NetVLAD period N for every agent (default: each chooses N online, eqs. 2-4)")
-    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="jpeg",
-                        help="image compression the server asks the robots for (default: jpeg)")
-    parser.add_argument("--image-quality", type=int, default=75, help="image quality 1-100 (default: 75)")
+    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="webp",
+                        help="image compression the server asks the robots for (default: webp)")
+    parser.add_argument("--image-quality", type=int, default=50,
+                        help="image quality 1-100 (default: 50; WebP 50 keeps a loop's two images under 15 KB)")
     parser.add_argument("--timeout", type=float, default=None,
                         help="seconds the server and agents may take (default: 300 + 10 x frames / fps)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -50,6 +50,7 @@ __all__ = [
     "FALSE_LOOP_DISTANCE_M",
     "MESSAGE_KINDS",
     "PAPER_TABLE1",
+    "PAYLOAD_TARGET_BYTES",
     "LoopCheck",
     "LoopPayload",
     "LoopSummary",
@@ -84,6 +85,9 @@ MESSAGE_KINDS = ("odometry", "place_code", "image_request", "image_reply", "map_
 
 #: Keypoints per frame assumed for Cieslewski et al.'s stereo DSLAM: ORB-SLAM2's setting for KITTI.
 CIESLEWSKI_N_KP = 2000
+
+#: The issue's target for the relative-pose payload of one verified loop (bytes).
+PAYLOAD_TARGET_BYTES = 15_000
 
 #: The paper's Table I (ms; N at 20 fps): T0 place CNN, T1 pose CNN, T2 host VO, T3 host NetVLAD.
 PAPER_TABLE1 = {"T0_ms": 66.0, "T1_ms": 3.0, "T2_ms": 10.0, "T3_ms": 354.0, "N": 8, "fps": 20.0}
@@ -315,6 +319,7 @@ class LoopSummary:
             "inter_robot_by_status": counts,
             "false_loops_accepted": self.false_accepted,
             "true_loops_rejected": self.true_rejected,
+            "intra_robot_false_loops_accepted": sum(c.false and c.accepted for c in self.checks if not c.inter_robot),
             "intra_robot_candidates": sum(not c.inter_robot for c in self.checks),
             "false_distance_m": self.false_distance_m,
             "loops": [c.to_dict() for c in self.checks],
@@ -442,22 +447,22 @@ def cieslewski_query_bytes(n_kp: int = CIESLEWSKI_N_KP, word_ids: bool = False) 
     return 9 + n_kp * (14 if word_ids else 44)
 
 
-def image_message_bytes(sequence: Path, robot: str, frame: int, image_format: str = "jpeg", quality: int = 75,
-                        _cache: dict | None = None) -> tuple[int, int]:
+def image_message_bytes(sequence, robot: str, frame: int, image_format: str = "jpeg",
+                        quality: int = 75) -> tuple[int, int]:
     """``(request_bytes, reply_bytes)``: the encoded :class:`~dslam.comm.ImageRequest` and
     :class:`~dslam.comm.ImageReply` for ``frame`` of ``robot``, exactly as the agent answers it
-    (its left image at the network size 608x160, compressed with ``image_format`` / ``quality``)."""
+    (its left image at the network size 608x160, compressed with ``image_format`` / ``quality``).
+
+    ``sequence``: the robot's scene folder, or that folder already opened with
+    ``KittiSequence.open(folder, load_right=False, size=NETWORK_INPUT_SIZE)``.
+    """
     from dslam.comm import ImageFormat, ImageReply, ImageRequest, encode
     from dslam.data.kitti import NETWORK_INPUT_SIZE, KittiSequence
 
+    if not isinstance(sequence, KittiSequence):
+        sequence = KittiSequence.open(sequence, load_right=False, size=NETWORK_INPUT_SIZE)
     fmt = ImageFormat.WEBP if image_format.lower() == "webp" else ImageFormat.JPEG
-    key = str(sequence)
-    opened = None if _cache is None else _cache.get(key)
-    if opened is None:
-        opened = KittiSequence.open(sequence, load_right=False, size=NETWORK_INPUT_SIZE)
-        if _cache is not None:
-            _cache[key] = opened
-    image = opened.frame(frame).left
+    image = sequence.frame(frame).left
     request = ImageRequest(robot=robot, frame=frame, image_format=fmt, quality=quality)
     reply = ImageReply(robot=robot, frame=frame, image=image, image_format=fmt, quality=quality)
     return len(encode(request)), len(encode(reply))
@@ -489,28 +494,42 @@ def loop_payloads(loops: LoopSummary, sequences: Mapping[str, Path], image_forma
                   quality: int = 75) -> list[LoopPayload]:
     """The relative-pose payload of every verified inter-robot loop, re-encoded from the scene
     exactly as the agents sent it (see :func:`image_message_bytes`)."""
-    cache: dict = {}
+    from dslam.data.kitti import NETWORK_INPUT_SIZE, KittiSequence
+
+    opened: dict[str, KittiSequence] = {}
+
+    def sequence_of(robot: str) -> KittiSequence:
+        if robot not in opened:
+            opened[robot] = KittiSequence.open(sequences[robot], load_right=False, size=NETWORK_INPUT_SIZE)
+        return opened[robot]
+
     payloads = []
     for check in loops.checks:
         if not (check.inter_robot and check.accepted):
             continue
-        a = image_message_bytes(sequences[check.robot_a], check.robot_a, check.frame_a, image_format, quality, cache)
-        b = image_message_bytes(sequences[check.robot_b], check.robot_b, check.frame_b, image_format, quality, cache)
+        a = image_message_bytes(sequence_of(check.robot_a), check.robot_a, check.frame_a, image_format, quality)
+        b = image_message_bytes(sequence_of(check.robot_b), check.robot_b, check.frame_b, image_format, quality)
         payloads.append(LoopPayload(check.number, (a[1], b[1]), (a[0], b[0])))
     return payloads
 
 
-def _payload_summary(payloads: list[LoopPayload], traffic: TrafficSummary, verified: int,
+def _payload_summary(payloads: list[LoopPayload], traffic: TrafficSummary, loops: LoopSummary,
                      image_format: str, quality: int, n_kp: int) -> dict:
     replies = [p.reply_total_bytes for p in payloads]
     image_bytes = traffic.bytes_by_kind.get("image_reply", 0) + traffic.bytes_by_kind.get("image_request", 0)
+    verified = sum(c.accepted for c in loops.checks)
     return {
         "what": "per verified inter-robot loop: the two ImageReply messages (header included) that carried "
                 f"its images ({image_format} quality {quality}, 608x160)",
         "per_loop": [p.to_dict() for p in payloads],
         "median_bytes": float(np.median(replies)) if replies else None,
         "max_bytes": int(max(replies)) if replies else None,
-        "all_image_traffic_per_verified_loop_bytes": image_bytes / verified if verified else None,
+        "target_bytes": PAYLOAD_TARGET_BYTES,
+        "within_target": bool(max(p.total_bytes for p in payloads) <= PAYLOAD_TARGET_BYTES) if payloads else None,
+        "within_target_what": "every loop's two replies plus its two requests at most target_bytes",
+        "image_traffic_per_verified_loop_bytes": image_bytes / verified if verified else None,
+        "image_traffic_per_verified_loop_what": "all image requests and replies of the run (rejected candidates "
+                                                "included) over all verified loops, intra-robot ones included",
         "cieslewski": {
             "n_kp": n_kp,
             "n_kp_source": "ORB-SLAM2's 2000 ORB features per frame on KITTI",
@@ -600,7 +619,7 @@ def evaluate_run(files: RunFiles, image_format: str = "jpeg", image_quality: int
     traffic = summarise_traffic(logs)
     sequences = {r.robot: Path(r.sequence) for r in files.robots}
     payloads = _payload_summary(loop_payloads(loops, sequences, image_format, image_quality), traffic,
-                                loops.verified, image_format, image_quality, n_kp)
+                                loops, image_format, image_quality, n_kp)
     summary = _read_json(server / "summary.json", "server summary")
     return RunEvaluation(
         robots=tuple(r.robot for r in files.robots), ate_single_m=ate_single, path_length_m=path_length,
@@ -834,7 +853,8 @@ def write_report_html(path: str | Path, metrics: Mapping, figures: Mapping[str, 
                   f"rejected {loops['inter_robot_rejected']} (by status: {html.escape(json.dumps(loops['inter_robot_by_status']))}); "
                   f"<b>false loops accepted: {loops['false_loops_accepted']}</b> (false: the two frames more than "
                   f"{loops['false_distance_m']:.0f} m apart in truth); true places rejected: {loops['true_loops_rejected']}; "
-                  f"intra-robot candidates {loops['intra_robot_candidates']}.</p>")
+                  f"intra-robot candidates {loops['intra_robot_candidates']} (false ones accepted: "
+                  f"{loops['intra_robot_false_loops_accepted']}).</p>")
     kinds = [k for k in m["bytes"] if k != "total"]
     traffic = m["traffic"]
     traffic_rows = [(html.escape(k), _fmt(m["bytes"][k]), _fmt(traffic["messages_by_kind"].get(k)),
@@ -876,13 +896,14 @@ img{{max-width:100%}}figure{{margin:1.5em 0}}code{{background:#eee;padding:1px 4
 mean {_fmt(traffic['mean_bytes_per_s'], 0)} bytes/s.</p>
 {_table(("type", "bytes", "messages", *(f"bytes {r}" for r in robots)), traffic_rows)}
 <h3>Bytes for a relative pose, against the anchors</h3>
-<p>{html.escape(payload['what'])}; median {_fmt(payload['median_bytes'], 0)} bytes, all image traffic per verified
-loop {_fmt(payload['all_image_traffic_per_verified_loop_bytes'], 0)} bytes. Cieslewski et al.'s stereo DSLAM:
+<p>{html.escape(payload['what'])}; median {_fmt(payload['median_bytes'], 0)} bytes, largest {_fmt(payload['max_bytes'])}
+(target: at most {_fmt(payload['target_bytes'])} bytes, met: {_fmt(payload['within_target'])}); all image traffic per verified
+loop {_fmt(payload['image_traffic_per_verified_loop_bytes'], 0)} bytes ({html.escape(payload['image_traffic_per_verified_loop_what'])}). Cieslewski et al.'s stereo DSLAM:
 {html.escape(anchors['formula'])}, n_kp = {anchors['n_kp']} ({html.escape(anchors['n_kp_source'])}).</p>
 {_table(("loop", "image a [B]", "image b [B]", "this system [B]", "Cieslewski ORB [B]", "Cieslewski word ids [B]"), payload_rows)}
 <h2>Pipeline (Table I)</h2>
 <p>Median / p95 in ms per stage: {html.escape('; '.join(f'{k} {v}' for k, v in table['stages'].items()))}.
-N: the NetVLAD period at the end of the run; late frames: frames the camera had to drop or delay.</p>
+N: the NetVLAD period at the end of the run; late frames: frames the camera handed over after their due time (the pipeline was behind).</p>
 {_table(("", "T0 [ms]", "T1 [ms]", "T2 [ms]", "T3 [ms]", "N", "late frames", "VO latency [ms]", "fps"), t1_rows)}
 <h2>Figures</h2>
 {images}
