@@ -136,6 +136,8 @@ class CandidateDetector:
         self._code_frames: dict[RobotId, list[int]] = defaultdict(list)  # sorted frames with a code
         self._matches: _Matches = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
         self._emitted: dict[tuple[RobotId, RobotId], list[tuple[int, int]]] = defaultdict(list)
+        # Matches already decided (emitted, or suppressed by a candidate nearby): never re-checked.
+        self._settled: set[tuple[RobotId, int, RobotId, int]] = set()
 
     def add_code(self, robot: RobotId, frame: int, code: np.ndarray) -> list[LoopCandidate]:
         """Query the index with the code, add it, record its matches; return the new candidates.
@@ -176,6 +178,8 @@ class CandidateDetector:
                 if other_robot in done:
                     continue
                 for frame_b, distance in by_frame.get(other_frame, ()):
+                    if (robot, other_frame, other_robot, frame_b) in self._settled:
+                        continue
                     candidate = self._check(robot, other_frame, other_robot, frame_b, distance, fresh=False)
                     if candidate is not None:
                         out.append(candidate)
@@ -227,6 +231,8 @@ class CandidateDetector:
             self.stats.unsupported += int(fresh)
             return None
         separation = config.min_separation_frames
+        self._settled.add((robot_a, frame_a, robot_b, frame_b))
+        self._settled.add((robot_b, frame_b, robot_a, frame_a))
         for earlier_a, earlier_b in self._emitted[(robot_a, robot_b)]:
             if abs(earlier_a - frame_a) < separation and abs(earlier_b - frame_b) < separation:
                 self.stats.suppressed += int(fresh)
