@@ -10,7 +10,8 @@ a finished heartbeat at the end, and images (608x160 JPEG) when the server asks.
 CNN, so that 8 robots fit on a laptop's cores: the load is the server's. Their place codes come
 from :class:`dslam.server.synthetic.PlaceCodeModel` along one shared square route (robot k starts
 k * 37 frames further on), so the robots meet all the time and the server finds, verifies and
-optimises loops throughout.
+optimises loops throughout (``--places shared``), or from eight places 10 km apart
+(``--places distinct``: every code a new place, no loop, the message path alone).
 
 Measured:
 
@@ -148,7 +149,7 @@ def percentile(values: list[float], q: float) -> float | None:
     return None if not values else float(np.percentile(values, q))
 
 
-def run(robots: int, fps: float, seconds: float, n: int, seed: int) -> dict:
+def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared") -> dict:
     rng = np.random.default_rng(seed)
     frames = int(round(fps * seconds))
     base = polyline_route(SQUARE, step_m=0.5)[:-1]
@@ -168,7 +169,11 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int) -> dict:
             route = np.roll(base, -37 * k, axis=0)
             route = np.concatenate([route] * (frames // len(route) + 1))[:frames]
             route = np.linalg.inv(route[0]) @ route  # origin_from_cam: the robot starts at its origin
-            codes = model.codes(np.roll(base, -37 * k, axis=0)[np.arange(0, frames, n) % len(base)], rng)
+            where = np.roll(base, -37 * k, axis=0)[np.arange(0, frames, n) % len(base)]
+            if places == "distinct":  # every code a new place (robots apart, no lap revisited): no loop at all
+                where = where.copy()
+                where[:, 0, 3] += 10_000.0 * (k + 1) + 100.0 * np.arange(len(where))
+            codes = model.codes(where, rng)
             fleet.append(LoadRobot(f"r{k}", port, route, codes, fps, n, frames, image))
         for robot in fleet:
             if not robot.transport.wait_for_subscribers(KEYS.odom(robot.robot), 60.0):
@@ -196,7 +201,8 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int) -> dict:
     slope = float(np.polyfit(times[second_half], values[second_half], 1)[0] * 60) if second_half.sum() > 2 else None
     messages = sum(robot.frames + len(robot.codes) for robot in fleet)
     return {
-        "robots": robots, "fps": fps, "seconds": seconds, "n": n, "frames_per_robot": frames,
+        "robots": robots, "fps": fps, "seconds": seconds, "n": n, "places": places, "frames_per_robot": frames,
+        "wall_s": round(rss[-1][0], 1) if rss else None,
         "messages": messages, "messages_per_s": round(messages / seconds, 1),
         "latency_ms": {"count": len(latency), "p50": percentile(latency, 50), "p95": percentile(latency, 95),
                        "p99": percentile(latency, 99), "max": max(latency) if latency else None},
@@ -220,9 +226,12 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=300.0, help="how long the robots drive (default 300)")
     parser.add_argument("--n", type=int, default=5, help="a place code every N frames (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the routes and codes (default 0)")
+    parser.add_argument("--places", choices=("shared", "distinct"), default="shared",
+                        help="shared: the robots drive one route and meet all the time (loops verified throughout); "
+                             "distinct: each in its own place, no loop (the message path alone)")
     parser.add_argument("--json", action="store_true", help="print compact JSON")
     args = parser.parse_args()
-    result = run(args.robots, args.fps, args.seconds, args.n, args.seed)
+    result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places)
     print(json.dumps(result, indent=None if args.json else 1, default=str))
     return 0
 
