@@ -8,8 +8,8 @@ code depends on how many components were kept), ``dslam eval place --metric cosi
 them the same way, and the distance then has a fixed range so one threshold fits any code
 dimension. On unit vectors the two rankings are identical (``|q - c|^2 = 2 - 2 <q, c>``); the
 flat index is exact, so nothing is approximated. At 8 x 5,000 codes a brute-force scan costs
-about 1 ms (see ``benchmarks/bench_server.py``); an IVF or HNSW index would only pay off well
-beyond 10^5 codes.
+1-2 ms on one core (``docs/server.md``); an IVF or HNSW index would only pay off well beyond
+10^5 codes.
 
 Exclusion: a query from robot ``r`` at frame ``f`` never returns robot ``r``'s codes with
 ``|frame - f| < exclusion_frames`` (the frames just driven, which always look alike); other
