@@ -20,7 +20,9 @@ integer kernels), ``"fp32"`` the float one. Without a ``path`` the loaders look 
 weights folder (:data:`WEIGHTS_DIR`) for ``posenet.{int8,fp32}.onnx``,
 ``netvlad_light.{int8,fp32}.onnx`` (light VGG encoder) and ``netvlad_vgg16.{int8,fp32}.onnx``
 (:func:`dslam.quant.export.onnx_file_name`); a missing file raises :class:`ModelFileMissing`,
-whose message names the file and the ``dslam quantize`` command that writes it.
+whose message names the file and the ``dslam quantize`` command that writes it. The fp32 ONNX
+files are not shipped (they would duplicate ``posenet.pt`` / ``netvlad.pt``): without one, the
+fp32 loaders export the shipped float weights in memory when loading (a second or two).
 
 Threads
 -------
@@ -271,8 +273,11 @@ def load_pose_runner(
     """The pose net at ``path``, or the shipped ``posenet.<precision>.onnx`` (:class:`ModelFileMissing`
     when there is none)."""
     _check_precision(precision)
-    path = Path(path) if path is not None else shipped_model_path(POSE_STEM, precision, weights_dir)
-    runner = PoseRunner(make_session(path, threads, spin), precision, str(path), threads)
+    if path is None and precision == "fp32" and weights_dir is None and not (WEIGHTS_DIR / onnx_file_name(POSE_STEM, "fp32")).is_file():
+        runner = _float_fallback_runner(POSE_STEM, threads, spin)
+    else:
+        path = Path(path) if path is not None else shipped_model_path(POSE_STEM, precision, weights_dir)
+        runner = PoseRunner(make_session(path, threads, spin), precision, str(path), threads)
     if runner.input_channels % 2:
         raise ValueError(f"{path}: a pose net takes an even number of channels (two frames), got {runner.input_channels}")
     return runner
@@ -289,8 +294,34 @@ def load_place_runner(
     """The place encoder at ``path``, or the shipped one of ``encoder`` (``"light_vgg"`` ->
     ``netvlad_light.<precision>.onnx``, ``"vgg16_conv5"`` -> ``netvlad_vgg16...``)."""
     _check_precision(precision)
-    path = Path(path) if path is not None else shipped_model_path(encoder_file_stem(encoder), precision, weights_dir)
+    stem = encoder_file_stem(encoder)
+    if path is None and precision == "fp32" and weights_dir is None and not (WEIGHTS_DIR / onnx_file_name(stem, "fp32")).is_file():
+        return _float_fallback_runner(stem, threads, spin)
+    path = Path(path) if path is not None else shipped_model_path(stem, precision, weights_dir)
     return PlaceEncoderRunner(make_session(path, threads, spin), precision, str(path), threads)
+
+
+def _float_fallback_runner(stem: str, threads: int, spin: bool):
+    """The fp32 runner of a shipped float model whose fp32 ONNX file is not shipped (it would duplicate
+    the ``.pt``): exported from ``posenet.pt`` / ``netvlad.pt`` in memory, in a second or two."""
+    if stem == POSE_STEM:
+        from dslam.vo.cnn import load_pose_net
+
+        net = load_pose_net(None)  # NoShippedWeightsError (a FileNotFoundError) says how to train one
+        return PoseRunner(make_session(_export_on_the_spot("pose", net, "fp32", None, None), threads, spin), "fp32",
+                          f"{WEIGHTS_DIR / 'posenet.pt'} (fp32, exported on load)", threads)
+    from dslam.models.netvlad import PlaceRecognizer
+    from dslam.place.describe import SHIPPED_PLACE_MODEL
+
+    if not SHIPPED_PLACE_MODEL.is_file():
+        raise ModelFileMissing(f"no place-recognition model ships ({SHIPPED_PLACE_MODEL}): train one with `dslam train place`")
+    recognizer = PlaceRecognizer.load(SHIPPED_PLACE_MODEL)
+    if encoder_file_stem(recognizer.config.encoder.name) != stem:
+        raise ModelFileMissing(f"no {stem}.fp32.onnx in {WEIGHTS_DIR}, and the shipped recognizer's encoder is "
+                               f"{recognizer.config.encoder.name}: make it with {_make_command(stem, 'fp32')}")
+    onnx_bytes = _export_on_the_spot("place", recognizer.encoder, "fp32", None, tuple(recognizer.input_size))
+    return PlaceEncoderRunner(make_session(onnx_bytes, threads, spin), "fp32",
+                              f"{SHIPPED_PLACE_MODEL} encoder (fp32, exported on load)", threads)
 
 
 class OnnxPlaceDescriber:
