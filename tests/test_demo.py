@@ -184,3 +184,14 @@ def test_demo_rejects_bad_options(tmp_path, capsys):
     assert "nope.txt" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path), "--backend", "torch"]) == 2
     assert "--precision fp32" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("quick", [True, False])
+def test_the_default_scenes_are_valid_grid_routes(quick):
+    from dslam.sim import grid_routes, path_overlap_fractions
+
+    config = DemoConfig(out_dir=Path("unused"), quick=quick)
+    assert config.n_frames == (120 if quick else 600)
+    routes = grid_routes(config.robots, config.n_frames, overlap=config.overlap, seed=config.seed)
+    assert [len(route) for route in routes] == [config.n_frames] * 2
+    assert all(fraction >= config.overlap - 0.02 for fraction in path_overlap_fractions(routes))
