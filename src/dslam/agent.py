@@ -63,7 +63,9 @@ class AgentConfig:
     ``backend`` / ``precision``: how the CNNs run (ONNX Runtime int8 by default).
     ``pose_model`` / ``place_model``: model files (default: the shipped ones).
     ``allow_random_weights``: run even when no trained weights ship (timing tests only).
-    ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4).
+    ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4). ``n_max``: the largest period
+    the online choice may take (when the pose CNN barely keeps up with the camera, eqs. 2-3 ask
+    for a huge N; beyond ~16 frames, 0.8 s at 20 fps, codes are too sparse to find places).
     ``code_encoding``: float16 or int8 codes. ``server_wait_s``: how long to wait for the server
     before starting. ``resend_after_s``: resend unacknowledged messages older than this.
     ``release_timeout_s``: after the last frame, how long to wait for the server to let go.
@@ -83,6 +85,7 @@ class AgentConfig:
     place_model: Path | None = None
     allow_random_weights: bool = False
     fixed_n: int | None = None
+    n_max: int = 16
     code_encoding: CodeEncoding = CodeEncoding.FLOAT16
     heartbeat_s: float = 1.0
     server_wait_s: float = 30.0
@@ -257,7 +260,7 @@ class Agent:
 
             source = _OffsetSource(full, start)
             pipeline_config = PipelineConfig(
-                schedule=SchedulerConfig(frame_period_ms=1e3 * period_s, fixed_n=config.fixed_n),
+                schedule=SchedulerConfig(frame_period_ms=1e3 * period_s, fixed_n=config.fixed_n, n_max=config.n_max),
                 realtime=config.realtime, buffer_outputs=False,
             )
             pipeline = Pipeline(source, stages, pipeline_config, on_output=on_output, cam0_from_left=full.cam0_from_left)
