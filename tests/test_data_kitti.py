@@ -22,8 +22,14 @@ from dslam.data.kitti import (
 
 
 def _projections(seed: int = 0) -> dict[str, np.ndarray]:
+    """Random camera projection matrices ``K [R | t]`` (positive focal lengths) and a random ``Tr``."""
     rng = np.random.default_rng(seed)
-    return {f"P{i}": rng.normal(scale=100.0, size=(3, 4)) for i in range(4)} | {"Tr": rng.normal(size=(3, 4))}
+    out = {}
+    for i in range(4):
+        k = np.array([[rng.uniform(300, 900), 0, rng.uniform(200, 600)], [0, rng.uniform(300, 900), rng.uniform(100, 200)],
+                      [0, 0, 1]])
+        out[f"P{i}"] = k @ np.hstack([np.eye(3), rng.normal(size=(3, 1))])
+    return out | {"Tr": rng.normal(size=(3, 4))}
 
 
 def test_calib_round_trip_keeps_keys_order_and_values(tmp_path):
@@ -47,6 +53,9 @@ def test_calib_bare_lines_are_named_in_order(tmp_path):
     np.testing.assert_allclose(back["P1"], projections["P1"], rtol=1e-12)
 
 
+VALID_P = "718.856 0 607.1928 0 0 718.856 185.2157 0 0 0 1 0"
+
+
 @pytest.mark.parametrize(
     ("line2", "message"),
     [
@@ -54,12 +63,14 @@ def test_calib_bare_lines_are_named_in_order(tmp_path):
         ("P1: " + " ".join(["1"] * 11 + ["abc"]), "not a number"),
         ("P1: " + " ".join(["1"] * 11 + ["nan"]), "non-finite"),
         (" ".join(["1"] * 12), "mixes"),
-        ("P0: " + " ".join(["1"] * 12), "given twice"),
+        ("P0: " + VALID_P, "given twice"),
+        ("P1: " + " ".join(["0"] * 12), "not a camera projection matrix"),
+        ("P1 " + VALID_P, "no ':' after the key"),
     ],
 )
 def test_calib_malformed_line_names_file_and_line(tmp_path, line2, message):
     path = tmp_path / "calib.txt"
-    path.write_text("P0: " + " ".join(["1"] * 12) + "\n" + line2 + "\n")
+    path.write_text("P0: " + VALID_P + "\n" + line2 + "\n")
     with pytest.raises(KittiFormatError, match=message) as info:
         read_calib(path)
     assert f"{path}:2:" in str(info.value)

@@ -103,6 +103,9 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     for number, line in _read_lines(path, "calibration file"):
         head, sep, rest = line.partition(":")
         is_keyed = bool(sep)
+        first = line.split()[0] if line.split() else ""
+        if not is_keyed and first and not _is_number(first):
+            raise KittiFormatError(f"{path}:{number}: line starts with {first!r} but has no ':' after the key")
         if keyed is None:
             keyed = is_keyed
         elif keyed != is_keyed:
@@ -117,8 +120,22 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
         else:
             key = f"P{len(out)}"
             fields = line.split()
-        out[key] = _parse_floats(path, number, fields, expected=12).reshape(3, 4)
+        matrix = _parse_floats(path, number, fields, expected=12).reshape(3, 4)
+        if key.startswith("P") and not (matrix[0, 0] > 0 and matrix[1, 1] > 0 and abs(np.linalg.det(matrix[:, :3])) > 1e-12):
+            raise KittiFormatError(
+                f"{path}:{number}: {key} is not a camera projection matrix (fx = {matrix[0, 0]:g}, fy = {matrix[1, 1]:g}, "
+                "its left 3x3 part must be invertible with positive focal lengths)"
+            )
+        out[key] = matrix
     return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def write_calib(path: str | Path, projections: dict[str, np.ndarray]) -> Path:
