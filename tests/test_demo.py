@@ -125,9 +125,13 @@ def test_process_group_reports_a_log_tail_and_kills_stubborn_children(tmp_path):
 
 
 SUPERVISOR = textwrap.dedent("""
-    import json, sys, time
+    import json, signal, sys, time
     from pathlib import Path
     from dslam.demo import ProcessGroup
+
+    # A shell starts background jobs with SIGINT ignored, and children inherit that: restore
+    # Python's default so the test means the same under `make test &` as in a terminal.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     out = Path(sys.argv[1])
     with ProcessGroup(grace_s=2.0) as group:

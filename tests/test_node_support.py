@@ -67,9 +67,9 @@ def make_scene(folder: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def node_assets(request) -> dict[str, Path]:
-    """Scene and pose nets, cached in pytest's cache folder between sessions."""
-    cache = Path(request.config.cache.mkdir("dslam-node-assets"))
+def node_assets(tmp_path_factory) -> dict[str, Path]:
+    """Scene and pose nets, made once per test session (a cache across sessions could go stale)."""
+    cache = tmp_path_factory.mktemp("dslam-node-assets")
     scene = make_scene(cache / "scene")
     server_pose, drive_pose = make_pose_nets(cache / "models")
     return {"scene": scene, "server_pose": server_pose, "drive_pose": drive_pose}

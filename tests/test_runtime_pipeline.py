@@ -308,7 +308,13 @@ def test_torch_stages_match_the_models():
     np.testing.assert_allclose(report.codes, codes, atol=1e-5)
 
 
-def test_build_stages_flags_random_weights():
+def test_build_stages_flags_random_weights(monkeypatch, tmp_path):
+    import dslam.place.describe
+    import dslam.vo.cnn
+
+    # as on a clone without trained weights
+    monkeypatch.setattr(dslam.vo.cnn, "SHIPPED_WEIGHTS", tmp_path / "posenet.pt")
+    monkeypatch.setattr(dslam.place.describe, "SHIPPED_PLACE_MODEL", tmp_path / "netvlad.pt")
     with pytest.warns(UserWarning, match="RANDOM weights"):
         stages = build_stages(encoder="light_vgg", backend="torch")
     assert stages.description["random_weights"] == ["pose_net", "place_recognizer"]
