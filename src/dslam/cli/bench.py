@@ -19,7 +19,7 @@ MODELS_DESCRIPTION = (
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("bench", help="measure the CNNs' latency (fp32 against int8)")
+    parser = subparsers.add_parser("bench", help="measure the CNNs' latency (fp32 against int8) and the per-robot pipeline")
     sub = parser.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
     models = sub.add_parser("models", help="fp32 and int8 latency of each model in ONNX Runtime",
                             description=MODELS_DESCRIPTION)
@@ -34,6 +34,10 @@ def register(subparsers) -> None:
                         help="folder of the ONNX files (default: the package's weights folder)")
     models.add_argument("--spin", action="store_true", help="let ONNX Runtime's pool threads spin while idle")
     models.set_defaults(func=run_bench_models)
+
+    from dslam.cli import bench_pipeline
+
+    bench_pipeline.register(sub)
 
 
 def run_bench_models(args: argparse.Namespace) -> int:
