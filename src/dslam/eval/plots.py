@@ -21,10 +21,12 @@ from dslam.eval.odometry import KittiOdometryResult
 from dslam.eval.place import PlaceResult
 
 __all__ = [
+    "new_figure",
     "plot_per_length_errors",
     "plot_pr_curves",
     "plot_stereo_depth",
     "plot_trajectories_top_down",
+    "save_figure",
     "save_json",
     "save_per_length_figure",
     "save_pr_figure",
@@ -132,13 +134,15 @@ def plot_pr_curves(ax, results: Mapping[str, PlaceResult]) -> None:
     ax.legend(loc="lower left", fontsize="small")
 
 
-def _new_figure(width_in: float, height_in: float):
+def new_figure(width_in: float, height_in: float):
+    """A matplotlib figure (no pyplot state) of the given size in inches, constrained layout."""
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width_in, height_in), layout="constrained")
 
 
-def _save(fig, path: Path, data: Mapping) -> Path:
+def save_figure(fig, path: str | Path, data: Mapping) -> Path:
+    """Save ``fig`` as ``path`` (PNG, 120 dpi) with ``data`` as JSON beside it; returns ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -153,7 +157,7 @@ def save_trajectory_figure(
     title: str | None = None,
 ) -> Path:
     """Save a top-down trajectory figure at ``path`` and its positions (x, z) as JSON beside it."""
-    fig = _new_figure(7, 6)
+    fig = new_figure(7, 6)
     ax = fig.add_subplot()
     plot_trajectories_top_down(ax, trajectories, ground_truth)
     if title:
@@ -166,27 +170,27 @@ def save_trajectory_figure(
         data["ground_truth"] = {
             label: _positions(truth)[:, [0, 2]] for label, truth in _ground_truth_items(ground_truth, "ground truth")
         }
-    return _save(fig, path, data)
+    return save_figure(fig, path, data)
 
 
 def save_per_length_figure(path: str | Path, results: Mapping[str, KittiOdometryResult], title: str | None = None) -> Path:
     """Save the per-length KITTI errors figure at ``path`` and its table as JSON beside it."""
-    fig = _new_figure(10, 4)
+    fig = new_figure(10, 4)
     ax_t, ax_r = fig.subplots(1, 2)
     plot_per_length_errors(ax_t, ax_r, results)
     if title:
         fig.suptitle(title)
-    return _save(fig, path, {label: r.to_dict() for label, r in results.items()})
+    return save_figure(fig, path, {label: r.to_dict() for label, r in results.items()})
 
 
 def save_pr_figure(path: str | Path, results: Mapping[str, PlaceResult], title: str | None = None) -> Path:
     """Save the PR curves at ``path`` and their figures and curves as JSON beside it."""
-    fig = _new_figure(6, 5)
+    fig = new_figure(6, 5)
     ax = fig.add_subplot()
     plot_pr_curves(ax, results)
     if title:
         ax.set_title(title)
-    return _save(fig, path, {label: r.to_dict(curve=True) for label, r in results.items()})
+    return save_figure(fig, path, {label: r.to_dict(curve=True) for label, r in results.items()})
 
 
 def plot_stereo_depth(axes, left: np.ndarray, right: np.ndarray, depth_m: np.ndarray | None, max_depth_m: float = 80.0) -> None:
@@ -210,7 +214,7 @@ def plot_stereo_depth(axes, left: np.ndarray, right: np.ndarray, depth_m: np.nda
 def save_stereo_figure(path: str | Path, left: np.ndarray, right: np.ndarray, depth_m: np.ndarray | None) -> Path:
     """Save a stereo pair with its depth (stacked vertically) at ``path``, its depth statistics as JSON."""
     height, width = np.asarray(left).shape[:2]
-    fig = _new_figure(9, 3 * 9 * height / width + 0.6)
+    fig = new_figure(9, 3 * 9 * height / width + 0.6)
     axes = fig.subplots(3, 1)
     plot_stereo_depth(axes, left, right, depth_m)
     valid = np.asarray(depth_m)[np.asarray(depth_m) > 0] if depth_m is not None else np.zeros(0)
@@ -219,4 +223,4 @@ def save_stereo_figure(path: str | Path, left: np.ndarray, right: np.ndarray, de
         "depth_valid_fraction": float(valid.size / (width * height)) if depth_m is not None else None,
         "depth_median_m": float(np.median(valid)) if valid.size else None,
     }
-    return _save(fig, path, data)
+    return save_figure(fig, path, data)

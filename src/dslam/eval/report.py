@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from dslam.comm.traffic import TrafficLog
-from dslam.eval.plots import save_json
+from dslam.eval.plots import new_figure, save_figure, save_json
 from dslam.eval.trajectory import AlignmentResult, ate
 from dslam.geometry import rotation_angle, se3_inverse
 
@@ -676,20 +676,6 @@ def run_metrics(evaluation: RunEvaluation) -> dict:
 # Figures
 
 
-def _new_figure(width_in: float, height_in: float):
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=(width_in, height_in), layout="constrained")
-
-
-def _save_figure(fig, path: Path, data: Mapping) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    save_json(path.with_suffix(".json"), data)
-    return path
-
-
 def plot_merged_map(ax, gt_world: Mapping[str, np.ndarray], aligned: Mapping[str, np.ndarray],
                     loops: LoopSummary | None = None) -> None:
     """Fig. 9: ground truth (dashed) and merged estimate (solid, aligned to the world) of each
@@ -731,7 +717,7 @@ def plot_merged_map(ax, gt_world: Mapping[str, np.ndarray], aligned: Mapping[str
 def save_merged_map_figure(path: str | Path, evaluation: RunEvaluation) -> Path:
     """Save fig. 9 (see :func:`plot_merged_map`) with its positions and loop edges as JSON beside it."""
     e = evaluation
-    fig = _new_figure(7, 6)
+    fig = new_figure(7, 6)
     ax = fig.add_subplot()
     plot_merged_map(ax, e.world_from_cam_gt, e.merged.aligned, e.loops)
     ate_text = "n/a" if e.merged.rmse_m is None else f"{e.merged.rmse_m:.2f} m"
@@ -746,7 +732,7 @@ def save_merged_map_figure(path: str | Path, evaluation: RunEvaluation) -> Path:
         "loops": [c.to_dict() for c in e.loops.checks if c.inter_robot],
         "excluded": list(e.merged.excluded),
     }
-    return _save_figure(fig, Path(path), data)
+    return save_figure(fig, Path(path), data)
 
 
 def save_single_robot_figure(path: str | Path, evaluation: RunEvaluation, odometry: Mapping[str, np.ndarray]) -> Path:
@@ -755,7 +741,7 @@ def save_single_robot_figure(path: str | Path, evaluation: RunEvaluation, odomet
     from dslam.eval.trajectory import align_poses
 
     e = evaluation
-    fig = _new_figure(4.2 * len(e.robots), 4.2)
+    fig = new_figure(4.2 * len(e.robots), 4.2)
     axes = np.atleast_1d(fig.subplots(1, len(e.robots)))
     data = {}
     for ax, robot in zip(axes, e.robots):
@@ -770,7 +756,7 @@ def save_single_robot_figure(path: str | Path, evaluation: RunEvaluation, odomet
         ax.legend(loc="best", fontsize="small")
         data[robot] = {"ground_truth": gt[:, [0, 2], 3], "vo_aligned": aligned[:, [0, 2], 3]}
     axes[0].set_ylabel("z [m]")
-    return _save_figure(fig, Path(path), {"plane": "x-z, world frame; each robot aligned on its own", **data})
+    return save_figure(fig, Path(path), {"plane": "x-z, world frame; each robot aligned on its own", **data})
 
 
 def plot_traffic(ax_rate, ax_cumulative, traffic: TrafficSummary) -> None:
@@ -796,13 +782,13 @@ def plot_traffic(ax_rate, ax_cumulative, traffic: TrafficSummary) -> None:
 
 def save_traffic_figure(path: str | Path, traffic: TrafficSummary) -> Path:
     """Save fig. 10 (see :func:`plot_traffic`) with the per-bin bytes as JSON beside it."""
-    fig = _new_figure(9, 6.5)
+    fig = new_figure(9, 6.5)
     ax_rate, ax_cumulative = fig.subplots(2, 1, sharex=True)
     plot_traffic(ax_rate, ax_cumulative, traffic)
     ax_rate.set_title(f"Traffic by message type, {traffic.total_bytes / 1e3:.1f} kB in all", fontsize="medium")
     data = {"bin_s": traffic.bin_s, "bin_start_s": traffic.bin_start_s, "bytes_per_bin": traffic.bytes_per_bin,
             "bytes_by_kind": traffic.bytes_by_kind}
-    return _save_figure(fig, Path(path), data)
+    return save_figure(fig, Path(path), data)
 
 
 # ------------------------------------------------------------------------------------------
