@@ -342,10 +342,16 @@ def test_timeline_figure_and_its_events(tmp_path):
     assert data["N"] == 4
 
 
-def test_bench_pipeline_command(tmp_path, capsys):
+def test_bench_pipeline_command(tmp_path, capsys, monkeypatch):
     import json
 
+    import dslam.place.describe
+    import dslam.vo.cnn
     from dslam.cli import bench_pipeline
+
+    # random weights, as on a clone without trained ones (the tiny sequence does not fit them anyway)
+    monkeypatch.setattr(dslam.vo.cnn, "SHIPPED_WEIGHTS", tmp_path / "posenet.pt")
+    monkeypatch.setattr(dslam.place.describe, "SHIPPED_PLACE_MODEL", tmp_path / "netvlad.pt")
     from dslam.data.kitti import write_calib, write_image, write_times
 
     parser = argparse.ArgumentParser()
