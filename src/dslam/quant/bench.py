@@ -87,6 +87,35 @@ def _random_models(name: str, folder: Path, seed: int) -> tuple[Path, Path]:
     return fp32, int8
 
 
+def _shipped_float_onnx(name: str, folder: Path) -> Path | None:
+    """The shipped float model ``name`` (``posenet.pt`` / ``netvlad.pt``) as fp32 ONNX in ``folder``, or None."""
+    import torch
+
+    from dslam.quant.export import export_fp32_onnx
+
+    width, height = NETWORK_SIZE
+    if name == "posenet":
+        from dslam.vo.cnn import SHIPPED_WEIGHTS, load_pose_net
+
+        if not SHIPPED_WEIGHTS.is_file():
+            return None
+        model = load_pose_net(None)
+        example = torch.rand(1, model.config.input_channels, model.config.height, model.config.width)
+    else:
+        from dslam.models.netvlad import PlaceRecognizer
+        from dslam.place.describe import SHIPPED_PLACE_MODEL
+        from dslam.runtime.models import encoder_file_stem
+
+        if not SHIPPED_PLACE_MODEL.is_file():
+            return None
+        recognizer = PlaceRecognizer.load(SHIPPED_PLACE_MODEL)
+        if encoder_file_stem(recognizer.config.encoder.name) != name:
+            return None
+        model = recognizer.encoder
+        example = torch.rand(1, model.config.in_channels, height, width)
+    return export_fp32_onnx(model, example, folder / f"{name}.fp32.onnx")
+
+
 def model_files(name: str, weights_dir: str | Path | None, scratch: Path, seed: int = 0) -> tuple[Path, Path, str]:
     """``(fp32 path, int8 path, source)`` of a model: shipped files, else random-init ones in ``scratch``."""
     from dslam.runtime.models import WEIGHTS_DIR, onnx_file_name
@@ -95,6 +124,10 @@ def model_files(name: str, weights_dir: str | Path | None, scratch: Path, seed: 
     fp32, int8 = folder / onnx_file_name(name, "fp32"), folder / onnx_file_name(name, "int8")
     if fp32.is_file() and int8.is_file():
         return fp32, int8, "shipped"
+    if int8.is_file() and weights_dir is None:
+        exported = _shipped_float_onnx(name, scratch)
+        if exported is not None:  # the fp32 file does not ship: export it from the shipped float weights
+            return exported, int8, "shipped (fp32 exported from the .pt)"
     fp32, int8 = _random_models(name, scratch, seed)
     return fp32, int8, "random-init"
 
