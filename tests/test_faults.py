@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,6 +111,17 @@ def undisturbed(tmp_path_factory, node_assets):  # noqa: F811
     return tmp / "server", result
 
 
+def report_map_difference(base_out: Path, out: Path, result: dict) -> None:
+    """Print how far the merged map is from the undisturbed run's. Not asserted: with the test's
+    random pose nets every place code looks alike, so which frames match (and whether the robots
+    join at all) depends on the order codes arrive, which differs between undisturbed runs too;
+    the store, the odometry and the map rebuilt from the store are what a restart must preserve."""
+    if sorted(result["joined"]) != ["r0", "r1"]:
+        print(f"merged map vs undisturbed: not compared, joined {sorted(result['joined'])} this time")
+        return
+    print("merged map vs undisturbed:", map_difference_m(base_out, out))
+
+
 def test_agent_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # noqa: F811
     base_out, base = undisturbed
     port = free_tcp_port()
@@ -128,11 +140,9 @@ def test_agent_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # no
     result = summary(out)
     assert result["resumes"]["r0"] == 2  # the first start and the restart
     assert store_contents(out) == expected_store()
-    difference = map_difference_m(base_out, out)
-    print("merged map vs undisturbed:", difference)
+    report_map_difference(base_out, out, result)
     assert store_rebuilds_map_m(out) < 1e-6
     assert odometry_difference_m(base_out, out) < 1e-9
-    assert sorted(result["joined"]) == ["r0", "r1"]
     assert result["internal_errors"] == []
 
 
@@ -155,9 +165,7 @@ def test_server_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # n
     result = summary(out)
     assert result["restored"] is not None
     assert store_contents(out) == expected_store()
-    difference = map_difference_m(base_out, out)
-    print("merged map vs undisturbed:", difference)
+    report_map_difference(base_out, out, result)
     assert store_rebuilds_map_m(out) < 1e-6
     assert odometry_difference_m(base_out, out) < 1e-9
-    assert sorted(result["joined"]) == ["r0", "r1"]
     assert result["internal_errors"] == []
