@@ -87,8 +87,14 @@ def store_rebuilds_map_m(out) -> float:
 
     with ServerStore(out / "server.sqlite") as store:
         rebuilt = restore_map_server(store, lambda a, b: np.eye(4), ServerConfig(anchor="r0"))
-    return max(float(np.abs(read_kitti_poses(out / f"robot_{r}_merged.txt").poses - rebuilt.common_trajectory(r)).max())
-               for r in ("r0", "r1"))
+    difference = 0.0
+    for robot in ("r0", "r1"):
+        written, restored = out / f"robot_{robot}_merged.txt", rebuilt.common_trajectory(robot)
+        # a robot that did not join has no merged file, and must not be in the rebuilt common frame either
+        assert written.is_file() == (restored is not None), f"{robot}: joined in the run or in the store, not both"
+        if restored is not None:
+            difference = max(difference, float(np.abs(read_kitti_poses(written).poses - restored).max()))
+    return difference
 
 
 def run_undisturbed(tmp, assets) -> dict:
