@@ -365,15 +365,12 @@ def load_quant_pose_net(path: str | Path) -> QuantPoseNet:
     """
     from dslam.vo.cnn import pose_config_from_dict
 
+    from dslam.models.files import read_model_file
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"fixed-point pose net not found: {path}")
-    try:
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises pickle, zip and runtime errors for foreign files
-        raise ValueError(f"{path}: not a torch file dslam can read ({type(err).__name__}: {err})") from None
-    if not isinstance(content, dict) or content.get("pose_net") is None or "pose_config" not in content:
-        raise ValueError(f"{path}: not a pose-net file (needs 'pose_net' and 'pose_config' entries)")
+    content = read_model_file(path, "fixed-point pose net", ("pose_net", "pose_config"))
+    if content["pose_net"] is None:
+        raise ValueError(f"{path}: this checkpoint has no pose net (a stage-1, depth-only training run)")
     state = content["pose_net"]
     if not any(key.endswith("scaling_impl.value") for key in state):
         raise ValueError(

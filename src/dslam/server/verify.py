@@ -278,19 +278,11 @@ def depth_from_depth_net(depth_net: "DepthNet") -> DepthFn:
 
 def load_depth_net(path: str | Path) -> "DepthNet":
     """The depth net of a training checkpoint (``"depth_net"`` + ``"depth_config"`` entries), eval mode."""
-    import torch
-
     from dslam.models import DepthNet, DepthNetConfig
+    from dslam.models.files import read_model_file
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"depth-net file not found: {path}")
-    try:
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises pickle, zip and runtime errors for foreign files
-        raise ValueError(f"{path}: not a torch file dslam can read ({type(err).__name__}: {err})") from None
-    if not isinstance(content, dict) or "depth_net" not in content or "depth_config" not in content:
-        raise ValueError(f"{path}: not a depth-net checkpoint (needs 'depth_net' and 'depth_config' entries)")
+    content = read_model_file(path, "depth-net checkpoint", ("depth_net", "depth_config"))
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in content["depth_config"].items()}
     try:
         net = DepthNet(DepthNetConfig(**values))

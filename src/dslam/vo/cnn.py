@@ -26,6 +26,7 @@ import torch
 from dslam.data.kitti import KittiSequence
 from dslam.geometry import se3_inverse
 from dslam.models import PoseNet, PoseNetConfig, pose_vec_to_matrix
+from dslam.models.files import read_model_file
 from dslam.train.dataset import image_to_tensor
 
 __all__ = [
@@ -75,14 +76,7 @@ def load_pose_net(path: str | Path | None = None) -> PoseNet:
             )
         path = SHIPPED_WEIGHTS
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pose-net file not found: {path}")
-    try:
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises pickle, zip and runtime errors for foreign files
-        raise ValueError(f"{path}: not a torch file dslam can read ({type(err).__name__}: {err})") from None
-    if not isinstance(content, dict) or "pose_net" not in content or "pose_config" not in content:
-        raise ValueError(f"{path}: not a pose-net file (needs 'pose_net' and 'pose_config' entries)")
+    content = read_model_file(path, "pose-net file", ("pose_net", "pose_config"))
     if content["pose_net"] is None:
         raise ValueError(f"{path}: this checkpoint has no pose net (a stage-1, depth-only training run)")
     try:
