@@ -199,3 +199,24 @@ def test_pose_net_exports_to_onnx_and_runs_the_same(tmp_path):
     (onnx_out,) = session.run(None, {"image_pair": pair.numpy()})
     with torch.no_grad():
         np.testing.assert_allclose(onnx_out, net(pair).numpy(), atol=1e-6)
+
+
+def test_rotation_scale_scales_only_the_rotation_outputs_and_rescaled_weights_predict_the_same():
+    from dslam.models.pose_net import rescale_pose_output
+
+    torch.manual_seed(3)
+    plain = PoseNet(PoseNetConfig(height=64, width=128)).eval()
+    scaled = PoseNet(PoseNetConfig(height=64, width=128, rotation_scale=0.01)).eval()
+    pair = torch.rand(2, 6, 64, 128)
+    scaled.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        raw, shrunk = plain(pair), scaled(pair)
+    assert torch.allclose(shrunk[:, :3], raw[:, :3]) and torch.allclose(shrunk[:, 3:], raw[:, 3:] * 0.01)
+    scaled.load_state_dict(rescale_pose_output(plain.state_dict(), 1.0, 0.01))
+    with torch.no_grad():
+        assert torch.allclose(scaled(pair), raw, atol=1e-6)
+    assert "output_scale" not in scaled.state_dict()  # not persistent: old files load unchanged
+    with pytest.raises(ValueError, match="rotation_scale"):
+        PoseNetConfig(rotation_scale=0.0)
+    with pytest.raises(ValueError, match="head"):
+        rescale_pose_output({"encoder.0.weight": torch.zeros(1)}, 1.0, 0.01)

@@ -138,3 +138,57 @@ def test_cli_trains_one_stage_and_reports_user_errors(data, tmp_path, capsys):
     assert TrainConfig.from_dict(json.loads((run / "config.json").read_text())).depth_size == (64, 32)
     assert main(base + ["--stage", "1", *small]) == 2  # the folder holds a run now
     assert "already holds" in capsys.readouterr().err
+
+
+class _MeanPoseNet(torch.nn.Module):
+    """A pose 'net' whose x-translation is ``c * (mean(frame 1) - sign * mean(frame 2))``, no rotation.
+
+    With ``sign = 1`` it is antisymmetric: the reversed pair, inverted, is the same motion, so a
+    trainer that reverses pairs correctly computes the same losses as one that does not.
+    """
+
+    def __init__(self, config, sign: float) -> None:
+        super().__init__()
+        self.config = config
+        self.sign = sign
+        self.c = torch.nn.Parameter(torch.tensor(0.5))
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        first, second = pair[:, :3].mean(dim=(1, 2, 3)), pair[:, 3:].mean(dim=(1, 2, 3))
+        out = torch.zeros(pair.shape[0], 6)
+        out[:, 0] = self.c * (first - self.sign * second)
+        return out
+
+
+def test_reversed_pairs_are_fed_swapped_and_their_prediction_inverted(data):
+    from dslam.models import PoseNetConfig
+    from dslam.train.dataset import StereoTemporalDataset
+    from dslam.train.trainer import Trainer
+
+    dataset = StereoTemporalDataset([data], size=(128, 64), strides=(1,), jitter=None)
+    batch = {k: torch.stack([dataset[i][k] for i in (0, 1)]) for k in dataset[0]}
+    losses = {}
+    for sign in (1.0, 0.0):
+        for reverse in (0.0, 1.0):
+            config = small_config(data, reverse_pairs=reverse)
+            trainer = Trainer(config, pose_net=_MeanPoseNet(PoseNetConfig(height=64, width=128), sign))
+            losses[sign, reverse] = trainer.train_step(batch)["total"]
+    assert losses[1.0, 0.0] == pytest.approx(losses[1.0, 1.0], rel=1e-5)  # antisymmetric: same motions
+    assert losses[0.0, 0.0] != pytest.approx(losses[0.0, 1.0], rel=1e-5)  # not: reversal visible
+    draws = Trainer(small_config(data, reverse_pairs=0.5))._reversed_pairs(1000)
+    assert 400 < int(draws.sum()) < 600
+    with pytest.raises(ValueError, match="reverse_pairs"):
+        small_config(data, reverse_pairs=1.5)
+
+
+def test_init_from_converts_weights_of_another_rotation_scale(data, tmp_path):
+    from dslam.train.trainer import Trainer
+
+    train(small_config(data), tmp_path / "plain", progress=False)
+    source = Trainer(small_config(data, init_from=str(tmp_path / "plain" / "final.pt")))
+    target = Trainer(small_config(data, init_from=str(tmp_path / "plain" / "final.pt"), pose_rotation_scale=0.01))
+    assert target.pose_net.config.rotation_scale == 0.01
+    pair = torch.rand(1, 6, 64, 128)
+    source.pose_net.eval(), target.pose_net.eval()
+    with torch.no_grad():
+        assert torch.allclose(source.pose_net(pair), target.pose_net(pair), atol=1e-6)

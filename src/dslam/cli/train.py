@@ -83,6 +83,10 @@ def register(subparsers) -> None:
     one.add_argument("--features-from", type=Path, metavar="CKPT",
                      help="stage 3: checkpoint whose depth encoder, frozen, gives the features (stage 1's final.pt)")
     one.add_argument("--feature-level", type=int, default=1, help="encoder level of the features (default 1, 1/4 resolution)")
+    one.add_argument("--rotation-scale", type=float, default=1.0,
+                     help="factor on the pose net's rotation outputs (default 1; 0.01 puts radians and metres at one magnitude)")
+    one.add_argument("--reverse-pairs", type=float, default=0.0, metavar="P",
+                     help="probability that a temporal pair is fed in reverse time order (default 0)")
     one.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
     one.add_argument("--validate-every", type=int, default=1000, help="steps between validations, 0 = at the end only (default 1000)")
     one.add_argument("--validation-frames", type=int, default=200, help="frames of each validation sequence (default 200)")
@@ -174,6 +178,8 @@ def run_train_vo(args: argparse.Namespace) -> int:
         init_from=str(args.init_from) if args.init_from else None,
         features_from=str(args.features_from) if args.features_from else None,
         feature_level=args.feature_level,
+        pose_rotation_scale=args.rotation_scale,
+        reverse_pairs=args.reverse_pairs,
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
         validation_frames=args.validation_frames,

@@ -38,7 +38,9 @@ __all__ = [
     "PoseNetConfig",
     "invert_se3",
     "pose_vec_to_matrix",
+    "output_scale",
     "pose_vec_to_matrix_numpy",
+    "rescale_pose_output",
 ]
 
 # Images arrive in [0, 1]; the network sees them centred on zero.
@@ -61,6 +63,11 @@ class PoseNetConfig:
     ``fc_width``: width of the two hidden fully connected layers.
     ``output_init_scale``: factor on the default initialisation of the last layer (bias 0), so
     that training starts near the identity motion.
+    ``rotation_scale``: the rotation outputs are the last layer's values times this factor
+    (translations are not scaled). Per-frame rotations are around 0.01 rad against translations
+    around 1 m; with 0.01 the layer's raw outputs have one magnitude, so an optimiser step moves
+    both by comparable relative amounts and an 8-bit last layer (one power-of-two scale for all
+    six rows) resolves both. 1.0 (no scaling) is the value of files written before it existed.
     """
 
     height: int = 160
@@ -70,8 +77,11 @@ class PoseNetConfig:
     conv_kernels: tuple[int, ...] = (7, 5, 3, 3, 3, 3)
     fc_width: int = 512
     output_init_scale: float = 0.01
+    rotation_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.rotation_scale > 0:
+            raise ValueError(f"PoseNetConfig: rotation_scale must be positive, got {self.rotation_scale}")
         if self.height < 1 or self.width < 1:
             raise ValueError(f"PoseNetConfig: image size must be positive, got {self.width}x{self.height}")
         if self.channels_per_image < 1:
@@ -139,11 +149,12 @@ class PoseNet(nn.Module):
         with torch.no_grad():
             last.weight.mul_(config.output_init_scale)
             last.bias.zero_()
+        self.register_buffer("output_scale", output_scale(config), persistent=False)
 
     def forward(self, image_pair: torch.Tensor) -> torch.Tensor:
         """``(B, 2C, H, W)`` image pair in [0, 1] -> ``(B, 6)`` pose vector of ``cam1_from_cam2``."""
         self.input_specs[0].check(image_pair, type(self).__name__)
-        return self.head(self.encoder(image_pair - INPUT_MEAN))
+        return self.head(self.encoder(image_pair - INPUT_MEAN)) * self.output_scale
 
     def cam1_from_cam2(self, frame1: torch.Tensor, frame2: torch.Tensor) -> torch.Tensor:
         """``(B, C, H, W)`` frames 1 and 2 -> ``(B, 4, 4)`` transform ``cam1_from_cam2``."""
@@ -159,6 +170,32 @@ class PoseNet(nn.Module):
         if source_is_later:
             return invert_se3(self.cam1_from_cam2(target, source))
         return self.cam1_from_cam2(source, target)
+
+
+def output_scale(config: PoseNetConfig) -> torch.Tensor:
+    """``(6,)`` factors from the last layer's values to ``[t (m), r (rad)]`` (see ``rotation_scale``)."""
+    return torch.tensor([1.0, 1.0, 1.0] + [config.rotation_scale] * 3)
+
+
+def rescale_pose_output(state_dict: dict, from_rotation_scale: float, to_rotation_scale: float) -> dict:
+    """A pose-net ``state_dict`` with the rotation rows of its last layer rescaled so that a net of
+    ``rotation_scale = to_rotation_scale`` predicts what the ``from_rotation_scale`` one did.
+
+    Used to start a run with another output scale from trained weights. The last linear layer is
+    the ``head.N`` with the largest ``N`` (the key layout of :class:`PoseNet`).
+    """
+    factor = float(from_rotation_scale) / float(to_rotation_scale)
+    heads = [int(key.split(".")[1]) for key in state_dict if key.startswith("head.") and key.endswith(".weight")]
+    if not heads:
+        raise ValueError("rescale_pose_output: no head.N.weight in the state dict (not a PoseNet?)")
+    out = dict(state_dict)
+    for key in (f"head.{max(heads)}.weight", f"head.{max(heads)}.bias"):
+        if key not in out or out[key].shape[0] != 6:
+            raise ValueError(f"rescale_pose_output: {key} is not a 6-row output layer")
+        value = out[key].clone()
+        value[3:] *= factor
+        out[key] = value
+    return out
 
 
 def pose_vec_to_matrix(pose_vec: torch.Tensor) -> torch.Tensor:

@@ -47,7 +47,7 @@ from brevitas.quant import Int32Bias
 from torch import nn
 
 from dslam.models.encoders import ConvEncoder, EncoderConfig
-from dslam.models.pose_net import INPUT_MEAN, PoseNet, PoseNetConfig, pose_vec_to_matrix
+from dslam.models.pose_net import INPUT_MEAN, PoseNet, PoseNetConfig, output_scale, pose_vec_to_matrix
 from dslam.models.spec import TensorSpec
 from dslam.quant.plan import FixedPointPlan, TensorFixedPoint
 from dslam.quant.quantizers import (
@@ -246,6 +246,8 @@ class QuantPoseNet(_FixedPointModel):
                                          f"head.{index}", "output"))
         self.head = nn.Sequential(*head)
         self.quant_points = tuple(points)
+        # float factors on the dequantized output, as in PoseNet (its rotation_scale)
+        self.register_buffer("output_scale", output_scale(config), persistent=False)
 
     @classmethod
     def from_float(cls, net: PoseNet, plan: FixedPointPlan) -> "QuantPoseNet":
@@ -258,7 +260,7 @@ class QuantPoseNet(_FixedPointModel):
     def forward(self, image_pair: torch.Tensor) -> torch.Tensor:
         """``(B, 2C, H, W)`` image pair in [0, 1] -> ``(B, 6)`` pose vector (floats, dequantized)."""
         self.input_specs[0].check(image_pair, type(self).__name__)
-        return self.head(self.encoder(self.input_quant(image_pair - INPUT_MEAN)))
+        return self.head(self.encoder(self.input_quant(image_pair - INPUT_MEAN))) * self.output_scale
 
     def cam1_from_cam2(self, frame1: torch.Tensor, frame2: torch.Tensor) -> torch.Tensor:
         """``(B, C, H, W)`` frames 1 and 2 -> ``(B, 4, 4)`` transform ``cam1_from_cam2``."""

@@ -136,6 +136,8 @@ class StageRecipe:
     channels_last: bool = True
     checkpoint_every: int = 500
     validate_every: int = 1000
+    pose_rotation_scale: float = 1.0
+    reverse_pairs: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -200,6 +202,8 @@ class Recipe:
             features_from=str(run_root / "stage1" / "final.pt") if stage == 3 else None,
             checkpoint_every=part.checkpoint_every,
             validate_every=part.validate_every,
+            pose_rotation_scale=part.pose_rotation_scale,
+            reverse_pairs=part.reverse_pairs,
         )
 
 
@@ -213,6 +217,24 @@ def _grid(grid_seed: int, robots: int, frames: int, world_seed: int) -> tuple[Si
         for k in range(robots)
     )
 
+
+#: sim-s1's training sequences (9,175 frames), shared by the recipes built on it.
+SIM_S1_TRAIN = (
+    _kitti("01", 1001),
+    _kitti("02", 1002, (0, 1500), suffix="_0-1500"),
+    _kitti("03", 1003),
+    _kitti("04", 1004),
+    _kitti("06", 1006),
+    _kitti("07", 1007),
+    _kitti("08", 1008, (0, 1500), suffix="_0-1500"),
+    *_grid(1101, 3, 600, 1101),
+)
+#: sim-s1's stages 1 and 2 (depth from stereo; depth + odometry), shared likewise.
+SIM_S1_STAGES = (
+    StageRecipe(stage=1, steps=1200, depth_size=(416, 128), checkpoint_every=200, validate_every=600),
+    StageRecipe(stage=2, steps=2000, depth_size=(416, 128), strides=(1, 2, 4, 8),
+                checkpoint_every=200, validate_every=500),
+)
 
 RECIPES: dict[str, Recipe] = {
     "sim-v1": Recipe(
@@ -251,23 +273,29 @@ RECIPES: dict[str, Recipe] = {
             "each in its own world, and a three-robot street grid (9,175 frames); validation: a street grid of its "
             "own seed and world. Depth and losses at 416x128 in every stage; the pose net at 608x160."
         ),
-        train=(
-            _kitti("01", 1001),
-            _kitti("02", 1002, (0, 1500), suffix="_0-1500"),
-            _kitti("03", 1003),
-            _kitti("04", 1004),
-            _kitti("06", 1006),
-            _kitti("07", 1007),
-            _kitti("08", 1008, (0, 1500), suffix="_0-1500"),
-            *_grid(1101, 3, 600, 1101),
-        ),
+        train=SIM_S1_TRAIN,
         validation=_grid(1201, 1, 300, 1201),
         stages=(
-            StageRecipe(stage=1, steps=1200, depth_size=(416, 128), checkpoint_every=200, validate_every=600),
-            StageRecipe(stage=2, steps=2000, depth_size=(416, 128), strides=(1, 2, 4, 8),
-                        checkpoint_every=200, validate_every=500),
+            *SIM_S1_STAGES,
             StageRecipe(stage=3, steps=200, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=5e-5,
                         checkpoint_every=100, validate_every=200),
+        ),
+    ),
+    "sim-s2": Recipe(
+        name="sim-s2",
+        description=(
+            "sim-s1 with a longer stage 3 that also feeds every temporal pair reversed with probability 0.5 "
+            "(the server compares two robots' frames in either order) and scales the pose net's rotation "
+            "outputs by 0.01 (radians and metres at one magnitude in its last layer). Same data as sim-s1; "
+            "stages 1 and 2 are sim-s1's."
+        ),
+        train=SIM_S1_TRAIN,
+        validation=_grid(1201, 1, 300, 1201),
+        stages=(
+            SIM_S1_STAGES[0],
+            SIM_S1_STAGES[1],
+            StageRecipe(stage=3, steps=4000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
+                        checkpoint_every=250, validate_every=1000, pose_rotation_scale=0.01, reverse_pairs=0.5),
         ),
     ),
     "smoke": Recipe(

@@ -54,6 +54,7 @@ from torch.utils.data import default_collate
 from dslam.data.kitti import KittiSequence
 from dslam.models import DepthEncoderFeatures, DepthNet, DepthNetConfig, PoseNet, PoseNetConfig, invert_se3
 from dslam.models import pose_vec_to_matrix
+from dslam.models.pose_net import rescale_pose_output
 from dslam.train.dataset import ColourJitter, StereoTemporalDataset
 from dslam.train.losses import LossWeights, ReconstructionViews, ScaleMode, depth_vo_feat_loss
 from dslam.train.runs import append_jsonl, git_state, rng_state, set_rng_state
@@ -118,6 +119,12 @@ class TrainConfig:
         checkpoint_every, keep_checkpoints: checkpoint period and how many periodic ones to keep.
         validate_every: steps between validations (0: only at the end).
         validation_frames: frames of each validation sequence the pose net runs over.
+        pose_rotation_scale: the pose net's ``rotation_scale`` (:class:`PoseNetConfig`); weights
+            from ``init_from`` trained with another scale are converted so they predict the same.
+        reverse_pairs: probability that a temporal pair is fed to the pose net in reverse time
+            order (its prediction is then inverted), drawn per pair from ``(seed, step)``: the
+            net learns backward motion too, which the server meets when it compares two robots'
+            frames in either order. 0 feeds every pair in time order.
     """
 
     stage: int
@@ -144,8 +151,14 @@ class TrainConfig:
     keep_checkpoints: int = 2
     validate_every: int = 1000
     validation_frames: int = 200
+    pose_rotation_scale: float = 1.0
+    reverse_pairs: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.pose_rotation_scale > 0:
+            raise ValueError(f"TrainConfig: pose_rotation_scale must be positive, got {self.pose_rotation_scale}")
+        if not 0.0 <= self.reverse_pairs <= 1.0:
+            raise ValueError(f"TrainConfig: reverse_pairs is a probability, got {self.reverse_pairs}")
         if self.stage not in tuple(Stage):
             raise ValueError(f"TrainConfig: stage must be 1, 2 or 3, got {self.stage}")
         if not self.data:
@@ -289,7 +302,9 @@ class Trainer:
             if pose_net is not None and (pose_net.config.width, pose_net.config.height) != config.pose_size:
                 raise ValueError(f"Trainer: the given pose net takes {pose_net.config.width}x{pose_net.config.height}, "
                                  f"the config's pose_size is {pose_width}x{pose_height}")
-            self.pose_net = pose_net if pose_net is not None else PoseNet(PoseNetConfig(height=pose_height, width=pose_width))
+            self.pose_net = pose_net if pose_net is not None else PoseNet(
+                PoseNetConfig(height=pose_height, width=pose_width, rotation_scale=config.pose_rotation_scale)
+            )
         self.feature_net: DepthEncoderFeatures | None = None
         if config.init_from and initialise:
             self._load_weights(_load_checkpoint(config.init_from), config.init_from, load_pose=pose_net is None)
@@ -312,7 +327,12 @@ class Trainer:
         try:
             self.depth_net.load_state_dict(checkpoint["depth_net"])
             if load_pose and self.pose_net is not None and checkpoint.get("pose_net") is not None:
-                self.pose_net.load_state_dict(checkpoint["pose_net"])
+                stored_scale = float((checkpoint.get("pose_config") or {}).get("rotation_scale", 1.0))
+                wanted_scale = float(getattr(self.pose_net.config, "rotation_scale", 1.0))
+                weights = checkpoint["pose_net"]
+                if stored_scale != wanted_scale:
+                    weights = rescale_pose_output(weights, stored_scale, wanted_scale)
+                self.pose_net.load_state_dict(weights)
         except RuntimeError as err:
             raise ValueError(f"{source}: weights do not fit this run's nets ({err})") from None
 
@@ -342,6 +362,13 @@ class Trainer:
         self.step = int(checkpoint["step"])
         set_rng_state(checkpoint["rng"])
 
+    def _reversed_pairs(self, count: int) -> torch.Tensor | None:
+        """``(count,)`` bool: which pose pairs of this step go in reverse order (``None``: none)."""
+        if self.config.reverse_pairs <= 0.0:
+            return None
+        draws = np.random.default_rng([self.config.seed, self.step, 0x5EED]).random(count)
+        return torch.from_numpy(draws < self.config.reverse_pairs)
+
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One Adam step on a collated batch of :class:`StereoTemporalDataset` samples.
 
@@ -366,15 +393,18 @@ class Trainer:
         poses: list[torch.Tensor] = []
         diagnostics: dict[str, float] = {}
         if self.pose_net is not None:
-            # The net sees every pair in time order: (t-k, t) gives cam_{t-k}_from_cam_t directly,
-            # (t, t+k) gives cam_t_from_cam_{t+k}, inverted to cam_{t+k}_from_cam_t. One batched call.
-            pairs = torch.cat(
-                [
-                    torch.cat([batch["previous"], batch["target"]], dim=1),
-                    torch.cat([batch["target"], batch["next"]], dim=1),
-                ]
-            ).contiguous(memory_format=memory)
-            motions = pose_vec_to_matrix(self.pose_net(pairs))
+            # In time order, (t-k, t) gives cam_{t-k}_from_cam_t directly and (t, t+k) gives
+            # cam_t_from_cam_{t+k}, inverted to cam_{t+k}_from_cam_t. One batched call. A pair drawn
+            # for reversal is fed (later, earlier) and its prediction inverted: the same motion.
+            earlier = torch.cat([batch["previous"], batch["target"]])
+            later = torch.cat([batch["target"], batch["next"]])
+            pairs = torch.cat([earlier, later], dim=1)
+            flip = self._reversed_pairs(pairs.shape[0])
+            if flip is not None:
+                pairs = torch.where(flip[:, None, None, None], torch.cat([later, earlier], dim=1), pairs)
+            motions = pose_vec_to_matrix(self.pose_net(pairs.contiguous(memory_format=memory)))
+            if flip is not None:
+                motions = torch.where(flip[:, None, None], invert_se3(motions), motions)
             previous_from_target, target_from_next = motions[:batch_size], motions[batch_size:]
             poses = [previous_from_target, invert_se3(target_from_next)]
             temporal = tuple(
