@@ -294,7 +294,7 @@ RECIPES: dict[str, Recipe] = {
         stages=(
             SIM_S1_STAGES[0],
             SIM_S1_STAGES[1],
-            StageRecipe(stage=3, steps=4000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
+            StageRecipe(stage=3, steps=7000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
                         checkpoint_every=250, validate_every=1000, pose_rotation_scale=0.01, reverse_pairs=0.5),
         ),
     ),
