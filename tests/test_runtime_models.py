@@ -26,7 +26,7 @@ from dslam.runtime.models import (
 )
 from tiny_models import TINY_HEIGHT, TINY_PLACE_CONFIG, TINY_WIDTH
 
-POSE_CONFIG = PoseNetConfig(height=48, width=96)
+POSE_CONFIG = PoseNetConfig(height=48, width=96, rotation_scale=0.01)  # exports carry the output scale
 
 
 def seeded(factory, seed: int = 0):
