@@ -59,6 +59,11 @@ def test_exact_estimates_have_no_error_and_a_known_bias_is_measured():
     bins = summarise_by_displacement(errors, [0.5, 1.5, 3.5, 4.5])
     assert [b.pairs for b in bins] == [6, 6]  # the empty middle bin is left out
     assert bins[1].median_translation_error_m == pytest.approx(0.4, abs=0.04)
+    forward = summarise_by_displacement(errors, [0.5, 1.5, 3.5, 4.5], "forward")
+    backward = summarise_by_displacement(errors, [0.5, 1.5, 3.5, 4.5], "backward")
+    assert [b.pairs for b in forward] == [3, 3] and [b.pairs for b in backward] == [3, 3]  # drawn half each way
+    with pytest.raises(ValueError, match="direction"):
+        summarise_by_displacement(errors, [0.5, 1.5], "sideways")
 
 
 def test_a_bad_estimate_is_refused():
@@ -79,4 +84,5 @@ def test_cli_reports_bins(tmp_path, capsys):
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert report["pairs"] > 0 and report["bins"]
+    assert sum(b["pairs"] for b in report["forward_bins"] + report["backward_bins"]) == report["pairs"]
     assert all(b["median_rotation_error_deg"] >= 0 for b in report["bins"])

@@ -126,18 +126,23 @@ def run_relative_pose(args: argparse.Namespace) -> int:
     errors = relative_pose_errors(sequence.poses, pairs, lambda i, j: pose_between(net, image(i), image(j)))
     half = float(np.median(np.diff(sorted(args.distances)))) / 2 if len(args.distances) > 1 else 0.5
     edges = [d - half for d in sorted(args.distances)] + [sorted(args.distances)[-1] + half]
-    bins = summarise_by_displacement(errors, edges)
+    by_direction = {d: summarise_by_displacement(errors, edges, d) for d in ("both", "forward", "backward")}
     report = {"sequence": str(args.sequence), "model": str(args.model or "shipped"), "pairs": int(len(pairs)),
-              "bins": [b.to_dict() for b in bins]}
+              "bins": [b.to_dict() for b in by_direction["both"]],
+              "forward_bins": [b.to_dict() for b in by_direction["forward"]],
+              "backward_bins": [b.to_dict() for b in by_direction["backward"]]}
     if args.json:
         print(json.dumps(report, allow_nan=False))
         return 0
-    print(f"{args.sequence}: {len(pairs)} pairs (forward and backward)")
-    print(f"  {'displacement m':>15} {'pairs':>5} {'t err m':>8} {'t err %':>8} {'p90 %':>6} {'r err deg':>9} {'p90 deg':>7}")
-    for b in bins:
-        print(f"  {b.low_m:6.2f}-{b.high_m:<6.2f}  {b.pairs:5d} {b.median_translation_error_m:8.3f} "
-              f"{100 * b.median_relative_translation_error:8.1f} {100 * b.p90_relative_translation_error:6.1f} "
-              f"{b.median_rotation_error_deg:9.2f} {b.p90_rotation_error_deg:7.2f}")
+    for direction, bins in by_direction.items():
+        label = {"both": "forward and backward", "forward": "forward only (second frame later)",
+                 "backward": "backward only (second frame earlier)"}[direction]
+        print(f"{args.sequence}: {sum(b.pairs for b in bins)} pairs, {label}")
+        print(f"  {'displacement m':>15} {'pairs':>5} {'t err m':>8} {'t err %':>8} {'p90 %':>6} {'r err deg':>9} {'p90 deg':>7}")
+        for b in bins:
+            print(f"  {b.low_m:6.2f}-{b.high_m:<6.2f}  {b.pairs:5d} {b.median_translation_error_m:8.3f} "
+                  f"{100 * b.median_relative_translation_error:8.1f} {100 * b.p90_relative_translation_error:6.1f} "
+                  f"{b.median_rotation_error_deg:9.2f} {b.p90_rotation_error_deg:7.2f}")
     return 0
 
 

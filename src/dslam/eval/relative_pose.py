@@ -134,11 +134,24 @@ def relative_pose_errors(
     )
 
 
-def summarise_by_displacement(errors: RelativePoseErrors, edges_m: Sequence[float]) -> list[DisplacementBin]:
-    """One :class:`DisplacementBin` per interval of ``edges_m`` holding at least one pair."""
+DIRECTIONS = ("both", "forward", "backward")
+
+
+def summarise_by_displacement(
+    errors: RelativePoseErrors, edges_m: Sequence[float], direction: str = "both"
+) -> list[DisplacementBin]:
+    """One :class:`DisplacementBin` per interval of ``edges_m`` holding at least one pair.
+
+    ``direction``: ``"both"``, or only the ``"forward"`` pairs (the second frame later in time,
+    the order VO feeds) or the ``"backward"`` ones (the second frame earlier).
+    """
+    if direction not in DIRECTIONS:
+        raise ValueError(f"summarise_by_displacement: direction must be one of {DIRECTIONS}, got {direction!r}")
+    keep = {"both": np.ones(len(errors.first), dtype=bool), "forward": errors.second > errors.first,
+            "backward": errors.second < errors.first}[direction]
     bins = []
     for low, high in zip(edges_m[:-1], edges_m[1:]):
-        mask = (errors.displacement_m >= low) & (errors.displacement_m < high)
+        mask = (errors.displacement_m >= low) & (errors.displacement_m < high) & keep
         if not mask.any():
             continue
         relative = errors.relative_translation_error[mask]
