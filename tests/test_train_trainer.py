@@ -51,7 +51,8 @@ def test_run_folder_checkpoint_and_exact_resume(data, tmp_path):
     config = small_config(data)
     first = train(config, tmp_path / "split", command=["dslam", "train", "test"], progress=False)
     run = tmp_path / "split"
-    for name in ("config.json", "command.txt", "git.txt", "log.jsonl", "final.pt", "posenet.pt", "posenet.json"):
+    for name in ("config.json", "command.txt", "git.txt", "log.jsonl", "final.pt", "posenet.pt", "posenet.json",
+                 "depthnet.pt", "depthnet.json"):
         assert (run / name).is_file(), name
     assert latest_checkpoint(run).name == "step_0000003.pt"
     assert first.step == 3
@@ -192,3 +193,21 @@ def test_init_from_converts_weights_of_another_rotation_scale(data, tmp_path):
     source.pose_net.eval(), target.pose_net.eval()
     with torch.no_grad():
         assert torch.allclose(source.pose_net(pair), target.pose_net(pair), atol=1e-6)
+
+
+def test_the_exported_depth_net_predicts_what_the_checkpoint_does(data, tmp_path):
+    from dslam.server.verify import load_depth_net
+    from dslam.train.trainer import Trainer, export_depth_net
+
+    train(small_config(data, stage=1), tmp_path / "depth", progress=False)
+    run = tmp_path / "depth"
+    assert json.loads((run / "depthnet.json").read_text())["storage"] == "float16"
+    exported = load_depth_net(run / "depthnet.pt")
+    full = Trainer(small_config(data, stage=1, init_from=str(run / "final.pt"))).depth_net.eval()
+    image = torch.rand(1, 3, 32, 64)
+    with torch.no_grad():
+        a, b = exported(image).inv_depths[0], full(image).inv_depths[0]
+    assert torch.allclose(a, b, rtol=1e-2, atol=1e-4)
+    export_depth_net(run / "final.pt", tmp_path / "d32.pt", {}, half=False)
+    with torch.no_grad():
+        assert torch.equal(load_depth_net(tmp_path / "d32.pt")(image).inv_depths[0], b)

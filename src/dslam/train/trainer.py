@@ -530,6 +530,23 @@ def export_pose_net(checkpoint_path: str | Path, out_path: str | Path, card: dic
     return out_path
 
 
+def export_depth_net(checkpoint_path: str | Path, out_path: str | Path, card: dict, half: bool = True) -> Path:
+    """Write the depth net of a checkpoint alone (``depth_net`` + ``depth_config``) and a JSON card.
+
+    ``half``: store the weights as float16 (half the bytes; loaders cast them back to float32,
+    a relative change of at most 2^-11 per weight). The card (``out_path`` with ``.json``) gets
+    ``card`` plus the checkpoint's step and config. Returns ``out_path``.
+    """
+    checkpoint = _load_checkpoint(checkpoint_path)
+    weights = {k: v.half() if half and v.is_floating_point() else v for k, v in checkpoint["depth_net"].items()}
+    out_path = Path(out_path)
+    torch.save({"depth_net": weights, "depth_config": checkpoint["depth_config"]}, out_path)
+    full_card = dict(card, step=checkpoint["step"], config=checkpoint["config"], source=str(checkpoint_path),
+                     storage="float16" if half else "float32")
+    out_path.with_suffix(".json").write_text(json.dumps(full_card, indent=2, sort_keys=True) + "\n")
+    return out_path
+
+
 def _truncate_log(path: Path, last_step: int) -> None:
     """Drop log lines past ``last_step`` (written after the checkpoint a run resumes from)."""
     if not path.is_file():
@@ -625,9 +642,10 @@ def train(
         final = run_dir / "final.pt"
         torch.save(trainer.state(), final)
         pose_file = None
+        card = {"command": " ".join(command if command is not None else sys.argv), "data": list(config.data),
+                **git_state(), "validation": validation}
+        export_depth_net(final, run_dir / "depthnet.pt", card)
         if trainer.pose_net is not None:
-            card = {"command": " ".join(command if command is not None else sys.argv), "data": list(config.data),
-                    **git_state(), "validation": validation}
             pose_file = export_pose_net(final, run_dir / "posenet.pt", card)
         return TrainResult(run_dir, final, pose_file, trainer.step, tuple(validation))
     finally:
