@@ -17,6 +17,16 @@ Message flow
   a verified loop enters the pose graph, which is re-optimised
   (:func:`~dslam.server.graph.optimise_pose_graph`); every joined robot then gets a map update.
 
+The two slow steps, verification (the pose CNN, twice) and the optimisation (GTSAM), are also
+offered in parts, so that another thread or process can run them while messages keep coming
+in (:mod:`dslam.server.loops`): :meth:`MapServer.add_odometry` (no optimisation, says whether
+one is due), :meth:`MapServer.add_image` -> ``[VerifyJob, ...]``, :meth:`MapServer.verify`
+(pure: reads no state of the map) and :meth:`MapServer.record_verification`,
+:meth:`MapServer.graph_problem` -> :class:`GraphProblem` (a snapshot; ``solve()`` anywhere)
+and :meth:`MapServer.apply_graph`. ``on_odometry`` and ``on_image`` are exactly these parts run
+in a row. The map server holds no lock: whoever calls it from two threads serialises the calls
+(the parts that take long, ``verify`` and ``GraphProblem.solve``, need no lock).
+
 **Images are kept only while a pending candidate needs them**: an image that no pending
 candidate asked for is dropped on arrival, and each image is released as soon as the last
 candidate that needed it is decided (:meth:`MapServer.held_images` says what is held).
@@ -42,6 +52,7 @@ from dslam.server.index import RobotId
 from dslam.server.verify import DepthFn, PoseEstimator, Verification, VerifyConfig, verify_candidate
 
 __all__ = [
+    "GraphProblem",
     "ImageRequest",
     "LoopRecord",
     "LoopStatus",
@@ -49,6 +60,7 @@ __all__ = [
     "MapUpdate",
     "RobotInput",
     "ServerConfig",
+    "VerifyJob",
     "load_codes",
     "merge_offline",
     "run_merge",
@@ -150,6 +162,43 @@ class MapUpdate:
     common_from_cam: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class VerifyJob:
+    """A pending candidate whose two images are in: loop ``number``'s left images of
+    ``(robot_a, frame_a)`` and ``(robot_b, frame_b)``, ``(H, W, 3) uint8``, as received."""
+
+    number: int
+    image_a: np.ndarray
+    image_b: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class GraphProblem:
+    """What one optimisation needs, copied out of a :class:`MapServer` (:meth:`MapServer.graph_problem`).
+
+    It holds arrays and dataclasses only, so :meth:`solve` can run on another thread or be
+    pickled to another process while the map server takes new messages. ``trajectories``:
+    robot -> ``origin_from_cam`` (N, 4, 4), the anchor first; ``loops`` the verified loops,
+    ``numbers`` their loop-record numbers; ``initial_common_from_cam``: the previous solution
+    (the warm start) or None. ``serial`` counts the problems taken from one map server:
+    :meth:`MapServer.apply_graph` ignores a result older than the one it holds.
+    """
+
+    serial: int
+    anchor: RobotId
+    trajectories: dict[RobotId, np.ndarray]
+    loops: tuple[LoopConstraint, ...]
+    numbers: tuple[int, ...]
+    keyframes: dict[RobotId, np.ndarray]
+    initial_common_from_cam: dict[RobotId, np.ndarray] | None
+    config: GraphConfig
+
+    def solve(self) -> PoseGraphResult:
+        """:func:`~dslam.server.graph.optimise_pose_graph` on this problem."""
+        return optimise_pose_graph(self.trajectories, list(self.loops), self.config, keyframes=self.keyframes,
+                                   anchor=self.anchor, initial_common_from_cam=self.initial_common_from_cam)
+
+
 @dataclass
 class _RobotState:
     origin_from_cam: list[np.ndarray] = field(default_factory=list)
@@ -189,6 +238,9 @@ class MapServer:
         self._constraints: list[tuple[int, LoopConstraint]] = []  # (record number, loop)
         self._in_last_graph: set[int] = set()
         self._warm_start: dict[RobotId, np.ndarray] | None = None  # poses of a restored map (restore_loops)
+        self._verifying: set[int] = set()  # loop numbers handed out as VerifyJobs, not decided yet
+        self._problems_taken = 0
+        self._problem_applied = 0  # serial of the GraphProblem whose result is self.map
 
     # -- messages -------------------------------------------------------------------------
 
@@ -202,6 +254,11 @@ class MapServer:
     def on_odometry(self, robot: RobotId, frame: int, prev_from_cur: np.ndarray, time_s: float) -> list[MapUpdate]:
         """Record ``cam_{frame-1}_from_cam_frame`` of ``robot``; returns map updates when a verified
         loop that was waiting for this odometry can now enter the graph (usually none)."""
+        return self._optimise() if self.add_odometry(robot, frame, prev_from_cur, time_s) else []
+
+    def add_odometry(self, robot: RobotId, frame: int, prev_from_cur: np.ndarray, time_s: float) -> bool:
+        """:meth:`on_odometry` without the optimisation: True when one is due (a verified loop that
+        waited for this odometry can now enter the graph)."""
         state = self._robot(robot)
         frame = int(frame)
         prev_from_cur = np.asarray(prev_from_cur, dtype=float)
@@ -224,7 +281,7 @@ class MapServer:
             and any(r == robot and f in grown for r, f in ((loop.robot_a, loop.frame_a), (loop.robot_b, loop.frame_b)))
             for number, loop in self._constraints
         )
-        return self._optimise() if unlocked else []
+        return unlocked
 
     def on_code(self, robot: RobotId, frame: int, code: np.ndarray) -> list[ImageRequest]:
         """Add a place code; returns the images the new loop candidates need."""
@@ -247,50 +304,90 @@ class MapServer:
 
     def on_image(self, robot: RobotId, frame: int, image: np.ndarray) -> list[MapUpdate]:
         """Take a requested image; verify the candidates it completes; re-optimise on a new loop."""
+        accepted = False
+        for job in self.add_image(robot, frame, image):
+            accepted |= self.record_verification(job.number, self.verify(job))
+        return self._optimise() if accepted else []
+
+    def add_image(self, robot: RobotId, frame: int, image: np.ndarray) -> list[VerifyJob]:
+        """:meth:`on_image`'s first part: take the image, return the candidates it completes.
+
+        An image no pending candidate asked for is dropped (counted in ``unrequested_images``).
+        Each job's candidate stays pending until :meth:`record_verification`; the images travel
+        with the jobs, and the map server keeps only those that other candidates still wait for.
+        """
         key = (robot, int(frame))
-        pending = [record for record in self.loops if record.status is LoopStatus.PENDING]
-        if not any(key in record.needs for record in pending):
+        waiting = [record for record in self.loops
+                   if record.status is LoopStatus.PENDING and record.number not in self._verifying]
+        if not any(key in record.needs for record in waiting):
             self.unrequested_images += 1
             return []
         self._requested.discard(key)
         self._images[key] = np.asarray(image)
-        accepted = False
-        for record in pending:
-            if key not in record.needs or not all(need in self._images for need in record.needs):
-                continue
-            (key_a, key_b) = record.needs
-            result = verify_candidate(
-                self._images[key_a], self._images[key_b], self.estimate, self.config.verify, self.depth, self.camera
-            )
-            record.verification = result
-            if result.accepted:
-                record.status, record.reason = LoopStatus.VERIFIED, "verified, waiting for odometry"
-                c = record.candidate
-                self._constraints.append((record.number, LoopConstraint(c.robot_a, c.frame_a, c.robot_b, c.frame_b, result.a_from_b)))
-                accepted = True
-            else:
-                record.status, record.reason = LoopStatus.REJECTED, f"verification: {result.reason}"
-        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
-        self._images = {key: image for key, image in self._images.items() if key in still_needed}
-        return self._optimise() if accepted else []
+        jobs = []
+        for record in waiting:
+            if key in record.needs and all(need in self._images for need in record.needs):
+                (key_a, key_b) = record.needs
+                jobs.append(VerifyJob(record.number, self._images[key_a], self._images[key_b]))
+                self._verifying.add(record.number)
+        self._release_images()
+        return jobs
 
-    def cancel_pending(self, robot: RobotId | None = None, reason: str = "cancelled") -> int:
-        """Drop the pending candidates (all, or those that need an image of ``robot``), e.g. when a
-        robot stops answering image requests; their images are released. Returns how many."""
-        dropped = 0
-        for record in self.loops:
-            if record.status is LoopStatus.PENDING and (robot is None or any(r == robot for r, _ in record.needs)):
+    def verify(self, job: VerifyJob) -> Verification:
+        """The pose CNN on the job's pair, verified (:func:`~dslam.server.verify.verify_candidate`).
+        Reads nothing that messages change: safe to run beside the other handlers."""
+        return verify_candidate(job.image_a, job.image_b, self.estimate, self.config.verify, self.depth, self.camera)
+
+    def record_verification(self, number: int, result: Verification) -> bool:
+        """Put a :class:`VerifyJob`'s outcome into loop ``number``; True when it was accepted
+        (a new graph constraint: an optimisation is due)."""
+        record = self.loops[number]
+        if number not in self._verifying or record.status is not LoopStatus.PENDING:
+            raise ValueError(f"record_verification: loop {number} is not waiting for its verification "
+                             f"(status {record.status.value})")
+        self._verifying.discard(number)
+        record.verification = result
+        if not result.accepted:
+            record.status, record.reason = LoopStatus.REJECTED, f"verification: {result.reason}"
+            return False
+        record.status, record.reason = LoopStatus.VERIFIED, "verified, waiting for odometry"
+        c = record.candidate
+        self._constraints.append((record.number, LoopConstraint(c.robot_a, c.frame_a, c.robot_b, c.frame_b, result.a_from_b)))
+        return True
+
+    def abandon_verification(self, number: int, reason: str) -> None:
+        """Loop ``number``'s :class:`VerifyJob` could not be run (e.g. the estimator failed): the
+        candidate is dropped with ``reason`` instead of waiting for ever."""
+        if number in self._verifying:
+            self._verifying.discard(number)
+            record = self.loops[number]
+            if record.status is LoopStatus.PENDING:
                 record.status, record.reason = LoopStatus.DROPPED, reason
-                dropped += 1
-        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
+
+    def _release_images(self) -> None:
+        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING
+                        and record.number not in self._verifying for need in record.needs}
         self._images = {key: image for key, image in self._images.items() if key in still_needed}
         self._requested &= still_needed
+
+    def cancel_pending(self, robot: RobotId | None = None, reason: str = "cancelled", frame: int | None = None) -> int:
+        """Drop the pending candidates (all, those that need an image of ``robot``, or with
+        ``frame`` too those that need that one image), e.g. when a robot stops answering image
+        requests; their images are released. Candidates being verified (their :class:`VerifyJob`
+        handed out) are not dropped: they hold their images. Returns how many were dropped."""
+        dropped = 0
+        for record in self.loops:
+            if (record.status is LoopStatus.PENDING and record.number not in self._verifying
+                    and (robot is None or any(r == robot and (frame is None or f == frame) for r, f in record.needs))):
+                record.status, record.reason = LoopStatus.DROPPED, reason
+                dropped += 1
+        self._release_images()
         return dropped
 
     def wanted_images(self) -> set[tuple[RobotId, int]]:
         """The (robot, frame) images pending candidates still need and the server does not hold
         (after :meth:`restore_loops`, what must be asked for again)."""
-        return {need for record in self.loops if record.status is LoopStatus.PENDING
+        return {need for record in self.loops if record.status is LoopStatus.PENDING and record.number not in self._verifying
                 for need in record.needs if need not in self._images}
 
     def restore_loops(self, records: list[LoopRecord], version: int = 0,
@@ -315,6 +412,7 @@ class MapServer:
                                  f"but {record.candidate.key} in the replay")
             record.status, record.reason = stored.status, stored.reason
             record.verification, record.weight = stored.verification, stored.weight
+        self._verifying.clear()
         self._constraints = [
             (record.number, LoopConstraint(record.candidate.robot_a, record.candidate.frame_a,
                                            record.candidate.robot_b, record.candidate.frame_b,
@@ -322,9 +420,7 @@ class MapServer:
             for record in self.loops
             if record.verification is not None and record.verification.accepted
         ]
-        still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING for need in record.needs}
-        self._images = {key: image for key, image in self._images.items() if key in still_needed}
-        self._requested &= still_needed
+        self._release_images()
         self.version = int(version)
         self._warm_start = None if warm_start is None else {robot: np.asarray(p) for robot, p in warm_start.items()}
         return self._optimise()
@@ -338,23 +434,39 @@ class MapServer:
     # -- the map ----------------------------------------------------------------------------
 
     def _optimise(self) -> list[MapUpdate]:
+        problem = self.graph_problem()
+        return [] if problem is None else self.apply_graph(problem, problem.solve())
+
+    def graph_problem(self) -> GraphProblem | None:
+        """A copy of what an optimisation needs now (every odometry frame received, every verified
+        loop, the last solution as the warm start); None when there is nothing to optimise (no
+        verified loop, or no odometry of the anchor)."""
         trajectories = {robot: np.stack(state.origin_from_cam) for robot, state in self._robots.items() if state.origin_from_cam}
         if self._anchor not in trajectories or not self._constraints:
-            return []
-        trajectories = {self._anchor: trajectories.pop(self._anchor), **trajectories}
-        keyframes = {robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()}
-        numbers = [number for number, _ in self._constraints]
-        previous = self.map.common_from_cam if self.map is not None else self._warm_start
-        result = optimise_pose_graph(
-            trajectories,
-            [loop for _, loop in self._constraints],
-            self.config.graph,
-            keyframes=keyframes,
+            return None
+        self._problems_taken += 1
+        return GraphProblem(
+            serial=self._problems_taken,
             anchor=self._anchor,
-            initial_common_from_cam=previous,
+            trajectories={self._anchor: trajectories.pop(self._anchor), **trajectories},
+            loops=tuple(loop for _, loop in self._constraints),
+            numbers=tuple(number for number, _ in self._constraints),
+            keyframes={robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()},
+            initial_common_from_cam=self.map.common_from_cam if self.map is not None else self._warm_start,
+            config=self.config.graph,
         )
+
+    def apply_graph(self, problem: GraphProblem, result: PoseGraphResult) -> list[MapUpdate]:
+        """Make ``result`` (``problem.solve()``) the map: the loops of the problem get their GNC
+        weights and statuses; loops verified since the problem was taken wait for the next one.
+        Returns the map updates of the joined robots; none (and nothing changes) when a newer
+        problem's result is already applied."""
+        if problem.serial <= self._problem_applied:
+            return []
+        self._problem_applied = problem.serial
         self.map = result
         self.version += 1
+        numbers = problem.numbers
         self._in_last_graph = {number for number, used in zip(numbers, result.loop_in_graph) if used}
         for number, weight, used, inlier in zip(numbers, result.loop_weights, result.loop_in_graph, result.loop_inlier):
             record = self.loops[number]

@@ -6,15 +6,25 @@ nothing else: every decision is :class:`MapServer`'s.
 Flow
 ----
 Subscriptions on ``dslam/robot/*/odom``, ``.../code`` and ``.../heartbeat`` feed one bounded
-inbox; one worker thread takes the messages in arrival order, in batches of at most
-``batch_max``, and calls the map server:
+inbox; the ingestion thread (the one in :meth:`ServerNode.run`) takes the messages in arrival
+order, in batches of at most ``batch_max``, and calls the map server:
 
-* :class:`~dslam.comm.Odometry` -> :meth:`MapServer.on_odometry`;
+* :class:`~dslam.comm.Odometry` -> :meth:`MapServer.add_odometry`;
 * :class:`~dslam.comm.PlaceCode` -> :meth:`MapServer.on_code`; each image the new candidates
-  need is asked of its robot at once (a query on ``dslam/robot/<id>/image``), and the reply goes
-  to :meth:`MapServer.on_image`. A robot that does not answer within ``request_timeout_s`` has
-  the candidates that needed it dropped (they are counted, never waited for forever);
+  need goes to the loop runner (:mod:`dslam.server.loops`), which asks the robot for it (a
+  query on ``dslam/robot/<id>/image``), verifies the candidates it completes and re-optimises
+  the graph. A robot that does not answer within ``request_timeout_s`` has the candidates that
+  needed it dropped (they are counted, never waited for forever);
 * every map update is published on ``dslam/map/<id>`` (:class:`~dslam.comm.MapUpdate`).
+
+Where the loop work runs is ``ServerNodeConfig.loops.mode``: on a second thread with the
+optimisations in a child process (``process``, the default: ingestion never waits for the pose
+CNN or GTSAM), on a second thread only (``thread``: GTSAM holds the GIL, so ingestion stops
+while it optimises), or on the ingestion thread itself (``inline``: the server as it was; its
+map depends only on the order of the messages, which tests use). One lock serialises the
+calls into the map server; neither side holds it while a fetch, a verification or an
+optimisation runs. ``summary()["ingest"]`` measures the result: each message's time from
+arrival to its acknowledgement, and the depths of the inbox and of the loop queue.
 
 Duplicates are dropped and counted: by ``(robot, seq)`` (a resend after a reconnect), and by
 ``(robot, frame)`` for odometry and codes (a restarted agent that plays frames again under new
@@ -69,8 +79,9 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +100,8 @@ from dslam.comm import (
     PlaceCode,
 )
 from dslam.comm.transport import Transport, TransportConfig
+from dslam.server.graph import PoseGraphResult
+from dslam.server.loops import LoopWorkerConfig, make_loop_runner
 from dslam.server.merge import MapServer, ServerConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
@@ -114,6 +127,10 @@ class ServerNodeConfig:
     from it (see the module docstring); ``store_config``: its durability setting.
     ``batch_max``: messages processed per transaction (and per round of acknowledgements).
     ``resume_timeout_s``: how long an agent's resume query may wait for the worker.
+    ``loops``: where loop verification and optimisation run (:class:`~dslam.server.loops.LoopWorkerConfig`,
+    default a second thread plus an optimiser process). ``drain_timeout_s``: at the end of a
+    run, how long to wait for the loop work still queued. ``latency_samples``: how many of the
+    latest ingestion latencies ``summary()["ingest"]`` keeps.
     """
 
     transport: TransportConfig = field(default_factory=lambda: TransportConfig.listening(7447))
@@ -129,6 +146,9 @@ class ServerNodeConfig:
     store_config: StoreConfig = StoreConfig()
     batch_max: int = 64
     resume_timeout_s: float = 10.0
+    loops: LoopWorkerConfig = LoopWorkerConfig()
+    drain_timeout_s: float = 600.0
+    latency_samples: int = 200_000
 
     @property
     def store_path(self) -> Path:
@@ -171,6 +191,25 @@ class _RobotProgress:
                    duplicates=row.duplicates)
 
 
+@dataclass(frozen=True)
+class _MapSnapshot:
+    """What :meth:`ServerStore.save_map` reads of a map server (:class:`~dslam.server.store.MapState`),
+    copied under the lock (the result itself is immutable)."""
+
+    anchor: str | None
+    version: int
+    map: PoseGraphResult | None
+
+
+def _distribution(values) -> dict:
+    """count, p50, p95, p99, max of a sample (None when empty)."""
+    data = np.asarray(values, dtype=float)
+    if data.size == 0:
+        return {"count": 0, "p50": None, "p95": None, "p99": None, "max": None}
+    p50, p95, p99 = np.percentile(data, [50, 95, 99])
+    return {"count": int(data.size), "p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(data.max())}
+
+
 @dataclass
 class _ResumeRequest:
     robot: str
@@ -188,6 +227,7 @@ class ServerNode:
     def __init__(self, config: ServerNodeConfig, estimate: Callable[[np.ndarray, np.ndarray], np.ndarray],
                  depth=None, camera=None) -> None:
         self.config = config
+        self._lock = threading.RLock()  # around every call into self.map (the loop worker shares it)
         self.progress: dict[str, _RobotProgress] = {}
         self.store: ServerStore | None = None
         self.restored: dict | None = None
@@ -205,20 +245,28 @@ class ServerNode:
         else:
             self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
         self._saved_loops: dict[int, tuple] = {record.number: self._loop_state(record) for record in self.map.loops}
+        self._saved_version = self.map.version if self.restored is None else -1
         self._refetch: set[tuple[str, int]] = self.map.wanted_images()  # asked again when the robot is heard
-        self._map_dirty = False
         self.image_requests = {"asked": 0, "answered": 0, "failed": 0}
         self.handler_errors: list[str] = []
         self.internal_errors: list[str] = []
         self.frame_duplicates: dict[str, int] = {}
         self.resumes: dict[str, int] = {}
         self.max_inbox = 0
+        self._latency_ms: deque[float] = deque(maxlen=config.latency_samples)
+        self._inbox_depths: deque[int] = deque(maxlen=config.latency_samples)
+        self._loop_depths: deque[int] = deque(maxlen=config.latency_samples)
         self._stop = threading.Event()
         self._done = threading.Event()
         self._started_s = time.time()
-        self._queue: queue.Queue[tuple[Message, str] | _ResumeRequest] = queue.Queue(maxsize=config.inbox_size)
+        self._queue: queue.Queue[tuple[Message, str, float] | _ResumeRequest] = queue.Queue(maxsize=config.inbox_size)
         self.inbox_dropped = 0
         self.transport = Transport(config.transport)
+        try:
+            self._loops = make_loop_runner(self.map, self._lock, self._fetch_image, self._publish_updates, config.loops)
+        except BaseException:
+            self.transport.close()
+            raise
         for channel in (Channel.ODOM, Channel.CODE, Channel.HEARTBEAT):
             self.transport.subscribe(KEYS.all_robots(channel), self._enqueue)
         self.transport.serve(KEYS.all_robots(Channel.HEARTBEAT), self._on_resume_query)
@@ -226,7 +274,7 @@ class ServerNode:
     def _enqueue(self, message: Message, key: str) -> None:
         """On Zenoh's thread: hand the message to the worker (never block Zenoh)."""
         try:
-            self._queue.put_nowait((message, key))
+            self._queue.put_nowait((message, key, time.perf_counter()))
         except queue.Full:
             self.inbox_dropped += 1
 
@@ -264,13 +312,15 @@ class ServerNode:
                     break
                 self.step(wait_s=0.1)
                 if self._all_done():
-                    self._publish_updates(self.map.optimise())
+                    self._loops.drain(self.config.drain_timeout_s)
+                    self._publish_updates(self._loops.optimise_now())
                     self._commit()
                     self._release_all()
                     break
             return self.write_outputs()
         finally:
             self._done.set()
+            self._loops.close()
             self.transport.close()
             self._answer_waiting_resumes()
             if self.store is not None:
@@ -283,7 +333,10 @@ class ServerNode:
             first = self._queue.get(timeout=wait_s) if wait_s > 0 else self._queue.get_nowait()
         except queue.Empty:
             return 0
-        self.max_inbox = max(self.max_inbox, self._queue.qsize() + 1)
+        depth = self._queue.qsize() + 1
+        self.max_inbox = max(self.max_inbox, depth)
+        self._inbox_depths.append(depth)
+        self._loop_depths.append(self._loops.queue_depth())
         batch = [first]
         while len(batch) < self.config.batch_max:
             try:
@@ -291,14 +344,19 @@ class ServerNode:
             except queue.Empty:
                 break
         resumes = []
+        arrivals = []
         for item in batch:
             if isinstance(item, _ResumeRequest):
                 resumes.append(item)
             else:
-                self._handle(*item)
+                message, key, arrival = item
+                arrivals.append(arrival)
+                self._handle(message, key)
         self._commit()
         for robot, progress in self.progress.items():
             self._acknowledge(robot, progress)
+        acked = time.perf_counter()
+        self._latency_ms.extend(1e3 * (acked - arrival) for arrival in arrivals)
         for ticket in resumes:
             ticket.answer = self._resume(ticket.robot)
             self._commit()
@@ -325,23 +383,29 @@ class ServerNode:
             return
         try:
             if isinstance(message, Odometry):
-                if self.map.has_odometry(message.robot, message.frame):
+                with self._lock:
+                    duplicate = self.map.has_odometry(message.robot, message.frame)
+                    due = not duplicate and self.map.add_odometry(message.robot, message.frame,
+                                                                  message.cam_prev_from_cam, message.time_s)
+                if duplicate:
                     self._frame_duplicate(message.robot)
                 else:
-                    updates = self.map.on_odometry(message.robot, message.frame, message.cam_prev_from_cam, message.time_s)
                     if self.store is not None:
                         self.store.add_odometry(message.robot, message.frame, message.seq, message.time_s,
                                                 message.cam_prev_from_cam)
-                    self._publish_updates(updates)
+                    if due:
+                        self._loops.request_optimisation()
             elif isinstance(message, PlaceCode):
-                if self.map.has_code(message.robot, message.frame):
+                with self._lock:
+                    duplicate = self.map.has_code(message.robot, message.frame)
+                    requests = [] if duplicate else self.map.on_code(message.robot, message.frame, message.code)
+                if duplicate:
                     self._frame_duplicate(message.robot)
                 else:
-                    requests = self.map.on_code(message.robot, message.frame, message.code)
                     if self.store is not None:
                         self.store.add_code(message.robot, message.frame, message.seq, message.code)
                     for request in requests:
-                        self._fetch_image(request.robot, request.frame)
+                        self._loops.submit_fetch(request.robot, request.frame)
             elif isinstance(message, Heartbeat):
                 if message.finished:
                     progress.finished_seq = message.last_seq
@@ -366,8 +430,9 @@ class ServerNode:
         progress.processed.clear()
         progress.dirty = True
         progress.acked = min(progress.acked, progress.contiguous - 1)
-        end = self.map.frames_received(robot) - 1
-        start = max((f for f in self.map.code_frames(robot) if f <= end), default=0)
+        with self._lock:
+            end = self.map.frames_received(robot) - 1
+            start = max((f for f in self.map.code_frames(robot) if f <= end), default=0)
         self.resumes[robot] = self.resumes.get(robot, 0) + 1
         self._acknowledge(robot, progress)
         return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
@@ -375,13 +440,19 @@ class ServerNode:
 
     def _fetch_again(self, robot: str) -> None:
         """After a restart: ask ``robot`` for the images its pending candidates still need."""
+        if not self._refetch:
+            return
         wanted = sorted(key for key in self._refetch if key[0] == robot)
         for key in wanted:
             self._refetch.discard(key)
-            if key in self.map.wanted_images():
-                self._fetch_image(*key)
+            with self._lock:
+                still = key in self.map.wanted_images()
+            if still:
+                self._loops.submit_fetch(*key)
 
-    def _fetch_image(self, robot: str, frame: int) -> None:
+    def _fetch_image(self, robot: str, frame: int) -> np.ndarray | None:
+        """Ask ``robot`` for its image of ``frame`` (on the loop runner's thread); None when it
+        does not answer in time or answers with another frame."""
         self.image_requests["asked"] += 1
         request = ImageRequest(robot=robot, frame=frame, time_s=time.time() - self._started_s,
                                image_format=self.config.image_format, quality=self.config.image_quality)
@@ -389,15 +460,12 @@ class ServerNode:
                                        expect=ImageReply)
         if reply is None or reply.frame != frame:
             self.image_requests["failed"] += 1
-            dropped = self.map.cancel_pending(robot, reason=f"robot {robot} did not send frame {frame}")
-            log.warning("server: no image %s/%d (%d candidates dropped)", robot, frame, dropped)
-            return
+            return None
         self.image_requests["answered"] += 1
-        self._publish_updates(self.map.on_image(robot, frame, reply.image))
+        return reply.image
 
     def _publish_updates(self, updates) -> None:
         for update in updates:
-            self._map_dirty = True
             poses = self.config.publish_poses
             message = MapUpdate(
                 robot=update.robot, time_s=time.time() - self._started_s, version=update.version, anchored=True,
@@ -413,10 +481,18 @@ class ServerNode:
                 record.verification is not None)
 
     def _commit(self) -> None:
-        """Write what changed (loops, progress, map) and commit: from here on it may be acked."""
+        """Write what changed (loops, progress, map) and commit: from here on it may be acked.
+
+        The loop records and the map are read under the lock (the loop worker changes them), so
+        the transaction holds one consistent state of the map server."""
         if self.store is None:
             return
-        changed = [record for record in self.map.loops if self._saved_loops.get(record.number) != self._loop_state(record)]
+        with self._lock:
+            changed = [replace(record) for record in self.map.loops
+                       if self._saved_loops.get(record.number) != self._loop_state(record)]
+            version = self.map.version
+            map_changed = version != self._saved_version or bool(changed)
+            map_state = _MapSnapshot(self.map.anchor, version, self.map.map) if map_changed else None
         if changed:
             self.store.save_loops(changed)
             self._saved_loops.update({record.number: self._loop_state(record) for record in changed})
@@ -424,9 +500,9 @@ class ServerNode:
             if progress.dirty:
                 self.store.save_progress(robot, progress.row())
                 progress.dirty = False
-        if self._map_dirty or changed:
-            self.store.save_map(self.map)
-            self._map_dirty = False
+        if map_state is not None:
+            self.store.save_map(map_state)
+            self._saved_version = version
         self.store.commit()
 
     def _acknowledge(self, robot: str, progress: _RobotProgress) -> None:
@@ -441,8 +517,11 @@ class ServerNode:
         expected = self.config.expect_robots
         if expected is None or len(self.progress) < expected:
             return False
-        return (all(p.finished_seq is not None and p.contiguous >= p.finished_seq for p in self.progress.values())
-                and self.map.pending_count() == 0)
+        if not all(p.finished_seq is not None and p.contiguous >= p.finished_seq for p in self.progress.values()):
+            return False
+        with self._lock:
+            pending = self.map.pending_count()
+        return pending == 0 and self._loops.idle()
 
     def _release_all(self) -> None:
         for robot, progress in self.progress.items():
@@ -451,17 +530,31 @@ class ServerNode:
 
     # -- outputs ----------------------------------------------------------------------------
 
+    def ingest_stats(self) -> dict:
+        """Ingestion figures: ``latency_ms`` (arrival of a message at the server to the
+        acknowledgement of its batch, i.e. handled, committed and acked; the latest
+        ``latency_samples`` messages), ``inbox_depth`` (messages waiting, sampled at each batch)
+        and ``loop_queue_depth`` (image fetches waiting for the loop worker, same samples)."""
+        return {"latency_ms": _distribution(self._latency_ms), "inbox_depth": _distribution(self._inbox_depths),
+                "loop_queue_depth": _distribution(self._loop_depths)}
+
     def summary(self) -> dict:
-        """What the run did: the map server's counts, images, duplicates, errors, store, traffic."""
+        """What the run did: the map server's counts, images, duplicates, errors, store, traffic,
+        ingestion latency and queue depths, the loop worker's figures."""
+        with self._lock:
+            counts = self.map.summary()
+            frames = {robot: self.map.frames_received(robot) for robot in self.map.robots}
         return {
-            **self.map.summary(),
+            **counts,
             "image_requests": dict(self.image_requests),
             "duplicates": {robot: p.duplicates for robot, p in self.progress.items()},
             "frame_duplicates": dict(self.frame_duplicates),
             "resumes": dict(self.resumes),
             "inbox_dropped": self.inbox_dropped,
             "max_inbox": self.max_inbox,
-            "frames": {robot: self.map.frames_received(robot) for robot in self.map.robots},
+            "frames": frames,
+            "ingest": self.ingest_stats(),
+            "loop_worker": self._loops.stats(),
             "handler_errors": self.handler_errors[:100],
             "internal_errors": self.internal_errors[:100],
             "transport_errors": self.transport.errors.to_dict(),
@@ -479,17 +572,20 @@ class ServerNode:
         out = Path(self.config.out_dir)
         out.mkdir(parents=True, exist_ok=True)
         transforms = {}
-        for robot in self.map.robots:
-            if self.map.frames_received(robot) == 0:  # codes but no odometry yet
-                continue
-            raw = self.map.trajectory(robot)
-            write_kitti_poses(out / f"robot_{robot}_odometry.txt", raw)
-            merged = self.map.common_trajectory(robot)
-            if merged is not None:
-                write_kitti_poses(out / f"robot_{robot}_merged.txt", merged)
-                transforms[robot] = self.map.map.common_from_robot_origin[robot].tolist()
-        (out / "common_from_origin.json").write_text(json.dumps({"anchor": self.map.anchor, "robots": transforms}, indent=1))
-        (out / "loops.json").write_text(json.dumps([record.to_dict() for record in self.map.loops], indent=1, default=float))
+        with self._lock:
+            for robot in self.map.robots:
+                if self.map.frames_received(robot) == 0:  # codes but no odometry yet
+                    continue
+                raw = self.map.trajectory(robot)
+                write_kitti_poses(out / f"robot_{robot}_odometry.txt", raw)
+                merged = self.map.common_trajectory(robot)
+                if merged is not None:
+                    write_kitti_poses(out / f"robot_{robot}_merged.txt", merged)
+                    transforms[robot] = self.map.map.common_from_robot_origin[robot].tolist()
+            anchor = self.map.anchor
+            loops = [record.to_dict() for record in self.map.loops]
+        (out / "common_from_origin.json").write_text(json.dumps({"anchor": anchor, "robots": transforms}, indent=1))
+        (out / "loops.json").write_text(json.dumps(loops, indent=1, default=float))
         self.transport.traffic.save(out / "traffic.json")
         summary = self.summary()
         (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))

@@ -42,14 +42,16 @@ import sqlite3
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from dslam.server.candidates import LoopCandidate
+from dslam.server.graph import PoseGraphResult
 from dslam.server.merge import LoopRecord, LoopStatus, MapServer, ServerConfig
 from dslam.server.verify import PoseEstimator, Verification
 
-__all__ = ["RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "restore_map_server"]
+__all__ = ["MapState", "RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "restore_map_server"]
 
 SCHEMA_VERSION = 1
 
@@ -72,6 +74,15 @@ CREATE TABLE IF NOT EXISTS graph (robot TEXT PRIMARY KEY, common_from_cam BLOB N
 CREATE INDEX IF NOT EXISTS odometry_arrival ON odometry (arrival);
 CREATE INDEX IF NOT EXISTS codes_arrival ON codes (arrival);
 """
+
+
+class MapState(Protocol):
+    """What :meth:`ServerStore.save_map` reads: ``anchor``, ``version`` and ``map`` (the last
+    :class:`~dslam.server.graph.PoseGraphResult` or None), as on a :class:`MapServer`."""
+
+    anchor: str | None
+    version: int
+    map: PoseGraphResult | None
 
 
 class StoreError(RuntimeError):
@@ -207,8 +218,9 @@ class ServerStore:
              progress.duplicates),
         )
 
-    def save_map(self, server: MapServer) -> None:
-        """The anchor, the map version and the last optimised poses of every joined robot."""
+    def save_map(self, server: MapServer | MapState) -> None:
+        """The anchor, the map version and the last optimised poses of every joined robot
+        (of a map server, or of a copy of those three fields taken under the server's lock)."""
         if server.anchor is not None:
             self._set_meta("anchor", server.anchor)
         self._set_meta("version", str(server.version))
