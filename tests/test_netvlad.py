@@ -15,6 +15,7 @@ from dslam.models.encoders import LIGHT_VGG, VGG16_CONV5, ConvEncoder, EncoderCo
 from dslam.models.netvlad import (
     NEAREST_TO_SECOND_WEIGHT,
     NetVLAD,
+    PCABasis,
     PCAWhitening,
     PlaceConfig,
     PlaceRecognizer,
@@ -197,6 +198,55 @@ def test_pca_whitening_gives_identity_covariance_on_the_training_data():
         PCAWhitening.fit(data[:10], dim=12)
 
 
+def _unequal_data(count: int, features: int, seed: int) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    mixing = rng.standard_normal((features, features)) * np.logspace(0, -2, features)
+    return torch.from_numpy(rng.standard_normal((count, features)) @ mixing.T + 1.5)
+
+
+@pytest.mark.parametrize("count, features", [(30, 80), (300, 20)], ids=["dual (N < F)", "primal (N > F)"])
+def test_pca_basis_matches_the_svd_of_the_centred_data(count, features):
+    data = _unequal_data(count, features, seed=2)
+    basis = PCABasis.fit(data, dim=8)
+    centred = data - data.mean(dim=0)
+    _, singular, directions_t = torch.linalg.svd(centred, full_matrices=False)
+    assert basis.count == count and basis.rank == 8
+    assert torch.allclose(basis.variances, singular[:8] ** 2 / (count - 1), rtol=1e-9)
+    # the same directions up to sign, orthonormal
+    assert torch.allclose((basis.directions * directions_t[:8]).sum(dim=1).abs(), torch.ones(8, dtype=torch.float64))
+    assert torch.allclose(basis.directions @ basis.directions.T, torch.eye(8, dtype=torch.float64), atol=1e-9)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        PCABasis.fit(torch.full((5, 4), float("nan")), dim=2)
+
+
+@pytest.mark.parametrize("power, eps_relative", [(0.0, 0.0), (0.5, 0.0), (1.0, 0.1), (0.5, 0.01)])
+def test_whitening_variants_scale_each_direction_as_documented(power, eps_relative):
+    data = _unequal_data(500, 40, seed=4)
+    basis = PCABasis.fit(data, dim=10)
+    pca = PCAWhitening.from_basis(basis, dim=10, eps=0.0, power=power, eps_relative=eps_relative)
+    projected = pca.whiten(data.float()).detach().double()
+    # Along u_j the projection has variance lambda_j * (lambda_j + eps_relative * lambda_1) ** -power.
+    lam = basis.variances
+    expected = lam * (lam + eps_relative * lam[0]) ** -power
+    assert torch.allclose(torch.cov(projected.T), torch.diag(expected), rtol=1e-3, atol=1e-6 * float(expected.max()))
+    assert (pca.power, pca.eps_relative) == (power, eps_relative)
+    assert torch.allclose(pca.variances.double(), lam, rtol=1e-6)  # the unregularised variances are kept
+
+
+def test_default_whitening_is_the_original_full_whitening():
+    data = _unequal_data(200, 30, seed=5)
+    pca = PCAWhitening.fit(data, dim=6)
+    basis = PCABasis.fit(data, dim=6)
+    original = basis.directions / torch.sqrt(basis.variances + 1e-9)[:, None]  # W = diag(1 / sqrt(lambda + eps)) U^T
+    assert (pca.eps, pca.power, pca.eps_relative) == (1e-9, 1.0, 0.0)
+    assert torch.allclose(pca.projection.weight.double(), original.float().double())
+    for bad in (dict(power=-0.5), dict(eps_relative=float("nan")), dict(eps=-1.0)):
+        with pytest.raises(ValueError, match="must be finite and >= 0"):
+            PCAWhitening.fit(data, dim=6, **bad)
+    with pytest.raises(ValueError, match="holds 6 directions, 7 asked for"):
+        PCAWhitening.from_basis(basis, dim=7)
+
+
 # --- the recognizer ---------------------------------------------------------------------------
 
 
@@ -260,6 +310,35 @@ def test_save_and_load_give_identical_codes(recognizer, tmp_path):
         PlaceRecognizer.load(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         PlaceRecognizer.load(tmp_path / "missing.pt")
+
+
+def test_whitening_variant_round_trips_through_save_and_load(tmp_path):
+    config = PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_power=0.5,
+                         pca_eps_relative=0.01)
+    model = PlaceRecognizer.from_training_images(_images(12, seed=5), config, seed=0)
+    assert (model.pca.power, model.pca.eps_relative) == (0.5, 0.01)
+    loaded = PlaceRecognizer.load(model.save(tmp_path / "partial.pt"))
+    assert loaded.config == config and (loaded.pca.power, loaded.pca.eps_relative) == (0.5, 0.01)
+    images = _images(2, seed=9)
+    with torch.no_grad():
+        assert torch.equal(loaded.describe(images), model.describe(images))
+    with pytest.raises(ValueError, match="differs from the config's"):
+        PlaceRecognizer(TINY, model.encoder, model.vlad, model.pca)  # a power-0.5 layer in a full-whitening config
+    with pytest.raises(ValueError, match="pca_power must be finite and >= 0"):
+        PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_power=-1.0)
+
+
+def test_files_saved_before_the_whitening_options_load_as_full_whitening(recognizer, tmp_path):
+    path = recognizer.save(tmp_path / "old.pt")
+    stored = torch.load(path, weights_only=True)
+    for key in ("pca_power", "pca_eps_relative"):
+        del stored["config"][key]  # what a file written before these options holds
+    torch.save(stored, path)
+    loaded = PlaceRecognizer.load(path)
+    assert (loaded.config.pca_power, loaded.config.pca_eps_relative) == (1.0, 0.0)
+    images = _images(2, seed=9)
+    with torch.no_grad():
+        assert torch.equal(loaded.describe(images), recognizer.describe(images))
 
 
 def test_cnn_stage_exports_to_onnx_and_runs_the_same_in_onnx_runtime(recognizer, tmp_path):

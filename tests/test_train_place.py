@@ -186,3 +186,133 @@ def test_test_route_folders_are_refused(folders, tmp_path, capsys):
     assert not (tmp_path / "run").exists()
     code = main(["train", "place", "--data", str(test_folder), "--run-dir", str(tmp_path / "cli"), "--steps", "1"])
     assert code == 2 and "test route" in capsys.readouterr().err
+
+
+# --- PCA whitening refit -----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def validation_folders(tmp_path_factory):
+    # a world of its own (seed 1004), two robots sharing half their drive: cross-robot revisits
+    routes = grid_routes(2, 50, overlap=0.5, seed=4)
+    world = build_world(routes, seed=1004)
+    root = tmp_path_factory.mktemp("place_validation")
+    return tuple(render_sequence(world, route, root / f"robot{k}", kitti_camera(WIDTH, HEIGHT))
+                 for k, route in enumerate(routes))
+
+
+@pytest.fixture(scope="module")
+def tiny_model(folders, tmp_path_factory):
+    from dslam.data.kitti import KittiSequence
+
+    images = np.concatenate([np.stack([f.left for f in KittiSequence.open(d, size=(WIDTH, HEIGHT), load_right=False)])
+                             for d in folders])[::4]
+    tensor = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+    recognizer = PlaceRecognizer.from_training_images(tensor, MODEL, seed=2)
+    path = tmp_path_factory.mktemp("tiny_model") / "netvlad.pt"
+    return recognizer.save(path, {"command": "dslam train place (tiny)", "history": "trained in a test",
+                                  "metrics": {"auc": 0.5}})
+
+
+def test_whitening_grid_lists_plain_pca_once():
+    from dslam.train.place import WhiteningVariant, whitening_grid
+
+    grid = whitening_grid((1.0, 0.0, 0.5), (0.0, 0.1))
+    assert grid == (WhiteningVariant(1.0, 0.0), WhiteningVariant(1.0, 0.1), WhiteningVariant(0.0, 0.0),
+                    WhiteningVariant(0.5, 0.0), WhiteningVariant(0.5, 0.1))
+    with pytest.raises(ValueError, match="no power"):
+        whitening_grid((), (0.0,))
+
+
+def test_validation_set_pools_robots_with_world_positions(tiny_model, validation_folders, tmp_path):
+    from dslam.data.kitti import KittiSequence
+    from dslam.train.place import place_validation_set
+
+    recognizer = PlaceRecognizer.load(tiny_model)
+    pooled = place_validation_set(recognizer, validation_folders, every=2, radius_m=6.0, exclude_frames=10,
+                                  cache_dir=tmp_path)
+    first = len(KittiSequence.open(validation_folders[0], load_right=False))
+    assert np.array_equal(pooled.frames[:25], np.arange(0, 50, 2))
+    assert pooled.frames[25] == first + 10 + 1  # the second robot starts after a gap wider than the exclusion
+    assert pooled.vectors.shape == (50, recognizer.vlad.output_dim)
+    # the truth holds pairs across the two robots (their shared street), found from world positions
+    across = (pooled.truth.pairs[:, 0] > first) & (pooled.truth.pairs[:, 1] < first)
+    assert across.any()
+    cached = sorted(p.name for p in tmp_path.glob("*.npy"))
+    assert len(cached) == 4 and all("every2" in name for name in cached)
+
+
+def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, validation_folders, tiny_model,
+                                                                    tmp_path):
+    from dslam.models.netvlad import PCABasis, PCAWhitening
+    from dslam.train.place import (PcaRefitConfig, WhiteningVariant, place_validation_set, refit_place_pca,
+                                   sequence_vlad_vectors)
+
+    variants = (WhiteningVariant(1.0, 0.0), WhiteningVariant(0.5, 0.01), WhiteningVariant(0.0, 0.0))
+    config = PcaRefitConfig(model=str(tiny_model), data=tuple(str(f) for f in folders),
+                            validation=tuple(str(f) for f in validation_folders), every=2, variants=variants,
+                            reference_dims=(5,), exclude_frames=10, cache_dir=str(tmp_path / "cache"))
+    result = refit_place_pca(config, tmp_path / "refit.pt", command=["dslam", "train", "place-pca"])
+    assert result.train_frames == 50 and result.validation_frames == 100 and result.dim == 3
+    assert [s.dim for s in result.scores] == [64, 3, 3, 3, 5, 5, 5] and result.scores[0].variant is None
+    at_dim = [s for s in result.scores if s.dim == 3]
+    assert result.chosen == max(at_dim, key=lambda s: (s.auc, s.recall_at_100_precision)).variant
+
+    old, new = PlaceRecognizer.load(tiny_model), PlaceRecognizer.load(result.model_file)
+    assert (new.config.pca_power, new.config.pca_eps_relative) == (result.chosen.power, result.chosen.eps_relative)
+    for part in ("encoder", "vlad"):
+        for key, value in getattr(old, part).state_dict().items():
+            assert torch.equal(getattr(new, part).state_dict()[key], value)
+    # the saved PCA is the chosen variant fitted on the training frames' VLAD vectors
+    train = np.concatenate([sequence_vlad_vectors(old, f, 2)[0] for f in folders])
+    expected = PCAWhitening.from_basis(PCABasis.fit(torch.from_numpy(train), 3), 3, 1e-9, result.chosen.power,
+                                      result.chosen.eps_relative)
+    assert torch.allclose(new.pca.projection.weight, expected.projection.weight, atol=1e-5)
+    # ... and its validation score is the one reported for it
+    validation = place_validation_set(new, validation_folders, 1, 6.0, 10)
+    from dslam.eval.place import evaluate_place_recognition
+
+    with torch.inference_mode():
+        codes = new.pca(torch.from_numpy(validation.vectors)).numpy()
+    chosen_score = next(s for s in at_dim if s.variant == result.chosen)
+    assert evaluate_place_recognition(codes, validation.frames, validation.truth, 10).auc == pytest.approx(
+        chosen_score.auc, abs=1e-6)
+
+    card = json.loads(result.model_file.with_suffix(".json").read_text())
+    assert card["command"] == "dslam train place (tiny)"  # the training provenance stays
+    assert card["history"][0] == "trained in a test" and "metrics" not in card
+    entry = card["history"][-1]
+    assert entry["command"] == "dslam train place-pca" and entry["train_frames"] == 50
+    assert entry["metrics_before"] == {"auc": 0.5} and entry["previous_variant"]["pca_power"] == 1.0
+    assert len(entry["validation"]["scores"]) == 7 and card["pca"]["variant"] == {
+        "power": result.chosen.power, "eps_relative": result.chosen.eps_relative}
+
+
+def test_refit_refuses_validation_in_a_training_world_and_test_routes(folders, validation_folders, tiny_model,
+                                                                     tmp_path, capsys):
+    from dslam.train.place import PcaRefitConfig, refit_place_pca
+
+    with pytest.raises(ValueError, match="show a training world"):
+        refit_place_pca(PcaRefitConfig(model=str(tiny_model), data=(str(folders[0]),), validation=(str(folders[1]),)),
+                        tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="both training and validation"):
+        PcaRefitConfig(model=str(tiny_model), data=(str(folders[0]),), validation=(str(folders[0]),))
+    test_folder = tmp_path / "kitti00_copy"
+    shutil.copytree(validation_folders[0], test_folder)
+    info = json.loads((test_folder / "sim.json").read_text()) | {"source": "/data/poses/00.txt"}
+    (test_folder / "sim.json").write_text(json.dumps(info))
+    code = main(["train", "place-pca", "--model", str(tiny_model), "--data", str(folders[0]),
+                 "--validation", str(test_folder), "--out", str(tmp_path / "y.pt")])
+    assert code == 2 and "test route" in capsys.readouterr().err
+    assert not (tmp_path / "y.pt").exists()
+
+
+def test_place_pca_cli_writes_the_refitted_model(folders, validation_folders, tiny_model, tmp_path, capsys):
+    out = tmp_path / "cli.pt"
+    code = main(["train", "place-pca", "--model", str(tiny_model), "--data", *map(str, folders),
+                 "--validation", *map(str, validation_folders), "--out", str(out), "--every", "3",
+                 "--power", "1", "0.5", "--eps-relative", "0", "--reference-dims", "--exclude", "10", "--no-progress"])
+    printed = capsys.readouterr().out
+    assert code == 0 and out.is_file() and "<- chosen" in printed and "raw VLAD" in printed
+    loaded = PlaceRecognizer.load(out)
+    assert loaded.config.pca_power in (1.0, 0.5) and loaded.config.pca_eps_relative == 0.0

@@ -9,6 +9,9 @@
 ``dslam train place --data DIR [DIR ...] --run-dir DIR [options]``
     NetVLAD training (:mod:`dslam.train.place`): positives and negatives from positions, triplet
     loss with hard negatives; writes ``RUN_DIR/netvlad.pt`` with PCA whitening and its card.
+``dslam train place-pca --model M.pt --data DIR [DIR ...] --validation DIR [DIR ...] --out OUT.pt``
+    Refit a trained recognizer's PCA whitening (:func:`dslam.train.place.refit_place_pca`): the
+    whitening variant is chosen on the validation sequences, the encoder and VLAD layer are kept.
 ``dslam train render-data --recipe NAME --out DIR``
     Only the rendering (skips finished sequences); prints the folders.
 ``dslam train recipes``
@@ -35,6 +38,16 @@ PLACE_DESCRIPTION = (
     "weakly supervised by positions: positives within --pos-radius (other robots or revisits), hard negatives "
     "beyond --neg-radius mined from a descriptor cache. At the end PCA whitening is fitted and RUN_DIR/netvlad.pt "
     "is written with a JSON card. The run folder holds config.json, command.txt, git.txt, log.jsonl, checkpoints/."
+)
+
+
+PLACE_PCA_DESCRIPTION = (
+    "Refit the PCA whitening of a trained NetVLAD recognizer without retraining its CNN: VLAD vectors of the "
+    "training frames give the principal directions; every whitening variant (--power x --eps-relative; power 1 "
+    "full whitening, 0.5 partial, 0 plain PCA; eps-relative a regulariser as a fraction of the largest variance) "
+    "is scored on the validation sequences (AUC, recall at 100 % precision; positives within --radius from the "
+    "poses, exclusion --exclude frames); the best AUC at the model's code length is fitted and written to --out "
+    "with the input's card plus a history entry. See docs/place.md."
 )
 
 
@@ -118,6 +131,29 @@ def register(subparsers) -> None:
     place.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     place.add_argument("--no-progress", action="store_true", help="no progress bar")
     place.set_defaults(func=run_train_place)
+
+    pca = sub.add_parser("place-pca", help="refit a NetVLAD recognizer's PCA whitening, variant chosen on validation data",
+                         description=PLACE_PCA_DESCRIPTION)
+    pca.add_argument("--model", type=Path, required=True, help="trained recognizer .pt (its encoder and VLAD layer are kept)")
+    pca.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR",
+                     help="training sequence folders whose VLAD vectors the PCA is fitted on (no test routes)")
+    pca.add_argument("--validation", type=Path, nargs="+", required=True, metavar="DIR",
+                     help="held-out sequence folders with poses.txt, in worlds not used in --data (no test routes)")
+    pca.add_argument("--out", type=Path, required=True, help="where the refitted recognizer is written (.pt, card beside it)")
+    pca.add_argument("--every", type=int, default=1, help="every n-th training frame (default 1)")
+    pca.add_argument("--validation-every", type=int, default=1, help="every n-th validation frame (default 1)")
+    pca.add_argument("--power", type=float, nargs="+", default=[1.0, 0.75, 0.5, 0.25, 0.0], metavar="P",
+                     help="whitening powers to compare (default 1 0.75 0.5 0.25 0)")
+    pca.add_argument("--eps-relative", type=float, nargs="+", default=[0.0, 1e-3, 1e-2, 1e-1], metavar="E",
+                     help="relative regularisers to compare, fractions of the largest variance (default 0 1e-3 1e-2 1e-1)")
+    pca.add_argument("--reference-dims", type=int, nargs="*", default=[4096], metavar="DIM",
+                     help="further code lengths scored for comparison only (default 4096)")
+    pca.add_argument("--radius", type=float, default=6.0, help="validation positives within this many metres (default 6)")
+    pca.add_argument("--exclude", type=int, default=50, help="validation exclusion window in frames (default 50)")
+    pca.add_argument("--cache", type=Path, help="folder that keeps the VLAD vectors between runs (default: none)")
+    pca.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    pca.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pca.set_defaults(func=run_train_place_pca)
 
     render = sub.add_parser("render-data", help="render a recipe's simulated sequences (skips finished ones)",
                             description="Render the training and validation sequences of a recipe into OUT/NAME "
@@ -210,6 +246,27 @@ def run_train_place(args: argparse.Namespace) -> int:
     )
     result = train_place(config, args.run_dir, resume=args.resume, command=sys.argv, progress=not args.no_progress)
     print(f"netvlad: {result.step} steps in {result.run_dir}, final loss {result.final_loss:.4g}; model {result.model_file}")
+    return 0
+
+
+def run_train_place_pca(args: argparse.Namespace) -> int:
+    from dslam.train.place import PcaRefitConfig, refit_place_pca, whitening_grid
+
+    config = PcaRefitConfig(
+        model=str(args.model), data=tuple(str(p) for p in args.data),
+        validation=tuple(str(p) for p in args.validation), every=args.every,
+        validation_every=args.validation_every, variants=whitening_grid(args.power, args.eps_relative),
+        reference_dims=tuple(args.reference_dims), radius_m=args.radius, exclude_frames=args.exclude,
+        cache_dir=None if args.cache is None else str(args.cache), num_threads=args.threads,
+    )
+    result = refit_place_pca(config, args.out, command=sys.argv, progress=not args.no_progress)
+    print(f"validation ({result.validation_frames} frames; PCA from {result.train_frames} training frames):")
+    for score in result.scores:
+        name = "raw VLAD" if score.variant is None else score.variant.label
+        mark = "  <- chosen" if score.variant == result.chosen and score.dim == result.dim else ""
+        print(f"  {score.dim:6d}-D {name:28s} AUC {score.auc:.3f}  recall@100%P {score.recall_at_100_precision:.3f}  "
+              f"max F1 {score.max_f1:.3f}  recall@1 {score.recall_at_1:.3f}{mark}")
+    print(f"wrote {result.model_file} ({result.chosen.label})")
     return 0
 
 

@@ -25,10 +25,14 @@ and cancels): hard assignment to the nearest centre as ``alpha`` grows.
 PCA whitening
 -------------
 Learned from training VLAD vectors ``X`` (N, F): mean ``mu``; the eigen-decomposition of their
-covariance through the SVD of ``X - mu`` gives directions ``u_j`` and variances ``lambda_j``;
-the first ``dim`` become the rows of ``W = diag(1 / sqrt(lambda_j + eps)) U^T`` and the code is
-``L2(W (x - mu))``. Before the final L2 the projected training vectors have identity covariance.
-The paper's "4096-D" NetVLAD is this with ``dim = 4096``; the code base transmits ``dim = 128``.
+covariance (:class:`PCABasis`) gives directions ``u_j`` and variances ``lambda_j``, strongest
+first; the first ``dim`` become the rows of ``W = diag((lambda_j + eps') ** (-power / 2)) U^T``
+with ``eps' = eps + eps_relative * lambda_1``, and the code is ``L2(W (x - mu))``. With the
+defaults (``power = 1``, ``eps = 1e-9``, ``eps_relative = 0``: full whitening) the projected
+training vectors have identity covariance before the final L2; ``power = 0.5`` is partial
+whitening, ``power = 0`` plain PCA, and ``eps_relative`` damps the whitening of weak directions
+(see :class:`PCAWhitening`, and ``docs/place.md`` for what each scores). The paper's "4096-D"
+NetVLAD is this with ``dim = 4096``; the code base transmits ``dim = 128``.
 
 Example::
 
@@ -54,6 +58,7 @@ from dslam.models.spec import TensorSpec
 
 __all__ = [
     "NetVLAD",
+    "PCABasis",
     "PCAWhitening",
     "PlaceConfig",
     "PlaceRecognizer",
@@ -175,50 +180,126 @@ class NetVLAD(nn.Module):
         return F.normalize(vlad.flatten(1), p=2, dim=1)
 
 
+def _check_whitening(eps: float, power: float, eps_relative: float, where: str, prefix: str = "") -> None:
+    """Raise ``ValueError`` naming ``where`` and the field (``prefix`` + name) unless the whitening
+    settings are finite and non-negative."""
+    for name, value in (("eps", eps), ("power", power), ("eps_relative", eps_relative)):
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{where}: {prefix}{name} must be finite and >= 0, got {value}")
+
+
+@dataclass(frozen=True, eq=False)
+class PCABasis:
+    """Principal directions of training descriptors, strongest first (what :class:`PCAWhitening` is built from).
+
+    ``mean`` ``(F,)``, ``directions`` ``(r, F)`` orthonormal rows ``u_j``, ``variances`` ``(r,)``
+    ``lambda_j`` in descending order (the sample variance along ``u_j``, divisor ``count - 1``),
+    ``count`` the number of training descriptors. All float64. One basis gives every whitening
+    variant and every ``dim <= r`` (:meth:`PCAWhitening.from_basis`) without another decomposition.
+    """
+
+    mean: torch.Tensor
+    directions: torch.Tensor
+    variances: torch.Tensor
+    count: int
+
+    @property
+    def rank(self) -> int:
+        return int(self.variances.shape[0])
+
+    @classmethod
+    def fit(cls, descriptors: torch.Tensor | np.ndarray, dim: int) -> "PCABasis":
+        """The ``dim`` leading principal directions of ``(N, F)`` descriptors (float64, on the host).
+
+        The eigen-decomposition runs on the smaller of the two Gram matrices: ``X X^T`` (N x N,
+        the *dual* PCA; ``u_j = X^T v_j / sqrt(mu_j)``) when ``N < F`` -- the usual case, VLAD
+        vectors are long -- else the ``F x F`` scatter matrix ``X^T X``, with ``X`` the centred
+        descriptors. Needs ``dim <= min(N - 1, F)`` directions with positive variance; raises
+        ``ValueError`` otherwise.
+        """
+        data = torch.as_tensor(descriptors).detach().to(torch.float64)
+        if data.ndim != 2:
+            raise ValueError(f"PCABasis.fit: expected (N, F) descriptors, got shape {tuple(data.shape)}")
+        count, in_dim = data.shape
+        if not 1 <= dim <= min(count - 1, in_dim):
+            raise ValueError(
+                f"PCABasis.fit: {count} training descriptors of dimension {in_dim} give at most "
+                f"{max(min(count - 1, in_dim), 0)} principal directions, {dim} asked for"
+            )
+        if not torch.all(torch.isfinite(data)):
+            raise ValueError("PCABasis.fit: the training descriptors contain NaN or inf")
+        mean = data.mean(dim=0)
+        centred = data - mean
+        if count < in_dim:
+            eigenvalues, vectors = torch.linalg.eigh(centred @ centred.T)  # ascending; vectors (N, N)
+            eigenvalues, vectors = eigenvalues.flip(0)[:dim], vectors.flip(1)[:, :dim]
+            if not eigenvalues[-1] > 0:
+                raise ValueError(f"PCABasis.fit: the training descriptors span fewer than {dim} directions")
+            directions = (centred.T @ vectors / torch.sqrt(eigenvalues)).T  # (dim, F), unit rows
+        else:
+            eigenvalues, vectors = torch.linalg.eigh(centred.T @ centred)  # vectors (F, F)
+            eigenvalues, directions = eigenvalues.flip(0)[:dim], vectors.flip(1)[:, :dim].T.contiguous()
+        del centred
+        variances = eigenvalues / (count - 1)
+        if not variances[-1] > 0:
+            raise ValueError(f"PCABasis.fit: the training descriptors span fewer than {dim} directions")
+        return cls(mean=mean, directions=directions, variances=variances, count=count)
+
+
 class PCAWhitening(nn.Module):
     """``(B, F)`` -> ``(B, dim)``: ``L2(W (x - mu))`` as one linear layer (see the module docstring).
 
-    ``eps`` is added to each variance before the inverse square root (in the units of the input's
-    squared components).
+    Whitening variants (all fixed at :meth:`fit` time; inference is the same linear layer):
+    row ``j`` of ``W`` is ``u_j^T (lambda_j + eps + eps_relative * lambda_1) ** (-power / 2)``.
+
+    * ``power``: 1 full whitening (the default, the code base's original choice), 0.5 partial
+      (square-root) whitening, 0 plain PCA (rotation only; ``eps`` terms then have no effect).
+    * ``eps``: absolute regulariser, in the units of the input's squared components (default 1e-9).
+    * ``eps_relative``: regulariser as a fraction of the largest variance ``lambda_1`` (default 0):
+      directions weaker than that are whitened less, so noise directions are not blown up.
+
+    The defaults reproduce the files saved before these options existed.
     """
 
-    def __init__(self, in_dim: int, dim: int = 128, eps: float = 1e-9) -> None:
+    def __init__(self, in_dim: int, dim: int = 128, eps: float = 1e-9, power: float = 1.0,
+                 eps_relative: float = 0.0) -> None:
         super().__init__()
         if not 1 <= dim <= in_dim:
             raise ValueError(f"PCAWhitening: dim must be in [1, {in_dim}], got {dim}")
+        _check_whitening(eps, power, eps_relative, "PCAWhitening")
         self.in_dim = in_dim
         self.dim = dim
         self.eps = eps
+        self.power = power
+        self.eps_relative = eps_relative
         self.input_specs = (TensorSpec("vlad", ("B", in_dim), "vectors to project"),)
         self.projection = nn.Linear(in_dim, dim, bias=True)
         self.register_buffer("variances", torch.ones(dim))
 
     @classmethod
-    def fit(cls, descriptors: torch.Tensor, dim: int = 128, eps: float = 1e-9) -> "PCAWhitening":
-        """Learn ``mu`` and ``W`` from ``(N, F)`` training descriptors (float64 SVD on the host).
+    def fit(cls, descriptors: torch.Tensor, dim: int = 128, eps: float = 1e-9, power: float = 1.0,
+            eps_relative: float = 0.0) -> "PCAWhitening":
+        """Learn ``mu`` and ``W`` from ``(N, F)`` training descriptors (float64 on the host).
 
         Needs ``dim <= rank``: at most ``N - 1`` directions carry variance. Raises ``ValueError``
-        when the data has fewer.
+        when the data has fewer. Same as ``from_basis(PCABasis.fit(descriptors, dim), ...)``.
         """
-        data = torch.as_tensor(descriptors).detach().to(torch.float64)
-        if data.ndim != 2:
-            raise ValueError(f"PCAWhitening.fit: expected (N, F) descriptors, got shape {tuple(data.shape)}")
-        count, in_dim = data.shape
-        if dim > min(count - 1, in_dim):
-            raise ValueError(
-                f"PCAWhitening.fit: {count} training descriptors of dimension {in_dim} give at most "
-                f"{max(min(count - 1, in_dim), 0)} principal directions, {dim} asked for"
-            )
-        mean = data.mean(dim=0)
-        _, singular, directions_t = torch.linalg.svd(data - mean, full_matrices=False)  # directions_t: (r, F)
-        variances = singular[:dim] ** 2 / (count - 1)
-        if not variances[-1] > 0:
-            raise ValueError(f"PCAWhitening.fit: the training descriptors span fewer than {dim} directions")
-        weight = directions_t[:dim] / torch.sqrt(variances + eps)[:, None]  # (dim, F)
-        layer = cls(in_dim, dim, eps)
+        return cls.from_basis(PCABasis.fit(descriptors, dim), dim, eps, power, eps_relative)
+
+    @classmethod
+    def from_basis(cls, basis: PCABasis, dim: int = 128, eps: float = 1e-9, power: float = 1.0,
+                   eps_relative: float = 0.0) -> "PCAWhitening":
+        """The layer for the ``dim`` leading directions of ``basis`` with the given variant (class docstring)."""
+        if not 1 <= dim <= basis.rank:
+            raise ValueError(f"PCAWhitening.from_basis: the basis holds {basis.rank} directions, {dim} asked for")
+        _check_whitening(eps, power, eps_relative, "PCAWhitening.from_basis")
+        variances = basis.variances[:dim]
+        regularised = variances + eps + eps_relative * basis.variances[0]
+        weight = basis.directions[:dim] * regularised.pow(-power / 2.0)[:, None]  # (dim, F)
+        layer = cls(basis.directions.shape[1], dim, eps, power, eps_relative)
         with torch.no_grad():
             layer.projection.weight.copy_(weight.float())
-            layer.projection.bias.copy_((-weight @ mean).float())
+            layer.projection.bias.copy_((-weight @ basis.mean).float())
             layer.variances.copy_(variances.float())
         return layer
 
@@ -239,7 +320,11 @@ class PlaceConfig:
     ``encoder``: the CNN (default :data:`~dslam.models.encoders.LIGHT_VGG`).
     ``height`` x ``width``: the image size the recognizer is used at (frames are resized to it).
     ``num_clusters``: K of the VLAD layer. ``dim``: length of the code after PCA whitening, or
-    ``None`` to keep the raw ``K * D`` VLAD vector. ``pca_eps``: whitening regulariser.
+    ``None`` to keep the raw ``K * D`` VLAD vector. ``pca_eps`` (absolute), ``pca_eps_relative``
+    (a fraction of the largest training variance) and ``pca_power`` (1 full whitening, 0.5
+    partial, 0 plain PCA): the whitening variant of :class:`PCAWhitening`. Configurations saved
+    before ``pca_power`` / ``pca_eps_relative`` existed load with their defaults (1 and 0), which
+    is what those files were fitted with.
     """
 
     encoder: EncoderConfig = field(default_factory=lambda: LIGHT_VGG)
@@ -248,6 +333,8 @@ class PlaceConfig:
     num_clusters: int = 64
     dim: int | None = 128
     pca_eps: float = 1e-9
+    pca_power: float = 1.0
+    pca_eps_relative: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -256,6 +343,7 @@ class PlaceConfig:
             raise ValueError(f"PlaceConfig: num_clusters must be >= 1, got {self.num_clusters}")
         if self.dim is not None and not 1 <= self.dim <= self.vlad_dim:
             raise ValueError(f"PlaceConfig: dim must be in [1, {self.vlad_dim}] or None, got {self.dim}")
+        _check_whitening(self.pca_eps, self.pca_power, self.pca_eps_relative, "PlaceConfig", prefix="pca_")
         self.encoder.feature_shape(self.height, self.width)  # raises when the image is too small
 
     @property
@@ -312,11 +400,20 @@ class PlaceRecognizer(nn.Module):
                 raise ValueError("PlaceRecognizer: a PCA layer was given but the config has dim=None")
             self.pca = None
         else:
-            self.pca = pca if pca is not None else PCAWhitening(config.vlad_dim, config.dim, config.pca_eps)
+            if pca is None:
+                pca = PCAWhitening(config.vlad_dim, config.dim, config.pca_eps, config.pca_power,
+                                   config.pca_eps_relative)
+            self.pca = pca
             if (self.pca.in_dim, self.pca.dim) != (config.vlad_dim, config.dim):
                 raise ValueError(
                     f"PlaceRecognizer: PCA {self.pca.in_dim} -> {self.pca.dim} differs from the config "
                     f"({config.vlad_dim} -> {config.dim})"
+                )
+            given = (self.pca.eps, self.pca.power, self.pca.eps_relative)
+            if given != (config.pca_eps, config.pca_power, config.pca_eps_relative):
+                raise ValueError(
+                    f"PlaceRecognizer: PCA whitening (eps, power, eps_relative) = {given} differs from the config's "
+                    f"{(config.pca_eps, config.pca_power, config.pca_eps_relative)}"
                 )
         self.input_specs = (
             TensorSpec("images", ("B", 3, config.height, config.width), "RGB images, floats in [0, 1]"),
@@ -382,7 +479,7 @@ class PlaceRecognizer(nn.Module):
         pca = None
         if config.dim is not None:
             vectors = torch.cat([vlad(features[i : i + batch]) for i in range(0, len(features), batch)])
-            pca = PCAWhitening.fit(vectors, config.dim, config.pca_eps)
+            pca = PCAWhitening.fit(vectors, config.dim, config.pca_eps, config.pca_power, config.pca_eps_relative)
         return cls(config, encoder, vlad, pca).eval()
 
     def save(self, path: str | Path, card: dict | None = None) -> Path:

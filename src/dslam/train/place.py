@@ -60,18 +60,29 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from dslam.models.encoders import LIGHT_VGG, ConvEncoder
-from dslam.models.netvlad import NetVLAD, PCAWhitening, PlaceConfig, PlaceRecognizer
+from dslam.models.netvlad import NetVLAD, PCABasis, PCAWhitening, PlaceConfig, PlaceRecognizer
 from dslam.train.runs import append_jsonl, git_state, rng_state, set_rng_state
 from dslam.train.trainer import batch_indices, latest_checkpoint, make_deterministic
 
 __all__ = [
+    "DEFAULT_WHITENING_GRID",
     "PLACE_CHECKPOINT_FORMAT",
+    "PcaRefitConfig",
+    "PcaRefitResult",
     "PlaceDataset",
     "PlaceTrainConfig",
     "PlaceTrainResult",
     "PlaceTrainer",
+    "PlaceValidationSet",
+    "WhiteningScore",
+    "WhiteningVariant",
+    "place_validation_set",
+    "refit_place_pca",
+    "score_whitening",
+    "sequence_vlad_vectors",
     "train_place",
     "triplet_margin_loss",
+    "whitening_grid",
 ]
 
 PLACE_CHECKPOINT_FORMAT = "dslam-place-checkpoint-v1"
@@ -382,7 +393,8 @@ class PlaceTrainer:
         pca = None
         if self.config.model.dim is not None:
             vectors = self.descriptors(np.arange(len(self.dataset)))
-            pca = PCAWhitening.fit(vectors, self.config.model.dim, self.config.model.pca_eps)
+            model = self.config.model
+            pca = PCAWhitening.fit(vectors, model.dim, model.pca_eps, model.pca_power, model.pca_eps_relative)
         return PlaceRecognizer(self.config.model, self.encoder, self.vlad, pca).eval()
 
 
@@ -503,3 +515,326 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
     finally:
         torch.set_num_threads(threads)
 
+
+
+# --- PCA whitening refit (``dslam train place-pca``) ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class WhiteningVariant:
+    """One whitening choice of :class:`~dslam.models.netvlad.PCAWhitening`: ``power`` (1 full,
+    0.5 partial, 0 plain PCA) and ``eps_relative`` (regulariser as a fraction of the largest
+    training variance). The absolute ``eps`` stays the model's."""
+
+    power: float = 1.0
+    eps_relative: float = 0.0
+
+    @property
+    def label(self) -> str:
+        return f"power {self.power:g}, eps_rel {self.eps_relative:g}"
+
+
+def whitening_grid(powers: Sequence[float], eps_relative: Sequence[float]) -> tuple[WhiteningVariant, ...]:
+    """Every ``(power, eps_relative)`` pair, in the given order; plain PCA (``power = 0``), on which
+    the regulariser has no effect, only once (with ``eps_relative = 0``)."""
+    variants: list[WhiteningVariant] = []
+    for power in powers:
+        for eps in ([0.0] if power == 0 else eps_relative):
+            variant = WhiteningVariant(float(power), float(eps))
+            if variant not in variants:
+                variants.append(variant)
+    if not variants:
+        raise ValueError("whitening_grid: no power or no eps_relative given")
+    return tuple(variants)
+
+
+#: The grid ``dslam train place-pca`` compares by default.
+DEFAULT_WHITENING_GRID = whitening_grid((1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
+
+
+def _recognizer_fingerprint(recognizer: PlaceRecognizer) -> str:
+    """Which encoder + VLAD weights (and input size) a cached vector file was computed with."""
+    import hashlib
+
+    from dslam.runtime.models import weights_fingerprint
+
+    text = f"{weights_fingerprint(recognizer.encoder)}:{weights_fingerprint(recognizer.vlad)}:{recognizer.input_size}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every: int = 1, batch: int = 8,
+                          cache_dir: str | Path | None = None, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (L2-normalised, before PCA) VLAD vectors of left frames ``0, every, 2 every, ...`` of ``folder``.
+
+    Returns ``(M, K*D)`` float32 vectors and ``(M,)`` int64 frame indices. With ``cache_dir``, the
+    result is kept as ``CACHE/<name>.npy`` + ``<name>.frames.npy`` + ``<name>.json``, where the
+    name holds the folder's name, a hash of its absolute path, ``every`` and a hash of the
+    recognizer's encoder + VLAD weights, so a file is reused only for the same frames and weights
+    (the PCA does not enter).
+    """
+    import hashlib
+
+    from dslam.data.kitti import KittiSequence
+
+    if every < 1 or batch < 1:
+        raise ValueError(f"sequence_vlad_vectors: every and batch must be >= 1, got every={every}, batch={batch}")
+    folder = Path(folder)
+    weights = _recognizer_fingerprint(recognizer)
+    stem = None
+    if cache_dir is not None:
+        where = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:8]
+        stem = Path(cache_dir) / f"{folder.name}_{where}_every{every}_{weights[:12]}"
+        vectors_path, frames_path = stem.with_name(stem.name + ".npy"), stem.with_name(stem.name + ".frames.npy")
+        if vectors_path.is_file() and frames_path.is_file():
+            return np.load(vectors_path), np.load(frames_path)
+    sequence = KittiSequence.open(folder, size=recognizer.input_size, load_right=False)
+    frames = np.arange(0, len(sequence), every, dtype=np.int64)
+    vectors = np.empty((len(frames), recognizer.vlad.output_dim), dtype=np.float32)
+    starts = range(0, len(frames), batch)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=f"vlad {folder.name}", unit="batch", dynamic_ncols=True)
+    with torch.inference_mode():
+        for start in starts:
+            chunk = frames[start : start + batch]
+            images = np.stack([sequence.frame(int(f)).left for f in chunk])
+            tensor = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+            vectors[start : start + len(chunk)] = recognizer.vlad_vectors(recognizer.cnn(tensor)).numpy()
+    if stem is not None:
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        for path, array in ((vectors_path, vectors), (frames_path, frames)):
+            partial = path.with_name(path.name + ".partial.npy")
+            np.save(partial, array)
+            partial.replace(path)
+        info = {"folder": str(folder.resolve()), "every": every, "frames": int(len(frames)),
+                "weights_sha256": weights, "shape": list(vectors.shape)}
+        stem.with_name(stem.name + ".json").write_text(json.dumps(info, indent=2) + "\n")
+    return vectors, frames
+
+
+@dataclass(frozen=True, eq=False)
+class PlaceValidationSet:
+    """Held-out sequences pooled into one loop-closure evaluation (:mod:`dslam.eval.place`).
+
+    ``vectors`` ``(M, K*D)`` raw VLAD vectors; ``frames`` ``(M,)`` pooled frame numbers: sequence
+    ``k``'s frame ``i`` becomes ``offset_k + i``, the offsets leaving a gap of more than
+    ``exclude_frames`` between sequences, so the exclusion window never hides another sequence and
+    a later robot's frames are queries against the earlier robots'. ``truth``: pairs whose camera
+    centres (common world frame; sequences of different worlds never match) lie within
+    ``radius_m``. ``sequences``: the folders, in pooling order.
+    """
+
+    vectors: np.ndarray
+    frames: np.ndarray
+    truth: "LoopGroundTruth"
+    exclude_frames: int
+    sequences: tuple[str, ...]
+
+
+def place_validation_set(recognizer: PlaceRecognizer, folders: Sequence[str | Path], every: int = 1,
+                         radius_m: float = 6.0, exclude_frames: int = 50, cache_dir: str | Path | None = None,
+                         progress: bool = False) -> PlaceValidationSet:
+    """VLAD vectors and position ground truth of ``folders`` (see :class:`PlaceValidationSet`)."""
+    from dslam.data.kitti import KittiSequence
+    from dslam.eval.place import LoopGroundTruth, loop_ground_truth_from_positions
+
+    if not folders:
+        raise ValueError("place_validation_set: no validation sequences given")
+    worlds: dict[str, int] = {}
+    vectors, frames, positions = [], [], []
+    offset = 0
+    for folder in folders:
+        sequence = KittiSequence.open(folder, size=recognizer.input_size, load_right=False)
+        if sequence.poses is None:
+            raise ValueError(f"{folder}: a validation sequence needs positions (poses.txt)")
+        world = worlds.setdefault(_world_key(folder), len(worlds))
+        found, described = sequence_vlad_vectors(recognizer, folder, every, cache_dir=cache_dir, progress=progress)
+        centres = _positions_in_world(sequence.poses, sequence.world_from_origin)[described]
+        positions.append(centres + np.array([world * _WORLD_SEPARATION_M, 0.0, 0.0]))
+        vectors.append(found)
+        frames.append(described + offset)
+        offset += len(sequence) + exclude_frames + 1
+    pooled = np.concatenate(frames)
+    rows = loop_ground_truth_from_positions(np.concatenate(positions), radius_m=radius_m)
+    truth = LoopGroundTruth.from_pairs(pooled[rows.pairs], f"positions within {radius_m:g} m (world frame)")
+    return PlaceValidationSet(np.concatenate(vectors), pooled, truth, exclude_frames, tuple(str(f) for f in folders))
+
+
+@dataclass(frozen=True)
+class WhiteningScore:
+    """Validation figures of one whitening variant at ``dim`` (``variant`` ``None``: raw VLAD, no PCA)."""
+
+    variant: WhiteningVariant | None
+    dim: int
+    auc: float
+    recall_at_100_precision: float
+    max_f1: float
+    recall_at_1: float
+
+    def to_dict(self) -> dict:
+        variant = None if self.variant is None else asdict(self.variant)
+        return {"variant": variant, "dim": self.dim, "auc": self.auc,
+                "recall_at_100_precision": self.recall_at_100_precision, "max_f1": self.max_f1,
+                "recall_at_1": self.recall_at_1}
+
+
+def score_whitening(basis: PCABasis, validation: PlaceValidationSet, variants: Sequence[WhiteningVariant],
+                    dims: Sequence[int], eps: float = 1e-9, raw: bool = True) -> list[WhiteningScore]:
+    """Loop-closure figures on ``validation`` of every variant at every ``dim`` (cosine, the set's
+    exclusion window), PCA from ``basis``; with ``raw``, also the raw VLAD vectors first."""
+    from dslam.eval.place import evaluate_place_recognition
+
+    def scored(variant: WhiteningVariant | None, dim: int, codes: np.ndarray) -> WhiteningScore:
+        result = evaluate_place_recognition(codes, validation.frames, validation.truth, validation.exclude_frames)
+        return WhiteningScore(variant, dim, result.auc, result.recall_at_100_precision, result.max_f1,
+                              result.recall_at_1)
+
+    scores = [scored(None, validation.vectors.shape[1], validation.vectors)] if raw else []
+    inputs = torch.from_numpy(validation.vectors)
+    for dim in dims:
+        for variant in variants:
+            pca = PCAWhitening.from_basis(basis, dim, eps, variant.power, variant.eps_relative)
+            with torch.inference_mode():
+                scores.append(scored(variant, dim, pca(inputs).numpy()))
+    return scores
+
+
+@dataclass(frozen=True)
+class PcaRefitConfig:
+    """What :func:`refit_place_pca` does.
+
+    ``model``: the recognizer ``.pt`` whose encoder and VLAD layer are kept. ``data``: training
+    sequence folders (test routes and test worlds refused), every ``every``-th frame. ``validation``:
+    held-out folders (not test routes, not among ``data``, in worlds of their own), every
+    ``validation_every``-th frame, scored with position ground truth within ``radius_m`` and an
+    exclusion window of ``exclude_frames``. ``variants``: the whitening choices compared; the one
+    with the best validation AUC at the model's ``dim`` is fitted (ties: recall at 100 %
+    precision, then the earlier in the list). ``reference_dims``: further code lengths scored for
+    comparison only (e.g. the paper's 4096). ``cache_dir``: where VLAD vectors are kept between
+    runs (:func:`sequence_vlad_vectors`). ``num_threads``: torch threads.
+    """
+
+    model: str
+    data: tuple[str, ...]
+    validation: tuple[str, ...]
+    every: int = 1
+    validation_every: int = 1
+    variants: tuple[WhiteningVariant, ...] = DEFAULT_WHITENING_GRID
+    reference_dims: tuple[int, ...] = (4096,)
+    radius_m: float = 6.0
+    exclude_frames: int = 50
+    cache_dir: str | None = None
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if not self.data or not self.validation:
+            raise ValueError("PcaRefitConfig: give training (data) and validation sequences")
+        if not self.variants:
+            raise ValueError("PcaRefitConfig: no whitening variant to compare")
+        for name in ("every", "validation_every", "num_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PcaRefitConfig: {name} must be at least 1, got {getattr(self, name)}")
+        if not self.radius_m > 0 or self.exclude_frames < 0:
+            raise ValueError(f"PcaRefitConfig: radius_m must be positive and exclude_frames >= 0, got "
+                             f"{self.radius_m}, {self.exclude_frames}")
+        shared = sorted({str(Path(f).resolve()) for f in self.data} & {str(Path(f).resolve()) for f in self.validation})
+        if shared:
+            raise ValueError(f"PcaRefitConfig: {shared} are both training and validation sequences")
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+
+@dataclass(frozen=True)
+class PcaRefitResult:
+    """What :func:`refit_place_pca` wrote and measured: the model file, the variant chosen for the
+    model's code length ``dim``, every validation score (raw VLAD first), and the numbers of
+    training and validation vectors."""
+
+    model_file: Path
+    chosen: WhiteningVariant
+    dim: int
+    scores: list[WhiteningScore]
+    train_frames: int
+    validation_frames: int
+
+
+def _refit_card(old: dict, entry: dict) -> dict:
+    """The recognizer card after a refit: training provenance kept, the stale metrics moved into
+    the history entry, ``pca`` describing the new fit, ``history`` a list ending with ``entry``."""
+    card = {k: v for k, v in old.items() if k not in ("metrics", "history", "pca")}
+    history = old.get("history", [])
+    history = list(history) if isinstance(history, list) else [history]
+    if "metrics" in old:
+        entry = dict(entry, metrics_before=old["metrics"])
+    card["history"] = history + [entry]
+    card["pca"] = {k: entry[k] for k in ("command", "data", "every", "train_frames", "variant", "eps", "time")}
+    return card
+
+
+def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[str] | None = None,
+                    progress: bool = False) -> PcaRefitResult:
+    """Refit the PCA whitening of a trained recognizer, choosing the variant on validation data.
+
+    VLAD vectors of the training frames (one :class:`~dslam.models.netvlad.PCABasis`) and of the
+    validation frames are computed once (cached with ``config.cache_dir``); every variant is scored
+    (:func:`score_whitening`), the best at the model's ``dim`` (see :class:`PcaRefitConfig`) is
+    fitted on the training frames, and the recognizer -- same encoder and VLAD weights, config with
+    the new ``pca_power`` / ``pca_eps_relative`` -- is saved to ``out`` (``.pt``, may be the input
+    file) with its card: the input's card (``.json`` beside the model) plus a ``history`` entry
+    (command, commit, data, frames, variant, the whole validation table) and a ``pca`` summary.
+    """
+    from dataclasses import replace
+
+    from dslam.train.recipes import check_training_folder
+
+    for folder in (*config.data, *config.validation):
+        check_training_folder(folder)
+    model_path = Path(config.model)
+    recognizer = PlaceRecognizer.load(model_path)
+    model = recognizer.config
+    if model.dim is None:
+        raise ValueError(f"{model_path}: the recognizer has no PCA (dim=None), nothing to refit")
+    train_worlds = {_world_key(f) for f in config.data}
+    mixed = sorted(str(f) for f in config.validation if _world_key(f) in train_worlds)
+    if mixed:
+        raise ValueError(f"validation sequences {mixed} show a training world: validate in worlds of their own")
+    old_card_path = model_path.with_suffix(".json")
+    old_card = json.loads(old_card_path.read_text()) if old_card_path.is_file() else {}
+    command_line = " ".join(command if command is not None else sys.argv)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.num_threads)
+    try:
+        train = np.concatenate([sequence_vlad_vectors(recognizer, f, config.every, cache_dir=config.cache_dir,
+                                                      progress=progress)[0] for f in config.data])
+        validation = place_validation_set(recognizer, config.validation, config.validation_every, config.radius_m,
+                                          config.exclude_frames, config.cache_dir, progress)
+        dims = [model.dim] + [d for d in config.reference_dims if d != model.dim and d < min(len(train), train.shape[1])]
+        basis = PCABasis.fit(torch.from_numpy(train), max(dims))
+        del train
+        scores = score_whitening(basis, validation, config.variants, dims, model.pca_eps)
+        candidates = [s for s in scores if s.variant is not None and s.dim == model.dim]
+        best = max(candidates, key=lambda s: (s.auc, s.recall_at_100_precision, -candidates.index(s)))
+        chosen = best.variant
+        pca = PCAWhitening.from_basis(basis, model.dim, model.pca_eps, chosen.power, chosen.eps_relative)
+        new_config = replace(model, pca_power=chosen.power, pca_eps_relative=chosen.eps_relative)
+        refitted = PlaceRecognizer(new_config, recognizer.encoder, recognizer.vlad, pca).eval()
+        stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        entry = {
+            "what": "PCA whitening refitted on training frames; encoder and VLAD layer unchanged",
+            "time": stamp, "command": command_line, **git_state(),
+            "source_model": str(model_path), "data": list(config.data), "every": config.every,
+            "train_frames": basis.count, "variant": asdict(chosen), "eps": model.pca_eps,
+            "previous_variant": {"pca_power": model.pca_power, "pca_eps_relative": model.pca_eps_relative,
+                                 "pca_eps": model.pca_eps},
+            "validation": {"sequences": list(validation.sequences), "every": config.validation_every,
+                           "frames": int(len(validation.frames)), "ground_truth": validation.truth.source,
+                           "exclude_frames": config.exclude_frames, "selection": "best AUC at the model's dim",
+                           "scores": [s.to_dict() for s in scores]},
+        }
+        model_file = refitted.save(out, _refit_card(old_card, entry))
+        return PcaRefitResult(model_file, chosen, model.dim, scores, basis.count, int(len(validation.frames)))
+    finally:
+        torch.set_num_threads(threads)
