@@ -1,6 +1,7 @@
 """Load on the map server: K robots at F frames per second for a while (a benchmark, not a test).
 
-Usage: ``python benchmarks/bench_load.py [--robots 8] [--fps 20] [--seconds 300] [--json]``
+Usage: ``python benchmarks/bench_load.py [--robots 8] [--fps 20] [--seconds 300] [--loops process] [--json]``
+(``--duration-s`` is another name for ``--seconds``).
 
 The server is the real ``dslam server`` process (random-weight pose net, SQLite store, the
 default settings). The robots are protocol-level load generators in this process, one thread
@@ -21,7 +22,8 @@ Measured:
 * the server's resident memory (``VmRSS`` of the process, sampled every second): the first and
   last ten seconds and the slope of a line fitted to the second half (MiB per minute);
 * the server's inbox: its largest size and what was dropped (``summary.json``), the robots'
-  unacknowledged messages over time;
+  unacknowledged messages over time; the server's own ingestion figures (``summary["ingest"]``:
+  arrival to acknowledgement per message, inbox and loop-queue depths) and its loop worker's;
 * what the server did: codes, candidates, verified loops, optimisations.
 """
 from __future__ import annotations
@@ -34,6 +36,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -57,9 +60,11 @@ class LoadRobot:
     """One robot's traffic, paced at ``fps``; records the publish-to-ack latency of every message."""
 
     def __init__(self, robot: str, port: int, route: np.ndarray, codes: np.ndarray, fps: float, n: int,
-                 frames: int, image: np.ndarray) -> None:
+                 frames: int, image: np.ndarray, image_for: Callable[[int], np.ndarray] | None = None) -> None:
+        """``image``: what every image request gets, unless ``image_for(frame)`` is given."""
         self.robot, self.route, self.codes, self.fps, self.n, self.frames = robot, route, codes, fps, n, frames
         self.image = image
+        self.image_for = image_for
         self.transport = Transport(TransportConfig.connecting(port))
         self.sent_s: dict[int, float] = {}
         self.latency_ms: list[float] = []
@@ -89,7 +94,8 @@ class LoadRobot:
         if not isinstance(request, ImageRequest):
             return None
         self.images_served += 1
-        return ImageReply(robot=self.robot, frame=request.frame, image=self.image, image_format=request.image_format,
+        image = self.image if self.image_for is None else self.image_for(request.frame)
+        return ImageReply(robot=self.robot, frame=request.frame, image=image, image_format=request.image_format,
                           quality=request.quality)
 
     def _send(self, message, timed: bool = True) -> None:
@@ -149,7 +155,7 @@ def percentile(values: list[float], q: float) -> float | None:
     return None if not values else float(np.percentile(values, q))
 
 
-def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared") -> dict:
+def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared", loops: str = "process") -> dict:
     rng = np.random.default_rng(seed)
     frames = int(round(fps * seconds))
     base = polyline_route(SQUARE, step_m=0.5)[:-1]
@@ -161,7 +167,8 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         server = subprocess.Popen(
             [sys.executable, "-m", "dslam", "server", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp / "server"),
-             "--expect-robots", str(robots), "--pose-model", str(tmp / "pose.pt"), "--timeout", str(seconds + 600)],
+             "--expect-robots", str(robots), "--pose-model", str(tmp / "pose.pt"), "--timeout", str(seconds + 600),
+             "--loops", loops],
             stdout=open(tmp / "server.log", "w"), stderr=subprocess.STDOUT, env=env)
         image = smooth_image(rng)
         fleet = []
@@ -201,7 +208,7 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
     slope = float(np.polyfit(times[second_half], values[second_half], 1)[0] * 60) if second_half.sum() > 2 else None
     messages = sum(robot.frames + len(robot.codes) for robot in fleet)
     return {
-        "robots": robots, "fps": fps, "seconds": seconds, "n": n, "places": places, "frames_per_robot": frames,
+        "robots": robots, "fps": fps, "seconds": seconds, "n": n, "places": places, "loops": loops, "frames_per_robot": frames,
         "wall_s": round(rss[-1][0], 1) if rss else None,
         "messages": messages, "messages_per_s": round(messages / seconds, 1),
         "latency_ms": {"count": len(latency), "p50": percentile(latency, 50), "p95": percentile(latency, 95),
@@ -211,6 +218,8 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
                            "max": float(values.max()) if len(values) else None, "slope_mib_per_min_second_half": slope,
                            "samples": [(round(t, 1), round(v, 1)) for t, v in rss[:: max(1, len(rss) // 30)]]},
         "server_inbox": {"max": summary["max_inbox"], "dropped": summary["inbox_dropped"]},
+        "server_ingest": summary["ingest"],
+        "server_loop_worker": summary["loop_worker"],
         "robots_unacked_max": max(max(robot.unacked_samples, default=0) for robot in fleet),
         "released": sum(robot.released.is_set() for robot in fleet),
         "images_served": sum(robot.images_served for robot in fleet),
@@ -223,15 +232,18 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", type=int, default=8, help="robots (default 8)")
     parser.add_argument("--fps", type=float, default=20.0, help="camera rate of each robot (default 20)")
-    parser.add_argument("--seconds", type=float, default=300.0, help="how long the robots drive (default 300)")
+    parser.add_argument("--seconds", "--duration-s", dest="seconds", type=float, default=300.0,
+                        help="how long the robots drive, seconds (default 300)")
     parser.add_argument("--n", type=int, default=5, help="a place code every N frames (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the routes and codes (default 0)")
     parser.add_argument("--places", choices=("shared", "distinct"), default="shared",
                         help="shared: the robots drive one route and meet all the time (loops verified throughout); "
                              "distinct: each in its own place, no loop (the message path alone)")
+    parser.add_argument("--loops", choices=("process", "thread", "inline"), default="process",
+                        help="the server's --loops: where verification and optimisation run (default process)")
     parser.add_argument("--json", action="store_true", help="print compact JSON")
     args = parser.parse_args()
-    result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places)
+    result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places, args.loops)
     print(json.dumps(result, indent=None if args.json else 1, default=str))
     return 0
 

@@ -15,16 +15,42 @@ each, keyframes every 5 frames, 20 true and 3 false inter-robot loops: one batch
 (what the server runs after each verified loop) with the false loops (GNC/TLS runs), with the
 true loops only (LM alone suffices, GNC skipped; and GNC forced), and plain LM for comparison.
 
+Ingestion with frequent loops (``--ingest``): the real server (:class:`~dslam.server.node.ServerNode`,
+SQLite store, the float pose CNN with random weights on one thread) runs in its own process;
+``--ingest-robots`` protocol-level robots (``benchmarks/bench_load.py``'s ``LoadRobot``, each
+with its own Zenoh session, in this process) drive one shared square route at ``--ingest-fps``
+for ``--ingest-seconds`` with a place code every ``--ingest-n`` frames, so candidates come all
+the time. Every image carries its robot and frame in a row of 16-pixel black/white blocks
+(robust to JPEG); the server's estimator runs the pose CNN on the pair, for its cost, and then
+answers the true relative pose from the route, so that loops are verified and the graph is
+optimised as it would be with a trained net (random weights would reject nearly every pair).
+The same run is made once per loop mode (``inline``: the server before this change, everything
+on the ingestion thread; ``thread``; ``process``: the default), side by side:
+
+* ingestion latency at the server: a message's arrival to its batch's acknowledgement (handled,
+  committed, acked), p50 / p95 / p99 / max in ms, over every message;
+* publish-to-ack latency at the robots (what an agent waits for; it also counts the time a
+  message waited in the robot's process, which the server cannot see);
+* the inbox depth (sampled at every batch) and the loop worker's queue depth;
+* candidates, verified loops, optimisations and their mean time, and how long the run took
+  after the robots stopped (the server finishing its backlog).
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py          # table
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --json   # one JSON object
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --ingest-only   # the ingestion runs only
 """
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import statistics
+import sys
+import tempfile
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -118,6 +144,181 @@ def bench_graph(frames: int, seed: int) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------------------
+# Ingestion with frequent loops
+
+#: The shared route: a 60 m square at 0.5 m per frame (as in bench_load); robot k starts
+#: ROBOT_OFFSET * k frames further along it.
+SQUARE = np.array([[0.0, 0.0], [60.0, 0.0], [60.0, 60.0], [0.0, 60.0], [0.0, 0.0]])
+ROBOT_OFFSET = 37
+TAG_BLOCK = 16
+TAG_BITS = 32  # 8 bits of robot index, 24 bits of frame
+
+
+def tag_image(image: np.ndarray, robot_index: int, frame: int) -> np.ndarray:
+    """A copy of ``image`` (H, W, 3) uint8 whose first row of 16x16 blocks spells
+    ``robot_index << 24 | frame`` (most significant bit first, white = 1)."""
+    if not (0 <= robot_index < 256 and 0 <= frame < 1 << 24):
+        raise ValueError(f"tag_image: robot index {robot_index} or frame {frame} out of range")
+    out = image.copy()
+    value = robot_index << 24 | frame
+    for bit in range(TAG_BITS):
+        on = (value >> (TAG_BITS - 1 - bit)) & 1
+        out[:TAG_BLOCK, bit * TAG_BLOCK:(bit + 1) * TAG_BLOCK] = 255 if on else 0
+    return out
+
+
+def read_tag(image: np.ndarray) -> tuple[int, int]:
+    """``(robot_index, frame)`` of an image made by :func:`tag_image` (after JPEG)."""
+    half = TAG_BLOCK // 2
+    value = 0
+    for bit in range(TAG_BITS):
+        centre = image[half - 4:half + 4, bit * TAG_BLOCK + half - 4:bit * TAG_BLOCK + half + 4]
+        value = value << 1 | int(centre.mean() > 127)
+    return value >> 24, value & ((1 << 24) - 1)
+
+
+def shared_routes(robots: int) -> list[np.ndarray]:
+    """Robot k's ``world_from_cam`` along the shared square, one lap (frame f is row f % len)."""
+    from dslam.server.synthetic import polyline_route
+
+    base = polyline_route(SQUARE, step_m=0.5)[:-1]
+    return [np.roll(base, -ROBOT_OFFSET * k, axis=0) for k in range(robots)]
+
+
+class TaggedTruthEstimator:
+    """The server's estimator in this benchmark: the pose CNN runs on the pair (its cost), the
+    answer is the true ``cam_a_from_cam_b`` of the tagged frames on the shared route."""
+
+    def __init__(self, pose_model: Path, laps: list[np.ndarray]) -> None:
+        from dslam.server.node import pose_cnn_estimator
+
+        self.cnn = pose_cnn_estimator(pose_model, threads=1)
+        self.laps = laps
+
+    def __call__(self, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        from dslam.geometry import relative_se3
+
+        self.cnn(image_a, image_b)
+        (robot_a, frame_a), (robot_b, frame_b) = read_tag(image_a), read_tag(image_b)
+        lap_a, lap_b = self.laps[robot_a], self.laps[robot_b]
+        return relative_se3(lap_a[frame_a % len(lap_a)], lap_b[frame_b % len(lap_b)])
+
+
+def _serve(port: int, out_dir: str, mode: str, robots: int, pose_model: str, timeout_s: float) -> None:
+    """The server process of :func:`bench_ingest` (spawned)."""
+    from dslam.comm.transport import TransportConfig
+    from dslam.server.loops import LoopWorkerConfig
+    from dslam.server.merge import ServerConfig
+    from dslam.server.node import ServerNode, ServerNodeConfig
+
+    config = ServerNodeConfig(transport=TransportConfig.listening(port), out_dir=Path(out_dir), expect_robots=robots,
+                              server=ServerConfig(anchor="r0"), loops=LoopWorkerConfig(mode=mode))
+    ServerNode(config, TaggedTruthEstimator(Path(pose_model), shared_routes(robots))).run(timeout_s=timeout_s)
+
+
+def bench_ingest(mode: str, robots: int, fps: float, seconds: float, n: int, seed: int, drain_cap_s: float) -> dict:
+    """One ingestion run with the server's loops in ``mode`` (module docstring)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_load import LoadRobot, make_pose_model, percentile, smooth_image
+
+    from dslam.comm import KEYS
+    from dslam.comm.transport import free_tcp_port
+    from dslam.server.synthetic import PlaceCodeModel
+
+    rng = np.random.default_rng(seed)
+    frames = int(round(fps * seconds))
+    laps = shared_routes(robots)
+    model = PlaceCodeModel.random(rng)
+    base_image = smooth_image(rng)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        make_pose_model(tmp / "pose.pt")
+        port = free_tcp_port()
+        context = multiprocessing.get_context("spawn")
+        server = context.Process(target=_serve, name=f"server-{mode}",
+                                 args=(port, str(tmp / "server"), mode, robots, str(tmp / "pose.pt"), seconds + drain_cap_s))
+        server.start()
+        fleet = []
+        for k, lap in enumerate(laps):
+            world = lap[np.arange(frames) % len(lap)]
+            origin_from_cam = np.linalg.inv(world[0]) @ world
+            codes = model.codes(lap[np.arange(0, frames, n) % len(lap)], rng)
+            fleet.append(LoadRobot(f"r{k}", port, origin_from_cam, codes, fps, n, frames, base_image,
+                                   image_for=lambda frame, k=k: tag_image(base_image, k, frame)))
+        try:
+            for robot in fleet:
+                if not robot.transport.wait_for_subscribers(KEYS.odom(robot.robot), 120.0):
+                    raise RuntimeError(f"the {mode} server did not come up")
+            start_s = time.perf_counter() + 1.0
+            threads = [threading.Thread(target=robot.run, args=(start_s,), daemon=True) for robot in fleet]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            driven_s = time.perf_counter() - start_s
+            deadline = time.perf_counter() + drain_cap_s
+            while not all(robot.released.is_set() for robot in fleet) and server.is_alive() and time.perf_counter() < deadline:
+                time.sleep(0.2)
+            finish_s = time.perf_counter() - start_s - driven_s
+            server.join(timeout=120)
+        finally:
+            for robot in fleet:
+                robot.transport.close()
+            if server.is_alive():
+                server.terminate()
+                server.join(30)
+        summary_path = tmp / "server" / "summary.json"
+        if not summary_path.is_file():
+            raise RuntimeError(f"the {mode} server wrote no summary (exit code {server.exitcode})")
+        summary = json.loads(summary_path.read_text())
+    robot_latency = [v for robot in fleet for v in robot.latency_ms]
+    worker = summary["loop_worker"]
+    return {
+        "mode": mode, "robots": robots, "fps": fps, "seconds": seconds, "n": n,
+        "messages": sum(robot.frames + len(robot.codes) for robot in fleet),
+        "released": sum(robot.released.is_set() for robot in fleet),
+        "drive_s": round(driven_s, 1), "finish_after_drive_s": round(finish_s, 1),
+        "ingest_latency_ms": summary["ingest"]["latency_ms"],
+        "robot_publish_to_ack_ms": {"count": len(robot_latency), "p50": percentile(robot_latency, 50),
+                                    "p95": percentile(robot_latency, 95), "p99": percentile(robot_latency, 99),
+                                    "max": max(robot_latency) if robot_latency else None},
+        "inbox_depth": summary["ingest"]["inbox_depth"],
+        "loop_queue_depth": summary["ingest"]["loop_queue_depth"],
+        "candidates": summary["candidates"], "loops_by_status": summary["loops_by_status"],
+        "rejection_reasons": summary["rejection_reasons"], "joined": summary["joined"],
+        "verifications": worker["verifications"], "verify_ms_mean": worker["verify_ms_mean"],
+        "optimisations": worker["optimisations"], "optimise_ms_mean": worker["optimise_ms_mean"],
+        "optimise_ms_max": worker["optimise_ms_max"], "image_requests": summary["image_requests"],
+        "internal_errors": summary["internal_errors"], "worker_errors": worker["errors"],
+    }
+
+
+def _fmt(value, digits: int = 0) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def print_ingest_table(runs: list[dict]) -> None:
+    first = runs[0]
+    print(f"ingestion with frequent loops: {first['robots']} robots x {first['fps']:g} fps x {first['seconds']:g} s on one "
+          f"shared route, a code every {first['n']} frames ({first['messages']} messages per run)")
+    rows = [
+        ("ingest latency p50 / p95 / p99 / max ms", lambda r: " / ".join(_fmt(r["ingest_latency_ms"][q], 1) for q in ("p50", "p95", "p99", "max"))),
+        ("robot publish->ack p50 / p95 / max ms", lambda r: " / ".join(_fmt(r["robot_publish_to_ack_ms"][q], 1) for q in ("p50", "p95", "max"))),
+        ("inbox depth p50 / p95 / max", lambda r: " / ".join(_fmt(r["inbox_depth"][q]) for q in ("p50", "p95", "max"))),
+        ("loop queue depth p95 / max", lambda r: " / ".join(_fmt(r["loop_queue_depth"][q]) for q in ("p95", "max"))),
+        ("candidates / verified / dropped", lambda r: f"{r['candidates']} / {r['loops_by_status']['verified']} / {r['loops_by_status']['dropped']}"),
+        ("optimisations (mean / max ms)", lambda r: f"{r['optimisations']} ({_fmt(r['optimise_ms_mean'])} / {_fmt(r['optimise_ms_max'])})"),
+        ("verify ms mean", lambda r: _fmt(r["verify_ms_mean"], 1)),
+        ("finish after the robots stopped s", lambda r: _fmt(r["finish_after_drive_s"], 1)),
+        ("robots released / joined", lambda r: f"{r['released']} / {len(r['joined'])}"),
+    ]
+    width = max(len(name) for name, _ in rows)
+    print(" " * width + "".join(f" | {run['mode']:>28}" for run in runs))
+    for name, cell in rows:
+        print(f"{name:<{width}}" + "".join(f" | {cell(run):>28}" for run in runs))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", type=int, default=8, help="robots (default 8)")
@@ -125,19 +326,44 @@ def main() -> None:
     parser.add_argument("--probe", type=int, default=125, help="timed codes per robot after filling (default 125)")
     parser.add_argument("--graph-frames", type=int, default=2000, help="frames per robot in the pose-graph benchmark (default 2000)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--ingest-modes", nargs="+", choices=("inline", "thread", "process"),
+                        default=["inline", "thread", "process"], help="loop modes of the ingestion runs (default all three)")
+    parser.add_argument("--ingest-robots", type=int, default=4, help="robots in each ingestion run (default 4)")
+    parser.add_argument("--ingest-fps", type=float, default=20.0, help="camera rate of each robot (default 20)")
+    parser.add_argument("--ingest-seconds", type=float, default=30.0, help="how long the robots drive, seconds (default 30)")
+    parser.add_argument("--ingest-n", type=int, default=5, help="a place code every N frames (default 5)")
+    parser.add_argument("--ingest-drain-cap", type=float, default=300.0,
+                        help="seconds the server may take after the robots stop (default 300)")
+    parser.add_argument("--ingest-only", action="store_true", help="only the ingestion runs (no code or graph timings)")
+    parser.add_argument("--no-ingest", action="store_true", help="skip the ingestion runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     if args.graph_frames < 400:
         parser.error("--graph-frames must be at least 400 (robot 1 starts 300 frames along robot 0's route)")
     if args.codes < 1 or args.probe < 1:
         parser.error("--codes and --probe must be at least 1")
+    if args.ingest_only and args.no_ingest:
+        parser.error("--ingest-only and --no-ingest exclude each other")
     load_before = os.getloadavg()
-    codes = bench_codes(args.robots, args.codes, args.probe, args.seed)
-    graph = bench_graph(args.graph_frames, args.seed)
-    report = {"codes": codes, "graph": graph, "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
+    report: dict = {"loadavg_before": load_before}
+    if not args.ingest_only:
+        report["codes"] = bench_codes(args.robots, args.codes, args.probe, args.seed)
+        report["graph"] = bench_graph(args.graph_frames, args.seed)
+    if not args.no_ingest:
+        report["ingest"] = [bench_ingest(mode, args.ingest_robots, args.ingest_fps, args.ingest_seconds, args.ingest_n,
+                                         args.seed, args.ingest_drain_cap) for mode in args.ingest_modes]
+    report["loadavg_after"] = os.getloadavg()
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(report, default=str))
         return
+    if "ingest" in report:
+        print_ingest_table(report["ingest"])
+    if "codes" in report:
+        print_code_and_graph(report["codes"], report["graph"])
+    print(f"load average before {load_before[0]:.2f}, after {report['loadavg_after'][0]:.2f} (2 cores)")
+
+
+def print_code_and_graph(codes: dict, graph: dict) -> None:
     print(f"per incoming code, {codes['robots']} robots x {codes['codes_per_robot_in_index']} codes in the index "
           f"({codes['probe_codes']} codes timed): median {codes['per_code_ms_median']:.2f} ms, "
           f"p90 {codes['per_code_ms_p90']:.2f} ms, max {codes['per_code_ms_max']:.2f} ms (target <= 10 ms median)")
@@ -151,7 +377,6 @@ def main() -> None:
     print(f"  true loops only: {graph['true_loops_gnc_skipped_ms_median']:.0f} ms (LM, GNC not needed), "
           f"{graph['true_loops_gnc_forced_ms_median']:.0f} ms with GNC forced")
     print("  CPU ms: " + ", ".join(f"{k[:-len('_cpu_ms_median')]} {v:.0f}" for k, v in graph.items() if k.endswith("_cpu_ms_median")))
-    print(f"load average before {load_before[0]:.2f}, after {report['loadavg_after'][0]:.2f} (2 cores)")
 
 
 if __name__ == "__main__":

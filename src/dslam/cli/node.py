@@ -14,9 +14,10 @@
     this agent (a robot acting as the central agent): it listens on ``--listen`` as well. A
     restarted agent asks the server where it stopped and carries on from there.
 
-``dslam credentials --robots R0 R1 ... --out DIR``
+``dslam credentials --robots R0 R1 ... --out DIR [--tls [--tls-host HOST ...]]``
     Throwaway credentials (:mod:`dslam.comm.auth`): ``server.json`` + ``users.txt`` for
-    ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``.
+    ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``; with
+    ``--tls`` also a CA and a server certificate, used on ``tls/HOST:PORT`` endpoints.
 
 Zenoh runs with explicit endpoints only: multicast and gossip scouting are off.
 """
@@ -45,6 +46,10 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--fresh", action="store_true",
                         help="start a new map even if the output folder holds a stored one (default: resume from it)")
     parser.add_argument("--no-store", action="store_true", help="keep the state in memory only (no server.sqlite, no resume)")
+    parser.add_argument("--loops", choices=("process", "thread", "inline"), default="process",
+                        help="where loop verification and pose-graph optimisation run: process (default: a worker thread, "
+                             "the optimisation in a child process, so ingestion never waits), thread (a worker thread only; "
+                             "GTSAM holds the GIL), inline (on the thread that takes the messages, deterministic)")
 
 
 def register(subparsers) -> None:
@@ -103,12 +108,26 @@ def register(subparsers) -> None:
                                               "see the README for real deployments.")
     creds.add_argument("--robots", nargs="+", required=True, metavar="ID", help="robot ids ([a-z0-9_-], at most 32 characters)")
     creds.add_argument("--out", required=True, type=Path, help="folder for the credential files")
+    creds.add_argument("--tls", action="store_true",
+                       help="also make a throwaway CA and a server certificate (openssl) for tls/HOST:PORT endpoints: "
+                            "encrypted links, robots check the server")
+    creds.add_argument("--tls-host", action="append", metavar="HOST",
+                       help="with --tls: an IP address or DNS name the robots connect to (repeatable; "
+                            "default 127.0.0.1 and localhost)")
     creds.set_defaults(func=run_credentials)
 
 
-def _auth_settings(path: Path | None, role: str, robot: str | None = None) -> dict[str, str]:
-    """Zenoh settings of the credentials in ``path`` (none without a file)."""
+def _auth_settings(path: Path | None, role: str, robot: str | None = None,
+                   endpoints: tuple[str, ...] = ()) -> dict[str, str]:
+    """Zenoh settings of the credentials in ``path`` (none without a file); ``endpoints``: the
+    process's listen (server) or connect (robot) endpoints, checked against the credentials'
+    TLS files (a ``tls/`` endpoint needs them, TLS files need a ``tls/`` endpoint)."""
+    tls_endpoints = [endpoint for endpoint in endpoints if endpoint.startswith("tls/")]
+    option = "--listen" if role == "server" else "--connect"
     if path is None:
+        if tls_endpoints:
+            raise ValueError(f"{option} {tls_endpoints[0]} needs --credentials with TLS files "
+                             "(made by 'dslam credentials --tls')")
         return {}
     from dslam.comm.auth import load_credentials, transport_settings
 
@@ -117,11 +136,18 @@ def _auth_settings(path: Path | None, role: str, robot: str | None = None) -> di
         raise ValueError(f"--credentials {path}: these are {credentials.role} credentials, this is a {role}")
     if robot is not None and credentials.user != robot:
         raise ValueError(f"--credentials {path}: they log in as {credentials.user!r}, but --robot is {robot!r}")
+    if tls_endpoints and credentials.tls is None:
+        raise ValueError(f"{option} {tls_endpoints[0]}: --credentials {path} hold no TLS files "
+                         "(make them with 'dslam credentials --tls')")
+    if credentials.tls is not None and endpoints and not tls_endpoints:
+        raise ValueError(f"--credentials {path} carry TLS files, but no {option} endpoint is tls/HOST:PORT "
+                         f"({', '.join(endpoints)}): the link would not be encrypted")
     return transport_settings(credentials)
 
 
 def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.comm import ImageFormat
+    from dslam.server.loops import LoopWorkerConfig
     from dslam.server.merge import ServerConfig
     from dslam.server.node import STORE_FILE, ServerNode, ServerNodeConfig, pose_cnn_estimator
 
@@ -133,14 +159,20 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
     config = ServerNodeConfig(transport=transport, out_dir=out, expect_robots=args.expect_robots,
                               server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
-                              image_quality=args.image_quality)
+                              image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops))
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 
 def run_credentials(args: argparse.Namespace) -> int:
-    from dslam.comm.auth import generate_credentials
+    from dslam.comm.auth import DEFAULT_TLS_HOSTS, TlsUnavailableError, generate_credentials
 
-    paths = generate_credentials(args.out, args.robots)
+    if args.tls_host and not args.tls:
+        raise ValueError("--tls-host needs --tls")
+    try:
+        paths = generate_credentials(args.out, args.robots,
+                                     tls_hosts=(tuple(args.tls_host) if args.tls_host else DEFAULT_TLS_HOSTS) if args.tls else None)
+    except TlsUnavailableError as err:
+        raise ValueError(f"--tls: {err}") from None
     print(json.dumps({name: str(path) for name, path in paths.items()}, indent=1))
     return 0
 
@@ -149,7 +181,7 @@ def run_server(args: argparse.Namespace) -> int:
     from dslam.comm.transport import TransportConfig
 
     transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect),
-                                extra=_auth_settings(args.credentials, "server"))
+                                extra=_auth_settings(args.credentials, "server", endpoints=_endpoint_list(args.listen)))
     node = _server_node(args, transport, args.out)
     print(f"dslam server: listening on {', '.join(transport.listen)}; outputs in {args.out}", flush=True)
     try:
@@ -183,7 +215,8 @@ def run_agent(args: argparse.Namespace) -> int:
         connect = _endpoint_list(args.connect)
     config = AgentConfig(
         robot=args.robot, sequence=args.sequence,
-        transport=TransportConfig(mode=args.mode, connect=connect, extra=_auth_settings(args.credentials, "robot", args.robot)),
+        transport=TransportConfig(mode=args.mode, connect=connect,
+                                  extra=_auth_settings(args.credentials, "robot", args.robot, endpoints=connect)),
         resend_after_s=args.resend_after, server_wait_s=args.server_wait,
         fps=args.fps, realtime=not args.offline, frames=args.frames, encoder=args.encoder, backend=args.backend,
         precision=args.precision, pose_model=args.pose_model, place_model=args.place_model,

@@ -29,10 +29,10 @@ Modes (:class:`LoopMode`)
 Scheduling and bounds
 ---------------------
 Fetches are done in the order they were submitted (FIFO). A verified loop makes an
-optimisation due; a due optimisation runs as soon as the worker's queue is empty, or after a
-fetch once ``optimise_interval_s`` has passed since the last one (under a steady stream of
-candidates the map is still refreshed; several loops verified in between share one
-optimisation). The queue holds at most ``queue_size`` fetches; one that does not fit drops the
+optimisation due; a due optimisation runs once ``optimise_interval_s`` has passed since the end
+of the previous one (between fetches if candidates keep coming). Loops verified in between share
+one optimisation, and the optimiser takes at most about half the time of a core even when each
+run lasts as long as the interval (a batch re-optimisation of a few thousand nodes: 0.05-1 s). The queue holds at most ``queue_size`` fetches; one that does not fit drops the
 candidates that needed its image (reason ``"loop worker queue full"``). Since the map server
 keeps at most ``max_pending`` candidates waiting (two images each), the default
 ``queue_size`` = 64 is reached only when candidates come faster than the robots answer.
@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import multiprocessing
 import queue
 import threading
@@ -103,8 +104,8 @@ class LoopMode(str, enum.Enum):
 @dataclass(frozen=True)
 class LoopWorkerConfig:
     """``mode``: see :class:`LoopMode`. ``queue_size``: image fetches waiting for the worker at
-    most. ``optimise_interval_s``: while fetches keep coming, a due optimisation waits at most
-    this long after the previous one (seconds)."""
+    most. ``optimise_interval_s``: the least time from the end of one optimisation to the start
+    of the next (seconds); loops verified meanwhile wait and share the next one."""
 
     mode: LoopMode = LoopMode.PROCESS
     queue_size: int = 64
@@ -285,7 +286,7 @@ class LoopWorker:
         self._due = False  # an optimisation is due; read and written under _due_lock
         self._due_lock = threading.Lock()
         self._optimising = False
-        self._last_optimised_s = time.monotonic()
+        self._last_optimised_s = -math.inf  # the first optimisation need not wait
         self._changed = threading.Condition()
         self._pool: ProcessPoolExecutor | None = None
         if config.mode is LoopMode.PROCESS:
@@ -382,8 +383,11 @@ class LoopWorker:
 
     def _run(self) -> None:
         while True:
+            with self._due_lock:
+                due = self._due
+            wait_s = None if not due else self._last_optimised_s + self.config.optimise_interval_s - time.monotonic()
             try:
-                item = self._queue.get(block=not self._due)
+                item = self._queue.get(timeout=wait_s) if wait_s is None or wait_s > 0 else self._queue.get_nowait()
             except queue.Empty:
                 item = None
             try:
@@ -399,9 +403,8 @@ class LoopWorker:
                         with self._due_lock:
                             self._due = True
                 interval_passed = time.monotonic() - self._last_optimised_s >= self.config.optimise_interval_s
-                queue_empty = self._queue.unfinished_tasks <= (item is not None)
                 with self._due_lock:
-                    run = self._due and (queue_empty or interval_passed)
+                    run = self._due and interval_passed
                     if run:
                         self._optimising = True
                         self._due = False
