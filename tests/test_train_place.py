@@ -240,6 +240,14 @@ def test_validation_set_pools_robots_with_world_positions(tiny_model, validation
     assert across.any()
     cached = sorted(p.name for p in tmp_path.glob("*.npy"))
     assert len(cached) == 4 and all("every2" in name for name in cached)
+    # a stride that the cached one divides is served from it, and equals a fresh computation
+    from dslam.train.place import sequence_vlad_vectors
+
+    served, frames = sequence_vlad_vectors(recognizer, validation_folders[1], 4, cache_dir=tmp_path)
+    fresh, fresh_frames = sequence_vlad_vectors(recognizer, validation_folders[1], 4)
+    assert np.array_equal(frames, np.arange(0, 50, 4)) and np.array_equal(frames, fresh_frames)
+    assert np.allclose(served, fresh, atol=1e-6)
+    assert sorted(p.name for p in tmp_path.glob("*.npy")) == cached
 
 
 def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, validation_folders, tiny_model,
@@ -254,8 +262,9 @@ def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, va
                             reference_dims=(5,), exclude_frames=10, cache_dir=str(tmp_path / "cache"))
     result = refit_place_pca(config, tmp_path / "refit.pt", command=["dslam", "train", "place-pca"])
     assert result.train_frames == 50 and result.validation_frames == 100 and result.dim == 3
-    assert [s.dim for s in result.scores] == [64, 3, 3, 3, 5, 5, 5] and result.scores[0].variant is None
-    at_dim = [s for s in result.scores if s.dim == 3]
+    assert [s.dim for s in result.scores] == [64, 3, 3, 3, 3, 5, 5, 5]
+    assert [s.kind for s in result.scores[:3]] == ["raw", "input", "refit"] and result.scores[0].variant is None
+    at_dim = [s for s in result.scores if s.dim == 3 and s.kind == "refit"]
     assert result.chosen == max(at_dim, key=lambda s: (s.auc, s.recall_at_100_precision)).variant
 
     old, new = PlaceRecognizer.load(tiny_model), PlaceRecognizer.load(result.model_file)
@@ -277,6 +286,10 @@ def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, va
     chosen_score = next(s for s in at_dim if s.variant == result.chosen)
     assert evaluate_place_recognition(codes, validation.frames, validation.truth, 10).auc == pytest.approx(
         chosen_score.auc, abs=1e-6)
+    with torch.inference_mode():
+        before = old.pca(torch.from_numpy(validation.vectors)).numpy()
+    assert evaluate_place_recognition(before, validation.frames, validation.truth, 10).auc == pytest.approx(
+        result.scores[1].auc, abs=1e-6)  # the input model's own PCA, scored as it was
 
     card = json.loads(result.model_file.with_suffix(".json").read_text())
     assert card["command"] == "dslam train place (tiny)"  # the training provenance stays
@@ -284,7 +297,7 @@ def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, va
     entry = card["history"][-1]
     assert entry["command"] == "dslam train place-pca" and entry["train_frames"] == 50
     assert entry["metrics_before"] == {"auc": 0.5} and entry["previous_variant"]["pca_power"] == 1.0
-    assert len(entry["validation"]["scores"]) == 7 and card["pca"]["variant"] == {
+    assert len(entry["validation"]["scores"]) == 8 and card["pca"]["variant"] == {
         "power": result.chosen.power, "eps_relative": result.chosen.eps_relative}
 
 

@@ -262,9 +262,9 @@ def run_train_place_pca(args: argparse.Namespace) -> int:
     result = refit_place_pca(config, args.out, command=sys.argv, progress=not args.no_progress)
     print(f"validation ({result.validation_frames} frames; PCA from {result.train_frames} training frames):")
     for score in result.scores:
-        name = "raw VLAD" if score.variant is None else score.variant.label
-        mark = "  <- chosen" if score.variant == result.chosen and score.dim == result.dim else ""
-        print(f"  {score.dim:6d}-D {name:28s} AUC {score.auc:.3f}  recall@100%P {score.recall_at_100_precision:.3f}  "
+        chosen = score.kind == "refit" and score.variant == result.chosen and score.dim == result.dim
+        mark = "  <- chosen" if chosen else ""
+        print(f"  {score.dim:6d}-D {score.label:48s} AUC {score.auc:.3f}  recall@100%P {score.recall_at_100_precision:.3f}  "
               f"max F1 {score.max_f1:.3f}  recall@1 {score.recall_at_1:.3f}{mark}")
     print(f"wrote {result.model_file} ({result.chosen.label})")
     return 0

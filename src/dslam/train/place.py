@@ -78,6 +78,7 @@ __all__ = [
     "WhiteningVariant",
     "place_validation_set",
     "refit_place_pca",
+    "score_codes",
     "score_whitening",
     "sequence_vlad_vectors",
     "train_place",
@@ -569,8 +570,9 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
     Returns ``(M, K*D)`` float32 vectors and ``(M,)`` int64 frame indices. With ``cache_dir``, the
     result is kept as ``CACHE/<name>.npy`` + ``<name>.frames.npy`` + ``<name>.json``, where the
     name holds the folder's name, a hash of its absolute path, ``every`` and a hash of the
-    recognizer's encoder + VLAD weights, so a file is reused only for the same frames and weights
-    (the PCA does not enter).
+    recognizer's encoder + VLAD weights, so a file is reused only for the same weights (the PCA
+    does not enter). A cached stride that divides ``every`` serves it too (every 6 from every 2
+    or 3): its rows are subsampled, nothing is recomputed.
     """
     import hashlib
 
@@ -583,10 +585,17 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
     stem = None
     if cache_dir is not None:
         where = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:8]
-        stem = Path(cache_dir) / f"{folder.name}_{where}_every{every}_{weights[:12]}"
+        def cached(stride: int) -> Path:
+            return Path(cache_dir) / f"{folder.name}_{where}_every{stride}_{weights[:12]}"
+
+        stem = cached(every)
         vectors_path, frames_path = stem.with_name(stem.name + ".npy"), stem.with_name(stem.name + ".frames.npy")
-        if vectors_path.is_file() and frames_path.is_file():
-            return np.load(vectors_path), np.load(frames_path)
+        for stride in sorted((d for d in range(1, every + 1) if every % d == 0), reverse=True):
+            found = cached(stride)
+            found_vectors, found_frames = found.with_name(found.name + ".npy"), found.with_name(found.name + ".frames.npy")
+            if found_vectors.is_file() and found_frames.is_file():
+                step = every // stride
+                return np.load(found_vectors)[::step].copy(), np.load(found_frames)[::step].copy()
     sequence = KittiSequence.open(folder, size=recognizer.input_size, load_right=False)
     frames = np.arange(0, len(sequence), every, dtype=np.int64)
     vectors = np.empty((len(frames), recognizer.vlad.output_dim), dtype=np.float32)
@@ -663,7 +672,9 @@ def place_validation_set(recognizer: PlaceRecognizer, folders: Sequence[str | Pa
 
 @dataclass(frozen=True)
 class WhiteningScore:
-    """Validation figures of one whitening variant at ``dim`` (``variant`` ``None``: raw VLAD, no PCA)."""
+    """Validation figures of one whitening variant at ``dim``. ``kind``: ``"refit"`` (a variant
+    fitted on the training frames), ``"input"`` (the input model's own PCA, unchanged) or ``"raw"``
+    (the raw VLAD vectors, no PCA; ``variant`` ``None``)."""
 
     variant: WhiteningVariant | None
     dim: int
@@ -671,10 +682,17 @@ class WhiteningScore:
     recall_at_100_precision: float
     max_f1: float
     recall_at_1: float
+    kind: str = "refit"
+
+    @property
+    def label(self) -> str:
+        if self.kind == "raw":
+            return "raw VLAD"
+        return f"{self.variant.label}" + (" (input model's PCA)" if self.kind == "input" else "")
 
     def to_dict(self) -> dict:
         variant = None if self.variant is None else asdict(self.variant)
-        return {"variant": variant, "dim": self.dim, "auc": self.auc,
+        return {"kind": self.kind, "variant": variant, "dim": self.dim, "auc": self.auc,
                 "recall_at_100_precision": self.recall_at_100_precision, "max_f1": self.max_f1,
                 "recall_at_1": self.recall_at_1}
 
@@ -683,21 +701,24 @@ def score_whitening(basis: PCABasis, validation: PlaceValidationSet, variants: S
                     dims: Sequence[int], eps: float = 1e-9, raw: bool = True) -> list[WhiteningScore]:
     """Loop-closure figures on ``validation`` of every variant at every ``dim`` (cosine, the set's
     exclusion window), PCA from ``basis``; with ``raw``, also the raw VLAD vectors first."""
-    from dslam.eval.place import evaluate_place_recognition
-
-    def scored(variant: WhiteningVariant | None, dim: int, codes: np.ndarray) -> WhiteningScore:
-        result = evaluate_place_recognition(codes, validation.frames, validation.truth, validation.exclude_frames)
-        return WhiteningScore(variant, dim, result.auc, result.recall_at_100_precision, result.max_f1,
-                              result.recall_at_1)
-
-    scores = [scored(None, validation.vectors.shape[1], validation.vectors)] if raw else []
+    scores = [score_codes(validation.vectors, validation, None, "raw")] if raw else []
     inputs = torch.from_numpy(validation.vectors)
     for dim in dims:
         for variant in variants:
             pca = PCAWhitening.from_basis(basis, dim, eps, variant.power, variant.eps_relative)
             with torch.inference_mode():
-                scores.append(scored(variant, dim, pca(inputs).numpy()))
+                scores.append(score_codes(pca(inputs).numpy(), validation, variant))
     return scores
+
+
+def score_codes(codes: np.ndarray, validation: PlaceValidationSet, variant: WhiteningVariant | None,
+                kind: str = "refit") -> WhiteningScore:
+    """The :class:`WhiteningScore` of ``(M, dim)`` codes of ``validation``'s frames (cosine)."""
+    from dslam.eval.place import evaluate_place_recognition
+
+    result = evaluate_place_recognition(codes, validation.frames, validation.truth, validation.exclude_frames)
+    return WhiteningScore(variant, codes.shape[1], result.auc, result.recall_at_100_precision, result.max_f1,
+                          result.recall_at_1, kind)
 
 
 @dataclass(frozen=True)
@@ -749,8 +770,8 @@ class PcaRefitConfig:
 @dataclass(frozen=True)
 class PcaRefitResult:
     """What :func:`refit_place_pca` wrote and measured: the model file, the variant chosen for the
-    model's code length ``dim``, every validation score (raw VLAD first), and the numbers of
-    training and validation vectors."""
+    model's code length ``dim``, every validation score (raw VLAD first, then the input model's
+    own PCA, then the refitted variants), and the numbers of training and validation vectors."""
 
     model_file: Path
     chosen: WhiteningVariant
@@ -815,7 +836,11 @@ def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[s
         basis = PCABasis.fit(torch.from_numpy(train), max(dims))
         del train
         scores = score_whitening(basis, validation, config.variants, dims, model.pca_eps)
-        candidates = [s for s in scores if s.variant is not None and s.dim == model.dim]
+        with torch.inference_mode():
+            current = recognizer.pca(torch.from_numpy(validation.vectors)).numpy()
+        scores.insert(1, score_codes(current, validation, WhiteningVariant(model.pca_power, model.pca_eps_relative),
+                                     "input"))
+        candidates = [s for s in scores if s.kind == "refit" and s.dim == model.dim]
         best = max(candidates, key=lambda s: (s.auc, s.recall_at_100_precision, -candidates.index(s)))
         chosen = best.variant
         pca = PCAWhitening.from_basis(basis, model.dim, model.pca_eps, chosen.power, chosen.eps_relative)
