@@ -115,3 +115,41 @@ def test_cli_classical_on_the_real_snippet(shared_data, tmp_path, capsys):
     travelled = np.linalg.norm(np.diff(estimate[:, :3, 3], axis=0), axis=1).sum()
     true_travelled = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum()
     assert travelled == pytest.approx(true_travelled, rel=0.1)
+
+
+def test_both_orders_fuse_a_consistent_answer_unchanged_and_cancel_an_order_blind_bias(sequence_dir):
+    from dslam.geometry import se3_inverse, vec6_from_se3
+    from dslam.vo.cnn import fuse_both_orders, run_runner_vo
+
+    motion = se3_from_vec6(MOTION_VEC)
+    consistent = vec6_from_se3(se3_inverse(motion))
+    assert np.allclose(fuse_both_orders(MOTION_VEC, consistent), motion, atol=1e-12)
+    drift = np.array([0.0, 0.0, 0.0, 0.0, 0.004, 0.0])  # a yaw bias the net adds whichever frame comes first
+    biased = fuse_both_orders(MOTION_VEC + drift, consistent + drift)
+    # the rotation bias cancels to first order; the translation keeps |t| * |bias| (the backward
+    # answer's translation is rotated by the biased rotation when inverted)
+    assert np.allclose(biased[:3, :3], motion[:3, :3], atol=1e-5)
+    assert np.linalg.norm(biased[:3, 3] - motion[:3, 3]) <= np.linalg.norm(MOTION_VEC[:3]) * 0.004
+    blind = fuse_both_orders(np.array([0, 0, 1.0, 0, 0, 0]), np.array([0, 0, 1.0, 0, 0, 0]))
+    assert np.allclose(blind, np.eye(4))  # an order-blind forward answer averages to no motion
+
+    net = constant_motion_net()  # order-blind: MOTION_VEC for (a, b) and for (b, a)
+    fused = fuse_both_orders(MOTION_VEC, MOTION_VEC)
+    result = run_cnn_vo(open_sequence_for(net, sequence_dir), net, both_orders=True, batch_size=2)
+    for index in range(6):
+        assert np.allclose(result.world_from_cam[index], np.linalg.matrix_power(fused, index), atol=1e-5)
+
+    class Runner:
+        input_size = (CONFIG.width, CONFIG.height)
+        source = "fake"
+        calls = 0
+
+        def __call__(self, a, b):
+            Runner.calls += 1
+            return MOTION_VEC
+
+    from dslam.data.kitti import KittiSequence
+
+    sequence = KittiSequence.open(sequence_dir, size=Runner.input_size, load_right=False)
+    runner_result = run_runner_vo(sequence, Runner(), both_orders=True)
+    assert Runner.calls == 10 and np.allclose(runner_result.world_from_cam, result.world_from_cam, atol=1e-5)

@@ -42,6 +42,9 @@ def register(subparsers) -> None:
                      help="with the shipped model: int8 (default) or fp32, both through ONNX Runtime; "
                           "with a .pt --model: fp32 only (torch)")
     run.add_argument("--camera", choices=("auto", "color", "gray"), default="auto", help="which stereo pair to read (default auto: colour if present)")
+    run.add_argument("--both-orders", action="store_true",
+                     help="--method cnn: also run each pair reversed and average the two motions (twice the net time; "
+                          "cancels a bias the net has in both orders)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
     run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
@@ -70,7 +73,7 @@ def run_vo(args: argparse.Namespace) -> int:
                                  "'dslam quantize vo', or leave --model out to use the shipped int8 model")
             net = load_pose_net(args.model)
             sequence = open_sequence_for(net, args.sequence, camera=args.camera)
-            result = run_cnn_vo(sequence, net, max_frames=args.max_frames)
+            result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders)
             model, timing = str(args.model), "pose net per frame pair (torch, fp32)"
         else:
             from dslam.runtime.models import load_pose_runner
@@ -79,12 +82,12 @@ def run_vo(args: argparse.Namespace) -> int:
             precision = args.precision or "int8"
             runner = load_pose_runner(precision, args.model, threads=args.threads)
             sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
-            result = run_runner_vo(sequence, runner, max_frames=args.max_frames)
+            result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders)
             model, timing = runner.source, f"pose net per frame pair (ONNX Runtime, {runner.precision})"
         poses, times_ms = result.world_from_cam, result.pair_time_ms
     else:
-        if args.model is not None or args.precision is not None:
-            raise ValueError("--model and --precision apply to --method cnn only")
+        if args.model is not None or args.precision is not None or args.both_orders:
+            raise ValueError("--model, --precision and --both-orders apply to --method cnn only")
         from dslam.vo.classical import run_classical_vo
 
         sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)
@@ -101,6 +104,7 @@ def run_vo(args: argparse.Namespace) -> int:
         "time_ms_median": float(np.median(times_ms)) if len(times_ms) else None,
         "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
         "timing": timing,
+        "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
         "out": str(written),
     }
     if args.json:

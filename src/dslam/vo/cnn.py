@@ -34,6 +34,7 @@ __all__ = [
     "SHIPPED_WEIGHTS",
     "CnnVOResult",
     "NoShippedWeightsError",
+    "fuse_both_orders",
     "load_pose_net",
     "open_sequence_for",
     "pose_between",
@@ -129,18 +130,35 @@ class CnnVOResult:
     pair_time_ms: np.ndarray
 
 
+def fuse_both_orders(forward_vec: np.ndarray, backward_vec: np.ndarray) -> np.ndarray:
+    """One ``cam_a_from_cam_b`` 4x4 from the net's answers for ``(a, b)`` and for ``(b, a)``.
+
+    ``forward_vec``: ``(6,)`` prediction for ``(a, b)``, i.e. ``a_from_b``; ``backward_vec``: for
+    ``(b, a)``, i.e. ``b_from_a``, inverted here. The two estimates of ``a_from_b`` are averaged
+    as 6-vectors (translation, axis-angle), exact enough for the small motions between frames. A
+    bias the net adds in both orders (the same drift whichever frame comes first) cancels.
+    """
+    from dslam.geometry import se3_from_vec6, vec6_from_se3
+
+    inverted = vec6_from_se3(se3_inverse(se3_from_vec6(np.asarray(backward_vec, dtype=float))))
+    return se3_from_vec6(0.5 * (np.asarray(forward_vec, dtype=float) + inverted))
+
+
 def run_cnn_vo(
     sequence: KittiSequence,
     pose_net: PoseNet,
     max_frames: int | None = None,
     batch_size: int = 1,
+    both_orders: bool = False,
 ) -> CnnVOResult:
     """Run ``pose_net`` over consecutive left images of ``sequence`` and compose the trajectory.
 
     ``sequence`` must deliver images at the net's input size (open it with
     :func:`open_sequence_for`). ``max_frames`` keeps the first frames only. ``batch_size`` > 1
     runs several pairs per call (faster, for validation); 1 measures per-frame latency as a robot
-    would see it. The net's train/eval mode is restored afterwards.
+    would see it. ``both_orders``: also run every pair reversed and fuse the two answers
+    (:func:`fuse_both_orders`; twice the network time, for a net trained on reversed pairs). The
+    net's train/eval mode is restored afterwards.
     """
     config = pose_net.config
     if sequence.size != (config.width, config.height):
@@ -170,10 +188,16 @@ def run_cnn_vo(
                     pairs.append(torch.cat([previous, current], dim=0))
                     previous = current
                 stacked = torch.stack(pairs)
+                if both_orders:
+                    stacked = torch.cat([stacked, torch.cat([stacked[:, 3:], stacked[:, :3]], dim=1)])
                 tick = time.perf_counter()
                 pose_vec = pose_net(stacked)
                 elapsed_ms = (time.perf_counter() - tick) * 1e3
-                motions[start:stop] = pose_vec_to_matrix(pose_vec).double().numpy()
+                if both_orders:
+                    forward, backward = pose_vec.double().numpy().reshape(2, stop - start, 6)
+                    motions[start:stop] = [fuse_both_orders(f, b) for f, b in zip(forward, backward)]
+                else:
+                    motions[start:stop] = pose_vec_to_matrix(pose_vec).double().numpy()
                 pair_time_ms[start:stop] = elapsed_ms / (stop - start)
     finally:
         pose_net.train(was_training)
@@ -189,10 +213,12 @@ def run_runner_vo(
     sequence: KittiSequence,
     runner,
     max_frames: int | None = None,
+    both_orders: bool = False,
 ) -> CnnVOResult:
     """:func:`run_cnn_vo` with the pose net in ONNX Runtime: ``runner(img_t, img_t1) -> (6,)``
     ``cam_t_from_cam_{t+1}`` (a :class:`dslam.runtime.models.PoseRunner`, int8 or fp32), one pair
-    at a time as on the robot. ``sequence`` must deliver images at the runner's input size."""
+    at a time as on the robot. ``sequence`` must deliver images at the runner's input size.
+    ``both_orders``: as in :func:`run_cnn_vo` (two runner calls a pair, both timed)."""
     from dslam.geometry import se3_from_vec6
 
     width, height = runner.input_size
@@ -208,8 +234,12 @@ def run_runner_vo(
         current = sequence.frame(index).left
         tick = time.perf_counter()
         pose_vec = runner(previous, current)
+        backward_vec = runner(current, previous) if both_orders else None
         pair_time_ms[index - 1] = (time.perf_counter() - tick) * 1e3
-        motions[index - 1] = se3_from_vec6(np.asarray(pose_vec, dtype=float))
+        if backward_vec is None:
+            motions[index - 1] = se3_from_vec6(np.asarray(pose_vec, dtype=float))
+        else:
+            motions[index - 1] = fuse_both_orders(pose_vec, backward_vec)
         previous = current
     left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
     for index, motion in enumerate(motions):
