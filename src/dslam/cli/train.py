@@ -44,7 +44,7 @@ PLACE_DESCRIPTION = (
 PLACE_PCA_DESCRIPTION = (
     "Refit the PCA whitening of a trained NetVLAD recognizer without retraining its CNN: VLAD vectors of the "
     "training frames give the principal directions; every whitening variant (--power x --eps-relative; power 1 "
-    "full whitening, 0.5 partial, 0 plain PCA; eps-relative a regulariser as a fraction of the largest variance) "
+    "full whitening, 0.5 partial, 0 plain PCA, above 1 over-whitening; eps-relative a regulariser as a fraction of the largest variance) "
     "is scored on the validation sequences (AUC, recall at 100 % precision; positives within --radius from the "
     "poses, exclusion --exclude frames); the best AUC at the model's code length is fitted and written to --out "
     "with the input's card plus a history entry. See docs/place.md."
@@ -142,8 +142,9 @@ def register(subparsers) -> None:
     pca.add_argument("--out", type=Path, required=True, help="where the refitted recognizer is written (.pt, card beside it)")
     pca.add_argument("--every", type=int, default=1, help="every n-th training frame (default 1)")
     pca.add_argument("--validation-every", type=int, default=1, help="every n-th validation frame (default 1)")
-    pca.add_argument("--power", type=float, nargs="+", default=[1.0, 0.75, 0.5, 0.25, 0.0], metavar="P",
-                     help="whitening powers to compare (default 1 0.75 0.5 0.25 0)")
+    pca.add_argument("--power", type=float, nargs="+", default=[2.0, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0],
+                     metavar="P", help="whitening powers to compare: 1 full, 0.5 partial, 0 plain PCA, above 1 "
+                     "over-whitening (default 2 1.5 1.25 1 0.75 0.5 0.25 0)")
     pca.add_argument("--eps-relative", type=float, nargs="+", default=[0.0, 1e-3, 1e-2, 1e-1], metavar="E",
                      help="relative regularisers to compare, fractions of the largest variance (default 0 1e-3 1e-2 1e-1)")
     pca.add_argument("--reference-dims", type=int, nargs="*", default=[4096], metavar="DIM",

@@ -253,7 +253,8 @@ class PCAWhitening(nn.Module):
     row ``j`` of ``W`` is ``u_j^T (lambda_j + eps + eps_relative * lambda_1) ** (-power / 2)``.
 
     * ``power``: 1 full whitening (the default, the code base's original choice), 0.5 partial
-      (square-root) whitening, 0 plain PCA (rotation only; ``eps`` terms then have no effect).
+      (square-root) whitening, 0 plain PCA (rotation only; ``eps`` terms then have no effect);
+      above 1 over-whitening (weak directions weigh more than the strong ones).
     * ``eps``: absolute regulariser, in the units of the input's squared components (default 1e-9).
     * ``eps_relative``: regulariser as a fraction of the largest variance ``lambda_1`` (default 0):
       directions weaker than that are whitened less, so noise directions are not blown up.

@@ -524,8 +524,8 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
 @dataclass(frozen=True)
 class WhiteningVariant:
     """One whitening choice of :class:`~dslam.models.netvlad.PCAWhitening`: ``power`` (1 full,
-    0.5 partial, 0 plain PCA) and ``eps_relative`` (regulariser as a fraction of the largest
-    training variance). The absolute ``eps`` stays the model's."""
+    0.5 partial, 0 plain PCA, above 1 over-whitening) and ``eps_relative`` (regulariser as a
+    fraction of the largest training variance). The absolute ``eps`` stays the model's."""
 
     power: float = 1.0
     eps_relative: float = 0.0
@@ -550,7 +550,7 @@ def whitening_grid(powers: Sequence[float], eps_relative: Sequence[float]) -> tu
 
 
 #: The grid ``dslam train place-pca`` compares by default.
-DEFAULT_WHITENING_GRID = whitening_grid((1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
+DEFAULT_WHITENING_GRID = whitening_grid((2.0, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
 
 
 def _recognizer_fingerprint(recognizer: PlaceRecognizer) -> str:
