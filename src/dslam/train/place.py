@@ -732,7 +732,8 @@ class PcaRefitConfig:
     exclusion window of ``exclude_frames``. ``variants``: the whitening choices compared; the one
     with the best validation AUC at the model's ``dim`` is fitted (ties: recall at 100 %
     precision, then the earlier in the list). ``reference_dims``: further code lengths scored for
-    comparison only (e.g. the paper's 4096). ``cache_dir``: where VLAD vectors are kept between
+    comparison only (e.g. the paper's 4096; skipped when there are not more training vectors than
+    that). ``cache_dir``: where VLAD vectors are kept between
     runs (:func:`sequence_vlad_vectors`). ``num_threads``: torch threads.
     """
 
