@@ -38,6 +38,13 @@ on the ingestion thread; ``thread``; ``process``: the default), side by side:
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py          # table
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --json   # one JSON object
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --ingest-only   # the ingestion runs only
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py --gil-only      # does GTSAM / torch hold the GIL?
+
+The GIL probe (``--gil-only``) runs a Python thread that ticks every millisecond beside one GNC
+optimisation (the ``--graph-frames`` graph with its false loops) and beside four forward passes
+of the pose CNN at 608x160, and counts the ticks: a call that releases the GIL leaves the ticker
+running, one that holds it stops it (the longest gap between ticks is the stall another thread
+of the server would see).
 """
 from __future__ import annotations
 
@@ -142,6 +149,64 @@ def bench_graph(frames: int, seed: int) -> dict:
     result = optimise_pose_graph(trajectories, loops, GraphConfig(), keyframes=keyframes)
     out["false_loop_weights"] = result.loop_weights[20:].tolist()
     return out
+
+
+def _ticker(stop: threading.Event, out: dict) -> None:
+    gaps = []
+    last = time.perf_counter()
+    while not stop.is_set():
+        time.sleep(0.001)
+        now = time.perf_counter()
+        gaps.append(now - last)
+        last = now
+    out["ticks"] = len(gaps)
+    out["max_gap_ms"] = 1e3 * max(gaps, default=0.0)
+
+
+def gil_probe(call) -> dict:
+    """Run ``call()`` once to warm up, once alone and once beside a 1 ms ticker thread."""
+    call()
+    tick = time.perf_counter()
+    call()
+    alone_ms = 1e3 * (time.perf_counter() - tick)
+    stop, out = threading.Event(), {}
+    thread = threading.Thread(target=_ticker, args=(stop, out))
+    thread.start()
+    tick = time.perf_counter()
+    call()
+    beside_ms = 1e3 * (time.perf_counter() - tick)
+    stop.set()
+    thread.join()
+    return {"call_ms_alone": alone_ms, "call_ms_beside": beside_ms, "ticks": out["ticks"],
+            "ticks_possible_about": int(beside_ms / 1.1), "max_gap_ms": out["max_gap_ms"]}
+
+
+def bench_gil(frames: int, seed: int) -> dict:
+    import torch
+
+    from dslam.models import PoseNet, PoseNetConfig
+
+    rng = np.random.default_rng(seed)
+    loop = polyline_route(np.array([[0, 0], [0, 200], [100, 200], [100, 0], [0, 0]], float))
+    route = np.concatenate([loop[:-1]] * (int(np.ceil(frames / (len(loop) - 1))) + 1))
+    truth = {"R0": route[:frames], "R1": route[300 : 300 + frames]}
+    trajectories = {name: drifting_odometry(poses, rng) for name, poses in truth.items()}
+    loops = [LoopConstraint("R0", int(b) + 300, "R1", int(b), relative_se3(truth["R0"][b + 300], truth["R1"][b]))
+             for b in np.linspace(0, frames - 301, 20).astype(int) // CODE_EVERY * CODE_EVERY]
+    loops += [LoopConstraint("R0", int(a), "R1", int(b), se3_from_vec6(np.r_[rng.uniform(-5, 5, 3), 0, 0.3, 0]))
+              for a, b in (rng.integers(0, frames, 2) // CODE_EVERY * CODE_EVERY for _ in range(3))]
+    keyframes = {name: np.arange(0, frames, CODE_EVERY) for name in truth}
+    torch.set_num_threads(1)
+    net = PoseNet(PoseNetConfig()).eval()
+    pair = torch.rand(1, 6, 160, 608)
+
+    def cnn() -> None:
+        with torch.no_grad():
+            for _ in range(4):
+                net(pair)
+
+    return {"gtsam_gnc": gil_probe(lambda: optimise_pose_graph(trajectories, loops, GraphConfig(), keyframes=keyframes)),
+            "pose_cnn_4_passes": gil_probe(cnn)}
 
 
 # ------------------------------------------------------------------------------------------
@@ -335,6 +400,7 @@ def main() -> None:
     parser.add_argument("--ingest-drain-cap", type=float, default=300.0,
                         help="seconds the server may take after the robots stop (default 300)")
     parser.add_argument("--ingest-only", action="store_true", help="only the ingestion runs (no code or graph timings)")
+    parser.add_argument("--gil-only", action="store_true", help="only the GIL probe (GTSAM and the pose CNN beside a Python thread)")
     parser.add_argument("--no-ingest", action="store_true", help="skip the ingestion runs")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
@@ -346,6 +412,11 @@ def main() -> None:
         parser.error("--ingest-only and --no-ingest exclude each other")
     load_before = os.getloadavg()
     report: dict = {"loadavg_before": load_before}
+    if args.gil_only:
+        report["gil"] = bench_gil(args.graph_frames, args.seed)
+        report["loadavg_after"] = os.getloadavg()
+        print(json.dumps(report, indent=None if args.json else 1))
+        return
     if not args.ingest_only:
         report["codes"] = bench_codes(args.robots, args.codes, args.probe, args.seed)
         report["graph"] = bench_graph(args.graph_frames, args.seed)

@@ -106,6 +106,10 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
     assert result["duplicates"] == {"r0": 1}
     assert result["frame_duplicates"] == {"r0": 1}
     assert result["frames"] == {"r0": 6}
+    # every message through the inbox (6 odometry, the resend, the replay, the finished heartbeat) is timed
+    ingest = result["ingest"]
+    assert ingest["latency_ms"]["count"] == 9 and 0 < ingest["latency_ms"]["p50"] <= ingest["latency_ms"]["max"]
+    assert ingest["inbox_depth"]["max"] >= 1 and result["loop_worker"]["mode"] == "process"
     assert max(robot.acks) == finished and robot.acks == sorted(robot.acks)
     out = tmp_path / "server"
     for name in ("robot_r0_odometry.txt", "summary.json", "loops.json", "traffic.json", "common_from_origin.json"):

@@ -8,7 +8,10 @@ last optimisation; the lock must be free while a verification or an optimisation
 """
 from __future__ import annotations
 
+import os
+import signal
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,12 +27,14 @@ WAIT_S = 60.0
 ROOMY = ServerConfig(max_pending=10_000)
 
 
-def feed(server: MapServer, runner, lock: threading.RLock, robots, frames: int | None = None) -> None:
-    """What ServerNode._handle does, frame by frame for every robot (merge_offline's order)."""
+def feed(server: MapServer, runner, lock: threading.RLock, robots, start: int = 0, until=None) -> int:
+    """What ServerNode._handle does, frame by frame for every robot (merge_offline's order),
+    from frame ``start``; stops after the first frame at which ``until()`` holds. Returns the
+    next frame to feed."""
     steps = {name: se3_inverse(run.origin_from_cam[:-1]) @ run.origin_from_cam[1:] for name, run in robots.items()}
     code_rows = {name: {int(f): row for row, f in enumerate(run.code_frames)} for name, run in robots.items()}
-    count = frames or max(len(run.origin_from_cam) for run in robots.values())
-    for t in range(count):
+    count = max(len(run.origin_from_cam) for run in robots.values())
+    for t in range(start, count):
         for name, run in robots.items():
             with lock:
                 due = server.add_odometry(name, t, np.eye(4) if t == 0 else steps[name][t - 1], t / 10.0)
@@ -40,6 +45,9 @@ def feed(server: MapServer, runner, lock: threading.RLock, robots, frames: int |
                     requests = server.on_code(name, t, run.codes[code_rows[name][t]])
                 for request in requests:
                     runner.submit_fetch(request.robot, request.frame)
+        if until is not None and until():
+            return t + 1
+    return count
 
 
 def run_with(mode: LoopMode, truth, robots, config: ServerConfig = ROOMY, estimator=None, fetch=None):
@@ -211,18 +219,31 @@ def test_failures_drop_candidates_and_the_worker_goes_on(scene):
             raise RuntimeError("the pose CNN fell over")
         return true(img_a, img_b)
 
-    def fetch(robot, frame):
-        return None if (robot, frame) == first_needed else token(robot, frame)
-
     probe = merge_offline(robots, token, TrueEstimator(truth), ROOMY)
-    first_needed = probe.loops[1].needs[1]  # the second candidate: its second image never comes
-    server, _, _, stats = run_with(LoopMode.THREAD, truth, robots, estimator=flaky_estimator, fetch=fetch)
+    never_sent = probe.loops[1].needs[1]  # the second candidate: its second image never comes
+
+    def fetch(robot, frame):
+        return None if (robot, frame) == never_sent else token(robot, frame)
+
+    server = MapServer(flaky_estimator, ROOMY)
+    lock = threading.RLock()
+    runner = LoopWorker(server, lock, fetch, lambda updates: None, LoopWorkerConfig(mode=LoopMode.THREAD))
+    try:
+        # up to the second candidate, then let the worker fail on both; the candidates after it must go through
+        next_frame = feed(server, runner, lock, robots, until=lambda: len(server.loops) >= 2)
+        assert runner.drain(WAIT_S)
+        feed(server, runner, lock, robots, start=next_frame)
+        assert runner.drain(WAIT_S)
+        stats = runner.stats()
+    finally:
+        runner.close()
     reasons = [record.reason for record in server.loops]
     assert reasons[0] == "verification failed: RuntimeError"
-    assert any(reason.startswith(f"robot {first_needed[0]} did not send frame {first_needed[1]}") for reason in reasons)
-    assert stats["fetches_failed"] == 1 and any("the pose CNN fell over" in error for error in stats["errors"])
-    assert any(record.status is LoopStatus.VERIFIED for record in server.loops)  # later candidates went through
-    assert server.pending_count() == 0
+    assert reasons[1] == f"robot {never_sent[0]} did not send frame {never_sent[1]}"
+    assert stats["fetches_failed"] >= 1  # again if a later candidate needs the same image
+    assert any("the pose CNN fell over" in error for error in stats["errors"])
+    assert len(server.loops) > 2 and any(record.status is LoopStatus.VERIFIED for record in server.loops[2:])
+    assert server.pending_count() == 0 and runner.idle()
 
 
 def test_config_is_checked():
@@ -236,3 +257,53 @@ def test_config_is_checked():
                    LoopWorkerConfig(mode=LoopMode.INLINE))
     assert isinstance(make_loop_runner(MapServer(lambda a, b: np.eye(4)), threading.RLock(), token, lambda u: None,
                                        LoopWorkerConfig(mode="inline")), InlineLoops)
+
+
+SERVER_WITH_WORKER = """
+import threading, time, numpy as np
+from dslam.server.merge import MapServer
+from dslam.server.loops import LoopWorker, LoopWorkerConfig
+worker = LoopWorker(MapServer(lambda a, b: np.eye(4)), threading.RLock(), lambda r, f: None, lambda u: None,
+                    LoopWorkerConfig(mode="process"))
+worker.drain(60)
+print("ready", flush=True)
+time.sleep(300)
+"""
+
+
+def children_of(pid: int) -> list[int]:
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:  # field 4 of /proc/PID/stat: the parent
+            found.append(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_optimiser_process_ends_with_a_killed_server():
+    import subprocess
+    import sys
+    import time
+
+    server = subprocess.Popen([sys.executable, "-c", SERVER_WITH_WORKER], stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + WAIT_S
+        while not children_of(server.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        children = children_of(server.pid)
+        assert children, "the process mode started no optimiser process"
+    finally:
+        server.kill()
+        server.wait()
+    deadline = time.monotonic() + 10.0
+    while any(Path(f"/proc/{child}").exists() for child in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [child for child in children if Path(f"/proc/{child}").exists()]
+    for child in left:  # do not leave them behind even when the test fails
+        os.kill(child, signal.SIGKILL)
+    assert not left, f"processes {left} outlived their server"

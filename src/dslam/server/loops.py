@@ -61,6 +61,7 @@ import enum
 import logging
 import math
 import multiprocessing
+import os
 import queue
 import threading
 import time
@@ -124,8 +125,29 @@ def solve_graph_problem(problem: GraphProblem) -> PoseGraphResult:
     return problem.solve()
 
 
-def _import_gtsam() -> None:
-    import gtsam  # noqa: F401 - the child process pays the import once, at start
+#: How often the optimiser process checks that the server is still alive (seconds).
+PARENT_CHECK_S = 1.0
+
+
+def _start_optimiser_process(parent_pid: int) -> None:
+    """Initialiser of the optimiser process: import GTSAM once, and leave when the server dies.
+
+    A process pool's worker never notices a parent killed with SIGKILL (it holds both ends of
+    its own call-queue pipe, so it waits for ever); a daemon thread polls ``os.getppid()`` and
+    ends the process once the server is gone (measured: without it, the fault test's killed
+    server left its optimiser behind)."""
+    import gtsam  # noqa: F401 - paid once, at start, not at the first loop
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _ready() -> bool:
+    return True
 
 
 class LoopRunner(Protocol):
@@ -296,8 +318,9 @@ class LoopWorker:
 
     @staticmethod
     def _start_pool() -> ProcessPoolExecutor:
-        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-        pool.submit(_import_gtsam)  # start the child now, not at the first loop
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_start_optimiser_process, initargs=(os.getpid(),))
+        pool.submit(_ready)  # start the child now, not at the first loop
         return pool
 
     # -- the owner's side ---------------------------------------------------------------------
