@@ -249,6 +249,8 @@ def test_failures_drop_candidates_and_the_worker_goes_on(scene):
 def test_config_is_checked():
     with pytest.raises(ValueError, match="queue_size"):
         LoopWorkerConfig(queue_size=0)
+    with pytest.raises(ValueError, match="nice_increment"):
+        LoopWorkerConfig(nice_increment=20)
     with pytest.raises(ValueError, match="'fast'"):
         LoopWorkerConfig(mode="fast")
     assert LoopWorkerConfig(mode="thread").mode is LoopMode.THREAD

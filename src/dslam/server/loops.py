@@ -106,11 +106,15 @@ class LoopMode(str, enum.Enum):
 class LoopWorkerConfig:
     """``mode``: see :class:`LoopMode`. ``queue_size``: image fetches waiting for the worker at
     most. ``optimise_interval_s``: the least time from the end of one optimisation to the start
-    of the next (seconds); loops verified meanwhile wait and share the next one."""
+    of the next (seconds); loops verified meanwhile wait and share the next one.
+    ``nice_increment``: the worker thread and the optimiser process run this much nicer than the
+    server (Linux scheduling priority, 0 to 19), so that on a busy machine the message path gets
+    a core first and the loop work takes what is left."""
 
     mode: LoopMode = LoopMode.PROCESS
     queue_size: int = 64
     optimise_interval_s: float = 1.0
+    nice_increment: int = 5
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", LoopMode(self.mode))
@@ -118,6 +122,8 @@ class LoopWorkerConfig:
             raise ValueError(f"LoopWorkerConfig.queue_size must be >= 1, got {self.queue_size}")
         if not self.optimise_interval_s >= 0:
             raise ValueError(f"LoopWorkerConfig.optimise_interval_s must be >= 0, got {self.optimise_interval_s}")
+        if not 0 <= self.nice_increment <= 19:
+            raise ValueError(f"LoopWorkerConfig.nice_increment must be in 0..19, got {self.nice_increment}")
 
 
 def solve_graph_problem(problem: GraphProblem) -> PoseGraphResult:
@@ -129,13 +135,26 @@ def solve_graph_problem(problem: GraphProblem) -> PoseGraphResult:
 PARENT_CHECK_S = 1.0
 
 
-def _start_optimiser_process(parent_pid: int) -> None:
+def _lower_priority(increment: int, thread_id: int = 0) -> None:
+    """Make the calling process (``thread_id`` 0) or one of its threads (a native thread id:
+    Linux schedules threads on their own) ``increment`` nicer; where that is not possible, leave it."""
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        current = os.getpriority(os.PRIO_PROCESS, thread_id)
+        os.setpriority(os.PRIO_PROCESS, thread_id, min(19, current + increment))
+    except OSError as err:
+        log.debug("server: could not lower the loop worker's priority: %s", err)
+
+
+def _start_optimiser_process(parent_pid: int, nice_increment: int = 0) -> None:
     """Initialiser of the optimiser process: import GTSAM once, and leave when the server dies.
 
     A process pool's worker never notices a parent killed with SIGKILL (it holds both ends of
     its own call-queue pipe, so it waits for ever); a daemon thread polls ``os.getppid()`` and
     ends the process once the server is gone (measured: without it, the fault test's killed
     server left its optimiser behind)."""
+    _lower_priority(nice_increment)
     import gtsam  # noqa: F401 - paid once, at start, not at the first loop
 
     def watch() -> None:
@@ -312,14 +331,14 @@ class LoopWorker:
         self._changed = threading.Condition()
         self._pool: ProcessPoolExecutor | None = None
         if config.mode is LoopMode.PROCESS:
-            self._pool = self._start_pool()
+            self._pool = self._start_pool(config.nice_increment)
         self._thread = threading.Thread(target=self._run, name="loop-worker", daemon=True)
         self._thread.start()
 
     @staticmethod
-    def _start_pool() -> ProcessPoolExecutor:
+    def _start_pool(nice_increment: int) -> ProcessPoolExecutor:
         pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_start_optimiser_process, initargs=(os.getpid(),))
+                                   initializer=_start_optimiser_process, initargs=(os.getpid(), nice_increment))
         pool.submit(_ready)  # start the child now, not at the first loop
         return pool
 
@@ -405,6 +424,7 @@ class LoopWorker:
     # -- the worker thread ----------------------------------------------------------------
 
     def _run(self) -> None:
+        _lower_priority(self.config.nice_increment, threading.get_native_id())
         while True:
             with self._due_lock:
                 due = self._due
@@ -452,7 +472,7 @@ class LoopWorker:
             return self._pool.submit(solve_graph_problem, problem).result()
         except BrokenProcessPool:
             log.error("server: the optimiser process died; starting a new one")
-            self._pool = self._start_pool()
+            self._pool = self._start_pool(self.config.nice_increment)
             return self._pool.submit(solve_graph_problem, problem).result()
 
 
