@@ -49,6 +49,7 @@ from dslam.comm import (
     encode,
 )
 from dslam.comm.fuzz import generate_inputs, run_fuzz
+from dslam.server.loops import LoopWorkerConfig
 from dslam.comm.keys import CHANNEL_OF_TYPE
 from dslam.comm.messages import decode_header
 from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
@@ -113,7 +114,8 @@ def true_estimator(truth):
 
 def make_node(out: Path, port: int, truth) -> ServerNode:
     config = ServerNodeConfig(transport=TransportConfig.listening(port), out_dir=out, expect_robots=None,
-                              server=ServerConfig(anchor="alpha"), request_timeout_s=2.0)
+                              server=ServerConfig(anchor="alpha"), request_timeout_s=2.0,
+                              loops=LoopWorkerConfig(mode="inline"))  # exact map comparison: loops in line
     return ServerNode(config, true_estimator(truth))
 
 
