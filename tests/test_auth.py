@@ -17,18 +17,14 @@ from dslam.comm.auth import (
     transport_settings,
 )
 from dslam.comm.transport import Transport, TransportConfig, TransportError, free_tcp_port
+from polling import wait_until as poll_until
 
 WAIT_S = 10.0
 SETTLE_S = 1.0  # long enough for a put to cross loopback on a loaded machine
 
 
 def wait_until(condition, timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
+    return poll_until(condition, timeout_s)
 
 
 @pytest.fixture

@@ -20,6 +20,7 @@ from dslam.cli import main
 from dslam.comm import KEYS, Channel, Odometry
 from dslam.comm.auth import generate_credentials, generate_tls_certificates, load_credentials, transport_settings
 from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
+from polling import wait_until as poll_until
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="the openssl command makes the certificates")
 
@@ -30,12 +31,7 @@ ROOT_CA = "transport/link/tls/root_ca_certificate"
 
 
 def wait_until(condition, timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
+    return poll_until(condition, timeout_s)
 
 
 def odometry(robot: str, seq: int) -> Odometry:

@@ -26,17 +26,13 @@ from dslam.comm.messages import (
 )
 from dslam.comm.transport import Transport, TransportConfig, TransportError, free_tcp_port
 from dslam.geometry import se3, se3_from_vec6
+from polling import wait_until as poll_until
 
 WAIT_S = 10.0  # generous: the machine runs training jobs beside the tests
 
 
 def wait_until(condition, timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
+    return poll_until(condition, timeout_s, poll_s=0.005)
 
 
 @pytest.fixture

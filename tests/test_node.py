@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,17 +17,13 @@ from dslam.server.merge import ServerConfig
 from dslam.server.node import ServerNode, ServerNodeConfig
 from dslam.server.store import ServerStore
 from test_node_support import CODE_PERIOD, SCENE_FRAMES, node_assets  # noqa: F401 - fixture
+from polling import wait_until as poll_until
 
 WAIT_S = 20.0
 
 
 def wait_until(condition, timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
+    return poll_until(condition, timeout_s)
 
 
 def identity_estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
