@@ -22,14 +22,18 @@ WIDTH, HEIGHT = TINY_WIDTH, TINY_HEIGHT
 MODEL = TINY_PLACE_CONFIG
 
 
-@pytest.fixture(scope="module")
-def folders(tmp_path_factory):
-    # two robots of 50 frames sharing half of their drive (fewer frames make a corridor shorter than a block)
-    routes = grid_routes(2, 50, overlap=0.5, seed=3)
-    world = build_world(routes, seed=1003)
-    root = tmp_path_factory.mktemp("place")
+def render_two_robots(root, route_seed: int, world_seed: int):
+    """Two robots of 50 frames sharing half of their drive (fewer frames make a corridor shorter than
+    a block), each in its own folder under ``root``."""
+    routes = grid_routes(2, 50, overlap=0.5, seed=route_seed)
+    world = build_world(routes, seed=world_seed)
     return tuple(render_sequence(world, route, root / f"robot{k}", kitti_camera(WIDTH, HEIGHT))
                  for k, route in enumerate(routes))
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    return render_two_robots(tmp_path_factory.mktemp("place"), route_seed=3, world_seed=1003)
 
 
 def tiny_config(folders, **overrides) -> PlaceTrainConfig:
@@ -193,12 +197,8 @@ def test_test_route_folders_are_refused(folders, tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def validation_folders(tmp_path_factory):
-    # a world of its own (seed 1004), two robots sharing half their drive: cross-robot revisits
-    routes = grid_routes(2, 50, overlap=0.5, seed=4)
-    world = build_world(routes, seed=1004)
-    root = tmp_path_factory.mktemp("place_validation")
-    return tuple(render_sequence(world, route, root / f"robot{k}", kitti_camera(WIDTH, HEIGHT))
-                 for k, route in enumerate(routes))
+    # a world of its own (seed 1004): cross-robot revisits
+    return render_two_robots(tmp_path_factory.mktemp("place_validation"), route_seed=4, world_seed=1004)
 
 
 @pytest.fixture(scope="module")
