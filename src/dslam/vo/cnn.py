@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from dslam.data.kitti import KittiSequence
-from dslam.geometry import se3_inverse
+from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
 from dslam.models import PoseNet, PoseNetConfig, pose_vec_to_matrix
 from dslam.models.files import read_model_file
 from dslam.train.dataset import image_to_tensor
@@ -138,8 +138,6 @@ def fuse_both_orders(forward_vec: np.ndarray, backward_vec: np.ndarray) -> np.nd
     as 6-vectors (translation, axis-angle), exact enough for the small motions between frames. A
     bias the net adds in both orders (the same drift whichever frame comes first) cancels.
     """
-    from dslam.geometry import se3_from_vec6, vec6_from_se3
-
     inverted = vec6_from_se3(se3_inverse(se3_from_vec6(np.asarray(backward_vec, dtype=float))))
     return se3_from_vec6(0.5 * (np.asarray(forward_vec, dtype=float) + inverted))
 
@@ -219,8 +217,6 @@ def run_runner_vo(
     ``cam_t_from_cam_{t+1}`` (a :class:`dslam.runtime.models.PoseRunner`, int8 or fp32), one pair
     at a time as on the robot. ``sequence`` must deliver images at the runner's input size.
     ``both_orders``: as in :func:`run_cnn_vo` (two runner calls a pair, both timed)."""
-    from dslam.geometry import se3_from_vec6
-
     width, height = runner.input_size
     if sequence.size != (width, height):
         raise ValueError(f"{sequence.path}: opened at size {sequence.size}, {runner.source} takes {width}x{height}")
