@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -79,6 +80,25 @@ def test_stage_configs_chain_the_stages(tmp_path):
     assert second.pose_size == third.pose_size == (608, 160)
     assert len(first.data) == len(recipe.train) and first.validation == (str(tmp_path / "data" / recipe.validation[0].name),)
     assert recipe.stage_config(2, "d", "r", steps=7).steps == 7
+
+
+def test_parts_after_stage_three_continue_it_on_their_extra_data(tmp_path):
+    recipe = get_recipe("sim-s3")
+    third, fourth = (recipe.stage_config(s, tmp_path / "data", tmp_path / "run") for s in (3, 4))
+    assert third == get_recipe("sim-s2").stage_config(3, tmp_path / "data", tmp_path / "run")  # sim-s2's stage 3
+    assert fourth.stage == 3 and fourth.init_from == str(tmp_path / "run" / "stage3" / "final.pt")
+    assert fourth.features_from == str(tmp_path / "run" / "stage1" / "final.pt")
+    extra = recipe.stages[3].extra_train
+    assert fourth.data == third.data + tuple(str(tmp_path / "data" / s.name) for s in extra) and extra
+    assert fourth.learning_rate_final == 1e-5 and fourth.validation_frames == 300
+    assert [s.name for s in recipe.sequences] == [s.name for s in recipe.train + extra + recipe.validation]
+    sim_s2 = get_recipe("sim-s2")
+    with pytest.raises(ValueError, match="1, 2, 3 in order"):
+        Recipe(name="bad", description="", train=sim_s2.train, validation=(),
+               stages=(*sim_s2.stages[:2], sim_s2.stages[1]))
+    with pytest.raises(ValueError, match="used twice"):
+        Recipe(name="bad", description="", train=sim_s2.train, validation=(),
+               stages=(*sim_s2.stages, replace(sim_s2.stages[2], extra_train=sim_s2.train[:1])))
 
 
 @pytest.mark.slow

@@ -117,6 +117,22 @@ def test_stages_one_then_three_with_a_frozen_encoder_and_validation(data, tmp_pa
     assert logged["step"] == 2 and logged["ate_m"] == pytest.approx(report["ate_m"])
 
 
+def test_the_learning_rate_decays_on_a_half_cosine_and_is_applied(data, tmp_path):
+    constant = small_config(data)
+    assert constant.learning_rate_at(0) == constant.learning_rate_at(10**6) == constant.learning_rate
+    config = small_config(data, steps=4, learning_rate=1e-3, learning_rate_final=1e-4, checkpoint_every=2)
+    rates = [config.learning_rate_at(step) for step in range(5)]
+    assert rates[0] == pytest.approx(1e-3) and rates[2] == pytest.approx(5.5e-4) and rates[4] == pytest.approx(1e-4)
+    assert all(a > b for a, b in zip(rates, rates[1:]))
+    assert config.learning_rate_at(99) == pytest.approx(1e-4)
+    train(config, tmp_path / "run", progress=False)
+    assert [row["learning_rate"] for row in read_log(tmp_path / "run")] == pytest.approx(rates[:4])
+    state = torch.load(tmp_path / "run" / "final.pt", weights_only=False)
+    assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(rates[3])
+    with pytest.raises(ValueError, match="learning_rate_final"):
+        small_config(data, learning_rate_final=2 * constant.learning_rate)
+
+
 def test_bad_configs_are_refused(data):
     with pytest.raises(ValueError, match="features_from"):
         small_config(data, stage=3)

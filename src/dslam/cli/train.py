@@ -63,8 +63,9 @@ def register(subparsers) -> None:
     vo.add_argument("--run-dir", required=True, type=Path, help="run folder (a recipe puts stage1/, stage2/, stage3/ in it)")
     vo.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in the run folder")
     vo.add_argument("--steps", type=int, help="training steps (a recipe: of every stage; default: the recipe's, or 1000)")
-    vo.add_argument("--stage", type=int, choices=(1, 2, 3), action="append",
-                    help="stage to train (with --data: required; with --recipe: repeat to run only some stages)")
+    vo.add_argument("--stage", type=int, action="append",
+                    help="stage to train (with --data: 1, 2 or 3, required; with --recipe: its run folder's number, "
+                         "repeat to run only some stages)")
     vo.add_argument("--no-progress", action="store_true", help="no progress bar")
     vo.add_argument("--threads", type=int, default=2,
                     help="torch threads (default 2; use 1 when other jobs share the cores, see docs/training.md)")
@@ -81,6 +82,8 @@ def register(subparsers) -> None:
                      help="pose net input; its FC layer is sized from it (default 608x160, the published input)")
     one.add_argument("--batch", type=int, default=4, help="batch size (default 4)")
     one.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    one.add_argument("--lr-final", type=float, metavar="LR",
+                     help="decay the learning rate on a half cosine from --lr to this at the last step (default: constant)")
     one.add_argument("--lambda-ir", type=float, default=1.0, help="weight of image reconstruction (default 1)")
     one.add_argument("--lambda-fr", type=float, default=0.1, help="weight of feature reconstruction, stage 3 (default 0.1)")
     one.add_argument("--lambda-ds", type=float, default=10.0, help="weight of depth smoothness (default 10)")
@@ -193,8 +196,8 @@ def run_train_vo(args: argparse.Namespace) -> int:
 
     if args.data_root is not None:
         raise ValueError("--data-root goes with --recipe; with --data, name the folders")
-    if not args.stage or len(args.stage) != 1:
-        raise ValueError("with --data, give exactly one --stage (1, 2 or 3)")
+    if not args.stage or len(args.stage) != 1 or args.stage[0] not in (1, 2, 3):
+        raise ValueError(f"with --data, give exactly one --stage, 1, 2 or 3 (got {args.stage})")
     config = TrainConfig(
         stage=args.stage[0],
         data=tuple(str(p) for p in args.data),
@@ -203,6 +206,7 @@ def run_train_vo(args: argparse.Namespace) -> int:
         pose_size=args.pose_size,
         batch_size=args.batch,
         learning_rate=args.lr,
+        learning_rate_final=args.lr_final,
         steps=1000 if args.steps is None else args.steps,
         weights=LossWeights(args.lambda_ir, args.lambda_fr, args.lambda_ds),
         num_scales=args.num_scales,
@@ -283,7 +287,12 @@ def run_list_recipes(args: argparse.Namespace) -> int:
     from dslam.train.recipes import RECIPES
 
     for name, recipe in RECIPES.items():
-        frames = ", ".join(f"stage {s.stage}: {s.steps} steps" for s in recipe.stages)
-        print(f"{name}: {len(recipe.train)} training + {len(recipe.validation)} validation sequences; {frames}")
+        frames = ", ".join(
+            f"stage{index} (stage {s.stage}{', +' + str(len(s.extra_train)) + ' sequences' if s.extra_train else ''}): "
+            f"{s.steps} steps"
+            for index, s in enumerate(recipe.stages, start=1)
+        )
+        extra = sum(len(s.extra_train) for s in recipe.stages)
+        print(f"{name}: {len(recipe.train) + extra} training + {len(recipe.validation)} validation sequences; {frames}")
         print(f"  {recipe.description}")
     return 0

@@ -122,7 +122,12 @@ class SimSequence:
 
 @dataclass(frozen=True)
 class StageRecipe:
-    """The parts of a :class:`TrainConfig` a recipe fixes for one stage (see its fields)."""
+    """The parts of a :class:`TrainConfig` a recipe fixes for one stage (see its fields).
+
+    ``stage`` is the kind of training (1, 2 or 3, :class:`~dslam.train.trainer.Stage`); a
+    recipe's parts after its third are further stage-3 runs that continue from the one before.
+    ``extra_train``: sequences this stage trains on in addition to the recipe's ``train``.
+    """
 
     stage: int
     steps: int
@@ -138,6 +143,9 @@ class StageRecipe:
     validate_every: int = 1000
     pose_rotation_scale: float = 1.0
     reverse_pairs: float = 0.0
+    learning_rate_final: float | None = None
+    validation_frames: int = 200
+    extra_train: tuple[SimSequence, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -145,7 +153,8 @@ class Recipe:
     """A named way to train the shipped model.
 
     ``train``: sequences the losses see. ``validation``: held-out sequences (other routes and
-    worlds) for the periodic validation. ``stages``: stage 1, 2, 3 in order. ``size``:
+    worlds) for the periodic validation. ``stages``: stage 1, 2, 3 in order, then optionally
+    further stage-3 parts (run folders ``stage4``, ``stage5``, ...). ``size``:
     ``(width, height)`` of the rendering. ``seed``: training seed of every stage.
     """
 
@@ -158,12 +167,20 @@ class Recipe:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        names = [s.name for s in self.train + self.validation]
+        names = [s.name for s in self.sequences]
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ValueError(f"recipe {self.name}: sequence names used twice: {duplicates}")
-        if [s.stage for s in self.stages] != list(range(1, len(self.stages) + 1)):
-            raise ValueError(f"recipe {self.name}: stages must be 1, 2, ... in order")
+        kinds = [s.stage for s in self.stages]
+        expected = list(range(1, min(len(kinds), 3) + 1)) + [3] * max(len(kinds) - 3, 0)
+        if kinds != expected:
+            raise ValueError(f"recipe {self.name}: stages must be 1, 2, 3 in order, then only stage-3 parts; got {kinds}")
+
+    @property
+    def sequences(self) -> tuple[SimSequence, ...]:
+        """Every sequence to render: ``train``, each stage's ``extra_train``, then ``validation``."""
+        extra = tuple(s for part in self.stages for s in part.extra_train)
+        return self.train + extra + self.validation
 
     def stage_config(
         self,
@@ -175,8 +192,8 @@ class Recipe:
     ) -> TrainConfig:
         """The :class:`TrainConfig` of ``stage`` with data in ``data_root`` and runs in ``run_root/stageN``.
 
-        Stage 2 starts from stage 1's ``final.pt``; stage 3 from stage 2's, with stage 1's depth
-        encoder frozen as the feature extractor. ``steps`` overrides the recipe's step count;
+        Each stage starts from the previous one's ``final.pt``; stage 3 and the parts after it use
+        stage 1's depth encoder, frozen, as the feature extractor. ``steps`` overrides the recipe's step count;
         ``num_threads`` is the machine's choice, not the recipe's (see docs/training.md).
         """
         if not 1 <= stage <= len(self.stages):
@@ -185,12 +202,13 @@ class Recipe:
         data_root, run_root = Path(data_root), Path(run_root)
         return TrainConfig(
             stage=part.stage,
-            data=tuple(str(data_root / s.name) for s in self.train),
+            data=tuple(str(data_root / s.name) for s in self.train + part.extra_train),
             validation=tuple(str(data_root / s.name) for s in self.validation),
             depth_size=part.depth_size,
             pose_size=part.pose_size,
             batch_size=part.batch_size,
             learning_rate=part.learning_rate,
+            learning_rate_final=part.learning_rate_final,
             steps=part.steps if steps is None else steps,
             weights=part.weights,
             num_scales=part.num_scales,
@@ -199,9 +217,10 @@ class Recipe:
             seed=self.seed,
             num_threads=num_threads,
             init_from=str(run_root / f"stage{stage - 1}" / "final.pt") if stage > 1 else None,
-            features_from=str(run_root / "stage1" / "final.pt") if stage == 3 else None,
+            features_from=str(run_root / "stage1" / "final.pt") if part.stage == 3 else None,
             checkpoint_every=part.checkpoint_every,
             validate_every=part.validate_every,
+            validation_frames=part.validation_frames,
             pose_rotation_scale=part.pose_rotation_scale,
             reverse_pairs=part.reverse_pairs,
         )
@@ -234,6 +253,13 @@ SIM_S1_STAGES = (
     StageRecipe(stage=1, steps=1200, depth_size=(416, 128), checkpoint_every=200, validate_every=600),
     StageRecipe(stage=2, steps=2000, depth_size=(416, 128), strides=(1, 2, 4, 8),
                 checkpoint_every=200, validate_every=500),
+)
+
+#: sim-s2's three stages: sim-s1's first two and a 7,000-step stage 3.
+SIM_S2_STAGES = (
+    *SIM_S1_STAGES,
+    StageRecipe(stage=3, steps=7000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
+                checkpoint_every=250, validate_every=1000, pose_rotation_scale=0.01, reverse_pairs=0.5),
 )
 
 RECIPES: dict[str, Recipe] = {
@@ -291,11 +317,22 @@ RECIPES: dict[str, Recipe] = {
         ),
         train=SIM_S1_TRAIN,
         validation=_grid(1201, 1, 300, 1201),
+        stages=SIM_S2_STAGES,
+    ),
+    "sim-s3": Recipe(
+        name="sim-s3",
+        description=(
+            "sim-s2 and a fourth part: stage 3 continued for 4,000 steps with the learning rate decayed on a half "
+            "cosine from 1e-4 to 1e-5, on sim-s1's data plus a second three-robot street grid (1,800 frames of "
+            "90-degree turns, where the pose net's rotations were worst); validation over all 300 frames of its grid."
+        ),
+        train=SIM_S1_TRAIN,
+        validation=_grid(1201, 1, 300, 1201),
         stages=(
-            SIM_S1_STAGES[0],
-            SIM_S1_STAGES[1],
-            StageRecipe(stage=3, steps=7000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
-                        checkpoint_every=250, validate_every=1000, pose_rotation_scale=0.01, reverse_pairs=0.5),
+            *SIM_S2_STAGES,
+            StageRecipe(stage=3, steps=4000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
+                        learning_rate_final=1e-5, checkpoint_every=250, validate_every=1000, validation_frames=300,
+                        pose_rotation_scale=0.01, reverse_pairs=0.5, extra_train=_grid(1102, 3, 600, 1102)),
         ),
     ),
     "smoke": Recipe(
@@ -349,11 +386,11 @@ def _is_rendered(folder: Path) -> bool:
 def render_training_data(
     recipe: Recipe, out_dir: str | Path, poses_dir: str | Path | None = None, progress: bool = False
 ) -> list[Path]:
-    """Render every sequence of ``recipe`` (training and validation) into ``out_dir/NAME``.
+    """Render every sequence of ``recipe`` (:attr:`Recipe.sequences`) into ``out_dir/NAME``.
 
     Sequences already rendered (their ``sim.json`` exists) are skipped. ``poses_dir`` holds the
     KITTI poses files ``NN.txt`` (default ``shared_data_dir()/kitti_odometry_poses``). Depth
-    maps are written (for the depth validation). Returns the folders, training then validation.
+    maps are written (for the depth validation). Returns the folders in that order.
     """
     from dslam.sim import build_world, kitti_camera, render_sequence
 
@@ -370,7 +407,7 @@ def render_training_data(
         poses_dir = shared / "kitti_odometry_poses"
     poses_dir = Path(poses_dir)
     folders = []
-    for sequence in recipe.train + recipe.validation:
+    for sequence in recipe.sequences:
         check_training_route(sequence.route, sequence.world_seed)
         folder = out_dir / sequence.name
         folders.append(folder)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import random
 import sys
 import time
@@ -103,6 +104,8 @@ class TrainConfig:
         depth_size: ``(width, height)`` of the depth net's input and of every loss; multiples of 32.
         pose_size: ``(width, height)`` of the pose net's input (its FC layer is sized from it).
         batch_size, learning_rate, steps: Adam on all trainable weights for ``steps`` steps.
+        learning_rate_final: ``None`` keeps ``learning_rate`` throughout; a value decays it on a
+            half cosine from ``learning_rate`` at step 0 to this at ``steps`` (:meth:`learning_rate_at`).
         weights: the lambdas of eq. 1.
         num_scales: inverse-depth scales in the losses (1 to 4, finest first).
         scale_mode: ``"native"`` or ``"full_resolution"`` (:class:`ScaleMode`).
@@ -134,6 +137,7 @@ class TrainConfig:
     pose_size: tuple[int, int] = (608, 160)
     batch_size: int = 4
     learning_rate: float = 1e-4
+    learning_rate_final: float | None = None
     steps: int = 1000
     weights: LossWeights = LossWeights()
     num_scales: int = 4
@@ -172,6 +176,11 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig: {name} must be >= 1, got {getattr(self, name)}")
         if self.learning_rate <= 0:
             raise ValueError(f"TrainConfig: learning_rate must be positive, got {self.learning_rate}")
+        if self.learning_rate_final is not None and not 0 < self.learning_rate_final <= self.learning_rate:
+            raise ValueError(
+                f"TrainConfig: learning_rate_final must be in (0, learning_rate={self.learning_rate}], "
+                f"got {self.learning_rate_final}"
+            )
         if not 1 <= self.num_scales <= 4:
             raise ValueError(f"TrainConfig: num_scales must be 1..4, got {self.num_scales}")
         ScaleMode(self.scale_mode)
@@ -200,6 +209,19 @@ class TrainConfig:
         if values.get("jitter") is not None:
             values["jitter"] = ColourJitter(**values["jitter"])
         return cls(**values)
+
+    def learning_rate_at(self, step: int) -> float:
+        """Adam's learning rate for the update that makes step ``step + 1`` (0-based ``step``).
+
+        Constant without ``learning_rate_final``; otherwise ``final + (lr - final) * (1 + cos(pi * s / steps)) / 2``
+        with ``s = min(step, steps)``. A function of the step alone, so a resumed run follows the same
+        schedule (raising ``steps`` on resume stretches what is left of it).
+        """
+        if self.learning_rate_final is None:
+            return self.learning_rate
+        progress = min(max(step, 0), self.steps) / self.steps
+        span = self.learning_rate - self.learning_rate_final
+        return self.learning_rate_final + span * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     @property
     def stage_kind(self) -> Stage:
@@ -372,8 +394,9 @@ class Trainer:
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One Adam step on a collated batch of :class:`StereoTemporalDataset` samples.
 
-        Returns every loss term (floats), plus ``pose_translation_m``: the mean length of the
-        predicted ``cam_t_from_cam_{t+k}`` translation (stages 2 and 3), a scale diagnostic.
+        Returns every loss term (floats), the ``learning_rate`` of the step, and
+        ``pose_translation_m``: the mean length of the predicted ``cam_t_from_cam_{t+k}``
+        translation (stages 2 and 3), a scale diagnostic.
         """
         config = self.config
         for net in (self.depth_net, self.pose_net):
@@ -421,8 +444,12 @@ class Trainer:
         )
         self.optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
+        learning_rate = config.learning_rate_at(self.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate
         self.optimizer.step()
         self.step += 1
+        diagnostics["learning_rate"] = learning_rate
         return {key: float(value.detach()) for key, value in terms.items()} | diagnostics
 
 
@@ -662,6 +689,7 @@ _SHORT_NAMES = {
     "smoothness": "ds",
     "total": "L",
     "pose_translation_m": "t_m",
+    "learning_rate": "lr",
 }
 
 
