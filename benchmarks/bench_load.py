@@ -1,6 +1,7 @@
 """Load on the map server: K robots at F frames per second for a while (a benchmark, not a test).
 
-Usage: ``python benchmarks/bench_load.py [--robots 8] [--fps 20] [--seconds 300] [--loops process] [--json]``
+Usage: ``python benchmarks/bench_load.py [--robots 8] [--fps 20] [--seconds 300] [--loops process]
+[--no-heap-tuning] [--json]``
 (``--duration-s`` is another name for ``--seconds``).
 
 The server is the real ``dslam server`` process (random-weight pose net, SQLite store, the
@@ -20,7 +21,10 @@ Measured:
   agent waits for before dropping a message from its outbox: transport, queue, handler, the
   SQLite commit, the ack's way back), p50 / p95 / p99 / max, in ms;
 * the server's resident memory (``VmRSS`` of the process, sampled every second): the first and
-  last ten seconds and the slope of a line fitted to the second half (MiB per minute);
+  last ten seconds and the slope of a line fitted to the second half (MiB per minute); the same
+  for the server with its child processes (the optimiser process), and the server's own malloc
+  figures at the end (``server_heap``: allocator settings, trims, glibc's in-use and free bytes);
+  ``--no-heap-tuning`` runs the server with glibc's allocator as it is, for the comparison;
 * the server's inbox: its largest size and what was dropped (``summary.json``), the robots'
   unacknowledged messages over time; the server's own ingestion figures (``summary["ingest"]``:
   arrival to acknowledgement per message, inbox and loop-queue depths) and its loop worker's;
@@ -142,6 +146,21 @@ def rss_mib(pid: int) -> float | None:
     return None
 
 
+def descendants(pid: int) -> list[int]:
+    """``pid``'s child processes and theirs (``/proc/PID/task/*/children``), e.g. the optimiser process."""
+    found, todo = [], [pid]
+    while todo:
+        parent = todo.pop()
+        for task in Path(f"/proc/{parent}/task").glob("*"):
+            try:
+                children = [int(c) for c in (task / "children").read_text().split()]
+            except (FileNotFoundError, ProcessLookupError, ValueError):
+                continue
+            found.extend(children)
+            todo.extend(children)
+    return found
+
+
 def make_pose_model(path: Path) -> None:
     import torch
 
@@ -155,7 +174,8 @@ def percentile(values: list[float], q: float) -> float | None:
     return None if not values else float(np.percentile(values, q))
 
 
-def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared", loops: str = "process") -> dict:
+def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared", loops: str = "process",
+        heap_tuning: bool = True) -> dict:
     rng = np.random.default_rng(seed)
     frames = int(round(fps * seconds))
     base = polyline_route(SQUARE, step_m=0.5)[:-1]
@@ -168,7 +188,7 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
         server = subprocess.Popen(
             [sys.executable, "-m", "dslam", "server", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp / "server"),
              "--expect-robots", str(robots), "--pose-model", str(tmp / "pose.pt"), "--timeout", str(seconds + 600),
-             "--loops", loops],
+             "--loops", loops, *([] if heap_tuning else ["--no-heap-tuning"])],
             stdout=open(tmp / "server.log", "w"), stderr=subprocess.STDOUT, env=env)
         image = smooth_image(rng)
         fleet = []
@@ -186,6 +206,7 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
             if not robot.transport.wait_for_subscribers(KEYS.odom(robot.robot), 60.0):
                 raise RuntimeError(f"the server did not come up (see {tmp / 'server.log'})")
         rss: list[tuple[float, float]] = []
+        tree: list[tuple[float, float]] = []  # the server and its children (the optimiser process)
         start_s = time.perf_counter() + 1.0
         threads = [threading.Thread(target=robot.run, args=(start_s,), daemon=True) for robot in fleet]
         for thread in threads:
@@ -193,7 +214,9 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
         while any(thread.is_alive() for thread in threads) or not all(r.released.is_set() for r in fleet):
             value = rss_mib(server.pid)
             if value is not None:
-                rss.append((time.perf_counter() - start_s, value))
+                now = time.perf_counter() - start_s
+                rss.append((now, value))
+                tree.append((now, value + sum(rss_mib(child) or 0.0 for child in descendants(server.pid))))
             if server.poll() is not None or time.perf_counter() - start_s > seconds + 600:
                 break
             time.sleep(1.0)
@@ -204,6 +227,7 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
     latency = [v for robot in fleet for v in robot.latency_ms]
     times = np.array([t for t, _ in rss])
     values = np.array([v for _, v in rss])
+    tree_values = np.array([v for _, v in tree])
     second_half = times >= times[-1] / 2 if len(times) else np.zeros(0, bool)
     slope = float(np.polyfit(times[second_half], values[second_half], 1)[0] * 60) if second_half.sum() > 2 else None
     messages = sum(robot.frames + len(robot.codes) for robot in fleet)
@@ -217,6 +241,11 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
                            "last_10s": float(values[times >= times[-1] - 10].mean()) if len(times) else None,
                            "max": float(values.max()) if len(values) else None, "slope_mib_per_min_second_half": slope,
                            "samples": [(round(t, 1), round(v, 1)) for t, v in rss[:: max(1, len(rss) // 30)]]},
+        "server_tree_rss_mib": {"first_10s": float(tree_values[times <= 10].mean()) if (times <= 10).any() else None,
+                                "last_10s": float(tree_values[times >= times[-1] - 10].mean()) if len(times) else None,
+                                "max": float(tree_values.max()) if len(tree_values) else None},
+        "server_heap": summary.get("heap"),
+        "heap_tuning": heap_tuning,
         "server_inbox": {"max": summary["max_inbox"], "dropped": summary["inbox_dropped"]},
         "server_ingest": summary["ingest"],
         "server_loop_worker": summary["loop_worker"],
@@ -241,9 +270,12 @@ def main() -> int:
                              "distinct: each in its own place, no loop (the message path alone)")
     parser.add_argument("--loops", choices=("process", "thread", "inline"), default="process",
                         help="the server's --loops: where verification and optimisation run (default process)")
+    parser.add_argument("--no-heap-tuning", action="store_true",
+                        help="start the server with --no-heap-tuning (glibc's allocator as it is), for the comparison")
     parser.add_argument("--json", action="store_true", help="print compact JSON")
     args = parser.parse_args()
-    result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places, args.loops)
+    result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places, args.loops,
+                 heap_tuning=not args.no_heap_tuning)
     print(json.dumps(result, indent=None if args.json else 1, default=str))
     return 0
 

@@ -105,6 +105,8 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
     ingest = result["ingest"]
     assert ingest["latency_ms"]["count"] == 9 and 0 < ingest["latency_ms"]["p50"] <= ingest["latency_ms"]["max"]
     assert ingest["inbox_depth"]["max"] >= 1 and result["loop_worker"]["mode"] == "process"
+    heap = result["heap"]  # the allocator tuning is on by default (glibc: this machine)
+    assert heap["tuning"] == ["mmap_threshold=262144", "arena_max=2"] and heap["malloc"]["in_use_mib"] > 0
     assert max(robot.acks) == finished and robot.acks == sorted(robot.acks)
     out = tmp_path / "server"
     for name in ("robot_r0_odometry.txt", "summary.json", "loops.json", "traffic.json", "common_from_origin.json"):

@@ -46,6 +46,9 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--fresh", action="store_true",
                         help="start a new map even if the output folder holds a stored one (default: resume from it)")
     parser.add_argument("--no-store", action="store_true", help="keep the state in memory only (no server.sqlite, no resume)")
+    parser.add_argument("--no-heap-tuning", action="store_true",
+                        help="leave glibc's allocator as it is (default: fixed mmap threshold, 2 arenas, malloc_trim "
+                             "every 10 s, which keep the resident memory near what the server holds; docs/reliability.md)")
     parser.add_argument("--loops", choices=("process", "thread", "inline"), default="process",
                         help="where loop verification and pose-graph optimisation run: process (default: a worker thread, "
                              "the optimisation in a child process, so ingestion never waits), thread (a worker thread only; "
@@ -147,6 +150,7 @@ def _auth_settings(path: Path | None, role: str, robot: str | None = None,
 
 def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.comm import ImageFormat
+    from dslam.server.heap import HeapConfig
     from dslam.server.loops import LoopWorkerConfig
     from dslam.server.merge import ServerConfig
     from dslam.server.node import STORE_FILE, ServerNode, ServerNodeConfig, pose_cnn_estimator
@@ -159,7 +163,8 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
     config = ServerNodeConfig(transport=transport, out_dir=out, expect_robots=args.expect_robots,
                               server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
-                              image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops))
+                              image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops),
+                              heap=HeapConfig(enabled=not args.no_heap_tuning))
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 

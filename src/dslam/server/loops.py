@@ -74,6 +74,7 @@ from typing import Protocol
 import numpy as np
 
 from dslam.server.graph import PoseGraphResult
+from dslam.server.heap import HeapConfig, trim_heap, tune_heap
 from dslam.server.merge import GraphProblem, MapServer, MapUpdate
 
 __all__ = [
@@ -131,6 +132,14 @@ def solve_graph_problem(problem: GraphProblem) -> PoseGraphResult:
     return problem.solve()
 
 
+def _solve_and_trim(problem: GraphProblem, trim: bool) -> PoseGraphResult:
+    """In the optimiser process: solve, then hand the solver's freed memory back (``trim``)."""
+    result = problem.solve()
+    if trim:
+        trim_heap()
+    return result
+
+
 #: How often the optimiser process checks that the server is still alive (seconds).
 PARENT_CHECK_S = 1.0
 
@@ -147,14 +156,17 @@ def _lower_priority(increment: int, thread_id: int = 0) -> None:
         log.debug("server: could not lower the loop worker's priority: %s", err)
 
 
-def _start_optimiser_process(parent_pid: int, nice_increment: int = 0) -> None:
-    """Initialiser of the optimiser process: import GTSAM once, and leave when the server dies.
+def _start_optimiser_process(parent_pid: int, nice_increment: int = 0, heap: HeapConfig | None = None) -> None:
+    """Initialiser of the optimiser process: tune its allocator as the server's (``heap``),
+    import GTSAM once, and leave when the server dies.
 
     A process pool's worker never notices a parent killed with SIGKILL (it holds both ends of
     its own call-queue pipe, so it waits for ever); a daemon thread polls ``os.getppid()`` and
     ends the process once the server is gone (measured: without it, the fault test's killed
     server left its optimiser behind)."""
     _lower_priority(nice_increment)
+    if heap is not None:
+        tune_heap(heap)
     import gtsam  # noqa: F401 - paid once, at start, not at the first loop
 
     def watch() -> None:
@@ -318,7 +330,7 @@ class LoopWorker:
     """
 
     def __init__(self, server: MapServer, lock: threading.RLock, fetch: ImageFetcher, publish: UpdatePublisher,
-                 config: LoopWorkerConfig = LoopWorkerConfig()) -> None:
+                 config: LoopWorkerConfig = LoopWorkerConfig(), heap: HeapConfig | None = None) -> None:
         if config.mode is LoopMode.INLINE:
             raise ValueError("LoopWorker: mode 'inline' needs no worker (use InlineLoops)")
         self.config = config
@@ -330,15 +342,17 @@ class LoopWorker:
         self._last_optimised_s = -math.inf  # the first optimisation need not wait
         self._changed = threading.Condition()
         self._pool: ProcessPoolExecutor | None = None
+        self._heap = heap
+        self._trim_child = heap is not None and heap.enabled and heap.trim_every_s > 0
         if config.mode is LoopMode.PROCESS:
-            self._pool = self._start_pool(config.nice_increment)
+            self._pool = self._start_pool()
         self._thread = threading.Thread(target=self._run, name="loop-worker", daemon=True)
         self._thread.start()
 
-    @staticmethod
-    def _start_pool(nice_increment: int) -> ProcessPoolExecutor:
+    def _start_pool(self) -> ProcessPoolExecutor:
         pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_start_optimiser_process, initargs=(os.getpid(), nice_increment))
+                                   initializer=_start_optimiser_process,
+                                   initargs=(os.getpid(), self.config.nice_increment, self._heap))
         pool.submit(_ready)  # start the child now, not at the first loop
         return pool
 
@@ -469,16 +483,17 @@ class LoopWorker:
         if self._pool is None:
             return problem.solve()
         try:
-            return self._pool.submit(solve_graph_problem, problem).result()
+            return self._pool.submit(_solve_and_trim, problem, self._trim_child).result()
         except BrokenProcessPool:
             log.error("server: the optimiser process died; starting a new one")
-            self._pool = self._start_pool(self.config.nice_increment)
-            return self._pool.submit(solve_graph_problem, problem).result()
+            self._pool = self._start_pool()
+            return self._pool.submit(_solve_and_trim, problem, self._trim_child).result()
 
 
 def make_loop_runner(server: MapServer, lock: threading.RLock, fetch: ImageFetcher, publish: UpdatePublisher,
-                     config: LoopWorkerConfig = LoopWorkerConfig()) -> InlineLoops | LoopWorker:
-    """:class:`InlineLoops` for ``LoopMode.INLINE``, else a started :class:`LoopWorker`."""
+                     config: LoopWorkerConfig = LoopWorkerConfig(), heap: HeapConfig | None = None) -> InlineLoops | LoopWorker:
+    """:class:`InlineLoops` for ``LoopMode.INLINE``, else a started :class:`LoopWorker`; ``heap``:
+    the allocator settings of the optimiser process (and a trim after each solve there)."""
     if config.mode is LoopMode.INLINE:
         return InlineLoops(server, lock, fetch, publish)
-    return LoopWorker(server, lock, fetch, publish, config)
+    return LoopWorker(server, lock, fetch, publish, config, heap)

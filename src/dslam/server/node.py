@@ -101,6 +101,7 @@ from dslam.comm import (
 )
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.server.graph import PoseGraphResult
+from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
 from dslam.server.loops import LoopWorkerConfig, make_loop_runner
 from dslam.server.merge import MapServer, ServerConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
@@ -130,7 +131,8 @@ class ServerNodeConfig:
     ``loops``: where loop verification and optimisation run (:class:`~dslam.server.loops.LoopWorkerConfig`,
     default a second thread plus an optimiser process). ``drain_timeout_s``: at the end of a
     run, how long to wait for the loop work still queued. ``latency_samples``: how many of the
-    latest ingestion latencies ``summary()["ingest"]`` keeps.
+    latest ingestion latencies ``summary()["ingest"]`` keeps. ``heap``: how the C allocator is
+    tuned and trimmed in this process and the optimiser process (:mod:`dslam.server.heap`).
     """
 
     transport: TransportConfig = field(default_factory=lambda: TransportConfig.listening(7447))
@@ -148,6 +150,7 @@ class ServerNodeConfig:
     resume_timeout_s: float = 10.0
     loops: LoopWorkerConfig = LoopWorkerConfig()
     drain_timeout_s: float = 600.0
+    heap: HeapConfig = HeapConfig()
     latency_samples: int = 200_000
 
     @property
@@ -227,6 +230,8 @@ class ServerNode:
     def __init__(self, config: ServerNodeConfig, estimate: Callable[[np.ndarray, np.ndarray], np.ndarray],
                  depth=None, camera=None) -> None:
         self.config = config
+        self.heap_tuning = tune_heap(config.heap)  # before the transport's and the loop worker's threads
+        self._trimmer = HeapTrimmer(config.heap.trim_every_s if config.heap.enabled else 0.0)
         self._lock = threading.RLock()  # around every call into self.map (the loop worker shares it)
         self.progress: dict[str, _RobotProgress] = {}
         self.store: ServerStore | None = None
@@ -246,6 +251,7 @@ class ServerNode:
             self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
         self._saved_loops: dict[int, tuple] = {record.number: self._loop_state(record) for record in self.map.loops}
         self._saved_version = self.map.version if self.restored is None else -1
+        self._saved_anchor = self.map.anchor
         self._refetch: set[tuple[str, int]] = self.map.wanted_images()  # asked again when the robot is heard
         self.image_requests = {"asked": 0, "answered": 0, "failed": 0}
         self.handler_errors: list[str] = []
@@ -263,7 +269,8 @@ class ServerNode:
         self.inbox_dropped = 0
         self.transport = Transport(config.transport)
         try:
-            self._loops = make_loop_runner(self.map, self._lock, self._fetch_image, self._publish_updates, config.loops)
+            self._loops = make_loop_runner(self.map, self._lock, self._fetch_image, self._publish_updates, config.loops,
+                                           heap=config.heap)
         except BaseException:
             self.transport.close()
             raise
@@ -311,6 +318,7 @@ class ServerNode:
                     log.warning("server: timeout after %.0f s, writing what it has", timeout_s)
                     break
                 self.step(wait_s=0.1)
+                self._trimmer.maybe_trim()
                 if self._all_done():
                     self._loops.drain(self.config.drain_timeout_s)
                     self._publish_updates(self._loops.optimise_now())
@@ -490,9 +498,11 @@ class ServerNode:
         with self._lock:
             changed = [replace(record) for record in self.map.loops
                        if self._saved_loops.get(record.number) != self._loop_state(record)]
-            version = self.map.version
-            map_changed = version != self._saved_version or bool(changed)
-            map_state = _MapSnapshot(self.map.anchor, version, self.map.map) if map_changed else None
+            version, anchor = self.map.version, self.map.anchor
+            # the poses change only with the version: a loop record that changed alone (a new
+            # candidate, a rejection) is saved above, without rewriting every robot's trajectory
+            map_changed = version != self._saved_version or anchor != self._saved_anchor
+            map_state = _MapSnapshot(anchor, version, self.map.map) if map_changed else None
         if changed:
             self.store.save_loops(changed)
             self._saved_loops.update({record.number: self._loop_state(record) for record in changed})
@@ -502,7 +512,7 @@ class ServerNode:
                 progress.dirty = False
         if map_state is not None:
             self.store.save_map(map_state)
-            self._saved_version = version
+            self._saved_version, self._saved_anchor = version, anchor
         self.store.commit()
 
     def _acknowledge(self, robot: str, progress: _RobotProgress) -> None:
@@ -561,7 +571,14 @@ class ServerNode:
             "store": None if self.store is None else {"path": str(self.config.store_path), "commits": self.store.commits},
             "restored": self.restored,
             "traffic": self.transport.traffic.totals(),
+            "heap": self.heap_summary(),
         }
+
+    def heap_summary(self) -> dict:
+        """The allocator settings applied, the trims done, and this process's malloc figures now."""
+        stats = heap_stats()
+        return {"tuning": list(self.heap_tuning.applied), "trimmer": self._trimmer.to_dict(),
+                "malloc": None if stats is None else stats.to_dict()}
 
     def write_outputs(self) -> dict:
         """Write ``robot_<id>_odometry.txt`` (as received), ``robot_<id>_merged.txt`` (common frame,
