@@ -266,7 +266,7 @@ RECIPES: dict[str, Recipe] = {
     "sim-v1": Recipe(
         name="sim-v1",
         description=(
-            "The shipped pose net. Training: the full KITTI routes 01-04 and 06-08 (13,107 frames), each in "
+            "The full recipe (not run on this machine: about 10 hours of it). Training: the full KITTI routes 01-04 and 06-08 (13,107 frames), each in "
             "its own world, 06 and 07 again in a second world, and two three-robot street grids (3,600 frames); "
             "validation: a street grid of its own seed and world. Depth and losses at 416x128 in stages 1-2 "
             "(cheap), 608x160 in stage 3; the pose net always at 608x160 (its published input)."
