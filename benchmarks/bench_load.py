@@ -175,7 +175,7 @@ def percentile(values: list[float], q: float) -> float | None:
 
 
 def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str = "shared", loops: str = "process",
-        heap_tuning: bool = True) -> dict:
+        heap_tuning: bool = True, mmap_threshold: int | None = None) -> dict:
     rng = np.random.default_rng(seed)
     frames = int(round(fps * seconds))
     base = polyline_route(SQUARE, step_m=0.5)[:-1]
@@ -188,7 +188,8 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
         server = subprocess.Popen(
             [sys.executable, "-m", "dslam", "server", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp / "server"),
              "--expect-robots", str(robots), "--pose-model", str(tmp / "pose.pt"), "--timeout", str(seconds + 600),
-             "--loops", loops, *([] if heap_tuning else ["--no-heap-tuning"])],
+             "--loops", loops, *([] if heap_tuning else ["--no-heap-tuning"]),
+             *([] if mmap_threshold is None else ["--heap-mmap-threshold", str(mmap_threshold)])],
             stdout=open(tmp / "server.log", "w"), stderr=subprocess.STDOUT, env=env)
         image = smooth_image(rng)
         fleet = []
@@ -245,7 +246,7 @@ def run(robots: int, fps: float, seconds: float, n: int, seed: int, places: str 
                                 "last_10s": float(tree_values[times >= times[-1] - 10].mean()) if len(times) else None,
                                 "max": float(tree_values.max()) if len(tree_values) else None},
         "server_heap": summary.get("heap"),
-        "heap_tuning": heap_tuning,
+        "heap_tuning": heap_tuning, "heap_mmap_threshold": mmap_threshold,
         "server_inbox": {"max": summary["max_inbox"], "dropped": summary["inbox_dropped"]},
         "server_ingest": summary["ingest"],
         "server_loop_worker": summary["loop_worker"],
@@ -272,10 +273,12 @@ def main() -> int:
                         help="the server's --loops: where verification and optimisation run (default process)")
     parser.add_argument("--no-heap-tuning", action="store_true",
                         help="start the server with --no-heap-tuning (glibc's allocator as it is), for the comparison")
+    parser.add_argument("--heap-mmap-threshold", type=int, metavar="BYTES",
+                        help="the server's --heap-mmap-threshold (default: the server's default)")
     parser.add_argument("--json", action="store_true", help="print compact JSON")
     args = parser.parse_args()
     result = run(args.robots, args.fps, args.seconds, args.n, args.seed, args.places, args.loops,
-                 heap_tuning=not args.no_heap_tuning)
+                 heap_tuning=not args.no_heap_tuning, mmap_threshold=args.heap_mmap_threshold)
     print(json.dumps(result, indent=None if args.json else 1, default=str))
     return 0
 

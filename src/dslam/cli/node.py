@@ -49,6 +49,9 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--no-heap-tuning", action="store_true",
                         help="leave glibc's allocator as it is (default: fixed mmap threshold, 2 arenas, malloc_trim "
                              "every 10 s, which keep the resident memory near what the server holds; docs/reliability.md)")
+    parser.add_argument("--heap-mmap-threshold", type=int, default=256 * 1024, metavar="BYTES",
+                        help="with the heap tuning: blocks from this size up are mapped on their own and returned "
+                             "when freed (default 262144, HeapConfig's)")
     parser.add_argument("--loops", choices=("process", "thread", "inline"), default="process",
                         help="where loop verification and pose-graph optimisation run: process (default: a worker thread, "
                              "the optimisation in a child process, so ingestion never waits), thread (a worker thread only; "
@@ -164,7 +167,7 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
                               server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
                               image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops),
-                              heap=HeapConfig(enabled=not args.no_heap_tuning))
+                              heap=HeapConfig(enabled=not args.no_heap_tuning, mmap_threshold=args.heap_mmap_threshold))
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 
