@@ -25,6 +25,13 @@ def test_bad_settings_are_refused():
         HeapTrimmer(-1.0)
 
 
+def test_the_server_cli_default_is_heap_configs():
+    from dslam.cli import build_parser
+
+    args = build_parser().parse_args(["server", "--out", "x", "--listen", "tcp/127.0.0.1:7447"])
+    assert args.heap_mmap_threshold == HeapConfig().mmap_threshold and not args.no_heap_tuning
+
+
 def test_disabled_tuning_does_nothing():
     assert tune_heap(HeapConfig(enabled=False)).applied == ("disabled",)
 

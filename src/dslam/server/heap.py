@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import platform
-import threading
 import time
 from dataclasses import dataclass
 
@@ -71,24 +71,18 @@ class _MallInfo2(ctypes.Structure):
                 ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
-_libc_lock = threading.Lock()
-_libc_handle: ctypes.CDLL | None | bool = False  # False: not looked up yet
-
-
+@functools.cache
 def _libc() -> ctypes.CDLL | None:
     """glibc, or ``None`` on any other C library (musl, macOS, Windows)."""
-    global _libc_handle
-    with _libc_lock:
-        if _libc_handle is False:
-            _libc_handle = None
-            if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
-                library = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-                if all(hasattr(library, name) for name in ("mallopt", "malloc_trim", "mallinfo2")):
-                    library.mallinfo2.restype = _MallInfo2
-                    library.malloc_trim.argtypes = [ctypes.c_size_t]
-                    library.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-                    _libc_handle = library
-        return _libc_handle
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return None
+    library = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    if not all(hasattr(library, name) for name in ("mallopt", "malloc_trim", "mallinfo2")):
+        return None
+    library.mallinfo2.restype = _MallInfo2
+    library.malloc_trim.argtypes = [ctypes.c_size_t]
+    library.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    return library
 
 
 def tune_heap(config: HeapConfig = HeapConfig()) -> HeapTuning:
@@ -153,18 +147,18 @@ class HeapTrimmer:
         self.trims = 0
         self.trim_ms_max = 0.0
         self.trim_ms_total = 0.0
-        self._libc = _libc() if every_s > 0 else None
+        self._active = every_s > 0 and _libc() is not None
         self._next_s = time.monotonic() + self.every_s
 
     def maybe_trim(self, now_s: float | None = None) -> bool:
         """Trim when the period has passed; True when it did."""
-        if self._libc is None:
+        if not self._active:
             return False
         now_s = time.monotonic() if now_s is None else now_s
         if now_s < self._next_s:
             return False
         tick = time.perf_counter()
-        self._libc.malloc_trim(0)
+        trim_heap()
         milliseconds = 1e3 * (time.perf_counter() - tick)
         self.trims += 1
         self.trim_ms_total += milliseconds
