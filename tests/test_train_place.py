@@ -114,6 +114,65 @@ def test_mining_takes_the_closest_positive_and_the_hardest_negatives(folders, da
     assert d2[hardest].max() <= d2[others].min()
 
 
+def test_semi_hard_mining_takes_the_nearest_negatives_beyond_the_positive(folders, dataset):
+    trainer = PlaceTrainer(tiny_config(folders, negative_pool=1000, mining="semi-hard"), dataset)
+    trainer.refresh_cache()
+    cache = trainer.cache
+    checked = 0
+    for query in dataset.queries[:20]:
+        query = int(query)
+        best, chosen = trainer.mine(query)
+        d2 = (cache - cache[query]).pow(2).sum(dim=1).numpy()
+        positives, negatives = dataset.positives(query), dataset.negatives(query)
+        assert best == positives[np.argmin(d2[positives])]
+        assert len(chosen) == 3 and len(set(chosen.tolist())) == 3 and np.all(np.isin(chosen, negatives))
+        beyond = negatives[d2[negatives] > d2[best]]
+        if len(beyond) >= 3:  # all chosen lie beyond the positive, and are the nearest of those
+            checked += 1
+            assert np.all(d2[chosen] > d2[best])
+            assert d2[chosen].max() <= d2[np.setdiff1d(beyond, chosen)].min()
+        else:  # every negative beyond the positive is taken, the rest from just inside it
+            assert set(beyond.tolist()) <= set(chosen.tolist())
+            inside = np.setdiff1d(chosen, beyond)
+            rest = np.setdiff1d(negatives[d2[negatives] <= d2[best]], inside)
+            assert len(rest) == 0 or d2[inside].min() >= d2[rest].max()
+    assert checked > 0
+    with pytest.raises(ValueError, match="mining"):
+        tiny_config(folders, mining="random")
+
+
+def test_cache_spread_is_the_mean_pair_distance(folders, dataset):
+    trainer = PlaceTrainer(tiny_config(folders), dataset)
+    with pytest.raises(RuntimeError, match="cache"):
+        trainer.cache_spread()
+    trainer.refresh_cache()
+    spread = trainer.cache_spread(pairs=5000)
+    count = len(trainer.cache)
+    full = torch.cdist(trainer.cache, trainer.cache).pow(2).sum() / (count * count)
+    assert 0.0 < spread <= 4.0 and spread == pytest.approx(float(full), rel=0.1)
+    trainer.cache = torch.nn.functional.normalize(torch.ones_like(trainer.cache), dim=1)  # a collapsed model
+    assert trainer.cache_spread() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_run_can_start_from_a_trained_recognizer(folders, dataset, tmp_path):
+    first = train_place(tiny_config(folders, steps=2), tmp_path / "first", progress=False)
+    start = PlaceRecognizer.load(first.model_file)
+    trainer = PlaceTrainer(tiny_config(folders, init_model=str(first.model_file)), dataset)
+    for ours, theirs in ((trainer.encoder, start.encoder), (trainer.vlad, start.vlad)):
+        for key, value in theirs.state_dict().items():
+            assert torch.equal(ours.state_dict()[key], value), key
+    result = train_place(tiny_config(folders, steps=2, init_model=str(first.model_file), mining="semi-hard"),
+                         tmp_path / "second", progress=False)
+    card = json.loads(result.model_file.with_suffix(".json").read_text())
+    assert card["train_config"]["init_model"] == str(first.model_file)
+    assert card["train_config"]["mining"] == "semi-hard"
+    refresh = [json.loads(line) for line in (tmp_path / "second" / "log.jsonl").read_text().splitlines()][0]
+    assert refresh["event"] == "cache_refresh" and refresh["cache_spread"] > 0
+    other = replace(MODEL, num_clusters=MODEL.num_clusters + 1)
+    with pytest.raises(ValueError, match="num_clusters"):
+        PlaceTrainer(tiny_config(folders, model=other, init_model=str(first.model_file)), dataset)
+
+
 def test_training_steps_reach_the_encoder_and_lower_the_loss(folders, dataset):
     trainer = PlaceTrainer(tiny_config(folders, batch_size=16), dataset)
     trainer.refresh_cache()

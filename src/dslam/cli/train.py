@@ -36,7 +36,8 @@ VO_DESCRIPTION = (
 PLACE_DESCRIPTION = (
     "Train the NetVLAD place recognizer (encoder + VLAD layer, k-means initialised) with the triplet loss, "
     "weakly supervised by positions: positives within --pos-radius (other robots or revisits), hard negatives "
-    "beyond --neg-radius mined from a descriptor cache. At the end PCA whitening is fitted and RUN_DIR/netvlad.pt "
+    "beyond --neg-radius mined from a descriptor cache (--mining hardest, NetVLAD's, or semi-hard, FaceNet's, "
+    "which does not collapse the model). --init starts from a trained recognizer instead of k-means. At the end PCA whitening is fitted and RUN_DIR/netvlad.pt "
     "is written with a JSON card. The run folder holds config.json, command.txt, git.txt, log.jsonl, checkpoints/."
 )
 
@@ -131,6 +132,11 @@ def register(subparsers) -> None:
     place.add_argument("--refresh-every", type=int, default=250, help="steps between descriptor-cache refreshes (default 250)")
     place.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
     place.add_argument("--seed", type=int, default=0, help="seed of initialisation, query order and mining (default 0)")
+    place.add_argument("--mining", choices=("hardest", "semi-hard"), default="hardest",
+                       help="negatives: the nearest (NetVLAD), or the nearest beyond the best positive (FaceNet's "
+                       "semi-hard) (default hardest)")
+    place.add_argument("--init", type=Path, metavar="MODEL",
+                       help="start from this trained recognizer's encoder and VLAD layer (same encoder, size, K)")
     place.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     place.add_argument("--no-progress", action="store_true", help="no progress bar")
     place.set_defaults(func=run_train_place)
@@ -247,7 +253,8 @@ def run_train_place(args: argparse.Namespace) -> int:
         data=tuple(str(p) for p in args.data), model=model, steps=args.steps, batch_size=args.batch,
         learning_rate=args.lr, margin=args.margin, pos_radius_m=args.pos_radius, neg_radius_m=args.neg_radius,
         exclude_frames=args.exclude_frames, refresh_every=args.refresh_every,
-        checkpoint_every=args.checkpoint_every, seed=args.seed, num_threads=args.threads,
+        checkpoint_every=args.checkpoint_every, seed=args.seed, num_threads=args.threads, mining=args.mining,
+        init_model=None if args.init is None else str(args.init),
     )
     result = train_place(config, args.run_dir, resume=args.resume, command=sys.argv, progress=not args.no_progress)
     print(f"netvlad: {result.step} steps in {result.run_dir}, final loss {result.final_loss:.4g}; model {result.model_file}")

@@ -26,8 +26,21 @@ space) and mined negatives ``n_j``, on L2-normalised NetVLAD vectors (before PCA
 The step loss is the mean of ``L(q)`` over the batch's queries. The best positive and the
 hard negatives are chosen with a *cache*: the descriptors of every training frame, recomputed
 with the current weights every ``refresh_every`` steps. For each query, ``negative_pool``
-negatives are drawn (seeded by seed, step and query) and the ``num_negatives`` closest to the query
-in the cache are used.
+negatives are drawn (seeded by seed, step and query) and ``num_negatives`` of them are used:
+
+- ``mining="hardest"`` (NetVLAD's choice): the closest to the query in the cache.
+- ``mining="semi-hard"`` (FaceNet, Schroff et al., CVPR 2015): the closest among those *farther
+  than the best positive*; when fewer than ``num_negatives`` are, the rest are the negatives
+  closest to the positive's distance from below. Hardest-negative mining can collapse a model
+  (every descriptor alike): it did here, on the light encoder trained from scratch, within 25
+  steps of the step-300 cache refresh at learning rate 1e-4 (mean squared distance to the
+  negatives 0.36 -> 0.01); FaceNet reports the same of the hardest negatives.
+
+Each cache refresh also logs ``cache_spread``, the mean squared distance between 2,000 seeded
+random pairs of cached descriptors: a collapsing model shows it falling towards 0.
+
+A run may start from a trained recognizer (``init_model``, a :class:`PlaceRecognizer` file):
+its encoder and VLAD layer are the starting weights (k-means is skipped), the optimiser is new.
 
 Run folder
 ----------
@@ -66,6 +79,7 @@ from dslam.train.trainer import batch_indices, latest_checkpoint, make_determini
 
 __all__ = [
     "DEFAULT_WHITENING_GRID",
+    "MINING_MODES",
     "PLACE_CHECKPOINT_FORMAT",
     "PcaRefitConfig",
     "PcaRefitResult",
@@ -88,6 +102,9 @@ __all__ = [
 
 PLACE_CHECKPOINT_FORMAT = "dslam-place-checkpoint-v1"
 
+#: How :meth:`PlaceTrainer.mine` picks negatives (module docstring).
+MINING_MODES = ("hardest", "semi-hard")
+
 
 @dataclass(frozen=True)
 class PlaceTrainConfig:
@@ -95,8 +112,10 @@ class PlaceTrainConfig:
 
     ``data``: KITTI-layout sequence folders with ``poses.txt``. ``model``: the recognizer
     (encoder, image size, K, PCA ``dim``). Mining: ``pos_radius_m``, ``neg_radius_m``,
-    ``exclude_frames``, ``fallback_min_m`` (module docstring), ``num_negatives`` hardest of
-    ``negative_pool`` drawn negatives, cache rebuilt every ``refresh_every`` steps. Optimiser:
+    ``exclude_frames``, ``fallback_min_m`` (module docstring), ``num_negatives`` of
+    ``negative_pool`` drawn negatives chosen by ``mining`` (``"hardest"`` or ``"semi-hard"``),
+    cache rebuilt every ``refresh_every`` steps. ``init_model``: a recognizer file whose encoder
+    and VLAD layer start the run (its encoder, image size and K must be ``model``'s). Optimiser:
     Adam, ``learning_rate``, ``batch_size`` queries a step, ``margin`` on squared distances.
     ``init_images``: frames whose encoder features seed k-means. ``num_threads``: torch threads
     (changes the last bits of results, so it is free on resume).
@@ -120,6 +139,8 @@ class PlaceTrainConfig:
     num_threads: int = 1
     checkpoint_every: int = 250
     keep_checkpoints: int = 3
+    mining: str = "hardest"
+    init_model: str | None = None
 
     def __post_init__(self) -> None:
         if not self.data:
@@ -135,6 +156,8 @@ class PlaceTrainConfig:
                 raise ValueError(f"PlaceTrainConfig: {name} must be at least 1, got {getattr(self, name)}")
         if self.exclude_frames < 0 or not self.margin > 0 or not self.learning_rate > 0:
             raise ValueError("PlaceTrainConfig: exclude_frames must be >= 0, margin and learning_rate positive")
+        if self.mining not in MINING_MODES:
+            raise ValueError(f"PlaceTrainConfig: mining must be one of {MINING_MODES}, got {self.mining!r}")
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
@@ -293,7 +316,13 @@ class PlaceTrainer:
         self.config, self.dataset = config, dataset
         make_deterministic(config.seed)
         self.encoder = ConvEncoder(config.model.encoder)
-        if initialise:
+        if config.init_model is not None:
+            self.vlad = NetVLAD(config.model.num_clusters, config.model.encoder.out_channels)
+            if initialise:
+                start = _initial_recognizer(config)
+                self.encoder.load_state_dict(start.encoder.state_dict())
+                self.vlad.load_state_dict(start.vlad.state_dict())
+        elif initialise:
             rng = np.random.default_rng([config.seed, 1])
             count = min(config.init_images, len(dataset))
             picked = np.sort(rng.choice(len(dataset), count, replace=False))
@@ -326,6 +355,15 @@ class PlaceTrainer:
         self.cache_weights = self._model_state()
         return time.perf_counter() - tick
 
+    def cache_spread(self, pairs: int = 2000) -> float:
+        """Mean squared distance between ``pairs`` seeded random pairs of cached descriptors (2 for
+        unrelated unit vectors, 0 for a collapsed model)."""
+        if self.cache is None:
+            raise RuntimeError("cache_spread: the cache has not been computed")
+        rng = np.random.default_rng([self.config.seed, self.step, 2])
+        first, second = rng.integers(0, len(self.cache), (2, pairs))
+        return float((self.cache[first] - self.cache[second]).pow(2).sum(dim=1).mean())
+
     def rebuild_cache(self, weights: dict) -> None:
         """The cache as computed with ``weights`` (a resumed run's last refresh), current weights kept."""
         current = self._model_state()
@@ -345,8 +383,14 @@ class PlaceTrainer:
         if len(negatives) > config.negative_pool:
             negatives = rng.choice(negatives, config.negative_pool, replace=False)
         distance = (cache[negatives] - cache[query]).pow(2).sum(dim=1)
-        hardest = torch.argsort(distance)[: config.num_negatives].numpy()
-        chosen = negatives[hardest]
+        if config.mining == "semi-hard":
+            beyond = float((cache[best] - cache[query]).pow(2).sum())
+            # beyond the positive: nearest first; then those inside it, nearest to its distance first
+            key = torch.where(distance > beyond, distance - beyond, 4.0 + (beyond - distance))
+            picked = torch.argsort(key)[: config.num_negatives].numpy()
+        else:
+            picked = torch.argsort(distance)[: config.num_negatives].numpy()
+        chosen = negatives[picked]
         if len(chosen) < config.num_negatives:  # fewer negatives than asked: repeat the hardest ones
             chosen = np.resize(chosen, config.num_negatives)
         return best, chosen
@@ -397,6 +441,18 @@ class PlaceTrainer:
             model = self.config.model
             pca = PCAWhitening.fit(vectors, model.dim, model.pca_eps, model.pca_power, model.pca_eps_relative)
         return PlaceRecognizer(self.config.model, self.encoder, self.vlad, pca).eval()
+
+
+def _initial_recognizer(config: PlaceTrainConfig) -> PlaceRecognizer:
+    """The recognizer of ``config.init_model``, checked against ``config.model`` (encoder, size, K)."""
+    start = PlaceRecognizer.load(config.init_model)
+    ours, theirs = config.model, start.config
+    differs = [name for name in ("encoder", "height", "width", "num_clusters")
+               if getattr(ours, name) != getattr(theirs, name)]
+    if differs:
+        raise ValueError(f"{config.init_model}: cannot start this run from it, its {', '.join(differs)} "
+                         f"differ from the run's model")
+    return start
 
 
 def _load_place_checkpoint(path: Path) -> dict:
@@ -493,8 +549,8 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
             while trainer.step < config.steps:
                 if trainer.step % config.refresh_every == 0 or trainer.cache is None:
                     seconds = trainer.refresh_cache()
-                    append_jsonl(log_path, {"step": trainer.step, "event": "cache_refresh",
-                                             "frames": len(dataset), "seconds": seconds})
+                    append_jsonl(log_path, {"step": trainer.step, "event": "cache_refresh", "frames": len(dataset),
+                                             "seconds": seconds, "cache_spread": trainer.cache_spread()})
                 tick = time.perf_counter()
                 terms = trainer.train_step()
                 append_jsonl(log_path, {"step": trainer.step, "s_per_step": time.perf_counter() - tick, **terms})
