@@ -312,6 +312,87 @@ def test_save_and_load_give_identical_codes(recognizer, tmp_path):
         PlaceRecognizer.load(tmp_path / "missing.pt")
 
 
+def _places_with_nuisance(seed: int, places: int = 60, views: int = 4):
+    """Views of ``places``: a place is a point along 5 weak directions; each view adds a strong
+    nuisance (lighting, viewpoint) along 5 other directions. Returns data (N, 20), place ids."""
+    rng = np.random.default_rng(seed)
+    centres = np.zeros((places, 20))
+    centres[:, :5] = rng.standard_normal((places, 5))  # what tells places apart: variance 1
+    data = np.repeat(centres, views, axis=0)
+    data[:, 5:10] += 4.0 * rng.standard_normal((len(data), 5))  # same-place nuisance: variance 16
+    data[:, :5] += 0.05 * rng.standard_normal((len(data), 5))  # a place looks almost the same from each view
+    data[:, 10:] += 0.05 * rng.standard_normal((len(data), 10))
+    return torch.from_numpy(data), np.repeat(np.arange(places), views)
+
+
+def test_learned_whitening_keeps_what_tells_places_apart():
+    data, place = _places_with_nuisance(seed=3)
+    pairs = np.array([(i, j) for i in range(len(data)) for j in range(i + 1, len(data)) if place[i] == place[j]])
+    basis = PCABasis.fit(data, dim=19)
+    learned = PCAWhitening.learned(basis, data, pairs, dim=5, rank=19, shrink=0.0, eps=1e-9)
+    plain = PCAWhitening.from_basis(basis, dim=5)
+    assert (learned.learned_rank, learned.learned_shrink) == (19, 0.0)
+    # PCA keeps the strong nuisance; learned whitening the place directions (its rows lie near e_0..e_4)
+    weight = learned.projection.weight.double()
+    place_share = weight[:, :5].norm() / weight.norm()
+    assert place_share > 0.95
+    assert plain.projection.weight.double()[:, 5:10].norm() / plain.projection.weight.double().norm() > 0.9
+    # on fresh views of the same places, every view's nearest neighbour is a view of its own place
+    test, test_place = _places_with_nuisance(seed=3)
+    rng = np.random.default_rng(8)
+    test = test.clone()
+    test[:, 5:10] = 4.0 * torch.from_numpy(rng.standard_normal((len(test), 5)))
+    test[:, :5] += 0.05 * torch.from_numpy(rng.standard_normal((len(test), 5)))
+    def nearest_same(layer):
+        with torch.no_grad():
+            codes = layer(test.float())
+        similarity = codes @ codes.T
+        similarity.fill_diagonal_(-2.0)
+        return float(np.mean(test_place[similarity.argmax(dim=1).numpy()] == test_place))
+    assert nearest_same(learned) > 0.95 > 0.5 > nearest_same(plain)
+    codes = learned(data.float())
+    assert torch.allclose(codes.norm(dim=1), torch.ones(len(data)), atol=1e-5)
+
+
+def test_learned_whitening_checks_its_input():
+    data, place = _places_with_nuisance(seed=4, places=10, views=2)
+    basis = PCABasis.fit(data, dim=12)
+    pairs = np.array([(2 * k, 2 * k + 1) for k in range(10)])
+    with pytest.raises(ValueError, match="singular"):  # 10 pair differences cannot span 12 dimensions
+        PCAWhitening.learned(basis, data, pairs, dim=4, rank=12, shrink=0.0)
+    assert PCAWhitening.learned(basis, data, pairs, dim=4, rank=12, shrink=0.1).dim == 4
+    with pytest.raises(ValueError, match="matching pairs"):
+        PCAWhitening.learned(basis, data, np.zeros((0, 2)), dim=4, rank=8)
+    with pytest.raises(ValueError, match="pair indices"):
+        PCAWhitening.learned(basis, data, np.array([[0, 20]]), dim=4, rank=8)
+    with pytest.raises(ValueError, match="rank >= dim"):
+        PCAWhitening.learned(basis, data, pairs, dim=4, rank=3)
+    with pytest.raises(ValueError, match="holds 12 directions"):
+        PCAWhitening.learned(basis, data, pairs, dim=4, rank=13)
+    with pytest.raises(ValueError, match="learned_shrink"):
+        PCAWhitening.learned(basis, data, pairs, dim=4, rank=8, shrink=-1.0)
+
+
+def test_learned_whitening_round_trips_through_save_and_load(tmp_path):
+    model = PlaceRecognizer.from_training_images(_images(12, seed=5), TINY, seed=0)
+    with torch.no_grad():
+        vectors = model.vlad(model.encoder(_images(12, seed=5)))
+    basis = PCABasis.fit(vectors, dim=11)
+    layer = PCAWhitening.learned(basis, vectors, np.array([[0, 1], [2, 3], [4, 5]]), dim=6, rank=8, shrink=0.5)
+    config = PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_learned_rank=8,
+                         pca_learned_shrink=0.5)
+    learned = PlaceRecognizer(config, model.encoder, model.vlad, layer)
+    loaded = PlaceRecognizer.load(learned.save(tmp_path / "learned.pt"))
+    assert loaded.config == config and (loaded.pca.learned_rank, loaded.pca.learned_shrink) == (8, 0.5)
+    images = _images(2, seed=9)
+    with torch.no_grad():
+        assert torch.equal(loaded.describe(images), learned.describe(images))
+    with pytest.raises(ValueError, match="differs from the config's"):
+        PlaceRecognizer(TINY, model.encoder, model.vlad, layer)  # a learned layer in a PCA config
+    with pytest.raises(ValueError, match="rank >= dim"):
+        PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_learned_rank=4)
+
+
 def test_whitening_variant_round_trips_through_save_and_load(tmp_path):
     config = PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_power=0.5,
                          pca_eps_relative=0.01)

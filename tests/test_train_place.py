@@ -357,7 +357,38 @@ def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, va
     assert entry["command"] == "dslam train place-pca" and entry["train_frames"] == 50
     assert entry["metrics_before"] == {"auc": 0.5} and entry["previous_variant"]["pca_power"] == 1.0
     assert len(entry["validation"]["scores"]) == 8 and card["pca"]["variant"] == {
-        "power": result.chosen.power, "eps_relative": result.chosen.eps_relative}
+        "power": result.chosen.power, "eps_relative": result.chosen.eps_relative, "learned_rank": 0,
+        "learned_shrink": 0.0}
+
+
+def test_refit_fits_learned_whitening_from_matching_training_pairs(folders, validation_folders, tiny_model,
+                                                                  tmp_path):
+    from dslam.models.netvlad import PCABasis, PCAWhitening
+    from dslam.train.place import (PcaRefitConfig, learned_grid, matching_pairs, refit_place_pca,
+                                   sequence_vlad_vectors, training_positions)
+
+    variants = learned_grid((8, 400), (0.1,))  # rank 400 exceeds 50 training vectors: skipped, said so
+    config = PcaRefitConfig(model=str(tiny_model), data=tuple(str(f) for f in folders),
+                            validation=tuple(str(f) for f in validation_folders), every=2, variants=variants,
+                            reference_dims=(), exclude_frames=10, cache_dir=str(tmp_path / "cache"))
+    result = refit_place_pca(config, tmp_path / "learned.pt")
+    assert result.chosen == variants[0] and result.skipped == (variants[1],)
+    assert result.chosen.label == "learned, rank 8, shrink 0.1"
+    # the pairs: training frames within 6 m of each other, across the two robots too
+    old = PlaceRecognizer.load(tiny_model)
+    found = [sequence_vlad_vectors(old, f, 2) for f in folders]
+    positions = np.concatenate([training_positions(f, frames, 0) for f, (_, frames) in zip(folders, found)])
+    pairs = matching_pairs(positions, 6.0)
+    assert result.matching_pairs == len(pairs) > 0
+    assert np.all(np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1) < 6.0)
+    assert np.any((pairs[:, 0] < 25) & (pairs[:, 1] >= 25))  # robot 0's frame with robot 1's
+    train = np.concatenate([v for v, _ in found])
+    expected = PCAWhitening.learned(PCABasis.fit(torch.from_numpy(train), 8), train, pairs, 3, 8, 0.1)
+    new = PlaceRecognizer.load(result.model_file)
+    assert (new.config.pca_learned_rank, new.config.pca_learned_shrink) == (8, 0.1)
+    assert torch.allclose(new.pca.projection.weight, expected.projection.weight, atol=1e-5)
+    entry = json.loads(result.model_file.with_suffix(".json").read_text())["history"][-1]
+    assert entry["matching_pairs"]["count"] == len(pairs) and len(entry["skipped_variants"]) == 1
 
 
 def test_refit_refuses_validation_in_a_training_world_and_test_routes(folders, validation_folders, tiny_model,

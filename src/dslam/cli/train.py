@@ -45,7 +45,8 @@ PLACE_DESCRIPTION = (
 PLACE_PCA_DESCRIPTION = (
     "Refit the PCA whitening of a trained NetVLAD recognizer without retraining its CNN: VLAD vectors of the "
     "training frames give the principal directions; every whitening variant (--power x --eps-relative; power 1 "
-    "full whitening, 0.5 partial, 0 plain PCA, above 1 over-whitening; eps-relative a regulariser as a fraction of the largest variance) "
+    "full whitening, 0.5 partial, 0 plain PCA, above 1 over-whitening; eps-relative a regulariser as a fraction of the largest variance), and learned whitening "
+    "(--learned-rank x --learned-shrink: Radenovic et al.'s Lw, from training frames within --radius of each other), "
     "is scored on the validation sequences (AUC, recall at 100 % precision; positives within --radius from the "
     "poses, exclusion --exclude frames); the best AUC at the model's code length is fitted and written to --out "
     "with the input's card plus a history entry. See docs/place.md."
@@ -156,6 +157,12 @@ def register(subparsers) -> None:
                      "over-whitening (default 2 1.5 1.25 1 0.75 0.5 0.25 0)")
     pca.add_argument("--eps-relative", type=float, nargs="+", default=[0.0, 1e-3, 1e-2, 1e-1], metavar="E",
                      help="relative regularisers to compare, fractions of the largest variance (default 0 1e-3 1e-2 1e-1)")
+    pca.add_argument("--learned-rank", type=int, nargs="*", default=[256, 512], metavar="R",
+                     help="learned whitening (from training frames within --radius of each other) in R principal "
+                     "directions; none given: no learned variant (default 256 512)")
+    pca.add_argument("--learned-shrink", type=float, nargs="+", default=[0.03, 0.1, 0.3], metavar="S",
+                     help="diagonal loading of learned whitening's pair covariance, fraction of its mean eigenvalue "
+                     "(default 0.03 0.1 0.3)")
     pca.add_argument("--reference-dims", type=int, nargs="*", default=[4096], metavar="DIM",
                      help="further code lengths scored for comparison only (default 4096)")
     pca.add_argument("--radius", type=float, default=6.0, help="validation positives within this many metres (default 6)")
@@ -262,17 +269,21 @@ def run_train_place(args: argparse.Namespace) -> int:
 
 
 def run_train_place_pca(args: argparse.Namespace) -> int:
-    from dslam.train.place import PcaRefitConfig, refit_place_pca, whitening_grid
+    from dslam.train.place import PcaRefitConfig, learned_grid, refit_place_pca, whitening_grid
 
     config = PcaRefitConfig(
         model=str(args.model), data=tuple(str(p) for p in args.data),
         validation=tuple(str(p) for p in args.validation), every=args.every,
-        validation_every=args.validation_every, variants=whitening_grid(args.power, args.eps_relative),
+        validation_every=args.validation_every,
+        variants=whitening_grid(args.power, args.eps_relative) + learned_grid(args.learned_rank, args.learned_shrink),
         reference_dims=tuple(args.reference_dims), radius_m=args.radius, exclude_frames=args.exclude,
         cache_dir=None if args.cache is None else str(args.cache), num_threads=args.threads,
     )
     result = refit_place_pca(config, args.out, command=sys.argv, progress=not args.no_progress)
-    print(f"validation ({result.validation_frames} frames; PCA from {result.train_frames} training frames):")
+    print(f"validation ({result.validation_frames} frames; PCA from {result.train_frames} training frames, "
+          f"{result.matching_pairs} matching training pairs):")
+    for variant in result.skipped:
+        print(f"  skipped {variant.label}: rank above the training vectors' or no matching pair")
     for score in result.scores:
         chosen = score.kind == "refit" and score.variant == result.chosen and score.dim == result.dim
         mark = "  <- chosen" if chosen else ""

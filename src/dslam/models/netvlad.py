@@ -34,6 +34,18 @@ whitening, ``power = 0`` plain PCA, and ``eps_relative`` damps the whitening of 
 (see :class:`PCAWhitening`, and ``docs/place.md`` for what each scores). The paper's "4096-D"
 NetVLAD is this with ``dim = 4096``; the code base transmits ``dim = 128``.
 
+Learned whitening
+-----------------
+PCA whitening uses no labels. *Learned* whitening (Mikolajczyk & Matas, ICCV 2007; Radenovic et
+al., TPAMI 2019, "Lw") uses pairs of training frames known to show the same place (camera
+centres within a few metres): in the space of the ``rank`` leading principal directions
+(``y = U_r (x - mu)``), the covariance of matching-pair differences
+``C_S = mean (y_i - y_j)(y_i - y_j)^T`` (plus ``shrink * trace(C_S) / rank`` on its diagonal) is
+whitened, ``z = C_S^(-1/2) y``, and the ``dim`` leading principal directions ``R`` of the
+whitened training vectors are kept: ``W = R^T C_S^(-1/2) U_r``, code ``L2(W (x - mu))``. What
+stays the same between views of one place is suppressed, what tells places apart is kept.
+Inference is the same linear layer (:meth:`PCAWhitening.learned`).
+
 Example::
 
     recognizer = PlaceRecognizer.from_training_images(train_images, PlaceConfig(), seed=0)
@@ -188,6 +200,14 @@ def _check_whitening(eps: float, power: float, eps_relative: float, where: str, 
             raise ValueError(f"{where}: {prefix}{name} must be finite and >= 0, got {value}")
 
 
+def _check_learned(rank: int, shrink: float, dim: int, where: str) -> None:
+    """Raise ``ValueError`` unless ``rank`` is 0 (not learned) or at least ``dim``, and ``shrink`` finite, >= 0."""
+    if rank != 0 and rank < dim:
+        raise ValueError(f"{where}: learned whitening needs rank >= dim ({dim}) or 0, got {rank}")
+    if not (math.isfinite(shrink) and shrink >= 0):
+        raise ValueError(f"{where}: learned_shrink must be finite and >= 0, got {shrink}")
+
+
 @dataclass(frozen=True, eq=False)
 class PCABasis:
     """Principal directions of training descriptors, strongest first (what :class:`PCAWhitening` is built from).
@@ -260,19 +280,26 @@ class PCAWhitening(nn.Module):
       directions weaker than that are whitened less, so noise directions are not blown up.
 
     The defaults reproduce the files saved before these options existed.
+
+    ``learned_rank > 0`` marks a layer of :meth:`learned` (learned whitening, module docstring)
+    fitted within that many principal directions with ``learned_shrink``; ``power`` and the
+    ``eps`` terms then played no part in the fit.
     """
 
     def __init__(self, in_dim: int, dim: int = 128, eps: float = 1e-9, power: float = 1.0,
-                 eps_relative: float = 0.0) -> None:
+                 eps_relative: float = 0.0, learned_rank: int = 0, learned_shrink: float = 0.0) -> None:
         super().__init__()
         if not 1 <= dim <= in_dim:
             raise ValueError(f"PCAWhitening: dim must be in [1, {in_dim}], got {dim}")
         _check_whitening(eps, power, eps_relative, "PCAWhitening")
+        _check_learned(learned_rank, learned_shrink, dim, "PCAWhitening")
         self.in_dim = in_dim
         self.dim = dim
         self.eps = eps
         self.power = power
         self.eps_relative = eps_relative
+        self.learned_rank = int(learned_rank)
+        self.learned_shrink = float(learned_shrink)
         self.input_specs = (TensorSpec("vlad", ("B", in_dim), "vectors to project"),)
         self.projection = nn.Linear(in_dim, dim, bias=True)
         self.register_buffer("variances", torch.ones(dim))
@@ -304,6 +331,49 @@ class PCAWhitening(nn.Module):
             layer.variances.copy_(variances.float())
         return layer
 
+    @classmethod
+    def learned(cls, basis: PCABasis, descriptors: torch.Tensor | np.ndarray, pairs: np.ndarray, dim: int = 128,
+                rank: int = 512, shrink: float = 0.1, eps: float = 1e-9) -> "PCAWhitening":
+        """Learned whitening (module docstring) from ``(N, F)`` training ``descriptors``, the
+        ``basis`` fitted on them, and ``(M, 2)`` row indices of matching pairs (same place).
+
+        ``rank``: principal directions of ``basis`` the fit works in (``dim <= rank <= basis.rank``).
+        ``shrink``: diagonal loading of ``C_S`` as a fraction of its mean eigenvalue. Raises
+        ``ValueError`` when there are no pairs, an index is out of range, or ``C_S`` is singular
+        (fewer independent pair differences than ``rank``: raise ``shrink`` or lower ``rank``).
+        """
+        _check_learned(rank, shrink, dim, "PCAWhitening.learned")
+        if rank > basis.rank:
+            raise ValueError(f"PCAWhitening.learned: the basis holds {basis.rank} directions, rank {rank} asked for")
+        data = torch.as_tensor(descriptors).detach().to(torch.float64)
+        pairs = np.asarray(pairs, dtype=np.int64)
+        if pairs.ndim != 2 or pairs.shape[1] != 2 or len(pairs) == 0:
+            raise ValueError(f"PCAWhitening.learned: expected (M, 2) matching pairs, M >= 1, got shape {pairs.shape}")
+        if pairs.min() < 0 or pairs.max() >= len(data):
+            raise ValueError(f"PCAWhitening.learned: pair indices must lie in [0, {len(data)}), got "
+                             f"[{pairs.min()}, {pairs.max()}]")
+        directions = basis.directions[:rank]  # (r, F)
+        projected = (data - basis.mean) @ directions.T  # (N, r)
+        difference = projected[pairs[:, 0]] - projected[pairs[:, 1]]
+        scatter = difference.T @ difference / len(difference)
+        scatter += shrink * torch.trace(scatter) / rank * torch.eye(rank, dtype=torch.float64)
+        values, vectors = torch.linalg.eigh(scatter)
+        if not values[0] > 1e-12 * values[-1]:
+            raise ValueError(f"PCAWhitening.learned: the matching-pair covariance is singular in {rank} dimensions "
+                             f"({len(pairs)} pairs); use shrink > 0 or a lower rank")
+        inverse_root = vectors @ torch.diag(values.rsqrt()) @ vectors.T  # C_S^(-1/2), symmetric
+        whitened = projected @ inverse_root  # (N, r)
+        whitened = whitened - whitened.mean(dim=0)
+        spread, rotation = torch.linalg.eigh(whitened.T @ whitened / max(len(whitened) - 1, 1))
+        rotation, spread = rotation.flip(1)[:, :dim], spread.flip(0)[:dim]
+        weight = rotation.T @ inverse_root @ directions  # (dim, F)
+        layer = cls(basis.directions.shape[1], dim, eps, learned_rank=rank, learned_shrink=shrink)
+        with torch.no_grad():
+            layer.projection.weight.copy_(weight.float())
+            layer.projection.bias.copy_((-weight @ basis.mean).float())
+            layer.variances.copy_(spread.float())
+        return layer
+
     def whiten(self, descriptors: torch.Tensor) -> torch.Tensor:
         """``(B, F)`` -> ``(B, dim)`` whitened projections, before the final L2."""
         self.input_specs[0].check(descriptors, type(self).__name__)
@@ -325,7 +395,9 @@ class PlaceConfig:
     (a fraction of the largest training variance) and ``pca_power`` (1 full whitening, 0.5
     partial, 0 plain PCA): the whitening variant of :class:`PCAWhitening`. Configurations saved
     before ``pca_power`` / ``pca_eps_relative`` existed load with their defaults (1 and 0), which
-    is what those files were fitted with.
+    is what those files were fitted with. ``pca_learned_rank`` > 0 (with ``pca_learned_shrink``):
+    the projection is learned whitening (module docstring) instead, fitted by
+    ``dslam train place-pca``; 0 (the default, and every file saved before it existed) is PCA.
     """
 
     encoder: EncoderConfig = field(default_factory=lambda: LIGHT_VGG)
@@ -336,6 +408,8 @@ class PlaceConfig:
     pca_eps: float = 1e-9
     pca_power: float = 1.0
     pca_eps_relative: float = 0.0
+    pca_learned_rank: int = 0
+    pca_learned_shrink: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -345,6 +419,8 @@ class PlaceConfig:
         if self.dim is not None and not 1 <= self.dim <= self.vlad_dim:
             raise ValueError(f"PlaceConfig: dim must be in [1, {self.vlad_dim}] or None, got {self.dim}")
         _check_whitening(self.pca_eps, self.pca_power, self.pca_eps_relative, "PlaceConfig", prefix="pca_")
+        if self.dim is not None:
+            _check_learned(self.pca_learned_rank, self.pca_learned_shrink, self.dim, "PlaceConfig")
         self.encoder.feature_shape(self.height, self.width)  # raises when the image is too small
 
     @property
@@ -403,18 +479,21 @@ class PlaceRecognizer(nn.Module):
         else:
             if pca is None:
                 pca = PCAWhitening(config.vlad_dim, config.dim, config.pca_eps, config.pca_power,
-                                   config.pca_eps_relative)
+                                   config.pca_eps_relative, config.pca_learned_rank, config.pca_learned_shrink)
             self.pca = pca
             if (self.pca.in_dim, self.pca.dim) != (config.vlad_dim, config.dim):
                 raise ValueError(
                     f"PlaceRecognizer: PCA {self.pca.in_dim} -> {self.pca.dim} differs from the config "
                     f"({config.vlad_dim} -> {config.dim})"
                 )
-            given = (self.pca.eps, self.pca.power, self.pca.eps_relative)
-            if given != (config.pca_eps, config.pca_power, config.pca_eps_relative):
+            given = (self.pca.eps, self.pca.power, self.pca.eps_relative, self.pca.learned_rank,
+                     self.pca.learned_shrink)
+            wanted = (config.pca_eps, config.pca_power, config.pca_eps_relative, config.pca_learned_rank,
+                      config.pca_learned_shrink)
+            if given != wanted:
                 raise ValueError(
-                    f"PlaceRecognizer: PCA whitening (eps, power, eps_relative) = {given} differs from the config's "
-                    f"{(config.pca_eps, config.pca_power, config.pca_eps_relative)}"
+                    f"PlaceRecognizer: PCA whitening (eps, power, eps_relative, learned_rank, learned_shrink) = "
+                    f"{given} differs from the config's {wanted}"
                 )
         self.input_specs = (
             TensorSpec("images", ("B", 3, config.height, config.width), "RGB images, floats in [0, 1]"),

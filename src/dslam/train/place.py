@@ -93,9 +93,12 @@ __all__ = [
     "place_validation_set",
     "refit_place_pca",
     "score_codes",
+    "learned_grid",
+    "matching_pairs",
     "score_whitening",
     "sequence_vlad_vectors",
     "train_place",
+    "training_positions",
     "triplet_margin_loss",
     "whitening_grid",
 ]
@@ -581,14 +584,35 @@ def train_place(config: PlaceTrainConfig, run_dir: str | Path, resume: bool = Fa
 class WhiteningVariant:
     """One whitening choice of :class:`~dslam.models.netvlad.PCAWhitening`: ``power`` (1 full,
     0.5 partial, 0 plain PCA, above 1 over-whitening) and ``eps_relative`` (regulariser as a
-    fraction of the largest training variance). The absolute ``eps`` stays the model's."""
+    fraction of the largest training variance). The absolute ``eps`` stays the model's.
+    ``learned_rank > 0``: learned whitening instead (:meth:`PCAWhitening.learned`, from matching
+    training pairs) in that many principal directions, with ``learned_shrink``; ``power`` and
+    ``eps_relative`` are then unused (kept at 1 and 0)."""
 
     power: float = 1.0
     eps_relative: float = 0.0
+    learned_rank: int = 0
+    learned_shrink: float = 0.0
+
+    @property
+    def learned(self) -> bool:
+        return self.learned_rank > 0
 
     @property
     def label(self) -> str:
+        if self.learned:
+            return f"learned, rank {self.learned_rank}, shrink {self.learned_shrink:g}"
         return f"power {self.power:g}, eps_rel {self.eps_relative:g}"
+
+    def layer(self, basis: PCABasis, dim: int, eps: float, train: np.ndarray | None = None,
+              pairs: np.ndarray | None = None) -> PCAWhitening:
+        """This variant's layer at ``dim`` from ``basis`` (learned ones also need the training
+        vectors ``train`` the basis was fitted on and their matching ``pairs``)."""
+        if not self.learned:
+            return PCAWhitening.from_basis(basis, dim, eps, self.power, self.eps_relative)
+        if train is None or pairs is None:
+            raise ValueError(f"{self.label}: learned whitening needs the training vectors and their matching pairs")
+        return PCAWhitening.learned(basis, train, pairs, dim, self.learned_rank, self.learned_shrink, eps)
 
 
 def whitening_grid(powers: Sequence[float], eps_relative: Sequence[float]) -> tuple[WhiteningVariant, ...]:
@@ -605,8 +629,14 @@ def whitening_grid(powers: Sequence[float], eps_relative: Sequence[float]) -> tu
     return tuple(variants)
 
 
-#: The grid ``dslam train place-pca`` compares by default.
-DEFAULT_WHITENING_GRID = whitening_grid((2.0, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
+def learned_grid(ranks: Sequence[int], shrinks: Sequence[float]) -> tuple[WhiteningVariant, ...]:
+    """Every learned-whitening ``(rank, shrink)`` pair, in the given order (empty when either is)."""
+    return tuple(WhiteningVariant(learned_rank=int(r), learned_shrink=float(k)) for r in ranks for k in shrinks)
+
+
+#: The grid ``dslam train place-pca`` compares by default: PCA whitening variants, then learned whitening.
+DEFAULT_WHITENING_GRID = (whitening_grid((2.0, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
+                          + learned_grid((256, 512), (0.03, 0.1, 0.3)))
 
 
 def _recognizer_fingerprint(recognizer: PlaceRecognizer) -> str:
@@ -754,17 +784,39 @@ class WhiteningScore:
 
 
 def score_whitening(basis: PCABasis, validation: PlaceValidationSet, variants: Sequence[WhiteningVariant],
-                    dims: Sequence[int], eps: float = 1e-9, raw: bool = True) -> list[WhiteningScore]:
+                    dims: Sequence[int], eps: float = 1e-9, raw: bool = True, train: np.ndarray | None = None,
+                    pairs: np.ndarray | None = None) -> list[WhiteningScore]:
     """Loop-closure figures on ``validation`` of every variant at every ``dim`` (cosine, the set's
-    exclusion window), PCA from ``basis``; with ``raw``, also the raw VLAD vectors first."""
+    exclusion window), PCA from ``basis``; with ``raw``, also the raw VLAD vectors first. Learned
+    variants need ``train`` and ``pairs`` (:meth:`WhiteningVariant.layer`) and are scored only at
+    the dims their rank covers."""
     scores = [score_codes(validation.vectors, validation, None, "raw")] if raw else []
     inputs = torch.from_numpy(validation.vectors)
     for dim in dims:
         for variant in variants:
-            pca = PCAWhitening.from_basis(basis, dim, eps, variant.power, variant.eps_relative)
+            if variant.learned and not dim <= variant.learned_rank <= basis.rank:
+                continue
+            pca = variant.layer(basis, dim, eps, train, pairs)
             with torch.inference_mode():
                 scores.append(score_codes(pca(inputs).numpy(), validation, variant))
     return scores
+
+
+def matching_pairs(positions: np.ndarray, radius_m: float) -> np.ndarray:
+    """``(M, 2)`` row pairs ``i < j`` of ``(N, 3)`` positions closer than ``radius_m`` (the same place)."""
+    return cKDTree(positions).query_pairs(radius_m, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+
+
+def training_positions(folder: str | Path, frames: np.ndarray, world: int) -> np.ndarray:
+    """``(len(frames), 3)`` camera centres of ``frames`` of ``folder`` in the common world frame,
+    moved ``world`` world separations apart (frames of different worlds never match)."""
+    from dslam.data.kitti import KittiSequence
+
+    sequence = KittiSequence.open(folder, load_right=False)
+    if sequence.poses is None:
+        raise ValueError(f"{folder}: learned whitening needs positions (poses.txt)")
+    centres = _positions_in_world(sequence.poses, sequence.world_from_origin)[frames]
+    return centres + np.array([world * _WORLD_SEPARATION_M, 0.0, 0.0])
 
 
 def score_codes(codes: np.ndarray, validation: PlaceValidationSet, variant: WhiteningVariant | None,
@@ -828,7 +880,9 @@ class PcaRefitConfig:
 class PcaRefitResult:
     """What :func:`refit_place_pca` wrote and measured: the model file, the variant chosen for the
     model's code length ``dim``, every validation score (raw VLAD first, then the input model's
-    own PCA, then the refitted variants), and the numbers of training and validation vectors."""
+    own PCA, then the refitted variants), the numbers of training and validation vectors, the
+    number of matching training pairs learned whitening used, and the variants that could not be
+    fitted (a learned rank above the training vectors' rank, or no matching pair)."""
 
     model_file: Path
     chosen: WhiteningVariant
@@ -836,6 +890,8 @@ class PcaRefitResult:
     scores: list[WhiteningScore]
     train_frames: int
     validation_frames: int
+    matching_pairs: int = 0
+    skipped: tuple[WhiteningVariant, ...] = ()
 
 
 def _refit_card(old: dict, entry: dict) -> dict:
@@ -859,7 +915,9 @@ def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[s
     validation frames are computed once (cached with ``config.cache_dir``); every variant is scored
     (:func:`score_whitening`), the best at the model's ``dim`` (see :class:`PcaRefitConfig`) is
     fitted on the training frames, and the recognizer -- same encoder and VLAD weights, config with
-    the new ``pca_power`` / ``pca_eps_relative`` -- is saved to ``out`` (``.pt``, may be the input
+    the new ``pca_power`` / ``pca_eps_relative`` (or ``pca_learned_rank`` / ``pca_learned_shrink``
+    for learned whitening, whose matching pairs are training frames within ``radius_m`` of each
+    other in the world frame) -- is saved to ``out`` (``.pt``, may be the input
     file) with its card: the input's card (``.json`` beside the model) plus a ``history`` entry
     (command, commit, data, frames, variant, the whole validation table) and a ``pca`` summary.
     """
@@ -885,23 +943,39 @@ def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[s
     threads = torch.get_num_threads()
     torch.set_num_threads(config.num_threads)
     try:
-        train = np.concatenate([sequence_vlad_vectors(recognizer, f, config.every, cache_dir=config.cache_dir,
-                                                      progress=progress)[0] for f in config.data])
+        vectors, positions, worlds = [], [], {}
+        for folder in config.data:
+            found, frames = sequence_vlad_vectors(recognizer, folder, config.every, cache_dir=config.cache_dir,
+                                                  progress=progress)
+            vectors.append(found)
+            positions.append(training_positions(folder, frames, worlds.setdefault(_world_key(folder), len(worlds))))
+        train = np.concatenate(vectors)
+        del vectors
+        pairs = matching_pairs(np.concatenate(positions), config.radius_m)
         validation = place_validation_set(recognizer, config.validation, config.validation_every, config.radius_m,
                                           config.exclude_frames, config.cache_dir, progress)
+        capacity = min(len(train) - 1, train.shape[1])
         dims = [model.dim] + [d for d in config.reference_dims if d != model.dim and d < min(len(train), train.shape[1])]
-        basis = PCABasis.fit(torch.from_numpy(train), max(dims))
-        del train
-        scores = score_whitening(basis, validation, config.variants, dims, model.pca_eps)
+        variants = [v for v in config.variants if not v.learned or (v.learned_rank <= capacity and len(pairs))]
+        skipped = [v for v in config.variants if v not in variants]
+        if not variants:
+            raise ValueError(f"no whitening variant can be fitted on {len(train)} training vectors and "
+                             f"{len(pairs)} matching pairs")
+        ranks = [v.learned_rank for v in variants if v.learned]
+        basis = PCABasis.fit(torch.from_numpy(train), max(dims + ranks))
+        scores = score_whitening(basis, validation, variants, dims, model.pca_eps, train=train, pairs=pairs)
         with torch.inference_mode():
             current = recognizer.pca(torch.from_numpy(validation.vectors)).numpy()
-        scores.insert(1, score_codes(current, validation, WhiteningVariant(model.pca_power, model.pca_eps_relative),
-                                     "input"))
+        previous = WhiteningVariant(model.pca_power, model.pca_eps_relative, model.pca_learned_rank,
+                                    model.pca_learned_shrink)
+        scores.insert(1, score_codes(current, validation, previous, "input"))
         candidates = [s for s in scores if s.kind == "refit" and s.dim == model.dim]
         best = max(candidates, key=lambda s: (s.auc, s.recall_at_100_precision, -candidates.index(s)))
         chosen = best.variant
-        pca = PCAWhitening.from_basis(basis, model.dim, model.pca_eps, chosen.power, chosen.eps_relative)
-        new_config = replace(model, pca_power=chosen.power, pca_eps_relative=chosen.eps_relative)
+        pca = chosen.layer(basis, model.dim, model.pca_eps, train, pairs)
+        del train
+        new_config = replace(model, pca_power=chosen.power, pca_eps_relative=chosen.eps_relative,
+                             pca_learned_rank=chosen.learned_rank, pca_learned_shrink=chosen.learned_shrink)
         refitted = PlaceRecognizer(new_config, recognizer.encoder, recognizer.vlad, pca).eval()
         stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         entry = {
@@ -909,14 +983,19 @@ def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[s
             "time": stamp, "command": command_line, **git_state(),
             "source_model": str(model_path), "data": list(config.data), "every": config.every,
             "train_frames": basis.count, "variant": asdict(chosen), "eps": model.pca_eps,
+            "matching_pairs": {"count": int(len(pairs)), "radius_m": config.radius_m,
+                               "what": "training frames within radius_m (world frame): learned whitening's pairs"},
+            "skipped_variants": [asdict(v) for v in skipped],
             "previous_variant": {"pca_power": model.pca_power, "pca_eps_relative": model.pca_eps_relative,
-                                 "pca_eps": model.pca_eps},
+                                 "pca_eps": model.pca_eps, "pca_learned_rank": model.pca_learned_rank,
+                                 "pca_learned_shrink": model.pca_learned_shrink},
             "validation": {"sequences": list(validation.sequences), "every": config.validation_every,
                            "frames": int(len(validation.frames)), "ground_truth": validation.truth.source,
                            "exclude_frames": config.exclude_frames, "selection": "best AUC at the model's dim",
                            "scores": [s.to_dict() for s in scores]},
         }
         model_file = refitted.save(out, _refit_card(old_card, entry))
-        return PcaRefitResult(model_file, chosen, model.dim, scores, basis.count, int(len(validation.frames)))
+        return PcaRefitResult(model_file, chosen, model.dim, scores, basis.count, int(len(validation.frames)),
+                              int(len(pairs)), tuple(skipped))
     finally:
         torch.set_num_threads(threads)
