@@ -85,7 +85,7 @@ def main() -> int:
             descriptors[f"NetVLAD {dim}-D{args.label} (PCA on training frames)"] = pca(torch.from_numpy(test)).numpy()
     if recognizer.pca is not None:
         with torch.inference_mode():
-            descriptors[f"NetVLAD {recognizer.code_dim}-D{args.label} (shipped PCA)"] = recognizer.pca(torch.from_numpy(test)).numpy()
+            descriptors[f"NetVLAD {recognizer.code_dim}-D{args.label} (shipped projection)"] = recognizer.pca(torch.from_numpy(test)).numpy()
 
     if not args.no_bow:
         from dslam.place.describe import describe_sequence, train_vocabulary_from_sequences

@@ -157,9 +157,9 @@ def register(subparsers) -> None:
                      "over-whitening (default 2 1.5 1.25 1 0.75 0.5 0.25 0)")
     pca.add_argument("--eps-relative", type=float, nargs="+", default=[0.0, 1e-3, 1e-2, 1e-1], metavar="E",
                      help="relative regularisers to compare, fractions of the largest variance (default 0 1e-3 1e-2 1e-1)")
-    pca.add_argument("--learned-rank", type=int, nargs="*", default=[256, 512], metavar="R",
+    pca.add_argument("--learned-rank", type=int, nargs="*", default=[256, 384, 512], metavar="R",
                      help="learned whitening (from training frames within --radius of each other) in R principal "
-                     "directions; none given: no learned variant (default 256 512)")
+                     "directions; none given: no learned variant (default 256 384 512)")
     pca.add_argument("--learned-shrink", type=float, nargs="+", default=[0.03, 0.1, 0.3], metavar="S",
                      help="diagonal loading of learned whitening's pair covariance, fraction of its mean eigenvalue "
                      "(default 0.03 0.1 0.3)")

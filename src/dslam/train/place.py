@@ -636,7 +636,7 @@ def learned_grid(ranks: Sequence[int], shrinks: Sequence[float]) -> tuple[Whiten
 
 #: The grid ``dslam train place-pca`` compares by default: PCA whitening variants, then learned whitening.
 DEFAULT_WHITENING_GRID = (whitening_grid((2.0, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0), (0.0, 1e-3, 1e-2, 1e-1))
-                          + learned_grid((256, 512), (0.03, 0.1, 0.3)))
+                          + learned_grid((256, 384, 512), (0.03, 0.1, 0.3)))
 
 
 def _recognizer_fingerprint(recognizer: PlaceRecognizer) -> str:
@@ -979,7 +979,7 @@ def refit_place_pca(config: PcaRefitConfig, out: str | Path, command: Sequence[s
         refitted = PlaceRecognizer(new_config, recognizer.encoder, recognizer.vlad, pca).eval()
         stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         entry = {
-            "what": "PCA whitening refitted on training frames; encoder and VLAD layer unchanged",
+            "what": "projection (PCA or learned whitening) refitted on training frames; encoder and VLAD layer unchanged",
             "time": stamp, "command": command_line, **git_state(),
             "source_model": str(model_path), "data": list(config.data), "every": config.every,
             "train_frames": basis.count, "variant": asdict(chosen), "eps": model.pca_eps,
