@@ -3,7 +3,8 @@
 For each sequence (KITTI layout, with ground truth; by default the simulated KITTI 09 and 10
 routes in test worlds): KITTI t_err / r_err (the devkit metric, no alignment: both methods give
 metric scale), ATE after an SE(3) fit, and the median milliseconds per frame (one thread; image
-reading excluded). Writes the trajectory figure (the paper's fig. 7) per sequence, the
+reading excluded), for the net's first answers and with de-rotation refinement of turning pairs
+(``dslam.vo.cnn``; `dslam vo run`'s default). Writes the trajectory figure (the paper's fig. 7) per sequence, the
 per-length errors, and ``table2.json`` into ``--out``.
 
 Render the default sequences first (test worlds: seeds below 1000)::
@@ -29,7 +30,7 @@ from dslam.data.kitti import KittiSequence
 from dslam.eval import Alignment, ate, kitti_odometry_error
 from dslam.eval.plots import save_json, save_per_length_figure, save_trajectory_figure
 from dslam.vo.classical import run_classical_vo
-from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
+from dslam.vo.cnn import DEFAULT_REFINE_ABOVE_DEG, load_pose_net, open_sequence_for, run_cnn_vo
 
 #: What the issue quotes of the published Depth-VO-Feat results on real KITTI 09/10 (not re-measured).
 PUBLISHED = "Depth-VO-Feat on real KITTI 09/10: about 11-12 % t_err and 3.5-3.9 deg/100 m r_err (as quoted in the issue)"
@@ -48,6 +49,9 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True, help="folder for table2.json and the figures")
     parser.add_argument("--model", type=Path, help="pose-net file (default: the shipped weights)")
     parser.add_argument("--no-classical", action="store_true", help="skip the classical baseline")
+    parser.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
+                        help="also run the CNN with de-rotation refinement above DEG degrees, as `dslam vo run` does "
+                             f"by default ({DEFAULT_REFINE_ABOVE_DEG:g}); 0: skip that row")
     parser.add_argument("--max-frames", type=int, help="only the first frames of each sequence (smoke runs)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -62,6 +66,13 @@ def main() -> int:
         cnn = run_cnn_vo(cnn_sequence, net, max_frames=args.max_frames)
         rows.append(evaluate("pose CNN (Depth-VO-Feat, ours)", truth, cnn.world_from_cam, cnn.pair_time_ms))
         trajectories = {"pose CNN": cnn.world_from_cam}
+        if args.refine_rotation > 0:
+            refined = run_cnn_vo(cnn_sequence, net, max_frames=args.max_frames, refine_above_deg=args.refine_rotation)
+            row = evaluate(f"pose CNN, de-rotation refinement above {args.refine_rotation:g} deg", truth,
+                           refined.world_from_cam, refined.pair_time_ms)
+            row["refined_pairs"] = int(refined.refined.sum())
+            rows.append(row)
+            trajectories["pose CNN, refined"] = refined.world_from_cam
         if not args.no_classical:
             classical = run_classical_vo(KittiSequence.open(folder), max_frames=args.max_frames)
             rows.append(evaluate("classical (ORB + essential matrix, stereo scale)", truth, classical.world_from_cam,

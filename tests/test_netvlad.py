@@ -373,6 +373,18 @@ def test_learned_whitening_checks_its_input():
         PCAWhitening.learned(basis, data, pairs, dim=4, rank=8, shrink=-1.0)
 
 
+def _round_trip(model: PlaceRecognizer, path) -> PlaceRecognizer:
+    """Save and load ``model``: same config, same codes; its PCA layer is refused in the plain TINY config."""
+    loaded = PlaceRecognizer.load(model.save(path))
+    assert loaded.config == model.config
+    images = _images(2, seed=9)
+    with torch.no_grad():
+        assert torch.equal(loaded.describe(images), model.describe(images))
+    with pytest.raises(ValueError, match="differs from the config's"):
+        PlaceRecognizer(TINY, model.encoder, model.vlad, model.pca)
+    return loaded
+
+
 def test_learned_whitening_round_trips_through_save_and_load(tmp_path):
     model = PlaceRecognizer.from_training_images(_images(12, seed=5), TINY, seed=0)
     with torch.no_grad():
@@ -381,14 +393,8 @@ def test_learned_whitening_round_trips_through_save_and_load(tmp_path):
     layer = PCAWhitening.learned(basis, vectors, np.array([[0, 1], [2, 3], [4, 5]]), dim=6, rank=8, shrink=0.5)
     config = PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_learned_rank=8,
                          pca_learned_shrink=0.5)
-    learned = PlaceRecognizer(config, model.encoder, model.vlad, layer)
-    loaded = PlaceRecognizer.load(learned.save(tmp_path / "learned.pt"))
-    assert loaded.config == config and (loaded.pca.learned_rank, loaded.pca.learned_shrink) == (8, 0.5)
-    images = _images(2, seed=9)
-    with torch.no_grad():
-        assert torch.equal(loaded.describe(images), learned.describe(images))
-    with pytest.raises(ValueError, match="differs from the config's"):
-        PlaceRecognizer(TINY, model.encoder, model.vlad, layer)  # a learned layer in a PCA config
+    loaded = _round_trip(PlaceRecognizer(config, model.encoder, model.vlad, layer), tmp_path / "learned.pt")
+    assert (loaded.pca.learned_rank, loaded.pca.learned_shrink) == (8, 0.5)
     with pytest.raises(ValueError, match="rank >= dim"):
         PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_learned_rank=4)
 
@@ -398,13 +404,8 @@ def test_whitening_variant_round_trips_through_save_and_load(tmp_path):
                          pca_eps_relative=0.01)
     model = PlaceRecognizer.from_training_images(_images(12, seed=5), config, seed=0)
     assert (model.pca.power, model.pca.eps_relative) == (0.5, 0.01)
-    loaded = PlaceRecognizer.load(model.save(tmp_path / "partial.pt"))
-    assert loaded.config == config and (loaded.pca.power, loaded.pca.eps_relative) == (0.5, 0.01)
-    images = _images(2, seed=9)
-    with torch.no_grad():
-        assert torch.equal(loaded.describe(images), model.describe(images))
-    with pytest.raises(ValueError, match="differs from the config's"):
-        PlaceRecognizer(TINY, model.encoder, model.vlad, model.pca)  # a power-0.5 layer in a full-whitening config
+    loaded = _round_trip(model, tmp_path / "partial.pt")
+    assert (loaded.pca.power, loaded.pca.eps_relative) == (0.5, 0.01)
     with pytest.raises(ValueError, match="pca_power must be finite and >= 0"):
         PlaceConfig(encoder=TINY_ENCODER, height=32, width=64, num_clusters=4, dim=6, pca_power=-1.0)
 

@@ -86,7 +86,8 @@ def test_loading_names_the_problem(tmp_path):
 def test_cli_cnn_writes_a_kitti_trajectory(sequence_dir, tmp_path, capsys):
     model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
     out = tmp_path / "est.txt"
-    assert main(["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model)]) == 0
+    assert main(["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model),
+                 "--no-refine"]) == 0
     trajectory = read_kitti_poses(out)
     assert len(trajectory) == 6
     assert np.allclose(trajectory.poses[0], np.eye(4))
@@ -153,3 +154,122 @@ def test_both_orders_fuse_a_consistent_answer_unchanged_and_cancel_an_order_blin
     sequence = KittiSequence.open(sequence_dir, size=Runner.input_size, load_right=False)
     runner_result = run_runner_vo(sequence, Runner(), both_orders=True)
     assert Runner.calls == 10 and np.allclose(runner_result.world_from_cam, result.world_from_cam, atol=1e-5)
+
+
+# --- de-rotation refinement ---------------------------------------------------------------------
+
+def _yaw(degrees: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    motion = np.eye(4)
+    motion[:3, :3] = Rotation.from_euler("y", degrees, degrees=True).as_matrix()
+    return motion
+
+
+def test_derotated_image_is_the_view_of_a_camera_turned_in_place():
+    from dslam.sim import build_world, grid_routes, kitti_camera
+    from dslam.sim.render import Renderer
+    from dslam.vo.cnn import derotated
+
+    routes = grid_routes(1, 40, seed=2)
+    world = build_world(routes, seed=1002)
+    camera = kitti_camera(304, 80)
+    world_from_a = routes[0].world_from_cam[10]
+    a_from_b = _yaw(6.0)  # b: the same centre, turned 6 degrees
+    views, _ = Renderer(world, camera).render(np.stack([world_from_a, world_from_a @ a_from_b]))
+    image_a, image_b = views[0].astype(float), views[1]
+    turned = derotated(image_b, a_from_b[:3, :3], camera).astype(float)
+    inner = (slice(8, -8), slice(40, -40))  # away from the replicated border (6 deg is ~27 px here)
+    before = np.abs(image_b.astype(float)[inner] - image_a[inner]).mean()
+    after = np.abs(turned[inner] - image_a[inner]).mean()
+    assert after < 0.25 * before, (before, after)
+    assert np.array_equal(derotated(image_b, np.eye(3), camera), image_b)
+    with pytest.raises(ValueError, match="304x80"):
+        derotated(image_b[:, :100], np.eye(3), camera)
+
+
+def test_refinement_composes_the_remainder_with_the_first_rotation():
+    from dslam.sim import kitti_camera
+    from dslam.vo.cnn import derotated, refine_by_derotation
+
+    camera = kitti_camera(64, 32)
+    rng = np.random.default_rng(0)
+    image_a, image_b = (rng.integers(0, 255, (32, 64, 3), dtype=np.uint8) for _ in range(2))
+    first = _yaw(4.0)
+    first[:3, 3] = [0.1, 0.0, 1.0]
+    remainder = se3_from_vec6(np.array([0.05, 0.0, 0.95, 0.0, 0.01, 0.0]))
+    seen = []
+
+    def estimate(a, b):
+        seen.append(b)
+        return remainder
+
+    refined = refine_by_derotation(estimate, image_a, image_b, first, camera)
+    turned = np.eye(4)
+    turned[:3, :3] = first[:3, :3]
+    assert np.allclose(refined, remainder @ turned)
+    assert np.array_equal(seen[0], derotated(image_b, first[:3, :3], camera))
+    twice = refine_by_derotation(estimate, image_a, image_b, first, camera, iterations=2)
+    again = np.eye(4)
+    again[:3, :3] = refined[:3, :3]
+    assert np.allclose(twice, remainder @ again)
+    with pytest.raises(ValueError, match="iterations"):
+        refine_by_derotation(estimate, image_a, image_b, first, camera, iterations=0)
+
+
+class _TurningRunner:
+    """A pose runner that answers a 3-degree turn and 1 m forward for every pair, raw or de-rotated."""
+
+    source = "test runner"
+    precision = "fp32"
+
+    def __init__(self, size):
+        self.input_size = size
+        self.calls = 0
+
+    def __call__(self, image_a, image_b):
+        from dslam.geometry import vec6_from_se3
+
+        self.calls += 1
+        turn = _yaw(3.0)
+        turn[:3, 3] = [0.0, 0.0, 1.0]
+        return vec6_from_se3(turn)
+
+
+def test_runner_vo_refines_only_pairs_that_turn_more_than_the_threshold(sequence_dir):
+    from dslam.data.kitti import KittiSequence
+    from dslam.vo.cnn import run_runner_vo
+
+    sequence = KittiSequence.open(sequence_dir, size=(128, 64), load_right=False)
+    plain = run_runner_vo(sequence, _TurningRunner((128, 64)))
+    assert not plain.refined.any()
+    runner = _TurningRunner((128, 64))
+    refined = run_runner_vo(sequence, runner, refine_above_deg=2.0)
+    assert refined.refined.all() and runner.calls == 2 * 5
+    # the remainder (the runner answers the same 3-degree turn) is composed with the first rotation: 6 deg a pair
+    from dslam.vo.cnn import rotation_angle_deg
+
+    assert all(abs(rotation_angle_deg(m) - 6.0) < 1e-6 for m in refined.cam_t_from_cam_t1)
+    above = run_runner_vo(sequence, _TurningRunner((128, 64)), refine_above_deg=5.0)
+    assert not above.refined.any()
+    with pytest.raises(ValueError, match="refine_above_deg"):
+        run_runner_vo(sequence, _TurningRunner((128, 64)), refine_above_deg=-1.0)
+
+
+def test_cli_refinement_options(sequence_dir, tmp_path, capsys):
+    import json
+
+    model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
+    out = tmp_path / "est.txt"
+    args = ["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model), "--json"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    # MOTION_VEC turns about 1.7 degrees: above the default 1-degree threshold, every pair is refined
+    assert report["refine_above_deg"] == 1.0 and report["refined_pairs"] == 5
+    assert main(args + ["--no-refine"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["refine_above_deg"] is None and report["refined_pairs"] == 0
+    assert main(args + ["--refine-rotation", "3"]) == 0
+    assert json.loads(capsys.readouterr().out)["refined_pairs"] == 0
+    assert main(args + ["--refine-rotation", "3", "--no-refine"]) == 2
+    assert "exclude each other" in capsys.readouterr().err

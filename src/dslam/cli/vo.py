@@ -45,6 +45,10 @@ def register(subparsers) -> None:
     run.add_argument("--both-orders", action="store_true",
                      help="--method cnn: also run each pair reversed and average the two motions (twice the net time; "
                           "cancels a bias the net has in both orders)")
+    run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
+                     help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
+                          "DEG degrees (default 1, chosen on validation; see docs/training.md)")
+    run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine (the net's first answers only)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
     run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
@@ -61,10 +65,16 @@ def run_vo(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-frames must be at least 2, got {args.max_frames}")
     if args.threads < 1:
         raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    if args.no_refine and args.refine_rotation is not None:
+        raise ValueError("--refine-rotation and --no-refine exclude each other")
+    refine = None
     if args.method == "cnn":
         import torch
 
-        from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
+        from dslam.vo.cnn import DEFAULT_REFINE_ABOVE_DEG, load_pose_net, open_sequence_for, run_cnn_vo
+
+        refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
+                                              else args.refine_rotation)
 
         torch.set_num_threads(args.threads)
         if args.model is not None and args.model.suffix == ".pt":
@@ -73,7 +83,8 @@ def run_vo(args: argparse.Namespace) -> int:
                                  "'dslam quantize vo', or leave --model out to use the shipped int8 model")
             net = load_pose_net(args.model)
             sequence = open_sequence_for(net, args.sequence, camera=args.camera)
-            result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders)
+            result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders,
+                                refine_above_deg=refine)
             model, timing = str(args.model), "pose net per frame pair (torch, fp32)"
         else:
             from dslam.runtime.models import load_pose_runner
@@ -82,12 +93,15 @@ def run_vo(args: argparse.Namespace) -> int:
             precision = args.precision or "int8"
             runner = load_pose_runner(precision, args.model, threads=args.threads)
             sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
-            result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders)
+            result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders,
+                                   refine_above_deg=refine)
             model, timing = runner.source, f"pose net per frame pair (ONNX Runtime, {runner.precision})"
         poses, times_ms = result.world_from_cam, result.pair_time_ms
     else:
-        if args.model is not None or args.precision is not None or args.both_orders:
-            raise ValueError("--model, --precision and --both-orders apply to --method cnn only")
+        if (args.model is not None or args.precision is not None or args.both_orders or args.no_refine
+                or args.refine_rotation is not None):
+            raise ValueError("--model, --precision, --both-orders, --refine-rotation and --no-refine apply to "
+                             "--method cnn only")
         from dslam.vo.classical import run_classical_vo
 
         sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)
@@ -105,6 +119,8 @@ def run_vo(args: argparse.Namespace) -> int:
         "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
         "timing": timing,
         "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
+        "refine_above_deg": refine,
+        "refined_pairs": int(result.refined.sum()) if args.method == "cnn" else None,
         "out": str(written),
     }
     if args.json:
@@ -113,6 +129,8 @@ def run_vo(args: argparse.Namespace) -> int:
     print(f"{args.method} VO over {report['frames']} frames of {args.sequence} at {report['image_size'][0]}x{report['image_size'][1]}")
     if report["time_ms_median"] is not None:
         print(f"  {timing}: median {report['time_ms_median']:.2f} ms, mean {report['time_ms_mean']:.2f} ms")
+    if refine is not None:
+        print(f"  {report['refined_pairs']} pairs turning more than {refine:g} deg refined by de-rotation")
     print(f"  wrote {written}")
     if sequence.poses is not None:
         print(f"  score it: dslam eval odometry --gt {sequence.path / 'poses.txt'} --est {written}")

@@ -7,6 +7,19 @@ Only left images are read. The net tracks the left camera; the result is convert
 with ``sequence.cam0_from_left`` so that it compares with the sequence's ground truth (for the
 simulator and KITTI's gray camera the two coincide).
 
+Large rotations: de-rotation refinement
+---------------------------------------
+The net underestimates sharp turns (on the simulated KITTI 10 route, pairs turning more than 3
+degrees came out at 0.67 of their true yaw). With ``refine_above_deg`` set, a pair whose first
+estimate ``a_from_b = [R | t]`` turns more than that is estimated again on a de-rotated second
+image: ``b`` is warped by the infinite homography ``H = K R K^-1`` into a virtual camera ``b'`` at
+``b``'s centre with ``a``'s orientation (exact for any depth, since a rotation moves every pixel
+independently of its depth; borders replicated), the net estimates the small remainder
+``a_from_b'``, and ``a_from_b = a_from_b' @ [R | 0]``. ``K`` is the sequence's left camera at
+the net's input size. Chosen on the validation sequences (``docs/training.md``): 1 degree, one
+refinement; it costs a second net run on the pairs it touches (a quarter of the pairs of
+KITTI 09, an eighth of KITTI 10's).
+
 Pose-net files
 --------------
 A pose-net file is a ``torch.save`` dict holding at least ``"pose_net"`` (a state dict) and
@@ -32,6 +45,7 @@ from dslam.train.dataset import image_to_tensor
 __all__ = [
     "SHIPPED_CARD",
     "SHIPPED_WEIGHTS",
+    "DEFAULT_REFINE_ABOVE_DEG",
     "CnnVOResult",
     "NoShippedWeightsError",
     "fuse_both_orders",
@@ -39,9 +53,14 @@ __all__ = [
     "open_sequence_for",
     "pose_between",
     "pose_config_from_dict",
+    "derotated",
+    "refine_by_derotation",
     "run_cnn_vo",
     "run_runner_vo",
 ]
+
+#: The rotation (degrees) above which ``dslam vo run`` refines a pair by de-rotation (module docstring).
+DEFAULT_REFINE_ABOVE_DEG = 1.0
 
 #: Where the shipped pose-net weights are looked for, and their JSON card.
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "posenet.pt"
@@ -115,6 +134,52 @@ def pose_between(pose_net: PoseNet, image_a: np.ndarray, image_b: np.ndarray) ->
         pose_net.train(was_training)
 
 
+def derotated(image: np.ndarray, rotation: np.ndarray, camera) -> np.ndarray:
+    """``image`` (camera ``b``) as seen by a camera at the same centre turned by ``rotation``.
+
+    ``rotation``: the 3x3 rotation of ``a_from_b``; the result is the view of ``b'``, the camera
+    at ``b``'s centre with ``a``'s orientation (``b'_from_b = [rotation | 0]``), through the infinite
+    homography ``K rotation K^-1`` (``camera``: a :class:`~dslam.geometry.PinholeCamera` of the
+    image's size). Pixels that come from outside ``image`` repeat its border.
+    """
+    import cv2
+
+    height, width = image.shape[:2]
+    if (camera.width, camera.height) != (width, height):
+        raise ValueError(f"derotated: the image is {width}x{height}, the camera {camera.width}x{camera.height}")
+    rotation = np.asarray(rotation, dtype=float)
+    if rotation.shape != (3, 3):
+        raise ValueError(f"derotated: expected a 3x3 rotation, got shape {rotation.shape}")
+    homography = camera.K @ rotation @ np.linalg.inv(camera.K)
+    return cv2.warpPerspective(image, homography, (width, height), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+
+
+def rotation_angle_deg(motion: np.ndarray) -> float:
+    """Angle of the rotation part of a 4x4 motion, in degrees."""
+    cosine = (np.trace(np.asarray(motion)[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def refine_by_derotation(estimate, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray, camera,
+                         iterations: int = 1) -> np.ndarray:
+    """``a_from_b`` re-estimated on de-rotated images (module docstring), ``iterations`` times.
+
+    ``estimate(image_a, image_b) -> 4x4 a_from_b`` is the pose net (or its runner); ``a_from_b``
+    its first answer for the pair.
+    """
+    if iterations < 1:
+        raise ValueError(f"refine_by_derotation: iterations must be >= 1, got {iterations}")
+    motion = np.asarray(a_from_b, dtype=float)
+    for _ in range(iterations):
+        rotation = motion[:3, :3].copy()
+        remainder = estimate(image_a, derotated(image_b, rotation, camera))
+        turned = np.eye(4)
+        turned[:3, :3] = rotation
+        motion = remainder @ turned
+    return motion
+
+
 @dataclass(frozen=True, eq=False)
 class CnnVOResult:
     """Output of :func:`run_cnn_vo`.
@@ -122,12 +187,14 @@ class CnnVOResult:
     ``world_from_cam`` (N, 4, 4): camera-0 poses (KITTI's convention), the first the identity.
     ``cam_t_from_cam_t1`` (N-1, 4, 4): the net's left-camera motions between consecutive frames.
     ``pair_time_ms`` (N-1,): wall time of the net on each pair (preprocessing and reading
-    excluded; a batched run divides each batch's time among its pairs).
+    excluded; a batched run divides each batch's time among its pairs; refinements included).
+    ``refined`` (N-1,) bool: the pairs refined by de-rotation (all False without ``refine_above_deg``).
     """
 
     world_from_cam: np.ndarray
     cam_t_from_cam_t1: np.ndarray
     pair_time_ms: np.ndarray
+    refined: np.ndarray | None = None
 
 
 def fuse_both_orders(forward_vec: np.ndarray, backward_vec: np.ndarray) -> np.ndarray:
@@ -148,6 +215,7 @@ def run_cnn_vo(
     max_frames: int | None = None,
     batch_size: int = 1,
     both_orders: bool = False,
+    refine_above_deg: float | None = None,
 ) -> CnnVOResult:
     """Run ``pose_net`` over consecutive left images of ``sequence`` and compose the trajectory.
 
@@ -155,8 +223,9 @@ def run_cnn_vo(
     :func:`open_sequence_for`). ``max_frames`` keeps the first frames only. ``batch_size`` > 1
     runs several pairs per call (faster, for validation); 1 measures per-frame latency as a robot
     would see it. ``both_orders``: also run every pair reversed and fuse the two answers
-    (:func:`fuse_both_orders`; twice the network time, for a net trained on reversed pairs). The
-    net's train/eval mode is restored afterwards.
+    (:func:`fuse_both_orders`; twice the network time, for a net trained on reversed pairs).
+    ``refine_above_deg``: refine pairs turning more than this by de-rotation (module docstring;
+    ``None``, the default, never). The net's train/eval mode is restored afterwards.
     """
     config = pose_net.config
     if sequence.size != (config.width, config.height):
@@ -171,8 +240,19 @@ def run_cnn_vo(
     count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+    _check_refine(refine_above_deg)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
+    refined = np.zeros(max(count - 1, 0), dtype=bool)
+
+    def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        if not both_orders:
+            return pose_between(pose_net, image_a, image_b)
+        stacked = torch.stack([torch.cat([image_to_tensor(image_a), image_to_tensor(image_b)]),
+                               torch.cat([image_to_tensor(image_b), image_to_tensor(image_a)])])
+        forward, backward = pose_net(stacked).double().numpy()
+        return fuse_both_orders(forward, backward)
+
     was_training = pose_net.training
     pose_net.eval()
     try:
@@ -197,6 +277,15 @@ def run_cnn_vo(
                 else:
                     motions[start:stop] = pose_vec_to_matrix(pose_vec).double().numpy()
                 pair_time_ms[start:stop] = elapsed_ms / (stop - start)
+                if refine_above_deg is not None:
+                    for pair in range(start, stop):
+                        if rotation_angle_deg(motions[pair]) > refine_above_deg:
+                            tick = time.perf_counter()
+                            motions[pair] = refine_by_derotation(estimate, sequence.frame(pair).left,
+                                                                 sequence.frame(pair + 1).left, motions[pair],
+                                                                 sequence.camera)
+                            pair_time_ms[pair] += (time.perf_counter() - tick) * 1e3
+                            refined[pair] = True
     finally:
         pose_net.train(was_training)
     left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
@@ -204,7 +293,12 @@ def run_cnn_vo(
         left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
     cam0_from_left = sequence.cam0_from_left
     world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
-    return CnnVOResult(world_from_cam0, motions, pair_time_ms)
+    return CnnVOResult(world_from_cam0, motions, pair_time_ms, refined)
+
+
+def _check_refine(refine_above_deg: float | None) -> None:
+    if refine_above_deg is not None and not (np.isfinite(refine_above_deg) and refine_above_deg >= 0):
+        raise ValueError(f"refine_above_deg must be a finite angle >= 0 or None, got {refine_above_deg}")
 
 
 def run_runner_vo(
@@ -212,34 +306,43 @@ def run_runner_vo(
     runner,
     max_frames: int | None = None,
     both_orders: bool = False,
+    refine_above_deg: float | None = None,
 ) -> CnnVOResult:
     """:func:`run_cnn_vo` with the pose net in ONNX Runtime: ``runner(img_t, img_t1) -> (6,)``
     ``cam_t_from_cam_{t+1}`` (a :class:`dslam.runtime.models.PoseRunner`, int8 or fp32), one pair
     at a time as on the robot. ``sequence`` must deliver images at the runner's input size.
-    ``both_orders``: as in :func:`run_cnn_vo` (two runner calls a pair, both timed)."""
+    ``both_orders``, ``refine_above_deg``: as in :func:`run_cnn_vo` (each runner call timed)."""
     width, height = runner.input_size
     if sequence.size != (width, height):
         raise ValueError(f"{sequence.path}: opened at size {sequence.size}, {runner.source} takes {width}x{height}")
     count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+    _check_refine(refine_above_deg)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
+    refined = np.zeros(max(count - 1, 0), dtype=bool)
+
+    def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        pose_vec = runner(image_a, image_b)
+        if not both_orders:
+            return se3_from_vec6(np.asarray(pose_vec, dtype=float))
+        return fuse_both_orders(pose_vec, runner(image_b, image_a))
+
     previous = sequence.frame(0).left
     for index in range(1, count):
         current = sequence.frame(index).left
         tick = time.perf_counter()
-        pose_vec = runner(previous, current)
-        backward_vec = runner(current, previous) if both_orders else None
+        motion = estimate(previous, current)
+        if refine_above_deg is not None and rotation_angle_deg(motion) > refine_above_deg:
+            motion = refine_by_derotation(estimate, previous, current, motion, sequence.camera)
+            refined[index - 1] = True
+        motions[index - 1] = motion
         pair_time_ms[index - 1] = (time.perf_counter() - tick) * 1e3
-        if backward_vec is None:
-            motions[index - 1] = se3_from_vec6(np.asarray(pose_vec, dtype=float))
-        else:
-            motions[index - 1] = fuse_both_orders(pose_vec, backward_vec)
         previous = current
     left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
     for index, motion in enumerate(motions):
         left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
     cam0_from_left = sequence.cam0_from_left
     world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
-    return CnnVOResult(world_from_cam0, motions, pair_time_ms)
+    return CnnVOResult(world_from_cam0, motions, pair_time_ms, refined)
