@@ -86,3 +86,12 @@ def test_cli_reports_bins(tmp_path, capsys):
     assert report["pairs"] > 0 and report["bins"]
     assert sum(b["pairs"] for b in report["forward_bins"] + report["backward_bins"]) == report["pairs"]
     assert all(b["median_rotation_error_deg"] >= 0 for b in report["bins"])
+    # refined: the constant net turns 1.7 degrees a pair, so every pair is refined and comes out turned twice
+    code = main(["eval", "relative-pose", "--sequence", str(sequence), "--model", str(model),
+                 "--distances", "1", "2", "--per-distance", "3", "--tolerance", "2", "--json",
+                 "--refine-rotation", "1"])
+    refined = json.loads(capsys.readouterr().out)
+    assert code == 0 and refined["refine_above_deg"] == 1.0 and refined["pairs"] == report["pairs"]
+    first = [b["median_rotation_error_deg"] for b in report["bins"]]
+    second = [b["median_rotation_error_deg"] for b in refined["bins"]]
+    assert all(s > f + 1.0 for f, s in zip(first, second))  # true motion: none; 3.4 deg against 1.7

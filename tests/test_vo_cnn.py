@@ -273,3 +273,21 @@ def test_cli_refinement_options(sequence_dir, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["refined_pairs"] == 0
     assert main(args + ["--refine-rotation", "3", "--no-refine"]) == 2
     assert "exclude each other" in capsys.readouterr().err
+
+
+def test_refining_wraps_an_estimator_above_its_threshold_only():
+    from dslam.sim import kitti_camera
+    from dslam.vo.cnn import refining, rotation_angle_deg
+
+    camera = kitti_camera(64, 32)
+    image = np.zeros((32, 64, 3), dtype=np.uint8)
+    calls = []
+
+    def estimate(a, b):
+        calls.append(1)
+        return _yaw(2.0)
+
+    assert rotation_angle_deg(refining(estimate, camera, 3.0)(image, image)) == pytest.approx(2.0) and len(calls) == 1
+    assert rotation_angle_deg(refining(estimate, camera, 1.0)(image, image)) == pytest.approx(4.0) and len(calls) == 3
+    with pytest.raises(ValueError, match="refine_above_deg"):
+        refining(estimate, camera, float("nan"))

@@ -96,6 +96,9 @@ def _register_relative(sub) -> None:
     rel.add_argument("--per-distance", type=int, default=40, help="pairs per displacement (default 40)")
     rel.add_argument("--tolerance", type=float, default=0.25, help="metres around each displacement (default 0.25)")
     rel.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
+    rel.add_argument("--refine-rotation", type=float, metavar="DEG",
+                     help="refine pairs turning more than DEG degrees by de-rotation, as `dslam vo run` does "
+                          "(default: the net's first answers)")
     rel.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     rel.add_argument("--json", action="store_true", help="print one JSON object")
     rel.set_defaults(func=run_relative_pose)
@@ -106,7 +109,7 @@ def run_relative_pose(args: argparse.Namespace) -> int:
     import torch
 
     from dslam.eval.relative_pose import pairs_by_displacement, relative_pose_errors, summarise_by_displacement
-    from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between
+    from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between, refining
 
     torch.set_num_threads(args.threads)
     net = load_pose_net(args.model)
@@ -123,11 +126,15 @@ def run_relative_pose(args: argparse.Namespace) -> int:
             cache[index] = sequence.frame(index).left
         return cache[index]
 
-    errors = relative_pose_errors(sequence.poses, pairs, lambda i, j: pose_between(net, image(i), image(j)))
+    estimate = lambda image_a, image_b: pose_between(net, image_a, image_b)  # noqa: E731
+    if args.refine_rotation is not None:
+        estimate = refining(estimate, sequence.camera, args.refine_rotation)
+    errors = relative_pose_errors(sequence.poses, pairs, lambda i, j: estimate(image(i), image(j)))
     half = float(np.median(np.diff(sorted(args.distances)))) / 2 if len(args.distances) > 1 else 0.5
     edges = [d - half for d in sorted(args.distances)] + [sorted(args.distances)[-1] + half]
     by_direction = {d: summarise_by_displacement(errors, edges, d) for d in ("both", "forward", "backward")}
     report = {"sequence": str(args.sequence), "model": str(args.model or "shipped"), "pairs": int(len(pairs)),
+              "refine_above_deg": args.refine_rotation,
               "bins": [b.to_dict() for b in by_direction["both"]],
               "forward_bins": [b.to_dict() for b in by_direction["forward"]],
               "backward_bins": [b.to_dict() for b in by_direction["backward"]]}

@@ -55,6 +55,8 @@ __all__ = [
     "pose_config_from_dict",
     "derotated",
     "refine_by_derotation",
+    "refining",
+    "rotation_angle_deg",
     "run_cnn_vo",
     "run_runner_vo",
 ]
@@ -178,6 +180,20 @@ def refine_by_derotation(estimate, image_a: np.ndarray, image_b: np.ndarray, a_f
         turned[:3, :3] = rotation
         motion = remainder @ turned
     return motion
+
+
+def refining(estimate, camera, above_deg: float):
+    """``estimate(image_a, image_b) -> a_from_b`` that refines by de-rotation the answers turning
+    more than ``above_deg`` degrees (``camera``: the images' intrinsics)."""
+    _check_refine(above_deg)
+
+    def refined(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+        motion = estimate(image_a, image_b)
+        if rotation_angle_deg(motion) > above_deg:
+            motion = refine_by_derotation(estimate, image_a, image_b, motion, camera)
+        return motion
+
+    return refined
 
 
 @dataclass(frozen=True, eq=False)
