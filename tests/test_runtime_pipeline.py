@@ -383,3 +383,34 @@ def test_bench_pipeline_command(tmp_path, capsys, monkeypatch):
     assert result["Tf_ms"] == 250.0 and result["frames"] == 8 and result["sequence_loops"] == 1
     assert result["paper"]["N"] == 8 and result["stages"]["random_weights"]
     assert (tmp_path / "out" / "timeline_default_4fps.png").is_file()
+
+
+def test_refined_stages_re_estimate_turning_motions_on_a_derotated_image():
+    from dslam.geometry import vec6_from_se3
+    from dslam.runtime.pipeline import refined_stages
+    from dslam.sim import kitti_camera
+    from dslam.vo.cnn import derotated, rotation_angle_deg
+
+    camera = kitti_camera(32, 16)
+    turn = np.array([0.0, 0.0, 1.0, 0.0, np.radians(3.0), 0.0])  # 3 degrees about y, 1 m forward
+    seen = []
+
+    def pose_cnn(previous, current):
+        seen.append(current)
+        return turn
+
+    rng = np.random.default_rng(1)
+    prev, current = (rng.random((1, 3, 16, 32), dtype=np.float32) for _ in range(2))
+    base = PipelineStages(lambda image: image, pose_cnn, lambda x: x, lambda x: x, {"backend": "fake"})
+    kept = refined_stages(base, camera, 5.0)
+    assert np.allclose(kept.pose_cnn(prev, current), turn) and len(seen) == 1
+    refined = refined_stages(base, camera, 2.0)
+    motion = se3_from_vec6(refined.pose_cnn(prev, current))
+    assert rotation_angle_deg(motion) == pytest.approx(6.0, abs=1e-6)  # the remainder composed with the first turn
+    assert len(seen) == 3 and seen[2].shape == (1, 3, 16, 32)
+    expected = derotated(np.ascontiguousarray(current[0].transpose(1, 2, 0)), se3_from_vec6(turn)[:3, :3], camera)
+    assert np.allclose(seen[2][0].transpose(1, 2, 0), expected)
+    assert refined.description == {"backend": "fake", "refine_above_deg": 2.0}
+    assert np.allclose(vec6_from_se3(motion)[:3], se3_from_vec6(turn)[:3, 3], atol=1e-9)  # translation: the remainder's
+    with pytest.raises(ValueError, match="refine_above_deg"):
+        refined_stages(base, camera, -1.0)

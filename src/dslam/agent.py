@@ -70,6 +70,8 @@ class AgentConfig:
     before starting. ``resend_after_s``: resend unacknowledged messages older than this.
     ``release_timeout_s``: after the last frame, how long to wait for the server to let go.
     ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
+    ``refine_above_deg``: motions turning more than this are estimated again on a de-rotated
+    image (:func:`dslam.runtime.pipeline.refined_stages`, as ``dslam vo run`` does); ``None``: never.
     """
 
     robot: str
@@ -92,6 +94,7 @@ class AgentConfig:
     resend_after_s: float = 3.0
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
+    refine_above_deg: float | None = 1.0
 
 
 class _Outbox:
@@ -217,7 +220,8 @@ class Agent:
         """Connect, ask the server where this robot stands (:meth:`resume_point`), run the pipeline
         over the sequence from there while publishing, wait for the server's release, write the
         outputs. Returns the report (also ``out_dir/agent.json``)."""
-        from dslam.runtime.pipeline import CodeOutput, Pipeline, PipelineConfig, PoseOutput, SequenceSource, build_stages
+        from dslam.runtime.pipeline import (NETWORK_SIZE, CodeOutput, Pipeline, PipelineConfig, PoseOutput,
+                                            SequenceSource, build_stages, refined_stages)
         from dslam.runtime.schedule import SchedulerConfig
 
         config = self.config
@@ -238,6 +242,10 @@ class Agent:
                                  f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
             resume = self.resume_point(transport)
             full = SequenceSource.open(config.sequence, frames=config.frames)
+            if config.refine_above_deg is not None:
+                width, height = stages.description.get("size", NETWORK_SIZE)
+                stages = refined_stages(stages, full.sequence.native_camera.scaled(width, height),
+                                        config.refine_above_deg)
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq

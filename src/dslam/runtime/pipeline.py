@@ -94,6 +94,7 @@ __all__ = [
     "build_stages",
     "onnx_stages",
     "preprocess_image",
+    "refined_stages",
     "torch_stages",
 ]
 
@@ -956,6 +957,33 @@ def onnx_stages(pose_runner, place_runner, recognizer, size: tuple[int, int] = N
     info = {"backend": "onnxruntime", "size": list(size), "encoder": recognizer.config.encoder.name}
     info.update(description or {})
     return PipelineStages(lambda image: preprocess_image(image, size), pose_cnn, place_runner, place_host, info)
+
+
+def refined_stages(stages: PipelineStages, camera, above_deg: float) -> PipelineStages:
+    """``stages`` whose pose CNN re-estimates, on a de-rotated second image, the motions that turn
+    more than ``above_deg`` degrees (:func:`dslam.vo.cnn.refine_by_derotation`, what
+    ``dslam vo run`` does). ``camera``: the left camera at the networks' input size. The second
+    run belongs to the same accelerator job, so T1 includes it for the frames it touches."""
+    from dslam.geometry import vec6_from_se3
+    from dslam.vo.cnn import refine_by_derotation, refining, rotation_angle_deg
+
+    refining(lambda a, b: np.eye(4), camera, above_deg)  # checks the threshold
+    first_cnn = stages.pose_cnn
+
+    def estimate(prev: np.ndarray, current_hwc: np.ndarray) -> np.ndarray:
+        current = np.ascontiguousarray(current_hwc.transpose(2, 0, 1))[None]
+        return se3_from_vec6(np.asarray(first_cnn(prev, current), dtype=float))
+
+    def pose_cnn(prev: np.ndarray, current: np.ndarray) -> np.ndarray:
+        vec = np.asarray(first_cnn(prev, current), dtype=float)
+        motion = se3_from_vec6(vec)
+        if rotation_angle_deg(motion) <= above_deg:
+            return vec
+        hwc = np.ascontiguousarray(np.asarray(current)[0].transpose(1, 2, 0))
+        return vec6_from_se3(refine_by_derotation(estimate, prev, hwc, motion, camera))
+
+    description = dict(stages.description, refine_above_deg=float(above_deg))
+    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description)
 
 
 Backend = Literal["torch", "onnxruntime"]
