@@ -264,8 +264,8 @@ def test_cli_refinement_options(sequence_dir, tmp_path, capsys):
     args = ["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model), "--json"]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
-    # MOTION_VEC turns about 1.7 degrees: above the default 1-degree threshold, every pair is refined
-    assert report["refine_above_deg"] == 1.0 and report["refined_pairs"] == 5
+    # MOTION_VEC turns about 1.7 degrees: above the default 0.5-degree threshold, every pair is refined
+    assert report["refine_above_deg"] == 0.5 and report["refined_pairs"] == 5
     assert main(args + ["--no-refine"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["refine_above_deg"] is None and report["refined_pairs"] == 0

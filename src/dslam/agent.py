@@ -94,7 +94,7 @@ class AgentConfig:
     resend_after_s: float = 3.0
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
-    refine_above_deg: float | None = 1.0
+    refine_above_deg: float | None = 0.5
 
 
 class _Outbox:

@@ -47,7 +47,7 @@ def register(subparsers) -> None:
                           "cancels a bias the net has in both orders)")
     run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
-                          "DEG degrees (default 1, chosen on validation; see docs/training.md)")
+                          "DEG degrees (default 0.5, chosen on validation; see docs/training.md)")
     run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine (the net's first answers only)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")

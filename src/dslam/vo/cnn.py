@@ -16,9 +16,9 @@ image: ``b`` is warped by the infinite homography ``H = K R K^-1`` into a virtua
 ``b``'s centre with ``a``'s orientation (exact for any depth, since a rotation moves every pixel
 independently of its depth; borders replicated), the net estimates the small remainder
 ``a_from_b'``, and ``a_from_b = a_from_b' @ [R | 0]``. ``K`` is the sequence's left camera at
-the net's input size. Chosen on the validation sequences (``docs/training.md``): 1 degree, one
-refinement; it costs a second net run on the pairs it touches (a quarter of the pairs of
-KITTI 09, an eighth of KITTI 10's).
+the net's input size. Chosen on the validation sequences (``docs/training.md``): 0.5 degree, one
+refinement; it costs a second net run on the pairs it touches (44 % of the pairs of the
+simulated KITTI 09 route, 27 % of KITTI 10's).
 
 Pose-net files
 --------------
@@ -62,7 +62,7 @@ __all__ = [
 ]
 
 #: The rotation (degrees) above which ``dslam vo run`` refines a pair by de-rotation (module docstring).
-DEFAULT_REFINE_ABOVE_DEG = 1.0
+DEFAULT_REFINE_ABOVE_DEG = 0.5
 
 #: Where the shipped pose-net weights are looked for, and their JSON card.
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "posenet.pt"
