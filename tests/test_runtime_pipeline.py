@@ -382,7 +382,14 @@ def test_bench_pipeline_command(tmp_path, capsys, monkeypatch):
         assert key in result
     assert result["Tf_ms"] == 250.0 and result["frames"] == 8 and result["sequence_loops"] == 1
     assert result["paper"]["N"] == 8 and result["stages"]["random_weights"]
+    assert result["stages"]["refine_above_deg"] == 0.5  # timed as the agents run it
     assert (tmp_path / "out" / "timeline_default_4fps.png").is_file()
+    args = parser.parse_args(
+        ["pipeline", "--sequence", str(sequence), "--frames", "4", "--fps", "4", "--backend", "torch",
+         "--out", str(tmp_path / "out"), "--periods", "1", "--json", "--no-refine"]
+    )
+    assert args.func(args) == 0
+    assert "refine_above_deg" not in json.loads(capsys.readouterr().out)["stages"]
 
 
 def test_refined_stages_re_estimate_turning_motions_on_a_derotated_image():

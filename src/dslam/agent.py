@@ -43,6 +43,7 @@ import numpy as np
 
 from dslam.comm import KEYS, Ack, CodeEncoding, Heartbeat, ImageReply, ImageRequest, MapUpdate, Message, Odometry, PlaceCode
 from dslam.comm.transport import Transport, TransportConfig
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
 __all__ = ["Agent", "AgentConfig"]
 
@@ -94,7 +95,7 @@ class AgentConfig:
     resend_after_s: float = 3.0
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
-    refine_above_deg: float | None = 0.5
+    refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
 
 
 class _Outbox:

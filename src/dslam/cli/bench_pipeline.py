@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+
 DESCRIPTION = (
     "Play a sequence (by default a short simulated street-grid drive at 608x160, rendered once under --out "
     "and played again from the start as often as needed) through the four-thread pipeline at the camera "
@@ -48,6 +50,10 @@ def register(bench_subparsers) -> None:
                         help="which windowed stage-time statistic the scheduler plans with (default p95)")
     parser.add_argument("--max-in-flight", type=int, default=4,
                         help="frames the pipeline may hold before the camera must wait and frames count as late (default 4)")
+    parser.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
+                        help="the pose CNN's de-rotation refinement above DEG degrees, as the agents run it "
+                             f"(default {DEFAULT_REFINE_ABOVE_DEG:g})")
+    parser.add_argument("--no-refine", action="store_true", help="time the pose CNN's first answers only")
     parser.add_argument("--periods", type=int, default=3, help="NetVLAD periods drawn in the timeline (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drive and of random weights (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -65,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
         render_frames=args.render_frames, backend=args.backend, precision=args.precision,
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
-        max_in_flight=args.max_in_flight,
+        max_in_flight=args.max_in_flight, refine_above_deg=None if args.no_refine else args.refine_rotation,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

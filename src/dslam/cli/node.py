@@ -28,6 +28,8 @@ import json
 import threading
 from pathlib import Path
 
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+
 
 def _endpoint_list(values: list[str] | None) -> tuple[str, ...]:
     return tuple(values or ())
@@ -92,9 +94,9 @@ def register(subparsers) -> None:
                        help="how the CNNs run (default onnxruntime; torch runs fp32 only)")
     agent.add_argument("--place-model", type=Path, help="NetVLAD model file (default: the shipped one)")
     agent.add_argument("--n", type=int, dest="fixed_n", help="fixed NetVLAD period N (default: chosen online, eqs. 2-4)")
-    agent.add_argument("--refine-rotation", type=float, default=0.5, metavar="DEG",
+    agent.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
                        help="estimate a motion again on a de-rotated image when it turns more than DEG degrees "
-                            "(default 0.5, as dslam vo run)")
+                            f"(default {DEFAULT_REFINE_ABOVE_DEG:g}, as dslam vo run)")
     agent.add_argument("--no-refine", action="store_true", help="the pose CNN's first answers only")
     agent.add_argument("--code", choices=("float16", "int8"), default="float16", help="place-code encoding on the wire (default float16)")
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")

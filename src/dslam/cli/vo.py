@@ -13,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+
 RUN_DESCRIPTION = (
     "Run visual odometry over a KITTI-layout sequence and write the trajectory (camera-0 poses, KITTI "
     "format, first pose the identity). --method cnn (default) runs the pose CNN on the left images only; "
@@ -47,7 +49,7 @@ def register(subparsers) -> None:
                           "cancels a bias the net has in both orders)")
     run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
-                          "DEG degrees (default 0.5, chosen on validation; see docs/training.md)")
+                          f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g}, chosen on validation; see docs/training.md)")
     run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine (the net's first answers only)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
@@ -71,7 +73,7 @@ def run_vo(args: argparse.Namespace) -> int:
     if args.method == "cnn":
         import torch
 
-        from dslam.vo.cnn import DEFAULT_REFINE_ABOVE_DEG, load_pose_net, open_sequence_for, run_cnn_vo
+        from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
 
         refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
                                               else args.refine_rotation)

@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 from dslam.runtime.schedule import (
     DEFAULT_MARGIN,
     PAPER_FRAME_PERIOD_MS,
@@ -61,6 +62,8 @@ class PipelineBenchConfig:
     ``margin`` / ``statistic``: of the schedule (see :mod:`dslam.runtime.schedule`).
     ``timeline_periods``: NetVLAD periods drawn in the timeline. ``max_in_flight``: frames the
     pipeline may hold before the camera must wait (its buffer, see :mod:`dslam.runtime.pipeline`).
+    ``refine_above_deg``: the pose CNN's de-rotation refinement, as the agents run it
+    (:func:`dslam.runtime.pipeline.refined_stages`); ``None``: the first answers only.
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -79,6 +82,7 @@ class PipelineBenchConfig:
     seed: int = 0
     timeline_periods: int = 3
     max_in_flight: int = 4
+    refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -210,7 +214,8 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     """
     import torch
 
-    from dslam.runtime.pipeline import Pipeline, PipelineConfig, SequenceSource, build_stages
+    from dslam.runtime.pipeline import (NETWORK_SIZE, Pipeline, PipelineConfig, SequenceSource, build_stages,
+                                        refined_stages)
     from dslam.runtime.schedule import SchedulerConfig
     from dslam.runtime.timeline import save_timeline
 
@@ -230,6 +235,10 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
             encoder=ENCODERS[config.encoder], pose_model=config.pose_model, place_model=config.place_model,
             backend=backend, precision=precision, seed=config.seed,
         )
+        if config.refine_above_deg is not None:
+            width, height = stages.description.get("size", NETWORK_SIZE)
+            stages = refined_stages(stages, source.sequence.native_camera.scaled(width, height),
+                                    config.refine_above_deg)
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
         pipeline_config = PipelineConfig(
             schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False

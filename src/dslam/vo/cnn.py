@@ -41,6 +41,7 @@ from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
 from dslam.models import PoseNet, PoseNetConfig, pose_vec_to_matrix
 from dslam.models.files import read_model_file
 from dslam.train.dataset import image_to_tensor
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG  # re-exported: the threshold of the module docstring
 
 __all__ = [
     "SHIPPED_CARD",
@@ -60,9 +61,6 @@ __all__ = [
     "run_cnn_vo",
     "run_runner_vo",
 ]
-
-#: The rotation (degrees) above which ``dslam vo run`` refines a pair by de-rotation (module docstring).
-DEFAULT_REFINE_ABOVE_DEG = 0.5
 
 #: Where the shipped pose-net weights are looked for, and their JSON card.
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "posenet.pt"
