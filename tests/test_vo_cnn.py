@@ -291,3 +291,14 @@ def test_refining_wraps_an_estimator_above_its_threshold_only():
     assert rotation_angle_deg(refining(estimate, camera, 1.0)(image, image)) == pytest.approx(4.0) and len(calls) == 3
     with pytest.raises(ValueError, match="refine_above_deg"):
         refining(estimate, camera, float("nan"))
+
+
+def test_batched_refinement_matches_one_pair_at_a_time(sequence_dir):
+    torch.manual_seed(3)
+    net = PoseNet(CONFIG)  # random weights: its answers depend on the images, so a wrong frame would show
+    single = run_cnn_vo(open_sequence_for(net, sequence_dir), net, refine_above_deg=0.0)
+    batched = run_cnn_vo(open_sequence_for(net, sequence_dir), net, refine_above_deg=0.0, batch_size=3)
+    first = run_cnn_vo(open_sequence_for(net, sequence_dir), net)
+    assert single.refined.all() and batched.refined.all()
+    assert np.allclose(batched.world_from_cam, single.world_from_cam, atol=1e-5)
+    assert not np.allclose(single.world_from_cam, first.world_from_cam, atol=1e-7)  # refinement did act

@@ -965,9 +965,9 @@ def refined_stages(stages: PipelineStages, camera, above_deg: float) -> Pipeline
     ``dslam vo run`` does). ``camera``: the left camera at the networks' input size. The second
     run belongs to the same accelerator job, so T1 includes it for the frames it touches."""
     from dslam.geometry import vec6_from_se3
-    from dslam.vo.cnn import refine_by_derotation, refining, rotation_angle_deg
+    from dslam.vo.cnn import check_refine_threshold, refine_by_derotation, rotation_angle_deg
 
-    refining(lambda a, b: np.eye(4), camera, above_deg)  # checks the threshold
+    check_refine_threshold(above_deg)
     first_cnn = stages.pose_cnn
 
     def estimate(prev: np.ndarray, current_hwc: np.ndarray) -> np.ndarray:

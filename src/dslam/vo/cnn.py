@@ -54,6 +54,7 @@ __all__ = [
     "open_sequence_for",
     "pose_between",
     "pose_config_from_dict",
+    "check_refine_threshold",
     "derotated",
     "refine_by_derotation",
     "refining",
@@ -156,9 +157,12 @@ def derotated(image: np.ndarray, rotation: np.ndarray, camera) -> np.ndarray:
 
 
 def rotation_angle_deg(motion: np.ndarray) -> float:
-    """Angle of the rotation part of a 4x4 motion, in degrees."""
-    cosine = (np.trace(np.asarray(motion)[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    """Angle of the rotation part of a 4x4 motion, in degrees (``atan2`` of sine and cosine, exact
+    for small angles too, where ``arccos`` of the trace loses them)."""
+    rotation = np.asarray(motion, dtype=float)[:3, :3]
+    cosine = (np.trace(rotation) - 1.0) / 2.0
+    axis = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
+    return float(np.degrees(np.arctan2(np.linalg.norm(axis) / 2.0, cosine)))
 
 
 def refine_by_derotation(estimate, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray, camera,
@@ -183,7 +187,7 @@ def refine_by_derotation(estimate, image_a: np.ndarray, image_b: np.ndarray, a_f
 def refining(estimate, camera, above_deg: float):
     """``estimate(image_a, image_b) -> a_from_b`` that refines by de-rotation the answers turning
     more than ``above_deg`` degrees (``camera``: the images' intrinsics)."""
-    _check_refine(above_deg)
+    check_refine_threshold(above_deg)
 
     def refined(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
         motion = estimate(image_a, image_b)
@@ -254,7 +258,7 @@ def run_cnn_vo(
     count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
-    _check_refine(refine_above_deg)
+    check_refine_threshold(refine_above_deg)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
     refined = np.zeros(max(count - 1, 0), dtype=bool)
@@ -271,12 +275,15 @@ def run_cnn_vo(
     pose_net.eval()
     try:
         with torch.inference_mode():
-            previous = image_to_tensor(sequence.frame(0).left)
+            previous_image = sequence.frame(0).left
+            previous = image_to_tensor(previous_image)
             for start in range(0, count - 1, batch_size):
                 stop = min(start + batch_size, count - 1)
-                pairs = []
+                pairs, images = [], [previous_image]  # images: the batch's frames start..stop, for refinement
                 for index in range(start + 1, stop + 1):
-                    current = image_to_tensor(sequence.frame(index).left)
+                    previous_image = sequence.frame(index).left
+                    current = image_to_tensor(previous_image)
+                    images.append(previous_image)
                     pairs.append(torch.cat([previous, current], dim=0))
                     previous = current
                 stacked = torch.stack(pairs)
@@ -295,8 +302,8 @@ def run_cnn_vo(
                     for pair in range(start, stop):
                         if rotation_angle_deg(motions[pair]) > refine_above_deg:
                             tick = time.perf_counter()
-                            motions[pair] = refine_by_derotation(estimate, sequence.frame(pair).left,
-                                                                 sequence.frame(pair + 1).left, motions[pair],
+                            motions[pair] = refine_by_derotation(estimate, images[pair - start],
+                                                                 images[pair - start + 1], motions[pair],
                                                                  sequence.camera)
                             pair_time_ms[pair] += (time.perf_counter() - tick) * 1e3
                             refined[pair] = True
@@ -310,7 +317,8 @@ def run_cnn_vo(
     return CnnVOResult(world_from_cam0, motions, pair_time_ms, refined)
 
 
-def _check_refine(refine_above_deg: float | None) -> None:
+def check_refine_threshold(refine_above_deg: float | None) -> None:
+    """Raise ``ValueError`` unless the refinement threshold is ``None`` or a finite angle >= 0."""
     if refine_above_deg is not None and not (np.isfinite(refine_above_deg) and refine_above_deg >= 0):
         raise ValueError(f"refine_above_deg must be a finite angle >= 0 or None, got {refine_above_deg}")
 
@@ -332,7 +340,7 @@ def run_runner_vo(
     count = len(sequence) if max_frames is None else min(int(max_frames), len(sequence))
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
-    _check_refine(refine_above_deg)
+    check_refine_threshold(refine_above_deg)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
     refined = np.zeros(max(count - 1, 0), dtype=bool)
