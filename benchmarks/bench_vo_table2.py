@@ -3,8 +3,9 @@
 For each sequence (KITTI layout, with ground truth; by default the simulated KITTI 09 and 10
 routes in test worlds): KITTI t_err / r_err (the devkit metric, no alignment: both methods give
 metric scale), ATE after an SE(3) fit, and the median milliseconds per frame (one thread; image
-reading excluded), for the net's first answers and with de-rotation refinement of turning pairs
-(``dslam.vo.cnn``; `dslam vo run`'s default). Writes the trajectory figure (the paper's fig. 7) per sequence, the
+reading excluded), for the net's first answers, with de-rotation refinement of turning pairs
+(``dslam.vo.cnn``) and with direct refinement by the depth net's depth after it (``dslam.vo.direct``;
+`dslam vo run`'s default; its ms/frame is the whole time: pose net, depth net and alignment). Writes the trajectory figure (the paper's fig. 7) per sequence, the
 per-length errors, and ``table2.json`` into ``--out``.
 
 Render the default sequences first (test worlds: seeds below 1000)::
@@ -52,6 +53,9 @@ def main() -> int:
     parser.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
                         help="also run the CNN with de-rotation refinement above DEG degrees, as `dslam vo run` does "
                              f"by default ({DEFAULT_REFINE_ABOVE_DEG:g}); 0: skip that row")
+    parser.add_argument("--no-direct", action="store_true",
+                        help="skip the row with direct refinement (the depth net's depth, dslam.vo.direct), which "
+                             "`dslam vo run` adds by default after the de-rotation refinement")
     parser.add_argument("--max-frames", type=int, help="only the first frames of each sequence (smoke runs)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -73,6 +77,21 @@ def main() -> int:
             row["refined_pairs"] = int(refined.refined.sum())
             rows.append(row)
             trajectories["pose CNN, refined"] = refined.world_from_cam
+        if not args.no_direct:
+            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+
+            refiner = DirectRefiner(load_depth_net(size=DEFAULT_DEPTH_SIZE), cnn_sequence.camera)
+            direct = run_cnn_vo(cnn_sequence, net, max_frames=args.max_frames,
+                                refine_above_deg=args.refine_rotation if args.refine_rotation > 0 else None,
+                                direct=refiner)
+            row = evaluate("pose CNN + depth net, direct refinement" +
+                           (f" (after de-rotation above {args.refine_rotation:g} deg)" if args.refine_rotation > 0 else ""),
+                           truth, direct.world_from_cam, direct.time_ms)
+            row.update(direct_kept_pairs=int(direct.direct.sum()), pairs=int(len(direct.direct)),
+                       pose_ms=float(np.median(direct.pair_time_ms)), depth_ms=float(np.median(direct.depth_time_ms)),
+                       align_ms=float(np.median(direct.align_time_ms)))
+            rows.append(row)
+            trajectories["pose CNN + direct"] = direct.world_from_cam
         if not args.no_classical:
             classical = run_classical_vo(KittiSequence.open(folder), max_frames=args.max_frames)
             rows.append(evaluate("classical (ORB + essential matrix, stereo scale)", truth, classical.world_from_cam,
@@ -86,9 +105,9 @@ def main() -> int:
             row["sequence"] = stem
             row["frames"] = len(truth)
         table.extend(rows)
-    print(f"{'sequence':22s} {'method':52s} {'t_err %':>8s} {'r_err deg/100m':>15s} {'ATE m':>8s} {'ms/frame':>9s}")
+    print(f"{'sequence':22s} {'method':72s} {'t_err %':>8s} {'r_err deg/100m':>15s} {'ATE m':>8s} {'ms/frame':>9s}")
     for row in table:
-        print(f"{row['sequence']:22s} {row['method']:52s} {row['t_err_pct']:8.2f} {row['r_err_deg_per_100m']:15.2f} "
+        print(f"{row['sequence']:22s} {row['method']:72s} {row['t_err_pct']:8.2f} {row['r_err_deg_per_100m']:15.2f} "
               f"{row['ate_se3_m']:8.2f} {row['ms_per_frame']:9.1f}")
     print(PUBLISHED)
     save_json(args.out / "table2.json", {"rows": table, "published": PUBLISHED})

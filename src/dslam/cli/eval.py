@@ -99,6 +99,10 @@ def _register_relative(sub) -> None:
     rel.add_argument("--refine-rotation", type=float, metavar="DEG",
                      help="refine pairs turning more than DEG degrees by de-rotation, as `dslam vo run` does "
                           "(default: the net's first answers)")
+    rel.add_argument("--direct", action="store_true",
+                     help="refine each answer by direct image alignment with the depth net's depth of the first "
+                          "frame, as `dslam vo run` does (dslam.vo.direct)")
+    rel.add_argument("--depth-model", type=Path, help="depth net for --direct (default: the shipped depthnet.pt)")
     rel.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     rel.add_argument("--json", action="store_true", help="print one JSON object")
     rel.set_defaults(func=run_relative_pose)
@@ -111,6 +115,8 @@ def run_relative_pose(args: argparse.Namespace) -> int:
     from dslam.eval.relative_pose import pairs_by_displacement, relative_pose_errors, summarise_by_displacement
     from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between, refining
 
+    if args.depth_model is not None and not args.direct:
+        raise ValueError("--depth-model applies with --direct only")
     torch.set_num_threads(args.threads)
     net = load_pose_net(args.model)
     sequence = open_sequence_for(net, args.sequence)
@@ -129,12 +135,24 @@ def run_relative_pose(args: argparse.Namespace) -> int:
     estimate = lambda image_a, image_b: pose_between(net, image_a, image_b)  # noqa: E731
     if args.refine_rotation is not None:
         estimate = refining(estimate, sequence.camera, args.refine_rotation)
+    kept: list[bool] = []
+    if args.direct:
+        from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+
+        refiner = DirectRefiner(load_depth_net(args.depth_model, size=DEFAULT_DEPTH_SIZE), sequence.camera)
+        first = estimate
+
+        def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
+            result = refiner(image_a, image_b, first(image_a, image_b))
+            kept.append(result.accepted)
+            return result.a_from_b
     errors = relative_pose_errors(sequence.poses, pairs, lambda i, j: estimate(image(i), image(j)))
     half = float(np.median(np.diff(sorted(args.distances)))) / 2 if len(args.distances) > 1 else 0.5
     edges = [d - half for d in sorted(args.distances)] + [sorted(args.distances)[-1] + half]
     by_direction = {d: summarise_by_displacement(errors, edges, d) for d in ("both", "forward", "backward")}
     report = {"sequence": str(args.sequence), "model": str(args.model or "shipped"), "pairs": int(len(pairs)),
-              "refine_above_deg": args.refine_rotation,
+              "refine_above_deg": args.refine_rotation, "direct": bool(args.direct),
+              "direct_kept_pairs": int(sum(kept)) if args.direct else None,
               "bins": [b.to_dict() for b in by_direction["both"]],
               "forward_bins": [b.to_dict() for b in by_direction["forward"]],
               "backward_bins": [b.to_dict() for b in by_direction["backward"]]}

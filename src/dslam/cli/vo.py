@@ -50,7 +50,12 @@ def register(subparsers) -> None:
     run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
                           f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g}, chosen on validation; see docs/training.md)")
-    run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine (the net's first answers only)")
+    run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine by de-rotation")
+    run.add_argument("--no-direct", action="store_true",
+                     help="--method cnn: no direct refinement (by default each pair's answer is refined by direct image "
+                          "alignment with the depth net's depth of its first frame; see docs/training.md)")
+    run.add_argument("--depth-model", type=Path,
+                     help="--method cnn: depth net for the direct refinement (default: the shipped depthnet.pt)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
     run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
@@ -69,7 +74,10 @@ def run_vo(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be at least 1, got {args.threads}")
     if args.no_refine and args.refine_rotation is not None:
         raise ValueError("--refine-rotation and --no-refine exclude each other")
+    if args.no_direct and args.depth_model is not None:
+        raise ValueError("--depth-model and --no-direct exclude each other")
     refine = None
+    direct = None
     if args.method == "cnn":
         import torch
 
@@ -78,6 +86,13 @@ def run_vo(args: argparse.Namespace) -> int:
         refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
                                               else args.refine_rotation)
 
+        def direct_for(sequence):
+            if args.no_direct:
+                return None
+            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+
+            return DirectRefiner(load_depth_net(args.depth_model, size=DEFAULT_DEPTH_SIZE), sequence.camera)
+
         torch.set_num_threads(args.threads)
         if args.model is not None and args.model.suffix == ".pt":
             if args.precision == "int8":
@@ -85,8 +100,9 @@ def run_vo(args: argparse.Namespace) -> int:
                                  "'dslam quantize vo', or leave --model out to use the shipped int8 model")
             net = load_pose_net(args.model)
             sequence = open_sequence_for(net, args.sequence, camera=args.camera)
+            direct = direct_for(sequence)
             result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders,
-                                refine_above_deg=refine)
+                                refine_above_deg=refine, direct=direct)
             model, timing = str(args.model), "pose net per frame pair (torch, fp32)"
         else:
             from dslam.runtime.models import load_pose_runner
@@ -95,15 +111,16 @@ def run_vo(args: argparse.Namespace) -> int:
             precision = args.precision or "int8"
             runner = load_pose_runner(precision, args.model, threads=args.threads)
             sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
+            direct = direct_for(sequence)
             result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders,
-                                   refine_above_deg=refine)
+                                   refine_above_deg=refine, direct=direct)
             model, timing = runner.source, f"pose net per frame pair (ONNX Runtime, {runner.precision})"
         poses, times_ms = result.world_from_cam, result.pair_time_ms
     else:
         if (args.model is not None or args.precision is not None or args.both_orders or args.no_refine
-                or args.refine_rotation is not None):
-            raise ValueError("--model, --precision, --both-orders, --refine-rotation and --no-refine apply to "
-                             "--method cnn only")
+                or args.refine_rotation is not None or args.no_direct or args.depth_model is not None):
+            raise ValueError("--model, --precision, --both-orders, --refine-rotation, --no-refine, --no-direct and "
+                             "--depth-model apply to --method cnn only")
         from dslam.vo.classical import run_classical_vo
 
         sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)
@@ -123,6 +140,10 @@ def run_vo(args: argparse.Namespace) -> int:
         "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
         "refine_above_deg": refine,
         "refined_pairs": int(result.refined.sum()) if args.method == "cnn" else None,
+        "direct": direct is not None,
+        "direct_kept_pairs": int(result.direct.sum()) if direct is not None else None,
+        "depth_ms_median": float(np.median(result.depth_time_ms)) if direct is not None and len(times_ms) else None,
+        "align_ms_median": float(np.median(result.align_time_ms)) if direct is not None and len(times_ms) else None,
         "out": str(written),
     }
     if args.json:
@@ -133,6 +154,10 @@ def run_vo(args: argparse.Namespace) -> int:
         print(f"  {timing}: median {report['time_ms_median']:.2f} ms, mean {report['time_ms_mean']:.2f} ms")
     if refine is not None:
         print(f"  {report['refined_pairs']} pairs turning more than {refine:g} deg refined by de-rotation")
+    if direct is not None and report["depth_ms_median"] is not None:
+        print(f"  direct refinement kept for {report['direct_kept_pairs']} of {len(times_ms)} pairs; depth net "
+              f"median {report['depth_ms_median']:.1f} ms (torch fp32, {direct.depth_size[0]}x{direct.depth_size[1]}), "
+              f"alignment median {report['align_ms_median']:.1f} ms")
     print(f"  wrote {written}")
     if sequence.poses is not None:
         print(f"  score it: dslam eval odometry --gt {sequence.path / 'poses.txt'} --est {written}")

@@ -277,16 +277,8 @@ def depth_from_depth_net(depth_net: "DepthNet") -> DepthFn:
 
 
 def load_depth_net(path: str | Path) -> "DepthNet":
-    """The depth net of a training checkpoint (``"depth_net"`` + ``"depth_config"`` entries), eval mode."""
-    from dslam.models import DepthNet, DepthNetConfig
-    from dslam.models.files import read_model_file
+    """The depth net of a training checkpoint (``"depth_net"`` + ``"depth_config"`` entries), eval mode
+    (:func:`dslam.vo.direct.load_depth_net`)."""
+    from dslam.vo.direct import load_depth_net as load
 
-    path = Path(path)
-    content = read_model_file(path, "depth-net checkpoint", ("depth_net", "depth_config"))
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in content["depth_config"].items()}
-    try:
-        net = DepthNet(DepthNetConfig(**values))
-        net.load_state_dict(content["depth_net"])
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise ValueError(f"{path}: depth-net weights do not fit their configuration ({err})") from None
-    return net.eval()
+    return load(path)

@@ -207,12 +207,56 @@ class CnnVOResult:
     ``pair_time_ms`` (N-1,): wall time of the net on each pair (preprocessing and reading
     excluded; a batched run divides each batch's time among its pairs; refinements included).
     ``refined`` (N-1,) bool: the pairs refined by de-rotation (all False without ``refine_above_deg``).
+    ``direct`` (N-1,) bool: the pairs whose direct refinement (:mod:`dslam.vo.direct`) was kept,
+    ``None`` without one; ``depth_time_ms`` / ``align_time_ms`` (N-1,): its two parts per pair (the
+    depth net on the pair's first frame, the alignment), not in ``pair_time_ms``.
     """
 
     world_from_cam: np.ndarray
     cam_t_from_cam_t1: np.ndarray
     pair_time_ms: np.ndarray
     refined: np.ndarray | None = None
+    direct: np.ndarray | None = None
+    depth_time_ms: np.ndarray | None = None
+    align_time_ms: np.ndarray | None = None
+
+    @property
+    def time_ms(self) -> np.ndarray:
+        """(N-1,) the whole time per pair: the pose net, its refinements, the depth net and alignment."""
+        total = self.pair_time_ms.copy()
+        for part in (self.depth_time_ms, self.align_time_ms):
+            if part is not None:
+                total = total + part
+        return total
+
+
+class _DirectPass:
+    """Runs a :class:`~dslam.vo.direct.DirectRefiner` over the pairs of a run, recording what it did."""
+
+    def __init__(self, refiner, pairs: int) -> None:
+        self.refiner = refiner
+        self.kept = np.zeros(pairs, dtype=bool)
+        self.depth_ms = np.zeros(pairs)
+        self.align_ms = np.zeros(pairs)
+
+    def __call__(self, pair: int, image_a: np.ndarray, image_b: np.ndarray, motion: np.ndarray) -> np.ndarray:
+        result = self.refiner(image_a, image_b, motion)
+        self.kept[pair] = result.accepted
+        self.depth_ms[pair] = self.refiner.depth_ms
+        self.align_ms[pair] = self.refiner.align_ms
+        return result.a_from_b
+
+    @staticmethod
+    def fields(direct: "_DirectPass | None") -> dict:
+        if direct is None:
+            return {}
+        return {"direct": direct.kept, "depth_time_ms": direct.depth_ms, "align_time_ms": direct.align_ms}
+
+
+def _check_direct(direct, camera) -> None:
+    if direct is not None and (direct.camera.width, direct.camera.height) != (camera.width, camera.height):
+        raise ValueError(f"direct refinement: its camera is {direct.camera.width}x{direct.camera.height}, "
+                         f"the sequence's {camera.width}x{camera.height}")
 
 
 def fuse_both_orders(forward_vec: np.ndarray, backward_vec: np.ndarray) -> np.ndarray:
@@ -234,6 +278,7 @@ def run_cnn_vo(
     batch_size: int = 1,
     both_orders: bool = False,
     refine_above_deg: float | None = None,
+    direct=None,
 ) -> CnnVOResult:
     """Run ``pose_net`` over consecutive left images of ``sequence`` and compose the trajectory.
 
@@ -243,7 +288,10 @@ def run_cnn_vo(
     would see it. ``both_orders``: also run every pair reversed and fuse the two answers
     (:func:`fuse_both_orders`; twice the network time, for a net trained on reversed pairs).
     ``refine_above_deg``: refine pairs turning more than this by de-rotation (module docstring;
-    ``None``, the default, never). The net's train/eval mode is restored afterwards.
+    ``None``, the default, never). ``direct``: a :class:`~dslam.vo.direct.DirectRefiner` at the
+    sequence's size: every pair's answer (after de-rotation) is then refined by direct alignment
+    with the depth net's depth of its first frame (``None``, the default: the nets' answers). The
+    net's train/eval mode is restored afterwards.
     """
     config = pose_net.config
     if sequence.size != (config.width, config.height):
@@ -259,9 +307,11 @@ def run_cnn_vo(
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
     check_refine_threshold(refine_above_deg)
+    _check_direct(direct, sequence.camera)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
     refined = np.zeros(max(count - 1, 0), dtype=bool)
+    direct_pass = None if direct is None else _DirectPass(direct, max(count - 1, 0))
 
     def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
         if not both_orders:
@@ -307,14 +357,21 @@ def run_cnn_vo(
                                                                  sequence.camera)
                             pair_time_ms[pair] += (time.perf_counter() - tick) * 1e3
                             refined[pair] = True
+                if direct_pass is not None:
+                    for pair in range(start, stop):
+                        motions[pair] = direct_pass(pair, images[pair - start], images[pair - start + 1], motions[pair])
     finally:
         pose_net.train(was_training)
-    left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
+    return CnnVOResult(_trajectory(sequence, motions), motions, pair_time_ms, refined, **_DirectPass.fields(direct_pass))
+
+
+def _trajectory(sequence: KittiSequence, motions: np.ndarray) -> np.ndarray:
+    """Camera-0 ``world_from_cam`` of the left camera's composed motions (module docstring)."""
+    left_world_from_cam = np.tile(np.eye(4), (len(motions) + 1, 1, 1))
     for index, motion in enumerate(motions):
         left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
     cam0_from_left = sequence.cam0_from_left
-    world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
-    return CnnVOResult(world_from_cam0, motions, pair_time_ms, refined)
+    return cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
 
 
 def check_refine_threshold(refine_above_deg: float | None) -> None:
@@ -329,11 +386,12 @@ def run_runner_vo(
     max_frames: int | None = None,
     both_orders: bool = False,
     refine_above_deg: float | None = None,
+    direct=None,
 ) -> CnnVOResult:
     """:func:`run_cnn_vo` with the pose net in ONNX Runtime: ``runner(img_t, img_t1) -> (6,)``
     ``cam_t_from_cam_{t+1}`` (a :class:`dslam.runtime.models.PoseRunner`, int8 or fp32), one pair
     at a time as on the robot. ``sequence`` must deliver images at the runner's input size.
-    ``both_orders``, ``refine_above_deg``: as in :func:`run_cnn_vo` (each runner call timed)."""
+    ``both_orders``, ``refine_above_deg``, ``direct``: as in :func:`run_cnn_vo` (each runner call timed)."""
     width, height = runner.input_size
     if sequence.size != (width, height):
         raise ValueError(f"{sequence.path}: opened at size {sequence.size}, {runner.source} takes {width}x{height}")
@@ -341,9 +399,11 @@ def run_runner_vo(
     if count < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
     check_refine_threshold(refine_above_deg)
+    _check_direct(direct, sequence.camera)
     motions = np.zeros((max(count - 1, 0), 4, 4))
     pair_time_ms = np.zeros(max(count - 1, 0))
     refined = np.zeros(max(count - 1, 0), dtype=bool)
+    direct_pass = None if direct is None else _DirectPass(direct, max(count - 1, 0))
 
     def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:
         pose_vec = runner(image_a, image_b)
@@ -359,12 +419,9 @@ def run_runner_vo(
         if refine_above_deg is not None and rotation_angle_deg(motion) > refine_above_deg:
             motion = refine_by_derotation(estimate, previous, current, motion, sequence.camera)
             refined[index - 1] = True
-        motions[index - 1] = motion
         pair_time_ms[index - 1] = (time.perf_counter() - tick) * 1e3
+        if direct_pass is not None:
+            motion = direct_pass(index - 1, previous, current, motion)
+        motions[index - 1] = motion
         previous = current
-    left_world_from_cam = np.tile(np.eye(4), (count, 1, 1))
-    for index, motion in enumerate(motions):
-        left_world_from_cam[index + 1] = left_world_from_cam[index] @ motion
-    cam0_from_left = sequence.cam0_from_left
-    world_from_cam0 = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
-    return CnnVOResult(world_from_cam0, motions, pair_time_ms, refined)
+    return CnnVOResult(_trajectory(sequence, motions), motions, pair_time_ms, refined, **_DirectPass.fields(direct_pass))

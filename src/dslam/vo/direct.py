@@ -1,0 +1,362 @@
+"""Direct (photometric) refinement of a pose-net answer with the depth net's depth.
+
+The pose net gives ``a_from_b`` for two frames in one shot; it underestimates sharp turns and its
+errors accumulate. The depth net, trained jointly, gives metric depth of frame ``a``. With both,
+the classical direct image alignment of dense visual odometry (Steinbruecker, Sturm & Cremers,
+ICCVW 2011; Kerl et al., ICRA 2013, "DVO") refines the pose: minimise over ``b_from_a``
+
+    sum_p  rho( I_b(pi(b_from_a * X_a(p))) - I_a(p) ),      X_a(p) = D_a(p) K^-1 [p, 1]
+
+on grey images, over the pixels of ``a`` with a strong image gradient and a valid depth, by
+Gauss-Newton with Huber weights (iteratively reweighted), coarse to fine over an image pyramid,
+starting from the pose net's answer. Forward compositional: each step ``b_from_a <- exp(d)
+b_from_a`` with the Jacobian from ``I_b``'s gradient at the warped points. Metric scale still
+comes from the networks (here through the depth), never from the images alone.
+
+A refinement is kept only if it lowers the photometric error of the pose net's answer over the
+same pixels and moves it by a bounded amount (``max_change_m``, ``max_change_deg``); otherwise
+the pose net's answer is returned unchanged (:class:`DirectResult` says which and why).
+
+Written by hand (about 150 lines of numpy and OpenCV): OpenCV 5's ``cv2.Odometry`` (RGB type)
+implements the same alignment but takes no initial pose, so it cannot start from the pose net's
+answer; kornia offers the warps, not the solver.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dslam.geometry import PinholeCamera, se3_inverse
+
+__all__ = [
+    "DEFAULT_DEPTH_SIZE",
+    "SHIPPED_DEPTH_WEIGHTS",
+    "DirectConfig",
+    "DirectRefiner",
+    "DirectResult",
+    "align",
+    "grey",
+    "load_depth_net",
+]
+
+#: The shipped depth net (trained with the shipped pose net, ``docs/training.md``).
+SHIPPED_DEPTH_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "depthnet.pt"
+#: ``(width, height)`` the depth net runs at for the refinement (its training size in stages 1-2).
+DEFAULT_DEPTH_SIZE = (416, 128)
+
+
+@dataclass(frozen=True)
+class DirectConfig:
+    """Settings of :func:`align`.
+
+    ``levels``: pyramid levels (each halves the image; the finest is the input size);
+    ``finest_level``: the finest level used (0 = full size, 1 = half; cheaper). ``iterations``:
+    Gauss-Newton steps per level at most. ``huber``: Huber threshold on grey residuals in [0, 1].
+    ``min_gradient``: pixels of ``a`` whose grey gradient magnitude (per pixel, [0, 1] units) is
+    below this are not used; ``max_points``: at most this many per level (the strongest
+    gradients). ``min_depth_m`` / ``max_depth_m``: depths outside are not used.
+    ``max_change_m`` / ``max_change_deg``: a refinement moving the initial pose by more is
+    rejected. ``min_points``: fewer valid pixels at the finest level and the initial pose is kept.
+    """
+
+    levels: int = 3
+    finest_level: int = 0
+    iterations: int = 10
+    huber: float = 0.04
+    min_gradient: float = 0.02
+    max_points: int = 6000
+    min_depth_m: float = 0.5
+    max_depth_m: float = 80.0
+    max_change_m: float = 1.0
+    max_change_deg: float = 5.0
+    min_points: int = 200
+    tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.levels < 1 or not 0 <= self.finest_level < self.levels:
+            raise ValueError(f"DirectConfig: need levels >= 1 and 0 <= finest_level < levels, "
+                             f"got levels={self.levels}, finest_level={self.finest_level}")
+        for name in ("iterations", "max_points", "min_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DirectConfig: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("huber", "max_change_m", "max_change_deg", "min_depth_m", "tolerance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DirectConfig: {name} must be > 0, got {getattr(self, name)}")
+        if not self.max_depth_m > self.min_depth_m:
+            raise ValueError(f"DirectConfig: max_depth_m ({self.max_depth_m}) must exceed min_depth_m ({self.min_depth_m})")
+        if self.min_gradient < 0:
+            raise ValueError(f"DirectConfig: min_gradient must be >= 0, got {self.min_gradient}")
+
+
+@dataclass(frozen=True, eq=False)
+class DirectResult:
+    """``a_from_b`` (4x4): the refined pose, or the initial one when ``accepted`` is False
+    (``reason`` says why). ``error_initial`` / ``error_final``: mean absolute grey residual at the
+    finest level over the pixels valid under both poses; ``points``: pixels used there;
+    ``iterations``: Gauss-Newton steps taken over all levels."""
+
+    a_from_b: np.ndarray
+    accepted: bool
+    reason: str
+    error_initial: float
+    error_final: float
+    points: int
+    iterations: int
+    per_level: list = field(default_factory=list)
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float32 grey in [0, 1] of an ``(H, W, 3) uint8`` RGB image (or a grey one)."""
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / 255.0
+    return image.astype(np.float32)
+
+
+def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    out = [image]
+    for _ in range(levels - 1):
+        out.append(cv2.pyrDown(out[-1]))
+    return out
+
+
+def _camera_at(camera: PinholeCamera, width: int, height: int) -> np.ndarray:
+    sx, sy = width / camera.width, height / camera.height
+    # pixel centres: u' + 0.5 = (u + 0.5) * s
+    return np.array([camera.fx * sx, camera.fy * sy, (camera.cx + 0.5) * sx - 0.5, (camera.cy + 0.5) * sy - 0.5])
+
+
+def _select(grey_a: np.ndarray, depth_a: np.ndarray, intrinsics: np.ndarray, config: DirectConfig) -> np.ndarray:
+    """``(N, 3)`` points of ``a`` (camera frame) at its strongest-gradient pixels, and their grey values."""
+    gx = cv2.Sobel(grey_a, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(grey_a, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    magnitude = np.hypot(gx, gy)
+    valid = (magnitude >= config.min_gradient) & (depth_a >= config.min_depth_m) & (depth_a <= config.max_depth_m)
+    valid[:2], valid[-2:], valid[:, :2], valid[:, -2:] = False, False, False, False
+    v, u = np.nonzero(valid)
+    if len(u) > config.max_points:
+        keep = np.argpartition(-magnitude[v, u], config.max_points - 1)[: config.max_points]
+        v, u = v[keep], u[keep]
+    z = depth_a[v, u].astype(np.float64)
+    fx, fy, cx, cy = intrinsics
+    points = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    return points, grey_a[v, u].astype(np.float64)
+
+
+def _warp(points: np.ndarray, b_from_a: np.ndarray, intrinsics: np.ndarray, shape: tuple[int, int]):
+    fx, fy, cx, cy = intrinsics
+    moved = points @ b_from_a[:3, :3].T + b_from_a[:3, 3]
+    z = moved[:, 2]
+    in_front = z > 1e-3
+    safe_z = np.where(in_front, z, 1.0)
+    u = fx * moved[:, 0] / safe_z + cx
+    v = fy * moved[:, 1] / safe_z + cy
+    height, width = shape
+    inside = in_front & (u >= 1) & (u <= width - 2) & (v >= 1) & (v <= height - 2)
+    return moved, u, v, inside
+
+
+def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    map_x = u.astype(np.float32).reshape(1, -1)
+    map_y = v.astype(np.float32).reshape(1, -1)
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+
+
+def _residuals(points, values, b_from_a, grey_b, intrinsics):
+    moved, u, v, inside = _warp(points, b_from_a, intrinsics, grey_b.shape)
+    residual = _sample(grey_b, u, v) - values
+    return residual, inside, moved, u, v
+
+
+def _exp_se3(delta: np.ndarray) -> np.ndarray:
+    """4x4 of the twist ``delta = [v, w]`` (translation part first)."""
+    rotation, _ = cv2.Rodrigues(delta[3:].reshape(3, 1))
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = delta[:3]  # first order in the translation: exact enough for Gauss-Newton steps
+    return out
+
+
+def _level(points, values, grey_b, intrinsics, b_from_a, config: DirectConfig):
+    gx = cv2.Sobel(grey_b, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(grey_b, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    fx, fy = intrinsics[:2]
+    steps = 0
+    residual, inside, moved, u, v = _residuals(points, values, b_from_a, grey_b, intrinsics)
+    cost = _huber_cost(residual[inside], config.huber) / max(inside.sum(), 1)
+    for _ in range(config.iterations):
+        if inside.sum() < 6:
+            break
+        r = residual[inside]
+        x, y, z = moved[inside].T
+        du = _sample(gx, u[inside], v[inside])
+        dv = _sample(gy, u[inside], v[inside])
+        inv_z = 1.0 / z
+        # d(pixel)/d(point in b), times the image gradient: (N, 3)
+        gradient = np.stack([du * fx * inv_z, dv * fy * inv_z,
+                             -(du * fx * x + dv * fy * y) * inv_z * inv_z], axis=1)
+        # d(point)/d(twist) = [I | -[X]_x]: the rotation columns are X x gradient
+        jacobian = np.concatenate([gradient, np.cross(np.stack([x, y, z], axis=1), gradient)], axis=1)
+        weight = np.minimum(1.0, config.huber / np.maximum(np.abs(r), 1e-12))
+        hessian = jacobian.T @ (jacobian * weight[:, None])
+        rhs = jacobian.T @ (weight * r)
+        try:
+            delta = -np.linalg.solve(hessian + 1e-9 * np.eye(6), rhs)
+        except np.linalg.LinAlgError:
+            break
+        candidate = _exp_se3(delta) @ b_from_a
+        new = _residuals(points, values, candidate, grey_b, intrinsics)
+        new_cost = _huber_cost(new[0][new[1]], config.huber) / max(new[1].sum(), 1)
+        steps += 1
+        if not new_cost < cost:
+            break
+        b_from_a, cost = candidate, new_cost
+        residual, inside, moved, u, v = new
+        if np.linalg.norm(delta) < config.tolerance:
+            break
+    return b_from_a, steps
+
+
+def _huber_cost(r: np.ndarray, k: float) -> float:
+    a = np.abs(r)
+    return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
+
+
+def _mean_abs(points, values, grey_b, intrinsics, poses) -> tuple[list[float], int]:
+    """Mean absolute residual under each pose, over the pixels valid under all of them."""
+    results = [_residuals(points, values, pose, grey_b, intrinsics) for pose in poses]
+    common = np.logical_and.reduce([inside for _, inside, *_ in results])
+    count = int(common.sum())
+    if count == 0:
+        return [float("inf")] * len(poses), 0
+    return [float(np.mean(np.abs(r[common]))) for r, *_ in results], count
+
+
+def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
+          a_from_b: np.ndarray, config: DirectConfig = DirectConfig()) -> DirectResult:
+    """Refine ``a_from_b`` (4x4, the pose net's answer) by direct alignment (module docstring).
+
+    ``image_a``, ``image_b``: ``(H, W, 3) uint8`` RGB (or grey) at ``camera``'s size; ``depth_a``:
+    ``(H, W)`` metres of ``image_a`` (any size: resized to the image's).
+    """
+    image_a, image_b = np.asarray(image_a), np.asarray(image_b)
+    if image_a.shape[:2] != (camera.height, camera.width) or image_b.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"align: images are {image_a.shape[1]}x{image_a.shape[0]} and "
+                         f"{image_b.shape[1]}x{image_b.shape[0]}, the camera {camera.width}x{camera.height}")
+    a_from_b = np.asarray(a_from_b, dtype=float)
+    if a_from_b.shape != (4, 4) or not np.all(np.isfinite(a_from_b)):
+        raise ValueError(f"align: a_from_b must be a finite 4x4 pose, got shape {a_from_b.shape}")
+    depth_a = np.asarray(depth_a, dtype=np.float32)
+    if depth_a.ndim != 2:
+        raise ValueError(f"align: depth_a must be (H, W), got shape {depth_a.shape}")
+    grey_a = _pyramid(grey(image_a), config.levels)
+    grey_b = _pyramid(grey(image_b), config.levels)
+    initial = se3_inverse(a_from_b)
+    b_from_a, total_steps, per_level = initial.copy(), 0, []
+    finest = None
+    for level in range(config.levels - 1, config.finest_level - 1, -1):
+        height, width = grey_a[level].shape
+        depth = cv2.resize(depth_a, (width, height), interpolation=cv2.INTER_NEAREST)
+        intrinsics = _camera_at(camera, width, height)
+        points, values = _select(grey_a[level], depth, intrinsics, config)
+        if len(points) < 6:
+            per_level.append((level, len(points), 0))
+            continue
+        b_from_a, steps = _level(points, values, grey_b[level], intrinsics, b_from_a, config)
+        total_steps += steps
+        per_level.append((level, len(points), steps))
+        finest = (points, values, grey_b[level], intrinsics)
+    if finest is None or len(finest[0]) < config.min_points:
+        count = 0 if finest is None else len(finest[0])
+        return DirectResult(a_from_b, False, f"{count} valid pixels, fewer than {config.min_points}",
+                            float("nan"), float("nan"), count, total_steps, per_level)
+    (error_initial, error_final), count = _mean_abs(*finest, (initial, b_from_a))
+    change = se3_inverse(initial) @ b_from_a
+    moved_m = float(np.linalg.norm(change[:3, 3]))
+    turned_deg = float(np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1))))
+    if count < config.min_points:
+        reason, accepted = f"{count} pixels valid under both poses, fewer than {config.min_points}", False
+    elif not error_final < error_initial:
+        reason, accepted = f"no lower photometric error ({error_final:.4f} >= {error_initial:.4f})", False
+    elif moved_m > config.max_change_m or turned_deg > config.max_change_deg:
+        reason, accepted = (f"moved the pose by {moved_m:.2f} m / {turned_deg:.2f} deg, more than "
+                            f"{config.max_change_m} m / {config.max_change_deg} deg"), False
+    else:
+        reason, accepted = "refined", True
+    result = se3_inverse(b_from_a) if accepted else a_from_b
+    return DirectResult(result, accepted, reason, error_initial, error_final, count, total_steps, per_level)
+
+
+def load_depth_net(path: str | Path | None = None, size: tuple[int, int] | None = None):
+    """The depth net of a training checkpoint or exported file (``"depth_net"`` + ``"depth_config"``
+    entries), in eval mode; ``None``: the shipped one. ``size``: ``(width, height)`` to run it at
+    (multiples of 32; the net is fully convolutional, so the weights fit any such size)."""
+    from dslam.models import DepthNet, DepthNetConfig
+    from dslam.models.files import read_model_file
+
+    path = SHIPPED_DEPTH_WEIGHTS if path is None else Path(path)
+    content = read_model_file(path, "depth-net checkpoint", ("depth_net", "depth_config"))
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in content["depth_config"].items()}
+    if size is not None:
+        values["width"], values["height"] = int(size[0]), int(size[1])
+    try:
+        net = DepthNet(DepthNetConfig(**values))
+        net.load_state_dict(content["depth_net"])
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: depth-net weights do not fit their configuration ({err})") from None
+    return net.eval()
+
+
+class DirectRefiner:
+    """The depth net plus :func:`align`: ``refiner(image_a, image_b, a_from_b)`` refines a pose-net
+    answer for two frames at ``camera``'s size.
+
+    ``depth(image)`` runs the depth net at its configured size (``load_depth_net(size=...)``) on the
+    image resized to it and returns metres at that size (:func:`align` resizes it). The last
+    frame's depth is kept, so that a run over a sequence computes each frame's depth once.
+    ``depth_ms`` / ``align_ms``: the times of the last call (0 for a depth taken from the cache).
+    """
+
+    def __init__(self, depth_net, camera: PinholeCamera, config: DirectConfig = DirectConfig()) -> None:
+        self.depth_net = depth_net.eval()
+        self.camera = camera
+        self.config = config
+        self.depth_ms = 0.0
+        self.align_ms = 0.0
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        return self.depth_net.config.width, self.depth_net.config.height
+
+    def depth(self, image: np.ndarray) -> np.ndarray:
+        """``(h, w)`` float32 metres of an ``(H, W, 3) uint8`` RGB image, ``(w, h)`` the depth net's size."""
+        import torch
+
+        from dslam.train.dataset import image_to_tensor
+
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"DirectRefiner.depth: expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
+        if (image.shape[1], image.shape[0]) != self.depth_size:
+            image = cv2.resize(image, self.depth_size, interpolation=cv2.INTER_AREA)
+        with torch.inference_mode():
+            inv_depth = self.depth_net(image_to_tensor(image)[None]).inv_depths[0]
+        return (1.0 / inv_depth[0, 0]).numpy().astype(np.float32)
+
+    def __call__(self, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray,
+                 depth_a: np.ndarray | None = None) -> DirectResult:
+        """Refine ``a_from_b``; ``depth_a``: ``image_a``'s depth if already computed (else the depth net runs)."""
+        tick = time.perf_counter()
+        if depth_a is None:
+            depth_a = self.depth(image_a)
+        self.depth_ms = (time.perf_counter() - tick) * 1e3
+        tick = time.perf_counter()
+        result = align(image_a, image_b, depth_a, self.camera, a_from_b, self.config)
+        self.align_ms = (time.perf_counter() - tick) * 1e3
+        return result

@@ -1,0 +1,192 @@
+"""Direct refinement of pose-net answers (dslam.vo.direct) and its use in the VO runs."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from dslam.cli import main
+from dslam.geometry import se3_from_vec6, se3_inverse
+from dslam.vo.direct import DirectConfig, DirectRefiner, DirectResult, align, load_depth_net
+from test_train_dataset import write_tiny_sequence
+from test_vo_cnn import CONFIG, MOTION_VEC, constant_motion_net, save_pose_file
+
+
+def _error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) of ``a^-1 b``."""
+    change = se3_inverse(a) @ b
+    angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(change[:3, 3])), float(angle)
+
+
+@pytest.fixture(scope="module")
+def rendered_pair():
+    """Two consecutive frames on a street-grid route (1.07 m forward): images, z-depth, camera, a_from_b."""
+    from dslam.sim import build_world, grid_routes, kitti_camera
+    from dslam.sim.render import Renderer
+
+    routes = grid_routes(1, 60, seed=5)
+    world = build_world(routes, seed=1005)
+    camera = kitti_camera(416, 128)
+    poses = routes[0].world_from_cam
+    world_from_a, world_from_b = poses[20], poses[21]
+    views, depths = Renderer(world, camera, threads=1).render(np.stack([world_from_a, world_from_b]))
+    depth = np.where(depths[0] > 0, depths[0], 1000.0)  # sky: far away (the depth net's answer is its max depth)
+    return views[0], views[1], depth, camera, se3_inverse(world_from_a) @ world_from_b
+
+
+def test_alignment_recovers_a_rendered_motion_from_a_wrong_start(rendered_pair):
+    image_a, image_b, depth, camera, truth = rendered_pair
+    # start off by 0.25 m forward, 0.1 m sideways and 1.5 degrees of yaw, as a poor pose-net answer
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_euler("y", 1.5, degrees=True).as_matrix()
+    offset[:3, 3] = [0.1, 0.0, 0.25]
+    start = truth @ offset
+    result = align(image_a, image_b, depth, camera, start)
+    assert result.accepted, result.reason
+    assert result.error_final < 0.5 * result.error_initial
+    moved, turned = _error(truth, result.a_from_b)
+    assert moved < 0.05 and turned < 0.1, (moved, turned, _error(truth, start))
+
+
+def test_alignment_keeps_the_start_when_the_images_say_nothing(rendered_pair):
+    image_a, _, depth, camera, truth = rendered_pair
+    flat = np.full_like(image_a, 120)
+    result = align(flat, flat, depth, camera, truth)
+    assert not result.accepted and "valid pixels" in result.reason
+    assert np.array_equal(result.a_from_b, truth)
+    # a pose that the alignment would have to move further than allowed is kept too
+    far = truth.copy()
+    far[2, 3] += 3.0
+    result = align(image_a, rendered_pair[1], depth, camera, far, DirectConfig(max_change_m=0.5))
+    assert not result.accepted
+    assert np.array_equal(result.a_from_b, far)
+
+
+def test_alignment_inputs_are_checked(rendered_pair):
+    image_a, image_b, depth, camera, truth = rendered_pair
+    with pytest.raises(ValueError, match="416x128"):
+        align(image_a[:, :200], image_b, depth, camera, truth)
+    bad = truth.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="finite 4x4"):
+        align(image_a, image_b, depth, camera, bad)
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        align(image_a, image_b, depth[None], camera, truth)
+    with pytest.raises(ValueError, match="finest_level"):
+        DirectConfig(levels=2, finest_level=2)
+    with pytest.raises(ValueError, match="max_depth_m"):
+        DirectConfig(min_depth_m=5.0, max_depth_m=4.0)
+
+
+def tiny_depth_file(path: Path, depth_m: float = 8.0) -> Path:
+    """A depth-net file whose net answers ``depth_m`` everywhere (last layers' weights zero)."""
+    from dslam.models import DepthNet, DepthNetConfig
+
+    net = DepthNet(DepthNetConfig(height=64, width=128))
+    with torch.no_grad():
+        out = net(torch.zeros(1, 3, 64, 128)).inv_depths[0]
+    torch.save({"depth_net": net.state_dict(), "depth_config": asdict(net.config)}, path)
+    assert out.shape == (1, 1, 64, 128)
+    return path
+
+
+def test_depth_net_loads_at_another_size_and_refiner_gives_metres(tmp_path):
+    from dslam.sim import kitti_camera
+
+    path = tiny_depth_file(tmp_path / "depth.pt")
+    net = load_depth_net(path, size=(160, 96))
+    assert (net.config.width, net.config.height) == (160, 96)
+    refiner = DirectRefiner(net, kitti_camera(128, 64))
+    depth = refiner.depth(np.zeros((64, 128, 3), dtype=np.uint8))
+    assert depth.shape == (96, 160) and np.all(depth > 0) and depth.dtype == np.float32
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        refiner.depth(np.zeros((64, 128), dtype=np.uint8))
+    with pytest.raises(ValueError, match="do not fit"):
+        load_depth_net(path, size=(100, 64))
+
+
+class _RecordingRefiner:
+    """Stands in for a DirectRefiner: records the pairs it sees and turns every answer by a fixed yaw."""
+
+    def __init__(self, camera) -> None:
+        self.camera = camera
+        self.seen: list[tuple[np.ndarray, np.ndarray]] = []
+        self.depth_ms, self.align_ms = 2.0, 3.0
+        self.turn = np.eye(4)
+        self.turn[:3, :3] = Rotation.from_euler("y", 0.7, degrees=True).as_matrix()
+
+    def __call__(self, image_a, image_b, a_from_b, depth_a=None) -> DirectResult:
+        self.seen.append((image_a.copy(), image_b.copy()))
+        return DirectResult(a_from_b @ self.turn, True, "refined", 0.1, 0.05, 100, 3)
+
+
+@pytest.fixture(scope="module")
+def sequence_dir(tmp_path_factory) -> Path:
+    return write_tiny_sequence(tmp_path_factory.mktemp("direct") / "seq", frames=5)
+
+
+def test_vo_runs_refine_every_pair_in_frame_order(sequence_dir):
+    from dslam.vo.cnn import open_sequence_for, run_cnn_vo
+
+    torch.set_num_threads(1)
+    net = constant_motion_net()
+    sequence = open_sequence_for(net, sequence_dir)
+    expected = se3_from_vec6(MOTION_VEC)
+    for batch in (1, 3):
+        refiner = _RecordingRefiner(sequence.camera)
+        result = run_cnn_vo(sequence, net, batch_size=batch, direct=refiner)
+        assert len(refiner.seen) == 4 and result.direct.all()
+        for index, (image_a, image_b) in enumerate(refiner.seen):
+            assert np.array_equal(image_a, sequence.frame(index).left)
+            assert np.array_equal(image_b, sequence.frame(index + 1).left)
+        assert np.allclose(result.cam_t_from_cam_t1, expected @ refiner.turn, atol=1e-5)
+        assert np.allclose(result.depth_time_ms, 2.0) and np.allclose(result.time_ms, result.pair_time_ms + 5.0)
+    plain = run_cnn_vo(sequence, net)
+    assert plain.direct is None and np.array_equal(plain.time_ms, plain.pair_time_ms)
+    with pytest.raises(ValueError, match="camera"):
+        from dslam.sim import kitti_camera
+
+        run_cnn_vo(sequence, net, direct=_RecordingRefiner(kitti_camera(64, 32)))
+
+
+def test_runner_vo_refines_every_pair(sequence_dir):
+    from dslam.data.kitti import KittiSequence
+    from dslam.vo.cnn import run_runner_vo
+
+    class Runner:
+        input_size, source = (CONFIG.width, CONFIG.height), "constant"
+
+        def __call__(self, image_a, image_b):
+            return MOTION_VEC
+
+    sequence = KittiSequence.open(sequence_dir, size=Runner.input_size, load_right=False)
+    refiner = _RecordingRefiner(sequence.camera)
+    result = run_runner_vo(sequence, Runner(), direct=refiner)
+    assert len(refiner.seen) == 4 and result.direct.all()
+    assert np.allclose(result.cam_t_from_cam_t1, se3_from_vec6(MOTION_VEC) @ refiner.turn)
+
+
+def test_cli_direct_options(sequence_dir, tmp_path, capsys):
+    model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
+    depth = tiny_depth_file(tmp_path / "depth.pt")
+    args = ["vo", "run", "--sequence", str(sequence_dir), "--out", str(tmp_path / "e.txt"), "--model", str(model),
+            "--json", "--no-refine"]
+    assert main(args + ["--depth-model", str(depth)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["direct"] is True and 0 <= report["direct_kept_pairs"] <= 4 and report["depth_ms_median"] > 0
+    assert main(args + ["--no-direct"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["direct"] is False and report["direct_kept_pairs"] is None
+    assert main(args + ["--no-direct", "--depth-model", str(depth)]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    assert main(["vo", "run", "--sequence", str(sequence_dir), "--out", str(tmp_path / "c.txt"), "--method",
+                 "classical", "--no-direct"]) == 2
+    assert "--method cnn only" in capsys.readouterr().err
+    assert main(args + ["--depth-model", str(tmp_path / "missing.pt")]) != 0
+    assert "missing.pt" in capsys.readouterr().err
