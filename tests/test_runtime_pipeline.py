@@ -421,3 +421,64 @@ def test_refined_stages_re_estimate_turning_motions_on_a_derotated_image():
     assert np.allclose(vec6_from_se3(motion)[:3], se3_from_vec6(turn)[:3, 3], atol=1e-9)  # translation: the remainder's
     with pytest.raises(ValueError, match="refine_above_deg"):
         refined_stages(base, camera, -1.0)
+
+
+def test_host_pose_stage_sees_each_pairs_inputs_and_its_answer_is_composed():
+    from dataclasses import replace
+
+    seen = []
+
+    def pose_host(previous, current, answer):
+        seen.append((previous, current))
+        time.sleep(0.002)
+        return 2 * np.asarray(answer)  # twice the CNN's motion
+
+    stages = replace(fake_stages(), pose_host=pose_host)
+    report = Pipeline(frames(8), stages, config(fixed_n=4)).run()
+    assert seen[-7:] == [(i, i + 1) for i in range(7)]  # after the calibration's call(s), every pair in order
+    left = [np.eye(4)]
+    for _ in range(7):
+        left.append(left[-1] @ se3_from_vec6(2 * STEP))
+    np.testing.assert_allclose(report.world_from_cam, np.stack(left), atol=1e-9)
+    assert min(e.duration_ms for e in report.events if e.job == "post" and e.frame > 0) >= 2.0
+
+
+def test_direct_stages_run_the_depth_net_on_the_accelerator_and_align_on_the_host():
+    from dslam.runtime.pipeline import direct_stages
+    from dslam.sim import kitti_camera
+    from dslam.vo.direct import DirectResult
+
+    camera = kitti_camera(32, 16)
+    turn = np.eye(4)
+    turn[2, 3] = 0.05
+
+    class Refiner:
+        depth_size = (32, 16)
+        calls: list = []
+
+        def __init__(self):
+            self.camera = camera
+
+        def depth(self, image):
+            assert image.dtype == np.uint8 and image.shape == (16, 32, 3)
+            return np.full((16, 32), float(image[0, 0, 0]), dtype=np.float32)
+
+        def __call__(self, image_a, image_b, a_from_b, depth_a=None, alternative=None):
+            self.calls.append((image_a[0, 0, 0], image_b[0, 0, 0], float(depth_a[0, 0]), alternative))
+            return DirectResult(a_from_b @ turn, True, "refined", 0.1, 0.05, 100, 3)
+
+    base = PipelineStages(lambda image: image, lambda prev, current: STEP, lambda x: x, lambda x: x, {"backend": "fake"})
+    stages = direct_stages(base, Refiner())
+    prev = np.full((1, 3, 16, 32), 10 / 255, dtype=np.float32)
+    current = np.full((1, 3, 16, 32), 20 / 255, dtype=np.float32)
+    answer = stages.pose_cnn(prev, current)  # the accelerator: motion and the previous frame's depth
+    assert np.allclose(answer[0], STEP) and answer[1][0, 0] == 10.0
+    first = stages.pose_host(prev, current, answer)
+    np.testing.assert_allclose(se3_from_vec6(first), se3_from_vec6(STEP) @ turn, atol=1e-9)
+    second = stages.pose_host(prev, current, answer)
+    assert Refiner.calls[0] == (10, 20, 10.0, None)
+    np.testing.assert_allclose(Refiner.calls[1][3], se3_from_vec6(first), atol=1e-9)  # constant-velocity start
+    assert np.allclose(second, first)
+    assert stages.description["direct_refinement"] is True
+    with pytest.raises(ValueError, match="already"):
+        direct_stages(stages, Refiner())

@@ -62,7 +62,7 @@ def test_alignment_keeps_the_start_when_the_images_say_nothing(rendered_pair):
     assert np.array_equal(result.a_from_b, truth)
     # a pose that the alignment would have to move further than allowed is kept too
     far = truth.copy()
-    far[2, 3] += 3.0
+    far[2, 3] += 3.0  # 3 m off: more than the bound below (and than the default 2 m)
     result = align(image_a, rendered_pair[1], depth, camera, far, DirectConfig(max_change_m=0.5))
     assert not result.accepted
     assert np.array_equal(result.a_from_b, far)
@@ -117,12 +117,14 @@ class _RecordingRefiner:
     def __init__(self, camera) -> None:
         self.camera = camera
         self.seen: list[tuple[np.ndarray, np.ndarray]] = []
+        self.alternatives: list = []
         self.depth_ms, self.align_ms = 2.0, 3.0
         self.turn = np.eye(4)
         self.turn[:3, :3] = Rotation.from_euler("y", 0.7, degrees=True).as_matrix()
 
-    def __call__(self, image_a, image_b, a_from_b, depth_a=None) -> DirectResult:
+    def __call__(self, image_a, image_b, a_from_b, depth_a=None, alternative=None) -> DirectResult:
         self.seen.append((image_a.copy(), image_b.copy()))
+        self.alternatives.append(alternative)
         return DirectResult(a_from_b @ self.turn, True, "refined", 0.1, 0.05, 100, 3)
 
 
@@ -146,6 +148,9 @@ def test_vo_runs_refine_every_pair_in_frame_order(sequence_dir):
             assert np.array_equal(image_a, sequence.frame(index).left)
             assert np.array_equal(image_b, sequence.frame(index + 1).left)
         assert np.allclose(result.cam_t_from_cam_t1, expected @ refiner.turn, atol=1e-5)
+        # the second start of each pair is the previous pair's refined motion (constant velocity)
+        assert refiner.alternatives[0] is None
+        assert all(np.allclose(alt, expected @ refiner.turn, atol=1e-5) for alt in refiner.alternatives[1:])
         assert np.allclose(result.depth_time_ms, 2.0) and np.allclose(result.time_ms, result.pair_time_ms + 5.0)
     plain = run_cnn_vo(sequence, net)
     assert plain.direct is None and np.array_equal(plain.time_ms, plain.pair_time_ms)

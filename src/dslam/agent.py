@@ -73,6 +73,9 @@ class AgentConfig:
     ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
     ``refine_above_deg``: motions turning more than this are estimated again on a de-rotated
     image (:func:`dslam.runtime.pipeline.refined_stages`, as ``dslam vo run`` does); ``None``: never.
+    ``direct``: refine every motion by direct alignment with the depth net's depth
+    (:func:`dslam.runtime.pipeline.direct_stages`, as ``dslam vo run`` does); ``depth_model``: the
+    depth-net file (default: the shipped one).
     """
 
     robot: str
@@ -96,6 +99,8 @@ class AgentConfig:
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
+    direct: bool = True
+    depth_model: Path | None = None
 
 
 class _Outbox:
@@ -222,7 +227,7 @@ class Agent:
         over the sequence from there while publishing, wait for the server's release, write the
         outputs. Returns the report (also ``out_dir/agent.json``)."""
         from dslam.runtime.pipeline import (NETWORK_SIZE, CodeOutput, Pipeline, PipelineConfig, PoseOutput,
-                                            SequenceSource, build_stages, refined_stages)
+                                            SequenceSource, build_stages, direct_stages, refined_stages)
         from dslam.runtime.schedule import SchedulerConfig
 
         config = self.config
@@ -243,10 +248,14 @@ class Agent:
                                  f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
             resume = self.resume_point(transport)
             full = SequenceSource.open(config.sequence, frames=config.frames)
+            width, height = stages.description.get("size", NETWORK_SIZE)
+            camera = full.sequence.native_camera.scaled(width, height)
             if config.refine_above_deg is not None:
-                width, height = stages.description.get("size", NETWORK_SIZE)
-                stages = refined_stages(stages, full.sequence.native_camera.scaled(width, height),
-                                        config.refine_above_deg)
+                stages = refined_stages(stages, camera, config.refine_above_deg)
+            if config.direct:
+                from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+
+                stages = direct_stages(stages, DirectRefiner(load_depth_net(config.depth_model, DEFAULT_DEPTH_SIZE), camera))
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq

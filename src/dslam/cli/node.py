@@ -97,7 +97,10 @@ def register(subparsers) -> None:
     agent.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
                        help="estimate a motion again on a de-rotated image when it turns more than DEG degrees "
                             f"(default {DEFAULT_REFINE_ABOVE_DEG:g}, as dslam vo run)")
-    agent.add_argument("--no-refine", action="store_true", help="the pose CNN's first answers only")
+    agent.add_argument("--no-refine", action="store_true", help="no de-rotation refinement of the pose CNN's answers")
+    agent.add_argument("--no-direct", action="store_true",
+                       help="no direct refinement of the motions by the depth net's depth (as dslam vo run --no-direct)")
+    agent.add_argument("--depth-model", type=Path, help="depth net for the direct refinement (default: the shipped one)")
     agent.add_argument("--code", choices=("float16", "int8"), default="float16", help="place-code encoding on the wire (default float16)")
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
     agent.add_argument("--release-timeout", type=float, default=120.0,
@@ -238,6 +241,8 @@ def run_agent(args: argparse.Namespace) -> int:
         code_encoding=CodeEncoding.INT8 if args.code == "int8" else CodeEncoding.FLOAT16,
         release_timeout_s=args.release_timeout, out_dir=args.out,
         refine_above_deg=None if args.no_refine else args.refine_rotation,
+        direct=not args.no_direct,
+        depth_model=args.depth_model,
     )
     summary = Agent(config).run()
     if server_thread is not None:

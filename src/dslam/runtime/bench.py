@@ -63,7 +63,8 @@ class PipelineBenchConfig:
     ``timeline_periods``: NetVLAD periods drawn in the timeline. ``max_in_flight``: frames the
     pipeline may hold before the camera must wait (its buffer, see :mod:`dslam.runtime.pipeline`).
     ``refine_above_deg``: the pose CNN's de-rotation refinement, as the agents run it
-    (:func:`dslam.runtime.pipeline.refined_stages`); ``None``: the first answers only.
+    (:func:`dslam.runtime.pipeline.refined_stages`); ``None``: the first answers only. ``direct``:
+    the direct refinement by the depth net's depth (:func:`dslam.runtime.pipeline.direct_stages`).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -83,6 +84,7 @@ class PipelineBenchConfig:
     timeline_periods: int = 3
     max_in_flight: int = 4
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
+    direct: bool = True
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -215,7 +217,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     import torch
 
     from dslam.runtime.pipeline import (NETWORK_SIZE, Pipeline, PipelineConfig, SequenceSource, build_stages,
-                                        refined_stages)
+                                        direct_stages, refined_stages)
     from dslam.runtime.schedule import SchedulerConfig
     from dslam.runtime.timeline import save_timeline
 
@@ -235,10 +237,14 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
             encoder=ENCODERS[config.encoder], pose_model=config.pose_model, place_model=config.place_model,
             backend=backend, precision=precision, seed=config.seed,
         )
+        width, height = stages.description.get("size", NETWORK_SIZE)
+        camera = source.sequence.native_camera.scaled(width, height)
         if config.refine_above_deg is not None:
-            width, height = stages.description.get("size", NETWORK_SIZE)
-            stages = refined_stages(stages, source.sequence.native_camera.scaled(width, height),
-                                    config.refine_above_deg)
+            stages = refined_stages(stages, camera, config.refine_above_deg)
+        if config.direct:
+            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+
+            stages = direct_stages(stages, DirectRefiner(load_depth_net(size=DEFAULT_DEPTH_SIZE), camera))
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
         pipeline_config = PipelineConfig(
             schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False

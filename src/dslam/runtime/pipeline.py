@@ -18,6 +18,10 @@ and with real models here (:func:`torch_stages`, :func:`onnx_stages`, :func:`bui
   ``[tx, ty, tz, rx, ry, rz]`` in metres and radians, as :mod:`dslam.models.pose_net` defines it
 * ``place_cnn(input) -> feature map``                                     (accelerator)
 * ``place_host(feature map) -> (D,) code``                               (host NetVLAD thread)
+* ``pose_host(input_prev, input, pose_cnn's answer) -> (6,)`` (optional)  (host VO thread)
+  when set, the pose CNN's answer goes through it before composition, and ``pose_cnn`` may
+  answer anything ``pose_host`` takes (:func:`direct_stages`: the motion and the depth net's
+  depth of the previous frame, refined on the host by direct alignment); its time is part of T2
 
 Timing conventions
 ------------------
@@ -95,6 +99,7 @@ __all__ = [
     "onnx_stages",
     "preprocess_image",
     "refined_stages",
+    "direct_stages",
     "torch_stages",
 ]
 
@@ -182,6 +187,7 @@ class PipelineStages:
     place_cnn: Callable[[Any], Any]
     place_host: Callable[[Any], Any]
     description: dict = field(default_factory=dict)
+    pose_host: Callable[[Any, Any, Any], Any] | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -729,7 +735,8 @@ class Pipeline:
             prev_input, pre_a = timed("host_vo", "pre", lambda: stages.preprocess(first))
             current, pre_b = timed("host_vo", "pre", lambda: stages.preprocess(second))
             pose_vec, t1 = timed("accelerator", "pose_cnn", lambda: stages.pose_cnn(prev_input, current))
-            _, post = timed("host_vo", "post", lambda: self._compose(np.eye(4), pose_vec))
+            _, post = timed("host_vo", "post",
+                            lambda: self._compose(np.eye(4), self._pose_host(prev_input, current, pose_vec)))
             features, t0 = timed("accelerator", "place_cnn", lambda: stages.place_cnn(current))
             _, t3 = timed("host_netvlad", "vlad_pca", lambda: self._code(stages.place_host(features)))
             if run == 0:
@@ -739,6 +746,12 @@ class Pipeline:
                 self.scheduler.record(stage, value)
         self._calibration = StageTimes(*(float(np.median(samples[stage])) for stage in Stage))
         self.scheduler.update(0.0)
+
+    def _pose_host(self, prev_input: Any, current: Any, answer: Any) -> Any:
+        """The pose CNN's answer through the optional host stage (module docstring)."""
+        if self.stages.pose_host is None:
+            return answer
+        return self.stages.pose_host(prev_input, current, answer)
 
     def _compose(self, left_world_from_prev: np.ndarray, pose_vec: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(left world_from_cam, cam0 prev_from_cam)`` after one pose-CNN motion."""
@@ -792,7 +805,7 @@ class Pipeline:
         scheduler = self.scheduler
         prev_input: Any = None
         left_world_from_cam = np.eye(4)
-        pending: dict[int, tuple[_Frame, float]] = {}  # frame -> (frame, pre ms), pose job submitted
+        pending: dict[int, tuple[_Frame, float, tuple]] = {}  # frame -> (frame, pre ms, inputs), pose job submitted
         since_place = 0
         frames_done = False
         while not (frames_done and not pending):
@@ -813,17 +826,17 @@ class Pipeline:
                     self._finish_pose(log, frame, np.eye(4), None, post.end_s)
                     scheduler.record(Stage.T2, pre.duration_ms + post.duration_ms)
                 else:
-                    pending[frame.index] = (frame, pre.duration_ms)
+                    pending[frame.index] = (frame, pre.duration_ms, (prev_input, network_input))
                     self._board.put("pose", _Job(frame.index, (prev_input, network_input), frame.arrival_s))
                 if is_place:
                     self._board.put("place", _Job(frame.index, (network_input,), frame.arrival_s, n))
                 prev_input = network_input
             else:
                 result: _Result = item
-                frame, pre_ms = pending.pop(result.frame)
+                frame, pre_ms, inputs = pending.pop(result.frame)
                 (left_world_from_cam, cam0_prev_from_cam), post = log.run(
                     "post", result.frame, put_s,
-                    lambda r=result, w=left_world_from_cam: self._compose(w, r.value),
+                    lambda r=result, w=left_world_from_cam, i=inputs: self._compose(w, self._pose_host(*i, r.value)),
                 )
                 world_from_cam = self._cam0_from_left @ left_world_from_cam @ self._left_from_cam0
                 self._finish_pose(log, frame, world_from_cam, cam0_prev_from_cam, post.end_s)
@@ -983,7 +996,40 @@ def refined_stages(stages: PipelineStages, camera, above_deg: float) -> Pipeline
         return vec6_from_se3(refine_by_derotation(estimate, prev, hwc, motion, camera))
 
     description = dict(stages.description, refine_above_deg=float(above_deg))
-    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description)
+    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description,
+                          stages.pose_host)
+
+
+def direct_stages(stages: PipelineStages, refiner) -> PipelineStages:
+    """``stages`` whose pose answers are refined by direct alignment (:mod:`dslam.vo.direct`), as
+    ``dslam vo run`` does: the accelerator job runs the pose CNN and the depth net on the previous
+    frame (so T1 includes the depth net), the host VO stage aligns (T2 includes it). ``refiner``: a
+    :class:`~dslam.vo.direct.DirectRefiner` whose camera is the left camera at the networks' size.
+    The previous pair's refined motion is the second start, as in a VO run."""
+    if stages.pose_host is not None:
+        raise ValueError("direct_stages: the stages already have a host pose stage")
+    first_cnn = stages.pose_cnn
+    previous: list[np.ndarray] = []  # the last refined motion (the host VO thread only)
+
+    def to_image(network_input: np.ndarray) -> np.ndarray:
+        chw = np.asarray(network_input)[0]
+        return np.clip(np.rint(chw.transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)
+
+    def pose_cnn(prev: np.ndarray, current: np.ndarray):
+        return first_cnn(prev, current), refiner.depth(to_image(prev))
+
+    def pose_host(prev: np.ndarray, current: np.ndarray, answer) -> np.ndarray:
+        from dslam.geometry import vec6_from_se3
+
+        vec, depth = answer
+        result = refiner(to_image(prev), to_image(current), se3_from_vec6(np.asarray(vec, dtype=float)),
+                         depth_a=depth, alternative=previous[-1] if previous else None)
+        previous[:] = [result.a_from_b]
+        return vec6_from_se3(result.a_from_b)
+
+    description = dict(stages.description, direct_refinement=True,
+                       depth_size=list(refiner.depth_size))
+    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description, pose_host)
 
 
 Backend = Literal["torch", "onnxruntime"]

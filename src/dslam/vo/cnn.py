@@ -238,9 +238,12 @@ class _DirectPass:
         self.kept = np.zeros(pairs, dtype=bool)
         self.depth_ms = np.zeros(pairs)
         self.align_ms = np.zeros(pairs)
+        self.previous: np.ndarray | None = None
 
     def __call__(self, pair: int, image_a: np.ndarray, image_b: np.ndarray, motion: np.ndarray) -> np.ndarray:
-        result = self.refiner(image_a, image_b, motion)
+        # the previous pair's motion is the second start (constant velocity)
+        result = self.refiner(image_a, image_b, motion, alternative=self.previous)
+        self.previous = result.a_from_b
         self.kept[pair] = result.accepted
         self.depth_ms[pair] = self.refiner.depth_ms
         self.align_ms[pair] = self.refiner.align_ms

@@ -15,7 +15,11 @@ comes from the networks (here through the depth), never from the images alone.
 
 A refinement is kept only if it lowers the photometric error of the pose net's answer over the
 same pixels and moves it by a bounded amount (``max_change_m``, ``max_change_deg``); otherwise
-the pose net's answer is returned unchanged (:class:`DirectResult` says which and why).
+the pose net's answer is returned unchanged (:class:`DirectResult` says which and why). Over a
+sequence, the previous pair's motion (constant velocity) is a second start, aligned too when it
+differs from the pose net's answer, and the better-explaining refinement is kept: this catches
+the pairs where the pose net is wrong by more than the bound (on the validation route KITTI 06,
+in a slow stretch, the net's answers were 1-3 m off for a few pairs).
 
 Written by hand (about 150 lines of numpy and OpenCV): OpenCV 5's ``cv2.Odometry`` (RGB type)
 implements the same alignment but takes no initial pose, so it cannot start from the pose net's
@@ -23,6 +27,7 @@ answer; kornia offers the warps, not the solver.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,7 +76,7 @@ class DirectConfig:
     max_points: int = 6000
     min_depth_m: float = 0.5
     max_depth_m: float = 80.0
-    max_change_m: float = 1.0
+    max_change_m: float = 2.0
     max_change_deg: float = 5.0
     min_points: int = 200
     tolerance: float = 1e-6
@@ -97,7 +102,8 @@ class DirectResult:
     """``a_from_b`` (4x4): the refined pose, or the initial one when ``accepted`` is False
     (``reason`` says why). ``error_initial`` / ``error_final``: mean absolute grey residual at the
     finest level over the pixels valid under both poses; ``points``: pixels used there;
-    ``iterations``: Gauss-Newton steps taken over all levels."""
+    ``iterations``: Gauss-Newton steps taken over all levels; ``start``: ``"pose net"`` or
+    ``"alternative"``, the start the returned refinement came from (:func:`align`)."""
 
     a_from_b: np.ndarray
     accepted: bool
@@ -107,6 +113,7 @@ class DirectResult:
     points: int
     iterations: int
     per_level: list = field(default_factory=list)
+    start: str = "pose net"
 
 
 def grey(image: np.ndarray) -> np.ndarray:
@@ -239,47 +246,77 @@ def _mean_abs(points, values, grey_b, intrinsics, poses) -> tuple[list[float], i
 
 
 def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
-          a_from_b: np.ndarray, config: DirectConfig = DirectConfig()) -> DirectResult:
+          a_from_b: np.ndarray, config: DirectConfig = DirectConfig(),
+          alternative: np.ndarray | None = None) -> DirectResult:
     """Refine ``a_from_b`` (4x4, the pose net's answer) by direct alignment (module docstring).
 
     ``image_a``, ``image_b``: ``(H, W, 3) uint8`` RGB (or grey) at ``camera``'s size; ``depth_a``:
-    ``(H, W)`` metres of ``image_a`` (any size: resized to the image's).
+    ``(H, W)`` metres of ``image_a`` (any size: resized to the image's). ``alternative``: a second
+    start (in a sequence, the previous pair's motion: a constant-velocity guess), aligned too when
+    it differs from ``a_from_b`` by more than 0.1 m or 1 degree; of the refinements accepted, the one
+    with the lower photometric error is returned (``DirectResult.start`` says which).
     """
     image_a, image_b = np.asarray(image_a), np.asarray(image_b)
     if image_a.shape[:2] != (camera.height, camera.width) or image_b.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"align: images are {image_a.shape[1]}x{image_a.shape[0]} and "
                          f"{image_b.shape[1]}x{image_b.shape[0]}, the camera {camera.width}x{camera.height}")
-    a_from_b = np.asarray(a_from_b, dtype=float)
-    if a_from_b.shape != (4, 4) or not np.all(np.isfinite(a_from_b)):
-        raise ValueError(f"align: a_from_b must be a finite 4x4 pose, got shape {a_from_b.shape}")
+    starts = [("pose net", a_from_b)] + ([] if alternative is None else [("alternative", alternative)])
+    for name, pose in starts:
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"align: the {name}'s a_from_b must be a finite 4x4 pose, got shape {pose.shape}")
     depth_a = np.asarray(depth_a, dtype=np.float32)
     if depth_a.ndim != 2:
         raise ValueError(f"align: depth_a must be (H, W), got shape {depth_a.shape}")
     grey_a = _pyramid(grey(image_a), config.levels)
     grey_b = _pyramid(grey(image_b), config.levels)
-    initial = se3_inverse(a_from_b)
-    b_from_a, total_steps, per_level = initial.copy(), 0, []
-    finest = None
+    levels = []
     for level in range(config.levels - 1, config.finest_level - 1, -1):
         height, width = grey_a[level].shape
         depth = cv2.resize(depth_a, (width, height), interpolation=cv2.INTER_NEAREST)
         intrinsics = _camera_at(camera, width, height)
         points, values = _select(grey_a[level], depth, intrinsics, config)
+        levels.append((level, points, values, grey_b[level], intrinsics))
+    result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
+    if alternative is not None:
+        alternative = np.asarray(alternative, dtype=float)
+        moved_m, turned_deg = _difference(se3_inverse(a_from_b), se3_inverse(alternative))
+        if moved_m > 0.1 or turned_deg > 1.0:
+            other = _align_from(levels, alternative, config)
+            if other.accepted and (not result.accepted or other.error_final < result.error_final):
+                if not result.accepted:
+                    # the alternative's checks were against its own start: say so
+                    other = dataclasses.replace(other, reason=f"refined from the alternative start ({result.reason} "
+                                                              "from the pose net's)")
+                result = dataclasses.replace(other, start="alternative")
+    return result
+
+
+def _difference(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) of ``first^-1 second``."""
+    change = se3_inverse(first) @ second
+    angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(change[:3, 3])), float(angle)
+
+
+def _align_from(levels, a_from_b: np.ndarray, config: DirectConfig) -> DirectResult:
+    initial = se3_inverse(a_from_b)
+    b_from_a, total_steps, per_level = initial.copy(), 0, []
+    finest = None
+    for level, points, values, grey_b, intrinsics in levels:
         if len(points) < 6:
             per_level.append((level, len(points), 0))
             continue
-        b_from_a, steps = _level(points, values, grey_b[level], intrinsics, b_from_a, config)
+        b_from_a, steps = _level(points, values, grey_b, intrinsics, b_from_a, config)
         total_steps += steps
         per_level.append((level, len(points), steps))
-        finest = (points, values, grey_b[level], intrinsics)
+        finest = (points, values, grey_b, intrinsics)
     if finest is None or len(finest[0]) < config.min_points:
         count = 0 if finest is None else len(finest[0])
         return DirectResult(a_from_b, False, f"{count} valid pixels, fewer than {config.min_points}",
                             float("nan"), float("nan"), count, total_steps, per_level)
     (error_initial, error_final), count = _mean_abs(*finest, (initial, b_from_a))
-    change = se3_inverse(initial) @ b_from_a
-    moved_m = float(np.linalg.norm(change[:3, 3]))
-    turned_deg = float(np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1))))
+    moved_m, turned_deg = _difference(initial, b_from_a)
     if count < config.min_points:
         reason, accepted = f"{count} pixels valid under both poses, fewer than {config.min_points}", False
     elif not error_final < error_initial:
@@ -350,13 +387,14 @@ class DirectRefiner:
         return (1.0 / inv_depth[0, 0]).numpy().astype(np.float32)
 
     def __call__(self, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray,
-                 depth_a: np.ndarray | None = None) -> DirectResult:
-        """Refine ``a_from_b``; ``depth_a``: ``image_a``'s depth if already computed (else the depth net runs)."""
+                 depth_a: np.ndarray | None = None, alternative: np.ndarray | None = None) -> DirectResult:
+        """Refine ``a_from_b``; ``depth_a``: ``image_a``'s depth if already computed (else the depth net
+        runs); ``alternative``: a second start (:func:`align`)."""
         tick = time.perf_counter()
         if depth_a is None:
             depth_a = self.depth(image_a)
         self.depth_ms = (time.perf_counter() - tick) * 1e3
         tick = time.perf_counter()
-        result = align(image_a, image_b, depth_a, self.camera, a_from_b, self.config)
+        result = align(image_a, image_b, depth_a, self.camera, a_from_b, self.config, alternative)
         self.align_ms = (time.perf_counter() - tick) * 1e3
         return result
