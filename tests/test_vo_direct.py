@@ -103,8 +103,14 @@ def test_depth_net_loads_at_another_size_and_refiner_gives_metres(tmp_path):
     net = load_depth_net(path, size=(160, 96))
     assert (net.config.width, net.config.height) == (160, 96)
     refiner = DirectRefiner(net, kitti_camera(128, 64))
-    depth = refiner.depth(np.zeros((64, 128, 3), dtype=np.uint8))
+    image = np.random.default_rng(3).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    depth = refiner.depth(image)
     assert depth.shape == (96, 160) and np.all(depth > 0) and depth.dtype == np.float32
+    # the in-memory ONNX export (the default backend) answers as torch does
+    in_torch = DirectRefiner(net, kitti_camera(128, 64), backend="torch").depth(image)
+    np.testing.assert_allclose(depth, in_torch, rtol=1e-4)
+    with pytest.raises(ValueError, match="backend"):
+        DirectRefiner(net, kitti_camera(128, 64), backend="tpu")
     with pytest.raises(ValueError, match="uint8 RGB"):
         refiner.depth(np.zeros((64, 128), dtype=np.uint8))
     with pytest.raises(ValueError, match="do not fit"):

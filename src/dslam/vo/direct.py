@@ -21,7 +21,7 @@ differs from the pose net's answer, and the better-explaining refinement is kept
 the pairs where the pose net is wrong by more than the bound (on the validation route KITTI 06,
 in a slow stretch, the net's answers were 1-3 m off for a few pairs).
 
-Written by hand (about 150 lines of numpy and OpenCV): OpenCV 5's ``cv2.Odometry`` (RGB type)
+Written by hand (about 200 lines of numpy, OpenCV and one numba loop): OpenCV 5's ``cv2.Odometry`` (RGB type)
 implements the same alignment but takes no initial pose, so it cannot start from the pose net's
 answer; kornia offers the warps, not the solver.
 """
@@ -33,12 +33,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
+import numba
 import numpy as np
 
 from dslam.geometry import PinholeCamera, se3_inverse
 
 __all__ = [
     "DEFAULT_DEPTH_SIZE",
+    "DEPTH_BACKENDS",
     "SHIPPED_DEPTH_WEIGHTS",
     "DirectConfig",
     "DirectRefiner",
@@ -190,49 +192,92 @@ def _exp_se3(delta: np.ndarray) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _normal_equations(points, values, rotation, translation, fx, fy, cx, cy, grey_b, gx, gy, huber):
+    """Gauss-Newton normal equations of the Huber-weighted grey residuals at ``b_from_a = [R | t]``.
+
+    One pass over the points: warp, bilinear samples of ``I_b`` and its gradients, the Jacobian row
+    ``d r / d twist`` (translation first) and its weighted products. Returns ``(H 6x6, g 6, Huber cost,
+    points inside)``. A compiled loop (numba), because numpy spent most of its time in the
+    temporaries of a few thousand points per iteration.
+    """
+    height, width = grey_b.shape
+    hessian = np.zeros((6, 6))
+    gradient = np.zeros(6)
+    jac = np.zeros(6)
+    cost = 0.0
+    count = 0
+    for k in range(points.shape[0]):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        x = rotation[0, 0] * px + rotation[0, 1] * py + rotation[0, 2] * pz + translation[0]
+        y = rotation[1, 0] * px + rotation[1, 1] * py + rotation[1, 2] * pz + translation[1]
+        z = rotation[2, 0] * px + rotation[2, 1] * py + rotation[2, 2] * pz + translation[2]
+        if z <= 1e-3:
+            continue
+        inv_z = 1.0 / z
+        u = fx * x * inv_z + cx
+        v = fy * y * inv_z + cy
+        if not (u >= 1.0 and u <= width - 2 and v >= 1.0 and v <= height - 2):
+            continue
+        u0, v0 = int(u), int(v)
+        au, av = u - u0, v - v0
+        w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
+        sample = w00 * grey_b[v0, u0] + w01 * grey_b[v0, u0 + 1] + w10 * grey_b[v0 + 1, u0] + w11 * grey_b[v0 + 1, u0 + 1]
+        du = w00 * gx[v0, u0] + w01 * gx[v0, u0 + 1] + w10 * gx[v0 + 1, u0] + w11 * gx[v0 + 1, u0 + 1]
+        dv = w00 * gy[v0, u0] + w01 * gy[v0, u0 + 1] + w10 * gy[v0 + 1, u0] + w11 * gy[v0 + 1, u0 + 1]
+        r = sample - values[k]
+        a = abs(r)
+        weight = 1.0 if a <= huber else huber / a
+        cost += 0.5 * a * a if a <= huber else huber * (a - 0.5 * huber)
+        count += 1
+        # d(pixel)/d(point in b) times the image gradient; rotation columns: point x gradient
+        g0 = du * fx * inv_z
+        g1 = dv * fy * inv_z
+        g2 = -(du * fx * x + dv * fy * y) * inv_z * inv_z
+        jac[0], jac[1], jac[2] = g0, g1, g2
+        jac[3] = y * g2 - z * g1
+        jac[4] = z * g0 - x * g2
+        jac[5] = x * g1 - y * g0
+        for i in range(6):
+            wi = weight * jac[i]
+            gradient[i] += wi * r
+            for j in range(i, 6):
+                hessian[i, j] += wi * jac[j]
+    for i in range(6):
+        for j in range(i):
+            hessian[i, j] = hessian[j, i]
+    return hessian, gradient, cost, count
+
+
 def _level(points, values, grey_b, intrinsics, b_from_a, config: DirectConfig):
     gx = cv2.Sobel(grey_b, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(grey_b, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    fx, fy = intrinsics[:2]
+    fx, fy, cx, cy = (float(value) for value in intrinsics)
+
+    def equations(pose):
+        return _normal_equations(points, values, pose[:3, :3].copy(), pose[:3, 3].copy(), fx, fy, cx, cy,
+                                 grey_b, gx, gy, config.huber)
+
     steps = 0
-    residual, inside, moved, u, v = _residuals(points, values, b_from_a, grey_b, intrinsics)
-    cost = _huber_cost(residual[inside], config.huber) / max(inside.sum(), 1)
+    hessian, rhs, cost, inside = equations(b_from_a)
+    cost /= max(inside, 1)
     for _ in range(config.iterations):
-        if inside.sum() < 6:
+        if inside < 6:
             break
-        r = residual[inside]
-        x, y, z = moved[inside].T
-        du = _sample(gx, u[inside], v[inside])
-        dv = _sample(gy, u[inside], v[inside])
-        inv_z = 1.0 / z
-        # d(pixel)/d(point in b), times the image gradient: (N, 3)
-        gradient = np.stack([du * fx * inv_z, dv * fy * inv_z,
-                             -(du * fx * x + dv * fy * y) * inv_z * inv_z], axis=1)
-        # d(point)/d(twist) = [I | -[X]_x]: the rotation columns are X x gradient
-        jacobian = np.concatenate([gradient, np.cross(np.stack([x, y, z], axis=1), gradient)], axis=1)
-        weight = np.minimum(1.0, config.huber / np.maximum(np.abs(r), 1e-12))
-        hessian = jacobian.T @ (jacobian * weight[:, None])
-        rhs = jacobian.T @ (weight * r)
         try:
             delta = -np.linalg.solve(hessian + 1e-9 * np.eye(6), rhs)
         except np.linalg.LinAlgError:
             break
         candidate = _exp_se3(delta) @ b_from_a
-        new = _residuals(points, values, candidate, grey_b, intrinsics)
-        new_cost = _huber_cost(new[0][new[1]], config.huber) / max(new[1].sum(), 1)
+        new_hessian, new_rhs, new_cost, new_inside = equations(candidate)
+        new_cost /= max(new_inside, 1)
         steps += 1
         if not new_cost < cost:
             break
-        b_from_a, cost = candidate, new_cost
-        residual, inside, moved, u, v = new
+        b_from_a, cost, hessian, rhs, inside = candidate, new_cost, new_hessian, new_rhs, new_inside
         if np.linalg.norm(delta) < config.tolerance:
             break
     return b_from_a, steps
-
-
-def _huber_cost(r: np.ndarray, k: float) -> float:
-    a = np.abs(r)
-    return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
 
 
 def _mean_abs(points, values, grey_b, intrinsics, poses) -> tuple[list[float], int]:
@@ -350,20 +395,67 @@ def load_depth_net(path: str | Path | None = None, size: tuple[int, int] | None 
     return net.eval()
 
 
+#: How the depth net runs: ``"onnxruntime"`` (exported in memory from the weights, fp32, one
+#: thread: the accelerator's runtime, 22 against 29 ms in torch at 416x128) or ``"torch"``.
+DEPTH_BACKENDS = ("onnxruntime", "torch")
+
+
+def _depth_inference(depth_net, backend: str, threads: int):
+    """``infer((1, 3, h, w) float32 in [0, 1]) -> (h, w) inverse depth`` of ``depth_net``'s finest output."""
+    import torch
+
+    if backend not in DEPTH_BACKENDS:
+        raise ValueError(f"depth backend must be one of {DEPTH_BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        def infer(batch: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                return depth_net(torch.from_numpy(batch)).inv_depths[0][0, 0].numpy()
+
+        return infer
+    import io
+    import warnings
+
+    from dslam.runtime.models import make_session
+
+    class Finest(torch.nn.Module):
+        def __init__(self, net) -> None:
+            super().__init__()
+            self.net = net
+
+        def forward(self, images: torch.Tensor) -> torch.Tensor:
+            return self.net(images).inv_depths[0]
+
+    example = torch.zeros(1, 3, depth_net.config.height, depth_net.config.width)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(Finest(depth_net).eval(), (example,), buffer, dynamo=False, opset_version=17,
+                          input_names=["images"], output_names=["inv_depth"])
+    session = make_session(buffer.getvalue(), threads=threads)
+
+    def infer(batch: np.ndarray) -> np.ndarray:
+        return session.run(None, {"images": batch})[0][0, 0]
+
+    return infer
+
+
 class DirectRefiner:
     """The depth net plus :func:`align`: ``refiner(image_a, image_b, a_from_b)`` refines a pose-net
     answer for two frames at ``camera``'s size.
 
     ``depth(image)`` runs the depth net at its configured size (``load_depth_net(size=...)``) on the
-    image resized to it and returns metres at that size (:func:`align` resizes it). The last
-    frame's depth is kept, so that a run over a sequence computes each frame's depth once.
-    ``depth_ms`` / ``align_ms``: the times of the last call (0 for a depth taken from the cache).
+    image resized to it and returns metres at that size (:func:`align` resizes it); ``backend``:
+    :data:`DEPTH_BACKENDS`. ``depth_ms`` / ``align_ms``: the times of the last call's two parts
+    (``depth_ms`` 0 when the call was given the depth).
     """
 
-    def __init__(self, depth_net, camera: PinholeCamera, config: DirectConfig = DirectConfig()) -> None:
+    def __init__(self, depth_net, camera: PinholeCamera, config: DirectConfig = DirectConfig(),
+                 backend: str = "onnxruntime", threads: int = 1) -> None:
         self.depth_net = depth_net.eval()
         self.camera = camera
         self.config = config
+        self.backend = backend
+        self._infer = _depth_inference(self.depth_net, backend, threads)
         self.depth_ms = 0.0
         self.align_ms = 0.0
 
@@ -373,18 +465,13 @@ class DirectRefiner:
 
     def depth(self, image: np.ndarray) -> np.ndarray:
         """``(h, w)`` float32 metres of an ``(H, W, 3) uint8`` RGB image, ``(w, h)`` the depth net's size."""
-        import torch
-
-        from dslam.train.dataset import image_to_tensor
-
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"DirectRefiner.depth: expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
         if (image.shape[1], image.shape[0]) != self.depth_size:
             image = cv2.resize(image, self.depth_size, interpolation=cv2.INTER_AREA)
-        with torch.inference_mode():
-            inv_depth = self.depth_net(image_to_tensor(image)[None]).inv_depths[0]
-        return (1.0 / inv_depth[0, 0]).numpy().astype(np.float32)
+        batch = np.ascontiguousarray(image.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+        return (1.0 / self._infer(batch)).astype(np.float32)
 
     def __call__(self, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray,
                  depth_a: np.ndarray | None = None, alternative: np.ndarray | None = None) -> DirectResult:
