@@ -74,7 +74,9 @@ class AgentConfig:
     ``refine_above_deg``: motions turning more than this are estimated again on a de-rotated
     image (:func:`dslam.runtime.pipeline.refined_stages`, as ``dslam vo run`` does); ``None``: never.
     ``direct``: refine every motion by direct alignment with the depth net's depth
-    (:func:`dslam.runtime.pipeline.direct_stages`, as ``dslam vo run`` does); ``depth_model``: the
+    (:func:`dslam.runtime.pipeline.direct_stages`, as ``dslam vo run`` does by default); off by
+    default here, because on the 2-core machine it fits 10 fps but not the default 20 fps beside
+    NetVLAD, and the demo runs two robots on it (``docs/pipeline.md``). ``depth_model``: the
     depth-net file (default: the shipped one).
     """
 
@@ -99,7 +101,7 @@ class AgentConfig:
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
-    direct: bool = True
+    direct: bool = False
     depth_model: Path | None = None
 
 

@@ -84,7 +84,7 @@ class PipelineBenchConfig:
     timeline_periods: int = 3
     max_in_flight: int = 4
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
-    direct: bool = True
+    direct: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
