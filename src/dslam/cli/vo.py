@@ -5,7 +5,9 @@
     net's input), metric from stereo training. ``classical``: ORB + essential matrix with the
     scale from *stereo* triangulation (it reads the right images too; see
     :mod:`dslam.vo.classical`). Both write camera-0 poses, the first the identity, one line per
-    frame; ``dslam eval odometry --gt DIR/poses.txt --est EST.txt`` scores them.
+    frame; ``dslam eval odometry --gt DIR/poses.txt --est EST.txt`` scores them. ``cnn`` refines
+    each answer by de-rotation (turning pairs) and by direct alignment with the depth net's depth
+    (:mod:`dslam.vo.direct`) unless ``--no-refine`` / ``--no-direct``.
 """
 from __future__ import annotations
 

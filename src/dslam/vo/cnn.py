@@ -20,6 +20,14 @@ the net's input size. Chosen on the validation sequences (``docs/training.md``):
 refinement; it costs a second net run on the pairs it touches (44 % of the pairs of the
 simulated KITTI 09 route, 27 % of KITTI 10's).
 
+Direct refinement with the depth net
+------------------------------------
+With ``direct`` (a :class:`~dslam.vo.direct.DirectRefiner`), every pair's answer, after the
+de-rotation above, is refined by direct image alignment through the depth net's depth of the
+pair's first frame, the previous pair's motion a second start (:mod:`dslam.vo.direct`). It is what
+``dslam vo run`` does by default: on the simulated KITTI 09 / 10 routes it takes t_err from 7.5 /
+9.5 % to 2.9 / 3.7 % (int8; ``docs/training.md``).
+
 Pose-net files
 --------------
 A pose-net file is a ``torch.save`` dict holding at least ``"pose_net"`` (a state dict) and
