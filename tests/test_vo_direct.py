@@ -201,3 +201,16 @@ def test_cli_direct_options(sequence_dir, tmp_path, capsys):
     assert "--method cnn only" in capsys.readouterr().err
     assert main(args + ["--depth-model", str(tmp_path / "missing.pt")]) != 0
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_cli_relative_pose_direct(tmp_path, capsys):
+    sequence = write_tiny_sequence(tmp_path / "seq", frames=12)
+    model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
+    depth = tiny_depth_file(tmp_path / "depth.pt")
+    args = ["eval", "relative-pose", "--sequence", str(sequence), "--model", str(model), "--distances", "1", "2",
+            "--per-distance", "3", "--tolerance", "2", "--json"]
+    assert main(args + ["--direct", "--depth-model", str(depth)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["direct"] is True and 0 <= report["direct_kept_pairs"] <= report["pairs"]
+    assert main(args + ["--depth-model", str(depth)]) == 2
+    assert "--direct only" in capsys.readouterr().err
