@@ -78,9 +78,9 @@ def main() -> int:
             rows.append(row)
             trajectories["pose CNN, refined"] = refined.world_from_cam
         if not args.no_direct:
-            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+            from dslam.vo.direct import DirectRefiner
 
-            refiner = DirectRefiner(load_depth_net(size=DEFAULT_DEPTH_SIZE), cnn_sequence.camera)
+            refiner = DirectRefiner.load(cnn_sequence.camera)
             direct = run_cnn_vo(cnn_sequence, net, max_frames=args.max_frames,
                                 refine_above_deg=args.refine_rotation if args.refine_rotation > 0 else None,
                                 direct=refiner)

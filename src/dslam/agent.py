@@ -255,9 +255,9 @@ class Agent:
             if config.refine_above_deg is not None:
                 stages = refined_stages(stages, camera, config.refine_above_deg)
             if config.direct:
-                from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+                from dslam.vo.direct import DirectRefiner
 
-                stages = direct_stages(stages, DirectRefiner(load_depth_net(config.depth_model, DEFAULT_DEPTH_SIZE), camera))
+                stages = direct_stages(stages, DirectRefiner.load(camera, config.depth_model))
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq

@@ -137,9 +137,9 @@ def run_relative_pose(args: argparse.Namespace) -> int:
         estimate = refining(estimate, sequence.camera, args.refine_rotation)
     kept: list[bool] = []
     if args.direct:
-        from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+        from dslam.vo.direct import DirectRefiner
 
-        refiner = DirectRefiner(load_depth_net(args.depth_model, size=DEFAULT_DEPTH_SIZE), sequence.camera)
+        refiner = DirectRefiner.load(sequence.camera, args.depth_model)
         first = estimate
 
         def estimate(image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:

@@ -91,9 +91,9 @@ def run_vo(args: argparse.Namespace) -> int:
         def direct_for(sequence):
             if args.no_direct:
                 return None
-            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+            from dslam.vo.direct import DirectRefiner
 
-            return DirectRefiner(load_depth_net(args.depth_model, size=DEFAULT_DEPTH_SIZE), sequence.camera)
+            return DirectRefiner.load(sequence.camera, args.depth_model)
 
         torch.set_num_threads(args.threads)
         if args.model is not None and args.model.suffix == ".pt":

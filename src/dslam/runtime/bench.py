@@ -242,9 +242,9 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
         if config.refine_above_deg is not None:
             stages = refined_stages(stages, camera, config.refine_above_deg)
         if config.direct:
-            from dslam.vo.direct import DEFAULT_DEPTH_SIZE, DirectRefiner, load_depth_net
+            from dslam.vo.direct import DirectRefiner
 
-            stages = direct_stages(stages, DirectRefiner(load_depth_net(size=DEFAULT_DEPTH_SIZE), camera))
+            stages = direct_stages(stages, DirectRefiner.load(camera))
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
         pipeline_config = PipelineConfig(
             schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False

@@ -264,14 +264,13 @@ def estimator_from_pose_net(pose_net: "PoseNet") -> PoseEstimator:
 
 def depth_from_depth_net(depth_net: "DepthNet") -> DepthFn:
     """``depth(img) -> (H, W)`` metres: the inverse of ``depth_net``'s full-resolution output."""
-    import torch
-
     from dslam.train.dataset import image_to_tensor
+    from dslam.vo.direct import depth_inference
+
+    infer = depth_inference(depth_net.eval(), "torch")
 
     def depth(image: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            inv_depth = depth_net.eval()(image_to_tensor(image)[None]).inv_depths[0]
-        return (1.0 / inv_depth[0, 0]).numpy().astype(np.float32)
+        return (1.0 / infer(image_to_tensor(image)[None].numpy())).astype(np.float32)
 
     return depth
 

@@ -46,6 +46,7 @@ __all__ = [
     "DirectRefiner",
     "DirectResult",
     "align",
+    "depth_inference",
     "grey",
     "load_depth_net",
 ]
@@ -141,10 +142,10 @@ def _camera_at(camera: PinholeCamera, width: int, height: int) -> np.ndarray:
     return np.array([camera.fx * sx, camera.fy * sy, (camera.cx + 0.5) * sx - 0.5, (camera.cy + 0.5) * sy - 0.5])
 
 
-def _select(grey_a: np.ndarray, depth_a: np.ndarray, intrinsics: np.ndarray, config: DirectConfig) -> np.ndarray:
+def _select(grey_a: np.ndarray, depth_a: np.ndarray, intrinsics: np.ndarray,
+            config: DirectConfig) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` points of ``a`` (camera frame) at its strongest-gradient pixels, and their grey values."""
-    gx = cv2.Sobel(grey_a, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(grey_a, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    gx, gy = _gradients(grey_a)
     magnitude = np.hypot(gx, gy)
     valid = (magnitude >= config.min_gradient) & (depth_a >= config.min_depth_m) & (depth_a <= config.max_depth_m)
     valid[:2], valid[-2:], valid[:, :2], valid[:, -2:] = False, False, False, False
@@ -249,9 +250,12 @@ def _normal_equations(points, values, rotation, translation, fx, fy, cx, cy, gre
     return hessian, gradient, cost, count
 
 
-def _level(points, values, grey_b, intrinsics, b_from_a, config: DirectConfig):
-    gx = cv2.Sobel(grey_b, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(grey_b, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+def _gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal and vertical grey gradients per pixel (Sobel / 8)."""
+    return (cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
+
+
+def _level(points, values, grey_b, gx, gy, intrinsics, b_from_a, config: DirectConfig):
     fx, fy, cx, cy = (float(value) for value in intrinsics)
 
     def equations(pose):
@@ -321,7 +325,7 @@ def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera:
         depth = cv2.resize(depth_a, (width, height), interpolation=cv2.INTER_NEAREST)
         intrinsics = _camera_at(camera, width, height)
         points, values = _select(grey_a[level], depth, intrinsics, config)
-        levels.append((level, points, values, grey_b[level], intrinsics))
+        levels.append((level, points, values, grey_b[level], *_gradients(grey_b[level]), intrinsics))
     result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
     if alternative is not None:
         alternative = np.asarray(alternative, dtype=float)
@@ -339,20 +343,21 @@ def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera:
 
 def _difference(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:
     """Translation (m) and rotation (deg) of ``first^-1 second``."""
+    from dslam.vo.cnn import rotation_angle_deg
+
     change = se3_inverse(first) @ second
-    angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(change[:3, 3])), float(angle)
+    return float(np.linalg.norm(change[:3, 3])), rotation_angle_deg(change)
 
 
 def _align_from(levels, a_from_b: np.ndarray, config: DirectConfig) -> DirectResult:
     initial = se3_inverse(a_from_b)
     b_from_a, total_steps, per_level = initial.copy(), 0, []
     finest = None
-    for level, points, values, grey_b, intrinsics in levels:
+    for level, points, values, grey_b, gx, gy, intrinsics in levels:
         if len(points) < 6:
             per_level.append((level, len(points), 0))
             continue
-        b_from_a, steps = _level(points, values, grey_b, intrinsics, b_from_a, config)
+        b_from_a, steps = _level(points, values, grey_b, gx, gy, intrinsics, b_from_a, config)
         total_steps += steps
         per_level.append((level, len(points), steps))
         finest = (points, values, grey_b, intrinsics)
@@ -400,7 +405,7 @@ def load_depth_net(path: str | Path | None = None, size: tuple[int, int] | None 
 DEPTH_BACKENDS = ("onnxruntime", "torch")
 
 
-def _depth_inference(depth_net, backend: str, threads: int):
+def depth_inference(depth_net, backend: str = "onnxruntime", threads: int = 1):
     """``infer((1, 3, h, w) float32 in [0, 1]) -> (h, w) inverse depth`` of ``depth_net``'s finest output."""
     import torch
 
@@ -455,9 +460,16 @@ class DirectRefiner:
         self.camera = camera
         self.config = config
         self.backend = backend
-        self._infer = _depth_inference(self.depth_net, backend, threads)
+        self._infer = depth_inference(self.depth_net, backend, threads)
         self.depth_ms = 0.0
         self.align_ms = 0.0
+
+    @classmethod
+    def load(cls, camera: PinholeCamera, depth_model: str | Path | None = None,
+             size: tuple[int, int] = DEFAULT_DEPTH_SIZE, **options) -> "DirectRefiner":
+        """A refiner with the depth net of ``depth_model`` (default: the shipped one) run at ``size``;
+        ``options``: the other constructor arguments."""
+        return cls(load_depth_net(depth_model, size=size), camera, **options)
 
     @property
     def depth_size(self) -> tuple[int, int]:
