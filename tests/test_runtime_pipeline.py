@@ -292,7 +292,7 @@ def test_torch_stages_match_the_models():
     from tiny_models import TINY_HEIGHT, TINY_PLACE_CONFIG, TINY_WIDTH
 
     from dslam.models import PlaceRecognizer, PoseNet, PoseNetConfig, pose_vec_to_matrix
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
 
     torch.manual_seed(0)
     pose_net = PoseNet(PoseNetConfig(height=TINY_HEIGHT, width=TINY_WIDTH, conv_channels=(4, 4, 8, 8, 8, 8), fc_width=16))
@@ -394,7 +394,7 @@ def test_bench_pipeline_command(tmp_path, capsys, monkeypatch):
 
 def test_refined_stages_re_estimate_turning_motions_on_a_derotated_image():
     from dslam.geometry import vec6_from_se3
-    from dslam.runtime.pipeline import refined_stages
+    from dslam.runtime.stages import refined_stages
     from dslam.sim import kitti_camera
     from dslam.vo.cnn import derotated, rotation_angle_deg
 
@@ -444,7 +444,7 @@ def test_host_pose_stage_sees_each_pairs_inputs_and_its_answer_is_composed():
 
 
 def test_direct_stages_run_the_depth_net_on_the_accelerator_and_align_on_the_host():
-    from dslam.runtime.pipeline import direct_stages
+    from dslam.runtime.stages import direct_stages
     from dslam.sim import kitti_camera
     from dslam.vo.direct import DirectResult
 

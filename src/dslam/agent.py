@@ -49,7 +49,7 @@ __all__ = ["Agent", "AgentConfig"]
 
 log = logging.getLogger(__name__)
 
-#: Serialises :func:`~dslam.runtime.pipeline.build_stages` between agents of one process (tests, benchmarks).
+#: Serialises :func:`~dslam.runtime.stages.build_stages` between agents of one process (tests, benchmarks).
 _BUILD_LOCK = threading.Lock()
 
 
@@ -72,9 +72,9 @@ class AgentConfig:
     ``release_timeout_s``: after the last frame, how long to wait for the server to let go.
     ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
     ``refine_above_deg``: motions turning more than this are estimated again on a de-rotated
-    image (:func:`dslam.runtime.pipeline.refined_stages`, as ``dslam vo run`` does); ``None``: never.
+    image (:func:`dslam.runtime.stages.refined_stages`, as ``dslam vo run`` does); ``None``: never.
     ``direct``: refine every motion by direct alignment with the depth net's depth
-    (:func:`dslam.runtime.pipeline.direct_stages`, as ``dslam vo run`` does by default); off by
+    (:func:`dslam.runtime.stages.direct_stages`, as ``dslam vo run`` does by default); off by
     default here, because on the 2-core machine it fits 10 fps but not the default 20 fps beside
     NetVLAD, and the demo runs two robots on it (``docs/pipeline.md``). ``depth_model``: the
     depth-net file (default: the shipped one).
@@ -160,7 +160,7 @@ def pipeline_figures(report) -> dict:
 class _OffsetSource:
     """Frames ``start, start + 1, ...`` of ``source`` as frames ``0, 1, ...`` (a resumed run)."""
 
-    source: object  # dslam.runtime.pipeline.SequenceSource
+    source: object  # dslam.runtime.sources.SequenceSource
     start: int
 
     def __len__(self) -> int:
@@ -228,8 +228,9 @@ class Agent:
         """Connect, ask the server where this robot stands (:meth:`resume_point`), run the pipeline
         over the sequence from there while publishing, wait for the server's release, write the
         outputs. Returns the report (also ``out_dir/agent.json``)."""
-        from dslam.runtime.pipeline import (NETWORK_SIZE, CodeOutput, Pipeline, PipelineConfig, PoseOutput,
-                                            SequenceSource, build_stages, direct_stages, refined_stages)
+        from dslam.runtime.pipeline import CodeOutput, Pipeline, PipelineConfig, PoseOutput
+        from dslam.runtime.sources import SequenceSource
+        from dslam.runtime.stages import NETWORK_SIZE, build_stages, direct_stages, refined_stages
         from dslam.runtime.schedule import SchedulerConfig
 
         config = self.config

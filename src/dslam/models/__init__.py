@@ -1,8 +1,10 @@
 """Perception CNNs: the Depth-VO-Feat pose net and depth net (``nn.Module``s with declared inputs).
 
-No training code here; losses and trainers live in :mod:`dslam.train`.
+No training code here; losses and trainers live in :mod:`dslam.train`. The images' conversion to
+the nets' input (:func:`image_to_tensor`, :mod:`dslam.models.inputs`) is shared by both sides.
 """
 from dslam.models.depth_net import DepthEncoderFeatures, DepthNet, DepthNetConfig, DepthNetOutput
+from dslam.models.inputs import image_to_tensor
 from dslam.models.pose_net import PoseNet, PoseNetConfig, invert_se3, pose_vec_to_matrix, pose_vec_to_matrix_numpy
 from dslam.models.spec import TensorSpec
 
@@ -14,6 +16,7 @@ __all__ = [
     "PoseNet",
     "PoseNetConfig",
     "TensorSpec",
+    "image_to_tensor",
     "invert_se3",
     "pose_vec_to_matrix",
     "pose_vec_to_matrix_numpy",

@@ -176,7 +176,8 @@ def benchmark_models(
     after), ``settings`` (runs, warm-up, input size, spinning), ``models`` (one
     :class:`ModelTiming` dict per model and thread count) and ``notes`` (which models are random).
     """
-    from dslam.runtime.models import OnnxModel, make_session
+    from dslam.onnx_session import make_session
+    from dslam.runtime.models import OnnxModel
 
     unknown = [name for name in models if name not in BENCH_MODELS]
     if unknown or not models:

@@ -80,7 +80,7 @@ def calibration_batches(
     spread by :func:`spread_frames`, ``batch`` at a time.
     """
     from dslam.data.kitti import KittiSequence
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
 
     if batch < 1:
         raise ValueError(f"calibration_batches: batch must be >= 1, got {batch}")

@@ -75,7 +75,7 @@ def compare_onnx(path: Path, model: nn.Module, inputs: torch.Tensor, step: float
     Returns ``inputs`` (count), ``max_abs_diff``, ``mean_abs_diff``, ``max_abs_output`` and, with
     ``step``, ``output_step`` and ``max_diff_steps`` (``max_abs_diff / step``).
     """
-    from dslam.runtime.models import make_session
+    from dslam.onnx_session import make_session
 
     session = make_session(path, threads=1)
     input_name, _ = io_names(model)

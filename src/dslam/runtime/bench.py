@@ -63,8 +63,8 @@ class PipelineBenchConfig:
     ``timeline_periods``: NetVLAD periods drawn in the timeline. ``max_in_flight``: frames the
     pipeline may hold before the camera must wait (its buffer, see :mod:`dslam.runtime.pipeline`).
     ``refine_above_deg``: the pose CNN's de-rotation refinement, as the agents run it
-    (:func:`dslam.runtime.pipeline.refined_stages`); ``None``: the first answers only. ``direct``:
-    the direct refinement by the depth net's depth (:func:`dslam.runtime.pipeline.direct_stages`).
+    (:func:`dslam.runtime.stages.refined_stages`); ``None``: the first answers only. ``direct``:
+    the direct refinement by the depth net's depth (:func:`dslam.runtime.stages.direct_stages`).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -216,8 +216,9 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     """
     import torch
 
-    from dslam.runtime.pipeline import (NETWORK_SIZE, Pipeline, PipelineConfig, SequenceSource, build_stages,
-                                        direct_stages, refined_stages)
+    from dslam.runtime.pipeline import Pipeline, PipelineConfig
+    from dslam.runtime.sources import SequenceSource
+    from dslam.runtime.stages import NETWORK_SIZE, build_stages, direct_stages, refined_stages
     from dslam.runtime.schedule import SchedulerConfig
     from dslam.runtime.timeline import save_timeline
 

@@ -49,6 +49,9 @@ from typing import Literal
 
 import numpy as np
 
+# Re-exported: the sessions are made in dslam.onnx_session, below the runtime (see its docstring).
+from dslam.onnx_session import make_session, session_options
+
 __all__ = [
     "ENCODER_STEMS",
     "POSE_STEM",
@@ -130,40 +133,6 @@ def shipped_model_path(stem: str, precision: Precision, weights_dir: str | Path 
             f"DIR/{path.name} with its card DIR/{card_path(path).name} there, or pass the file's path"
         )
     return path
-
-
-def session_options(threads: int = 1, spin: bool = False):
-    """``onnxruntime.SessionOptions``: ``threads`` intra-op, 1 inter-op, sequential, all graph
-    optimisations, pool threads spinning only with ``spin``."""
-    import onnxruntime as ort
-
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    options.log_severity_level = 3  # errors only
-    return options
-
-
-def make_session(model: str | Path | bytes, threads: int = 1, spin: bool = False):
-    """An ``onnxruntime.InferenceSession`` on the CPU for an ONNX file (or its bytes)."""
-    import onnxruntime as ort
-
-    if not isinstance(model, bytes):
-        model = Path(model)
-        if not model.is_file():
-            raise FileNotFoundError(f"ONNX model not found: {model}")
-        model = str(model)
-    try:
-        return ort.InferenceSession(model, session_options(threads, spin), providers=["CPUExecutionProvider"])
-    except Exception as err:  # onnxruntime raises its own exception types for unreadable graphs
-        where = model if isinstance(model, str) else "the given ONNX bytes"
-        raise ValueError(f"{where}: ONNX Runtime cannot load it ({type(err).__name__}: {err})") from None
 
 
 class OnnxModel:
@@ -416,7 +385,7 @@ def pipeline_runners(
     weights_dir: str | Path | None = None,
     calibration: tuple | None = None,
 ) -> tuple[PoseRunner, PlaceEncoderRunner]:
-    """ONNX runners for the given float models (what :func:`dslam.runtime.pipeline.build_stages` asks for).
+    """ONNX runners for the given float models (what :func:`dslam.runtime.stages.build_stages` asks for).
 
     ``pose_net``: a :class:`~dslam.models.PoseNet`; ``recognizer``: a
     :class:`~dslam.models.PlaceRecognizer` (its encoder runs here, its host part stays with the

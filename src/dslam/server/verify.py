@@ -137,7 +137,7 @@ def photometric_errors(
     """
     import torch
 
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
     from dslam.train.warping import inverse_warp
 
     height, width = img_a.shape[:2]
@@ -240,7 +240,7 @@ def estimator_from_pose_net(pose_net: "PoseNet") -> PoseEstimator:
     import torch
 
     from dslam.models import pose_vec_to_matrix
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
 
     config = pose_net.config
 
@@ -264,7 +264,7 @@ def estimator_from_pose_net(pose_net: "PoseNet") -> PoseEstimator:
 
 def depth_from_depth_net(depth_net: "DepthNet") -> DepthFn:
     """``depth(img) -> (H, W)`` metres: the inverse of ``depth_net``'s full-resolution output."""
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
     from dslam.vo.direct import depth_inference
 
     infer = depth_inference(depth_net.eval(), "torch")

@@ -24,6 +24,7 @@ from torch.utils.data import Dataset
 
 from dslam.data.kitti import CameraKind, KittiSequence
 from dslam.geometry import se3_inverse
+from dslam.models.inputs import image_to_tensor  # re-exported: it lived here before dslam.models.inputs
 
 __all__ = [
     "ColourJitter",
@@ -96,13 +97,6 @@ def apply_jitter(images: torch.Tensor, draw: JitterDraw, pivot: float) -> torch.
     out = grey + (out - grey) * draw.saturation
     out = out * images.new_tensor(draw.colour_gain).view(1, 3, 1, 1)
     return out.clamp(0.0, 1.0)
-
-
-def image_to_tensor(image: np.ndarray) -> torch.Tensor:
-    """``(H, W, 3) uint8`` RGB -> ``(3, H, W) float32`` in [0, 1]."""
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"image_to_tensor: expected (H, W, 3) uint8, got {image.shape} {image.dtype}")
-    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0)
 
 
 class SampleIndex(NamedTuple):

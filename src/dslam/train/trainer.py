@@ -508,7 +508,7 @@ def validate_depth(depth_net: DepthNet, folder: str | Path, max_frames: int, sam
     config = depth_net.config
     sequence = KittiSequence.open(folder, size=(config.width, config.height), load_right=False, load_depth=True)
     frames = np.unique(np.linspace(0, min(max_frames, len(sequence)) - 1, samples).round().astype(int))
-    from dslam.train.dataset import image_to_tensor
+    from dslam.models.inputs import image_to_tensor
 
     errors_rel, errors_sq = [], []
     was_training = depth_net.training

@@ -48,7 +48,7 @@ from dslam.data.kitti import KittiSequence
 from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
 from dslam.models import PoseNet, PoseNetConfig, pose_vec_to_matrix
 from dslam.models.files import read_model_file
-from dslam.train.dataset import image_to_tensor
+from dslam.models.inputs import image_to_tensor
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG  # re-exported: the threshold of the module docstring
 
 __all__ = [

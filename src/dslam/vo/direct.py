@@ -420,7 +420,7 @@ def depth_inference(depth_net, backend: str = "onnxruntime", threads: int = 1):
     import io
     import warnings
 
-    from dslam.runtime.models import make_session
+    from dslam.onnx_session import make_session
 
     class Finest(torch.nn.Module):
         def __init__(self, net) -> None:
