@@ -45,10 +45,13 @@ __all__ = [
     "DirectConfig",
     "DirectRefiner",
     "DirectResult",
+    "Reference",
     "align",
+    "align_to",
     "depth_inference",
     "grey",
     "load_depth_net",
+    "reference",
 ]
 
 #: The shipped depth net (trained with the shipped pose net, ``docs/training.md``).
@@ -294,38 +297,61 @@ def _mean_abs(points, values, grey_b, intrinsics, poses) -> tuple[list[float], i
     return [float(np.mean(np.abs(r[common]))) for r, *_ in results], count
 
 
-def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
-          a_from_b: np.ndarray, config: DirectConfig = DirectConfig(),
-          alternative: np.ndarray | None = None) -> DirectResult:
-    """Refine ``a_from_b`` (4x4, the pose net's answer) by direct alignment (module docstring).
+@dataclass(frozen=True, eq=False)
+class Reference:
+    """Frame ``a`` prepared once for aligning any number of frames ``b`` to it (:func:`align_to`):
+    per pyramid level (coarsest first), its strongest-gradient points with valid depth (camera
+    frame, metres), their grey values and the level's intrinsics. A keyframe is one of these.
+    ``size``: ``(width, height)`` of the images it takes; ``finest_points``: points at the finest
+    level used (the denominator of a tracked frame's overlap)."""
 
-    ``image_a``, ``image_b``: ``(H, W, 3) uint8`` RGB (or grey) at ``camera``'s size; ``depth_a``:
-    ``(H, W)`` metres of ``image_a`` (any size: resized to the image's). ``alternative``: a second
-    start (in a sequence, the previous pair's motion: a constant-velocity guess), aligned too when
-    it differs from ``a_from_b`` by more than 0.1 m or 1 degree; of the refinements accepted, the one
-    with the lower photometric error is returned (``DirectResult.start`` says which).
-    """
-    image_a, image_b = np.asarray(image_a), np.asarray(image_b)
-    if image_a.shape[:2] != (camera.height, camera.width) or image_b.shape[:2] != (camera.height, camera.width):
-        raise ValueError(f"align: images are {image_a.shape[1]}x{image_a.shape[0]} and "
-                         f"{image_b.shape[1]}x{image_b.shape[0]}, the camera {camera.width}x{camera.height}")
-    starts = [("pose net", a_from_b)] + ([] if alternative is None else [("alternative", alternative)])
-    for name, pose in starts:
-        pose = np.asarray(pose, dtype=float)
-        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-            raise ValueError(f"align: the {name}'s a_from_b must be a finite 4x4 pose, got shape {pose.shape}")
+    levels: tuple
+    size: tuple[int, int]
+
+    @property
+    def finest_points(self) -> int:
+        return len(self.levels[-1][1]) if self.levels else 0
+
+
+def reference(image_a: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
+              config: DirectConfig = DirectConfig()) -> Reference:
+    """``image_a`` (``(H, W, 3) uint8`` RGB or grey, at ``camera``'s size) and its depth
+    ``depth_a`` (``(h, w)`` metres, any size: resized to each level) as a :class:`Reference`."""
+    image_a = np.asarray(image_a)
+    if image_a.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"reference: the image is {image_a.shape[1]}x{image_a.shape[0]}, "
+                         f"the camera {camera.width}x{camera.height}")
     depth_a = np.asarray(depth_a, dtype=np.float32)
     if depth_a.ndim != 2:
-        raise ValueError(f"align: depth_a must be (H, W), got shape {depth_a.shape}")
+        raise ValueError(f"reference: depth_a must be (H, W), got shape {depth_a.shape}")
     grey_a = _pyramid(grey(image_a), config.levels)
-    grey_b = _pyramid(grey(image_b), config.levels)
     levels = []
     for level in range(config.levels - 1, config.finest_level - 1, -1):
         height, width = grey_a[level].shape
         depth = cv2.resize(depth_a, (width, height), interpolation=cv2.INTER_NEAREST)
         intrinsics = _camera_at(camera, width, height)
         points, values = _select(grey_a[level], depth, intrinsics, config)
-        levels.append((level, points, values, grey_b[level], *_gradients(grey_b[level]), intrinsics))
+        levels.append((level, points, values, intrinsics))
+    return Reference(tuple(levels), (camera.width, camera.height))
+
+
+def align_to(ref: Reference, image_b: np.ndarray, a_from_b: np.ndarray, config: DirectConfig = DirectConfig(),
+             alternative: np.ndarray | None = None) -> DirectResult:
+    """:func:`align` of ``image_b`` to a prepared frame ``a`` (``ref``, made with the same ``config``):
+    refine ``a_from_b`` starting from it and, when given and different by more than 0.1 m or 1
+    degree, from ``alternative``; of the refinements accepted, the one with the lower photometric
+    error is returned (``DirectResult.start`` says which)."""
+    image_b = np.asarray(image_b)
+    if (image_b.shape[1], image_b.shape[0]) != tuple(ref.size):
+        raise ValueError(f"align: image_b is {image_b.shape[1]}x{image_b.shape[0]}, the reference {ref.size[0]}x{ref.size[1]}")
+    starts = [("pose net", a_from_b)] + ([] if alternative is None else [("alternative", alternative)])
+    for name, pose in starts:
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"align: the {name}'s a_from_b must be a finite 4x4 pose, got shape {pose.shape}")
+    grey_b = _pyramid(grey(image_b), config.levels)
+    levels = [(level, points, values, grey_b[level], *_gradients(grey_b[level]), intrinsics)
+              for level, points, values, intrinsics in ref.levels]
     result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
     if alternative is not None:
         alternative = np.asarray(alternative, dtype=float)
@@ -339,6 +365,26 @@ def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera:
                                                               "from the pose net's)")
                 result = dataclasses.replace(other, start="alternative")
     return result
+
+
+def align(image_a: np.ndarray, image_b: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
+          a_from_b: np.ndarray, config: DirectConfig = DirectConfig(),
+          alternative: np.ndarray | None = None) -> DirectResult:
+    """Refine ``a_from_b`` (4x4, the pose net's answer) by direct alignment (module docstring).
+
+    ``image_a``, ``image_b``: ``(H, W, 3) uint8`` RGB (or grey) at ``camera``'s size; ``depth_a``:
+    ``(H, W)`` metres of ``image_a`` (any size: resized to the image's). ``alternative``: a second
+    start (in a sequence, the previous pair's motion: a constant-velocity guess), aligned too when
+    it differs from ``a_from_b`` by more than 0.1 m or 1 degree; of the refinements accepted, the one
+    with the lower photometric error is returned (``DirectResult.start`` says which). The same as
+    :func:`align_to` on :func:`reference` of ``image_a``.
+    """
+    image_b = np.asarray(image_b)
+    if image_b.shape[:2] != (camera.height, camera.width) or np.asarray(image_a).shape[:2] != (camera.height, camera.width):
+        image_a = np.asarray(image_a)
+        raise ValueError(f"align: images are {image_a.shape[1]}x{image_a.shape[0]} and "
+                         f"{image_b.shape[1]}x{image_b.shape[0]}, the camera {camera.width}x{camera.height}")
+    return align_to(reference(image_a, depth_a, camera, config), image_b, a_from_b, config, alternative)
 
 
 def _difference(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:

@@ -1,0 +1,175 @@
+"""Keyframe-based direct VO (dslam.vo.keyframe): tracking, keyframe choice, bad frames bridged."""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from dslam.data.kitti import KittiSequence
+from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
+from dslam.vo.direct import DirectConfig, align, align_to, reference
+from dslam.vo.keyframe import (FrameStatus, KeyframeConfig, KeyframeTracker, image_problem,
+                               run_keyframe_vo)
+
+SIZE = (416, 128)
+
+
+def _key(image: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(image).tobytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """A 40-frame street-grid drive rendered at 416x128 with true depth, in KITTI layout."""
+    from dslam.sim import build_world, grid_routes, kitti_camera
+    from dslam.sim.render import render_sequence
+
+    routes = grid_routes(1, 40, seed=5)
+    world = build_world(routes, seed=1005)
+    folder = render_sequence(world, routes[0], tmp_path_factory.mktemp("drive") / "seq", kitti_camera(*SIZE),
+                             depth=True, threads=1)
+    sequence = KittiSequence.open(folder, load_right=False)
+    with_depth = KittiSequence.open(folder, load_right=False, load_depth=True)
+    depths = {}
+    for index in range(len(sequence)):
+        frame = with_depth.frame(index)
+        depths[_key(frame.left)] = np.where(frame.depth_m > 0, frame.depth_m, 1000.0).astype(np.float32)
+    return folder, sequence, depths
+
+
+def _true_depth(depths):
+    calls = []
+
+    def depth(image):
+        calls.append(_key(image))
+        return depths[_key(image)]
+
+    return depth, calls
+
+
+def _biased_net(sequence, scale=0.85, yaw_rad=0.004):
+    """A poor pose net: the true motion between two frames, too short by 15 % and turned by 0.23 deg."""
+    by_key = {_key(sequence.frame(i).left): sequence.poses[i] for i in range(len(sequence))}
+
+    def estimate(image_a, image_b):
+        truth = se3_inverse(by_key[_key(image_a)]) @ by_key[_key(image_b)]
+        vec = vec6_from_se3(truth)
+        vec[:3] *= scale
+        vec[4] += yaw_rad
+        return se3_from_vec6(vec)
+
+    return estimate
+
+
+def _drift(poses, truth):
+    """Final position error (m) and the path length (m)."""
+    relative = se3_inverse(truth[0]) @ truth[-1]
+    estimated = se3_inverse(poses[0]) @ poses[-1]
+    length = float(np.sum(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1)))
+    return float(np.linalg.norm(relative[:3, 3] - estimated[:3, 3])), length
+
+
+def test_reference_then_align_to_is_align(drive):
+    _, sequence, depths = drive
+    a, b = sequence.frame(3).left, sequence.frame(4).left
+    depth = depths[_key(a)]
+    start = se3_inverse(sequence.poses[3]) @ sequence.poses[4]
+    start[2, 3] += 0.2
+    one = align(a, b, depth, sequence.camera, start)
+    two = align_to(reference(a, depth, sequence.camera), b, start)
+    assert one.accepted and two.accepted
+    np.testing.assert_allclose(one.a_from_b, two.a_from_b)
+    with pytest.raises(ValueError, match="reference"):
+        align_to(reference(a, depth, sequence.camera), b[:, :200], start)
+
+
+def test_keyframe_tracking_removes_a_poor_nets_drift(drive):
+    _, sequence, depths = drive
+    depth, calls = _true_depth(depths)
+    estimate = _biased_net(sequence)
+    tracker = KeyframeTracker(sequence.camera, depth)
+    result = run_keyframe_vo(sequence, estimate, tracker)
+    truth = sequence.poses
+    error_m, length_m = _drift(result.world_from_cam, truth)
+    # the net alone: 15 % short
+    net_poses = [np.eye(4)]
+    for index in range(1, len(sequence)):
+        net_poses.append(net_poses[-1] @ estimate(sequence.frame(index - 1).left, sequence.frame(index).left))
+    net_error_m, _ = _drift(np.stack(net_poses), truth)
+    assert net_error_m > 0.1 * length_m
+    assert error_m < 0.01 * length_m, (error_m, length_m)
+    # the depth net ran on the keyframes only, and there were fewer keyframes than frames
+    assert len(calls) == int(result.keyframe.sum()) == len(tracker.keyframes)
+    assert result.keyframe[0] and 2 <= result.keyframe.sum() < len(sequence) / 2
+    assert result.status[0] == FrameStatus.FIRST and result.status.count(FrameStatus.TRACKED) == len(sequence) - 1
+    assert not result.bridged
+    assert result.time_ms.shape == (len(sequence),)
+
+
+def test_keyframes_follow_the_distance_rule(drive):
+    _, sequence, depths = drive
+    depth, _ = _true_depth(depths)
+    estimate = _biased_net(sequence, scale=1.0, yaw_rad=0.0)
+    sparse = run_keyframe_vo(sequence, estimate, KeyframeTracker(sequence.camera, depth, KeyframeConfig(
+        max_distance_m=100.0, max_rotation_deg=90.0, min_overlap=0.0, max_frames=1000)))
+    dense = run_keyframe_vo(sequence, estimate, KeyframeTracker(sequence.camera, depth, KeyframeConfig(
+        max_distance_m=1.5, max_rotation_deg=90.0, min_overlap=0.0, max_frames=1000)))
+    assert dense.keyframe.sum() > sparse.keyframe.sum()
+    # consecutive keyframes of the dense run are about 1.5 m apart (a frame moves about 1 m)
+    centres = sequence.poses[dense.keyframe][:, :3, 3]
+    gaps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert np.all(gaps[:-1] < 1.5 + 1.2), gaps
+
+
+def test_bad_frames_are_bridged_and_the_rest_is_kept(drive, tmp_path):
+    import shutil
+
+    folder, sequence, depths = drive
+    copy = tmp_path / "seq"
+    shutil.copytree(folder, copy)
+    files = sorted((copy / "image_2").glob("*.png"))
+    files[10].write_bytes(files[10].read_bytes()[:200])          # truncated
+    files[11].write_bytes(b"not a png at all")                   # corrupt
+    from dslam.data.images import write_image
+
+    write_image(files[25], np.zeros((SIZE[1], SIZE[0], 3), np.uint8))      # black
+    write_image(files[26], np.full((SIZE[1], SIZE[0], 3), 255, np.uint8))  # saturated
+    broken = KittiSequence.open(copy, load_right=False)
+    depth, _ = _true_depth(depths)
+    estimate = _biased_net(sequence)
+    result = run_keyframe_vo(broken, estimate, KeyframeTracker(sequence.camera, depth))
+    bridged = dict(result.bridged)
+    assert sorted(bridged) == [10, 11, 25, 26]
+    assert "unreadable" in bridged[10] and "unreadable" in bridged[11] and str(files[11].name) in bridged[11]
+    assert bridged[25].startswith("black") and bridged[26].startswith("saturated")
+    assert [result.status[i] for i in (10, 11, 25, 26)] == [FrameStatus.BRIDGED] * 4
+    good = [i for i in range(len(sequence)) if i not in bridged]
+    # the frames around the gaps and the end are tracked as before: within 1 % of the path
+    error_m, length_m = _drift(result.world_from_cam[good], sequence.poses[good])
+    assert error_m < 0.01 * length_m, (error_m, length_m)
+    # a bridged frame continues the last motion: between its neighbours
+    gap = np.linalg.norm(result.world_from_cam[10, :3, 3] - sequence.poses[10, :3, 3])
+    assert gap < 0.5
+
+
+def test_tracker_checks_its_inputs(drive):
+    _, sequence, depths = drive
+    depth, _ = _true_depth(depths)
+    tracker = KeyframeTracker(sequence.camera, depth)
+    with pytest.raises(ValueError, match="416x128"):
+        tracker.track(np.zeros((10, 10, 3), np.uint8), None)
+    first = tracker.track(sequence.frame(0).left, None)
+    assert first.keyframe and first.status == FrameStatus.FIRST
+    nan = np.full((4, 4), np.nan)
+    assert tracker.track(sequence.frame(1).left, nan).status == FrameStatus.BRIDGED
+    for bad in (dict(max_distance_m=0), dict(min_overlap=1.0), dict(max_frames=0), dict(min_contrast=-1)):
+        with pytest.raises(ValueError, match="KeyframeConfig"):
+            KeyframeConfig(**bad)
+
+
+def test_image_problem_names_black_saturated_and_textured_images():
+    assert image_problem(np.zeros((64, 64, 3), np.uint8), 0.02).startswith("black")
+    assert image_problem(np.full((64, 64), 250, np.uint8), 0.02).startswith("saturated")
+    noise = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    assert image_problem(noise, 0.02) is None
