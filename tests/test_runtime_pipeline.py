@@ -185,7 +185,8 @@ def test_end_of_source_flushes_slow_netvlad_jobs():
 def test_stage_exceptions_reach_the_caller_with_the_stage_named(where, stage, job):
     def fail(index):
         if index == 3:
-            raise ValueError("broken on purpose")
+            # an unreadable image (ValueError / OSError) is bridged, not fatal: any other error is
+            raise (RuntimeError if where == "read" else ValueError)("broken on purpose")
 
     stages = fake_stages(
         pose_hook=fail if where == "pose" else None, place_host_hook=fail if where == "place_host" else None
@@ -207,7 +208,7 @@ def test_stage_exceptions_reach_the_caller_with_the_stage_named(where, stage, jo
         Pipeline(source, stages, config(fixed_n=1)).run()
     error = info.value
     assert (error.stage, error.frame, error.job) == (stage, 3, job)
-    assert isinstance(error.__cause__, ValueError) and "broken on purpose" in str(error)
+    assert isinstance(error.__cause__, (ValueError, RuntimeError)) and "broken on purpose" in str(error)
 
 
 def test_output_callback_errors_and_iterator_errors_propagate():
@@ -441,44 +442,3 @@ def test_host_pose_stage_sees_each_pairs_inputs_and_its_answer_is_composed():
         left.append(left[-1] @ se3_from_vec6(2 * STEP))
     np.testing.assert_allclose(report.world_from_cam, np.stack(left), atol=1e-9)
     assert min(e.duration_ms for e in report.events if e.job == "post" and e.frame > 0) >= 2.0
-
-
-def test_direct_stages_run_the_depth_net_on_the_accelerator_and_align_on_the_host():
-    from dslam.runtime.stages import direct_stages
-    from dslam.sim import kitti_camera
-    from dslam.vo.direct import DirectResult
-
-    camera = kitti_camera(32, 16)
-    turn = np.eye(4)
-    turn[2, 3] = 0.05
-
-    class Refiner:
-        depth_size = (32, 16)
-        calls: list = []
-
-        def __init__(self):
-            self.camera = camera
-
-        def depth(self, image):
-            assert image.dtype == np.uint8 and image.shape == (16, 32, 3)
-            return np.full((16, 32), float(image[0, 0, 0]), dtype=np.float32)
-
-        def __call__(self, image_a, image_b, a_from_b, depth_a=None, alternative=None):
-            self.calls.append((image_a[0, 0, 0], image_b[0, 0, 0], float(depth_a[0, 0]), alternative))
-            return DirectResult(a_from_b @ turn, True, "refined", 0.1, 0.05, 100, 3)
-
-    base = PipelineStages(lambda image: image, lambda prev, current: STEP, lambda x: x, lambda x: x, {"backend": "fake"})
-    stages = direct_stages(base, Refiner())
-    prev = np.full((1, 3, 16, 32), 10 / 255, dtype=np.float32)
-    current = np.full((1, 3, 16, 32), 20 / 255, dtype=np.float32)
-    answer = stages.pose_cnn(prev, current)  # the accelerator: motion and the previous frame's depth
-    assert np.allclose(answer[0], STEP) and answer[1][0, 0] == 10.0
-    first = stages.pose_host(prev, current, answer)
-    np.testing.assert_allclose(se3_from_vec6(first), se3_from_vec6(STEP) @ turn, atol=1e-9)
-    second = stages.pose_host(prev, current, answer)
-    assert Refiner.calls[0] == (10, 20, 10.0, None)
-    np.testing.assert_allclose(Refiner.calls[1][3], se3_from_vec6(first), atol=1e-9)  # constant-velocity start
-    assert np.allclose(second, first)
-    assert stages.description["direct_refinement"] is True
-    with pytest.raises(ValueError, match="already"):
-        direct_stages(stages, Refiner())

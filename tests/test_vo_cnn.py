@@ -87,7 +87,7 @@ def test_cli_cnn_writes_a_kitti_trajectory(sequence_dir, tmp_path, capsys):
     model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
     out = tmp_path / "est.txt"
     assert main(["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model),
-                 "--no-refine", "--no-direct"]) == 0
+                 "--no-refine", "--vo", "posenet"]) == 0
     trajectory = read_kitti_poses(out)
     assert len(trajectory) == 6
     assert np.allclose(trajectory.poses[0], np.eye(4))
@@ -262,7 +262,7 @@ def test_cli_refinement_options(sequence_dir, tmp_path, capsys):
     model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
     out = tmp_path / "est.txt"
     args = ["vo", "run", "--sequence", str(sequence_dir), "--out", str(out), "--model", str(model), "--json",
-            "--no-direct"]
+            "--vo", "posenet"]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
     # MOTION_VEC turns about 1.7 degrees: above the default 0.5-degree threshold, every pair is refined

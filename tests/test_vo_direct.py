@@ -183,24 +183,42 @@ def test_runner_vo_refines_every_pair(sequence_dir):
     assert np.allclose(result.cam_t_from_cam_t1, se3_from_vec6(MOTION_VEC) @ refiner.turn)
 
 
-def test_cli_direct_options(sequence_dir, tmp_path, capsys):
+def test_cli_keyframe_options(sequence_dir, tmp_path, capsys):
     model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
     depth = tiny_depth_file(tmp_path / "depth.pt")
     args = ["vo", "run", "--sequence", str(sequence_dir), "--out", str(tmp_path / "e.txt"), "--model", str(model),
             "--json", "--no-refine"]
     assert main(args + ["--depth-model", str(depth)]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["direct"] is True and 0 <= report["direct_kept_pairs"] <= 4 and report["depth_ms_median"] > 0
-    assert main(args + ["--no-direct"]) == 0
+    assert report["vo"] == "keyframe" and report["keyframes"] >= 1 and report["bridged"] == []
+    assert report["depth_ms_per_keyframe_median"] > 0 and report["frames"] == 5
+    assert main(args + ["--vo", "posenet"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["direct"] is False and report["direct_kept_pairs"] is None
-    assert main(args + ["--no-direct", "--depth-model", str(depth)]) == 2
-    assert "exclude each other" in capsys.readouterr().err
+    assert report["vo"] == "posenet" and report["keyframes"] is None
+    assert main(args + ["--vo", "posenet", "--depth-model", str(depth)]) == 2
+    assert "--vo keyframe only" in capsys.readouterr().err
     assert main(["vo", "run", "--sequence", str(sequence_dir), "--out", str(tmp_path / "c.txt"), "--method",
-                 "classical", "--no-direct"]) == 2
+                 "classical", "--vo", "posenet"]) == 2
     assert "--method cnn only" in capsys.readouterr().err
     assert main(args + ["--depth-model", str(tmp_path / "missing.pt")]) != 0
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_cli_keyframe_vo_bridges_a_corrupt_frame(sequence_dir, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "seq"
+    shutil.copytree(sequence_dir, copy)
+    broken = sorted((copy / "image_2").glob("*.png"))[3]
+    broken.write_bytes(broken.read_bytes()[:100])  # truncated
+    model = save_pose_file(constant_motion_net(), tmp_path / "posenet.pt")
+    out = tmp_path / "e.txt"
+    assert main(["vo", "run", "--sequence", str(copy), "--out", str(out), "--model", str(model),
+                 "--depth-model", str(tiny_depth_file(tmp_path / "depth.pt")), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [entry["frame"] for entry in report["bridged"]] == [3]
+    assert broken.name in report["bridged"][0]["reason"]
+    assert len(out.read_text().splitlines()) == report["frames"] == 5
 
 
 def test_cli_relative_pose_direct(tmp_path, capsys):

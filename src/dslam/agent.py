@@ -73,11 +73,10 @@ class AgentConfig:
     ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
     ``refine_above_deg``: motions turning more than this are estimated again on a de-rotated
     image (:func:`dslam.runtime.stages.refined_stages`, as ``dslam vo run`` does); ``None``: never.
-    ``direct``: refine every motion by direct alignment with the depth net's depth
-    (:func:`dslam.runtime.stages.direct_stages`, as ``dslam vo run`` does by default); off by
-    default here, because on the 2-core machine it fits 10 fps but not the default 20 fps beside
-    NetVLAD, and the demo runs two robots on it (``docs/pipeline.md``). ``depth_model``: the
-    depth-net file (default: the shipped one).
+    ``vo``: ``"keyframe"`` (default: every frame tracked against a keyframe by direct alignment
+    with the depth net's depth, :mod:`dslam.vo.keyframe`, as ``dslam vo run`` does) or
+    ``"posenet"`` (the pose net alone, for comparison); :func:`dslam.runtime.stages.vo_stages`.
+    ``depth_model``: the depth-net file (default: the shipped one).
     """
 
     robot: str
@@ -101,7 +100,7 @@ class AgentConfig:
     release_timeout_s: float = 120.0
     out_dir: Path | None = None
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
-    direct: bool = False
+    vo: str = "keyframe"
     depth_model: Path | None = None
 
 
@@ -230,7 +229,7 @@ class Agent:
         outputs. Returns the report (also ``out_dir/agent.json``)."""
         from dslam.runtime.pipeline import CodeOutput, Pipeline, PipelineConfig, PoseOutput
         from dslam.runtime.sources import SequenceSource
-        from dslam.runtime.stages import NETWORK_SIZE, build_stages, direct_stages, refined_stages
+        from dslam.runtime.stages import NETWORK_SIZE, build_stages, vo_stages
         from dslam.runtime.schedule import SchedulerConfig
 
         config = self.config
@@ -253,12 +252,7 @@ class Agent:
             full = SequenceSource.open(config.sequence, frames=config.frames)
             width, height = stages.description.get("size", NETWORK_SIZE)
             camera = full.sequence.native_camera.scaled(width, height)
-            if config.refine_above_deg is not None:
-                stages = refined_stages(stages, camera, config.refine_above_deg)
-            if config.direct:
-                from dslam.vo.direct import DirectRefiner
-
-                stages = direct_stages(stages, DirectRefiner.load(camera, config.depth_model))
+            stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model)
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq

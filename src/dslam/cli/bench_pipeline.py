@@ -54,9 +54,9 @@ def register(bench_subparsers) -> None:
                         help="the pose CNN's de-rotation refinement above DEG degrees, as the agents run it "
                              f"(default {DEFAULT_REFINE_ABOVE_DEG:g})")
     parser.add_argument("--no-refine", action="store_true", help="no de-rotation refinement of the pose CNN's answers")
-    parser.add_argument("--direct", action="store_true",
-                        help="time the agents with direct refinement by the depth net's depth (dslam agent --direct: "
-                             "the depth net in T1, the alignment in T2)")
+    parser.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
+                        help="the agents' VO: keyframe (default; the depth net on keyframes in the accelerator, the "
+                             "alignment in host VO) or posenet (the pose net alone)")
     parser.add_argument("--periods", type=int, default=3, help="NetVLAD periods drawn in the timeline (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drive and of random weights (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -75,7 +75,7 @@ def _run(args: argparse.Namespace) -> int:
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
         max_in_flight=args.max_in_flight, refine_above_deg=None if args.no_refine else args.refine_rotation,
-        direct=args.direct,
+        vo=args.vo,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

@@ -98,10 +98,10 @@ def register(subparsers) -> None:
                        help="estimate a motion again on a de-rotated image when it turns more than DEG degrees "
                             f"(default {DEFAULT_REFINE_ABOVE_DEG:g}, as dslam vo run)")
     agent.add_argument("--no-refine", action="store_true", help="no de-rotation refinement of the pose CNN's answers")
-    agent.add_argument("--direct", action="store_true",
-                       help="refine every motion by direct alignment with the depth net's depth, as dslam vo run does "
-                            "(off by default: on 2 cores it keeps up at 10 fps, not at 20 beside NetVLAD)")
-    agent.add_argument("--depth-model", type=Path, help="depth net for the direct refinement (default: the shipped one)")
+    agent.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
+                       help="keyframe: every frame tracked against a keyframe by direct alignment with the depth net's "
+                            "depth (default, as dslam vo run); posenet: the pose net alone, for comparison")
+    agent.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
     agent.add_argument("--code", choices=("float16", "int8"), default="float16", help="place-code encoding on the wire (default float16)")
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
     agent.add_argument("--release-timeout", type=float, default=120.0,
@@ -242,7 +242,7 @@ def run_agent(args: argparse.Namespace) -> int:
         code_encoding=CodeEncoding.INT8 if args.code == "int8" else CodeEncoding.FLOAT16,
         release_timeout_s=args.release_timeout, out_dir=args.out,
         refine_above_deg=None if args.no_refine else args.refine_rotation,
-        direct=args.direct,
+        vo=args.vo,
         depth_model=args.depth_model,
     )
     summary = Agent(config).run()

@@ -6,8 +6,10 @@
     scale from *stereo* triangulation (it reads the right images too; see
     :mod:`dslam.vo.classical`). Both write camera-0 poses, the first the identity, one line per
     frame; ``dslam eval odometry --gt DIR/poses.txt --est EST.txt`` scores them. ``cnn`` refines
-    each answer by de-rotation (turning pairs) and by direct alignment with the depth net's depth
-    (:mod:`dslam.vo.direct`) unless ``--no-refine`` / ``--no-direct``.
+    turning pairs by de-rotation (unless ``--no-refine``) and, with ``--vo keyframe`` (the
+    default, what the robots run), tracks every frame against a keyframe by direct alignment with
+    the depth net's depth (:mod:`dslam.vo.keyframe`); ``--vo posenet`` keeps the net's answers.
+    Frames that cannot be read or tracked are bridged and listed (``--json``: ``bridged``).
 """
 from __future__ import annotations
 
@@ -53,11 +55,12 @@ def register(subparsers) -> None:
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
                           f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g}, chosen on validation; see docs/training.md)")
     run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine by de-rotation")
-    run.add_argument("--no-direct", action="store_true",
-                     help="--method cnn: no direct refinement (by default each pair's answer is refined by direct image "
-                          "alignment with the depth net's depth of its first frame; see docs/training.md)")
+    run.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
+                     help="--method cnn: keyframe (default, as the robots run it): every frame tracked against a keyframe "
+                          "by direct alignment with the depth net's depth, bad frames bridged; posenet: the pose net's "
+                          "answers alone, for comparison")
     run.add_argument("--depth-model", type=Path,
-                     help="--method cnn: depth net for the direct refinement (default: the shipped depthnet.pt)")
+                     help="--vo keyframe: depth net of the keyframes (default: the shipped depthnet.pt)")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
     run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
@@ -76,25 +79,18 @@ def run_vo(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be at least 1, got {args.threads}")
     if args.no_refine and args.refine_rotation is not None:
         raise ValueError("--refine-rotation and --no-refine exclude each other")
-    if args.no_direct and args.depth_model is not None:
-        raise ValueError("--depth-model and --no-direct exclude each other")
+    if args.vo == "posenet" and args.depth_model is not None:
+        raise ValueError("--depth-model applies to --vo keyframe only")
     refine = None
-    direct = None
+    keyframe = None
     if args.method == "cnn":
         import torch
 
-        from dslam.vo.cnn import load_pose_net, open_sequence_for, run_cnn_vo
+        from dslam.geometry import se3_from_vec6
+        from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between, refining, run_cnn_vo
 
         refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
                                               else args.refine_rotation)
-
-        def direct_for(sequence):
-            if args.no_direct:
-                return None
-            from dslam.vo.direct import DirectRefiner
-
-            return DirectRefiner.load(sequence.camera, args.depth_model)
-
         torch.set_num_threads(args.threads)
         if args.model is not None and args.model.suffix == ".pt":
             if args.precision == "int8":
@@ -102,10 +98,10 @@ def run_vo(args: argparse.Namespace) -> int:
                                  "'dslam quantize vo', or leave --model out to use the shipped int8 model")
             net = load_pose_net(args.model)
             sequence = open_sequence_for(net, args.sequence, camera=args.camera)
-            direct = direct_for(sequence)
-            result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders,
-                                refine_above_deg=refine, direct=direct)
-            model, timing = str(args.model), "pose net per frame pair (torch, fp32)"
+            model, timing = str(args.model), "torch, fp32"
+
+            def estimate(image_a, image_b):
+                return pose_between(net, image_a, image_b)
         else:
             from dslam.runtime.models import load_pose_runner
             from dslam.vo.cnn import run_runner_vo
@@ -113,15 +109,36 @@ def run_vo(args: argparse.Namespace) -> int:
             precision = args.precision or "int8"
             runner = load_pose_runner(precision, args.model, threads=args.threads)
             sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
-            direct = direct_for(sequence)
-            result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders,
-                                   refine_above_deg=refine, direct=direct)
-            model, timing = runner.source, f"pose net per frame pair (ONNX Runtime, {runner.precision})"
-        poses, times_ms = result.world_from_cam, result.pair_time_ms
+            model, timing = runner.source, f"ONNX Runtime, {runner.precision}"
+
+            def estimate(image_a, image_b):
+                return se3_from_vec6(np.asarray(runner(image_a, image_b), dtype=float))
+        if args.vo == "keyframe":
+            from dslam.vo.direct import DirectRefiner
+            from dslam.vo.keyframe import KeyframeTracker, run_keyframe_vo
+
+            if args.both_orders:
+                raise ValueError("--both-orders applies to --vo posenet only")
+            depth_net = DirectRefiner.load(sequence.camera, args.depth_model)
+            tracker = KeyframeTracker(sequence.camera, depth_net.depth)
+            if refine is not None:
+                estimate = refining(estimate, sequence.camera, refine)
+            keyframe = run_keyframe_vo(sequence, estimate, tracker, max_frames=args.max_frames)
+            poses, times_ms = keyframe.world_from_cam, keyframe.time_ms[1:]
+            timing = f"keyframe VO per frame: pose net ({timing}), keyframe depth, alignment"
+        else:
+            if args.model is not None and args.model.suffix == ".pt":
+                result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders,
+                                    refine_above_deg=refine)
+            else:
+                result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders,
+                                       refine_above_deg=refine)
+            poses, times_ms = result.world_from_cam, result.pair_time_ms
+            timing = f"pose net per frame pair ({timing})"
     else:
         if (args.model is not None or args.precision is not None or args.both_orders or args.no_refine
-                or args.refine_rotation is not None or args.no_direct or args.depth_model is not None):
-            raise ValueError("--model, --precision, --both-orders, --refine-rotation, --no-refine, --no-direct and "
+                or args.refine_rotation is not None or args.vo != "keyframe" or args.depth_model is not None):
+            raise ValueError("--model, --precision, --both-orders, --refine-rotation, --no-refine, --vo and "
                              "--depth-model apply to --method cnn only")
         from dslam.vo.classical import run_classical_vo
 
@@ -130,22 +147,31 @@ def run_vo(args: argparse.Namespace) -> int:
         poses, times_ms, model = result.world_from_cam, result.step_time_ms, None
         timing = "classical step per frame (stereo features included)"
     written = write_kitti_poses(args.out, poses)
+
+    def median(values):
+        return float(np.median(values)) if len(values) else None
+
     report = {
         "sequence": str(args.sequence),
         "method": args.method,
+        "vo": args.vo if args.method == "cnn" else None,
         "model": model,
         "frames": int(len(poses)),
         "image_size": list(sequence.size) if sequence.size else [sequence.camera.width, sequence.camera.height],
-        "time_ms_median": float(np.median(times_ms)) if len(times_ms) else None,
+        "time_ms_median": median(times_ms),
+        "time_ms_p95": float(np.percentile(times_ms, 95)) if len(times_ms) else None,
         "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
         "timing": timing,
         "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
         "refine_above_deg": refine,
-        "refined_pairs": int(result.refined.sum()) if args.method == "cnn" else None,
-        "direct": direct is not None,
-        "direct_kept_pairs": int(result.direct.sum()) if direct is not None else None,
-        "depth_ms_median": float(np.median(result.depth_time_ms)) if direct is not None and len(times_ms) else None,
-        "align_ms_median": float(np.median(result.align_time_ms)) if direct is not None and len(times_ms) else None,
+        "refined_pairs": int(result.refined.sum()) if args.method == "cnn" and keyframe is None else None,
+        "keyframes": int(keyframe.keyframe.sum()) if keyframe is not None else None,
+        "tracked_frames": keyframe.status.count("tracked") if keyframe is not None else None,
+        "bridged": [{"frame": frame, "reason": reason} for frame, reason in keyframe.bridged] if keyframe is not None else None,
+        "pose_ms_median": median(keyframe.pose_time_ms[1:]) if keyframe is not None else None,
+        "depth_ms_per_keyframe_median": (median(keyframe.depth_time_ms[keyframe.keyframe])
+                                         if keyframe is not None else None),
+        "align_ms_median": median(keyframe.align_time_ms[1:]) if keyframe is not None else None,
         "out": str(written),
     }
     if args.json:
@@ -153,13 +179,16 @@ def run_vo(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.method} VO over {report['frames']} frames of {args.sequence} at {report['image_size'][0]}x{report['image_size'][1]}")
     if report["time_ms_median"] is not None:
-        print(f"  {timing}: median {report['time_ms_median']:.2f} ms, mean {report['time_ms_mean']:.2f} ms")
-    if refine is not None:
+        print(f"  {timing}: median {report['time_ms_median']:.2f} ms, p95 {report['time_ms_p95']:.2f} ms")
+    if keyframe is not None:
+        print(f"  {report['keyframes']} keyframes ({keyframe.keyframe_rate:.0%} of the frames), {report['tracked_frames']} "
+              f"frames tracked; depth net {report['depth_ms_per_keyframe_median']:.1f} ms a keyframe "
+              f"({depth_net.backend}, {depth_net.depth_size[0]}x{depth_net.depth_size[1]}), alignment median "
+              f"{report['align_ms_median']:.1f} ms")
+        for frame, reason in keyframe.bridged:
+            print(f"  frame {frame} bridged: {reason}")
+    elif refine is not None and report["refined_pairs"] is not None:
         print(f"  {report['refined_pairs']} pairs turning more than {refine:g} deg refined by de-rotation")
-    if direct is not None and report["depth_ms_median"] is not None:
-        print(f"  direct refinement kept for {report['direct_kept_pairs']} of {len(times_ms)} pairs; depth net "
-              f"median {report['depth_ms_median']:.1f} ms (torch fp32, {direct.depth_size[0]}x{direct.depth_size[1]}), "
-              f"alignment median {report['align_ms_median']:.1f} ms")
     print(f"  wrote {written}")
     if sequence.poses is not None:
         print(f"  score it: dslam eval odometry --gt {sequence.path / 'poses.txt'} --est {written}")

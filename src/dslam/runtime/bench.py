@@ -63,8 +63,9 @@ class PipelineBenchConfig:
     ``timeline_periods``: NetVLAD periods drawn in the timeline. ``max_in_flight``: frames the
     pipeline may hold before the camera must wait (its buffer, see :mod:`dslam.runtime.pipeline`).
     ``refine_above_deg``: the pose CNN's de-rotation refinement, as the agents run it
-    (:func:`dslam.runtime.stages.refined_stages`); ``None``: the first answers only. ``direct``:
-    the direct refinement by the depth net's depth (:func:`dslam.runtime.stages.direct_stages`).
+    (:func:`dslam.runtime.stages.refined_stages`); ``None``: the first answers only. ``vo``:
+    ``"keyframe"`` (the agents' default: keyframe tracking with the depth net,
+    :func:`dslam.runtime.stages.vo_stages`) or ``"posenet"``.
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -84,7 +85,7 @@ class PipelineBenchConfig:
     timeline_periods: int = 3
     max_in_flight: int = 4
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
-    direct: bool = False
+    vo: str = "keyframe"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -218,7 +219,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
 
     from dslam.runtime.pipeline import Pipeline, PipelineConfig
     from dslam.runtime.sources import SequenceSource
-    from dslam.runtime.stages import NETWORK_SIZE, build_stages, direct_stages, refined_stages
+    from dslam.runtime.stages import NETWORK_SIZE, build_stages, vo_stages
     from dslam.runtime.schedule import SchedulerConfig
     from dslam.runtime.timeline import save_timeline
 
@@ -240,12 +241,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
         )
         width, height = stages.description.get("size", NETWORK_SIZE)
         camera = source.sequence.native_camera.scaled(width, height)
-        if config.refine_above_deg is not None:
-            stages = refined_stages(stages, camera, config.refine_above_deg)
-        if config.direct:
-            from dslam.vo.direct import DirectRefiner
-
-            stages = direct_stages(stages, DirectRefiner.load(camera))
+        stages = vo_stages(stages, camera, config.vo, config.refine_above_deg)
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
         pipeline_config = PipelineConfig(
             schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False

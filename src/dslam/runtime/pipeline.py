@@ -61,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from dslam.geometry import se3_from_vec6, se3_inverse
+from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
 from dslam.runtime.schedule import (
     AdaptiveScheduler,
     ScheduleChange,
@@ -77,7 +77,7 @@ from dslam.runtime.stages import (  # noqa: F401 - NETWORK_SIZE and Backend: re-
     Backend,
     PipelineStages,
     build_stages,
-    direct_stages,
+    keyframe_stages,
     onnx_stages,
     preprocess_image,
     refined_stages,
@@ -101,7 +101,7 @@ __all__ = [
     "onnx_stages",
     "preprocess_image",
     "refined_stages",
-    "direct_stages",
+    "keyframe_stages",
     "torch_stages",
 ]
 
@@ -246,7 +246,10 @@ class PipelineReport:
     indices of the frames handed over late. ``events``: every stage job, sorted by start.
     ``thread_cpu_s``: CPU seconds each thread used, over ``wall_s`` of the run.
     ``calibration``: median stage times of the calibration runs. ``changes``: each change of N.
-    ``solution``: the last solution of eqs. 2-4. ``final_n``: N at the end.
+    ``solution``: the last solution of eqs. 2-4. ``final_n``: N at the end. ``bridged``:
+    ``(frame, reason)`` of every frame that could not be used (unreadable, or refused by the
+    host VO stage's check) and got a bridged pose; ``keyframes``: frames the host VO stage made
+    keyframes (empty without one).
     """
 
     frames: int
@@ -266,6 +269,8 @@ class PipelineReport:
     solution: ScheduleSolution | None
     final_n: int
     stages: dict = field(default_factory=dict)
+    bridged: tuple[tuple[int, str], ...] = ()
+    keyframes: tuple[int, ...] = ()
 
     @property
     def vo_latency_ms(self) -> np.ndarray:
@@ -303,6 +308,7 @@ class _Aborted(Exception):
 
 
 _END = object()  # end of stream, passed down the stages
+_WAITING = object()  # a frame whose pose job has not answered yet
 
 
 class _Mailbox:
@@ -385,9 +391,10 @@ class _Slots:
 @dataclass(frozen=True, eq=False)
 class _Frame:
     index: int
-    image: np.ndarray
+    image: np.ndarray | None  # None: it could not be read (``problem`` says why)
     arrival_s: float
     late: bool
+    problem: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -467,8 +474,12 @@ class Pipeline:
 
         frames = len(source)
         self._slots = _Slots(config.max_in_flight)
-        self._vo_inbox = _Mailbox({"result": None, "frame": config.max_in_flight + 1}, self._now)
-        self._board = _Mailbox({"pose": config.max_in_flight + 1, "place": config.place_queue}, self._now)
+        self._vo_inbox = _Mailbox({"depth": None, "result": None, "frame": config.max_in_flight + 1}, self._now)
+        self._board = _Mailbox({"depth": None, "pose": config.max_in_flight + 1, "place": config.place_queue}, self._now)
+        self._depth_ms = 0.0  # depth-CNN time not yet added to a T1 sample (the accelerator thread only)
+        self._host_wait_ms = 0.0  # host VO time spent waiting for a depth job (the host VO thread only)
+        self._bridged: list[tuple[int, str]] = []
+        self._keyframes: list[int] = []
         self._place_inbox = _Mailbox({"features": config.place_queue}, self._now)
         self._outputs: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -590,6 +601,8 @@ class Pipeline:
             solution=self.scheduler.solution,
             final_n=self.scheduler.n,
             stages=dict(self.stages.description),
+            bridged=tuple(self._bridged),
+            keyframes=tuple(self._keyframes),
         )
 
     # -- internals -----------------------------------------------------------------------------
@@ -654,6 +667,8 @@ class Pipeline:
             prev_input, pre_a = timed("host_vo", "pre", lambda: stages.preprocess(first))
             current, pre_b = timed("host_vo", "pre", lambda: stages.preprocess(second))
             pose_vec, t1 = timed("accelerator", "pose_cnn", lambda: stages.pose_cnn(prev_input, current))
+            if stages.host_vo is not None:
+                timed("host_vo", "post", lambda: stages.host_vo.first(prev_input, stages.depth_cnn))
             _, post = timed("host_vo", "post",
                             lambda: self._compose(np.eye(4), self._pose_host(prev_input, current, pose_vec)))
             features, t0 = timed("accelerator", "place_cnn", lambda: stages.place_cnn(current))
@@ -665,12 +680,29 @@ class Pipeline:
                 self.scheduler.record(stage, value)
         self._calibration = StageTimes(*(float(np.median(samples[stage])) for stage in Stage))
         self.scheduler.update(0.0)
+        if stages.host_vo is not None:
+            stages.host_vo.reset()  # the calibration's frames are not the run's
 
-    def _pose_host(self, prev_input: Any, current: Any, answer: Any) -> Any:
-        """The pose CNN's answer through the optional host stage (:mod:`dslam.runtime.stages`)."""
+    def _pose_host(self, prev_input: Any, current: Any, answer: Any, depth: Callable | None = None) -> Any:
+        """The pose CNN's answer through the optional host stage (:mod:`dslam.runtime.stages`);
+        ``depth``: how the host VO stage runs the depth CNN (on the accelerator; calibration: here)."""
+        if self.stages.host_vo is not None:
+            return self.stages.host_vo.step(prev_input, current, answer, depth or self.stages.depth_cnn)
         if self.stages.pose_host is None:
             return answer
         return self.stages.pose_host(prev_input, current, answer)
+
+    def _depth_on_accelerator(self, frame: int) -> Callable[[Any], Any]:
+        """``depth(input)`` for the host VO stage: runs ``stages.depth_cnn`` as an accelerator job
+        (first in line) and waits for its answer; the host VO thread blocks meanwhile."""
+        def depth(network_input: Any) -> Any:
+            tick = self._now()
+            self._board.put("depth", _Job(frame, (network_input,), tick))
+            _, answer, _ = self._vo_inbox.take(("depth",))
+            self._host_wait_ms += (self._now() - tick) * 1e3
+            return answer.value
+
+        return depth
 
     def _compose(self, left_world_from_prev: np.ndarray, pose_vec: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(left world_from_cam, cam0 prev_from_cam)`` after one pose-CNN motion."""
@@ -699,7 +731,13 @@ class Pipeline:
         for index in range(len(self.source)):
             if self._stop.is_set():
                 break
-            image, read = log.run("read", index, self._now(), lambda i=index: self.source.read(i))
+            problem = None
+            try:
+                image, read = log.run("read", index, self._now(), lambda i=index: self.source.read(i))
+            except (ValueError, OSError) as err:  # a corrupt, truncated or missing file: bridged, never fatal
+                image, problem, log.job = None, f"unreadable: {err}", None
+                now = self._now()
+                read = StageEvent(log.name, "read", index, now, now, now, 0.0)
             if index == 0:
                 first_due_s = read.end_s  # the camera's clock starts with its first image
             if realtime:
@@ -715,19 +753,30 @@ class Pipeline:
             if late:
                 self._late.append(index)
             self._handed_over = index + 1
-            self._vo_inbox.put("frame", _Frame(index, image, arrival_s, late))
+            self._vo_inbox.put("frame", _Frame(index, image, arrival_s, late, problem))
         log.frame = None
         self._vo_inbox.put("frame", _END)
 
     def _host_vo(self, log: _ThreadLog) -> None:
+        """Pre-process each frame, submit its CNN jobs, compose the poses in frame order.
+
+        A frame that could not be read, or that the host VO stage's check refuses, gets no pose
+        job: its pose is bridged (the host VO stage's ``bridge``, else the last motion again) when
+        its turn comes, and the next frame's pose job pairs it with the last usable frame.
+        """
         stages = self.stages
+        host = stages.host_vo
         scheduler = self.scheduler
         prev_input: Any = None
         left_world_from_cam = np.eye(4)
-        pending: dict[int, tuple[_Frame, float, tuple]] = {}  # frame -> (frame, pre ms, inputs), pose job submitted
+        left_world_from_used = np.eye(4)  # the last frame that was not bridged
+        last_motion = np.zeros(6)  # the last composed motion (constant velocity for a bridged frame)
+        have_pose = False
+        # frames waiting for their pose, in order: [frame, pre ms, inputs, answer | _WAITING | problem str]
+        waiting: deque[list] = deque()
         since_place = 0
         frames_done = False
-        while not (frames_done and not pending):
+        while not (frames_done and not waiting):
             lanes = ("result",) if frames_done else ("result", "frame")
             lane, item, put_s = self._vo_inbox.take(lanes)
             if lane == "frame":
@@ -735,31 +784,72 @@ class Pipeline:
                     frames_done = True
                     continue
                 frame: _Frame = item
-                network_input, pre = log.run("pre", frame.index, put_s, lambda f=frame: stages.preprocess(f.image))
-                n = scheduler.update(self._now())
-                is_place = frame.index == 0 or since_place + 1 >= n
-                since_place = 0 if is_place else since_place + 1
-                if prev_input is None:
-                    # the first frame: no motion yet, its pose is the identity
-                    _, post = log.run("post", frame.index, pre.end_s, lambda: None)
-                    self._finish_pose(log, frame, np.eye(4), None, post.end_s)
-                    scheduler.record(Stage.T2, pre.duration_ms + post.duration_ms)
+                if frame.problem is not None:
+                    waiting.append([frame, 0.0, None, frame.problem])
                 else:
-                    pending[frame.index] = (frame, pre.duration_ms, (prev_input, network_input))
-                    self._board.put("pose", _Job(frame.index, (prev_input, network_input), frame.arrival_s))
-                if is_place:
-                    self._board.put("place", _Job(frame.index, (network_input,), frame.arrival_s, n))
-                prev_input = network_input
+                    network_input, pre = log.run("pre", frame.index, put_s, lambda f=frame: stages.preprocess(f.image))
+                    problem = None if host is None else host.check(frame.image)
+                    if problem is not None:
+                        waiting.append([frame, pre.duration_ms, None, problem])
+                    else:
+                        n = scheduler.update(self._now())
+                        is_place = frame.index == 0 or since_place + 1 >= n
+                        since_place = 0 if is_place else since_place + 1
+                        inputs = (prev_input, network_input)
+                        if prev_input is None:
+                            waiting.append([frame, pre.duration_ms, inputs, None])  # the first usable frame
+                        else:
+                            waiting.append([frame, pre.duration_ms, inputs, _WAITING])
+                            self._board.put("pose", _Job(frame.index, inputs, frame.arrival_s))
+                        if is_place:
+                            self._board.put("place", _Job(frame.index, (network_input,), frame.arrival_s, n))
+                        prev_input = network_input
             else:
                 result: _Result = item
-                frame, pre_ms, inputs = pending.pop(result.frame)
-                (left_world_from_cam, cam0_prev_from_cam), post = log.run(
-                    "post", result.frame, put_s,
-                    lambda r=result, w=left_world_from_cam, i=inputs: self._compose(w, self._pose_host(*i, r.value)),
+                for entry in waiting:
+                    if entry[0].index == result.frame:
+                        entry[3] = result
+                        break
+            while waiting and waiting[0][3] is not _WAITING:
+                frame, pre_ms, inputs, answer = waiting.popleft()
+                ready_s = put_s if isinstance(answer, _Result) else self._now()
+                if isinstance(answer, str):
+                    self._bridged.append((frame.index, answer))
+
+                    def bridged(reason=answer):
+                        return np.asarray(host.bridge(reason) if host is not None else last_motion, dtype=float)
+
+                    work = bridged
+                elif answer is None:
+                    def first(i=inputs, f=frame.index):
+                        if host is None:
+                            return np.zeros(6)
+                        return np.asarray(host.first(i[1], self._depth_on_accelerator(f)), dtype=float)
+
+                    work = first
+                else:
+                    def work(i=inputs, r=answer):
+                        return self._pose_host(*i, r.value, self._depth_on_accelerator(r.frame))
+                keyframes_before = 0 if host is None else len(host.keyframes)
+                self._host_wait_ms = 0.0
+                # the pose CNN alone answers from the last *used* frame; a host VO stage and a bridge
+                # answer from the previous frame (bridged or not)
+                base = left_world_from_used if host is None and isinstance(answer, _Result) else left_world_from_cam
+                (left_world_new, _), post = log.run(
+                    "post", frame.index, ready_s, lambda w=base, do=work: self._compose(w, do()),
                 )
+                left_prev_from_cam = se3_inverse(left_world_from_cam) @ left_world_new
+                cam0_prev_from_cam = self._cam0_from_left @ left_prev_from_cam @ self._left_from_cam0
+                left_world_from_cam = left_world_new
+                if not isinstance(answer, str):
+                    left_world_from_used = left_world_new
+                if host is not None and len(host.keyframes) > keyframes_before:
+                    self._keyframes.append(frame.index)
+                last_motion = vec6_from_se3(left_prev_from_cam)
                 world_from_cam = self._cam0_from_left @ left_world_from_cam @ self._left_from_cam0
-                self._finish_pose(log, frame, world_from_cam, cam0_prev_from_cam, post.end_s)
-                scheduler.record(Stage.T2, pre_ms + post.duration_ms)
+                self._finish_pose(log, frame, world_from_cam, cam0_prev_from_cam if have_pose else None, post.end_s)
+                have_pose = True
+                scheduler.record(Stage.T2, pre_ms + post.duration_ms - self._host_wait_ms)
         self._board.put("pose", _END)
         log.frame = None
         self._outputs.put(_END)
@@ -775,16 +865,21 @@ class Pipeline:
         scheduler = self.scheduler
         ending = False
         while True:
-            got = self._board.take(("pose", "place"), block=not ending)
+            got = self._board.take(("depth", "pose", "place"), block=not ending)
             if got is None:
                 break  # ending and no place job left
             lane, job, put_s = got
             if job is _END:
                 ending = True  # every pose job is done; drain the place jobs still queued
                 continue
-            if lane == "pose":
+            if lane == "depth":
+                value, event = log.run("depth_cnn", job.frame, put_s, lambda j=job: stages.depth_cnn(*j.inputs))
+                self._depth_ms += event.duration_ms  # counted in the next pose job's T1 sample
+                self._vo_inbox.put("depth", _Result(job.frame, value))
+            elif lane == "pose":
                 value, event = log.run("pose_cnn", job.frame, put_s, lambda j=job: stages.pose_cnn(*j.inputs))
-                scheduler.record(Stage.T1, event.duration_ms)
+                scheduler.record(Stage.T1, event.duration_ms + self._depth_ms)
+                self._depth_ms = 0.0
                 self._vo_inbox.put("result", _Result(job.frame, value))
             else:
                 value, event = log.run("place_cnn", job.frame, put_s, lambda j=job: stages.place_cnn(*j.inputs))

@@ -14,14 +14,19 @@ and with real models here (:func:`torch_stages`, :func:`onnx_stages`, :func:`bui
 * ``place_host(feature map) -> (D,) code``                               (host NetVLAD thread)
 * ``pose_host(input_prev, input, pose_cnn's answer) -> (6,)`` (optional)  (host VO thread)
   when set, the pose CNN's answer goes through it before composition, and ``pose_cnn`` may
-  answer anything ``pose_host`` takes (:func:`direct_stages`: the motion and the depth net's
-  depth of the previous frame, refined on the host by direct alignment); its time is part of T2 (the timing conventions
-  of :mod:`dslam.runtime.pipeline`)
+  answer anything ``pose_host`` takes; its time is part of T2 (the timing conventions of
+  :mod:`dslam.runtime.pipeline`)
+* ``host_vo`` (optional, instead of ``pose_host``): a stateful host VO stage (:class:`HostVO`;
+  :func:`keyframe_stages`: keyframe-based direct tracking) that sees every frame in order: the
+  first usable one, each pose-CNN answer, and the frames to bridge; it may ask for
+  ``depth_cnn(image)`` (accelerator, first in line) through the ``depth`` callable it is given:
+  the host VO thread waits for it, the wait is not counted in T2, and the depth job's time is
+  added to the next T1 sample
 
 Real stages resize each frame to the networks' size (:data:`NETWORK_SIZE` by default) and run
 the project's models in torch (:func:`torch_stages`) or the CNNs in ONNX Runtime
-(:func:`onnx_stages`); :func:`refined_stages` and :func:`direct_stages` wrap stages with the
-refinements of ``dslam vo run``; :func:`build_stages` makes stages from the shipped (or random)
+(:func:`onnx_stages`); :func:`refined_stages` and :func:`keyframe_stages` wrap stages with the
+refinement and the keyframe tracking of ``dslam vo run``; :func:`build_stages` makes stages from the shipped (or random)
 weights.
 """
 from __future__ import annotations
@@ -30,7 +35,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -40,12 +45,16 @@ __all__ = [
     "NETWORK_SIZE",
     "Backend",
     "PipelineStages",
+    "VO_METHODS",
+    "HostVO",
+    "KeyframeHost",
     "build_stages",
-    "direct_stages",
+    "keyframe_stages",
     "onnx_stages",
     "preprocess_image",
     "refined_stages",
     "torch_stages",
+    "vo_stages",
 ]
 
 #: Network input size (width, height) of both CNNs.
@@ -66,6 +75,40 @@ class PipelineStages:
     place_host: Callable[[Any], Any]
     description: dict = field(default_factory=dict)
     pose_host: Callable[[Any, Any, Any], Any] | None = None
+    host_vo: "HostVO | None" = None
+    depth_cnn: Callable[[Any], Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.host_vo is not None and self.pose_host is not None:
+            raise ValueError("PipelineStages: give a pose_host or a host_vo stage, not both")
+        if self.host_vo is not None and self.depth_cnn is None:
+            raise ValueError("PipelineStages: a host_vo stage needs a depth_cnn to ask for keyframe depth")
+
+
+class HostVO(Protocol):
+    """A stateful host VO stage: sees every frame in order (the pipeline's host VO thread).
+
+    Every call returns ``(6,)`` ``[tx, ty, tz, rx, ry, rz]``: the left camera's motion from the
+    previous frame's pose (bridged frames included) to this frame's. ``depth(image)`` runs the
+    stages' ``depth_cnn`` on the accelerator and returns its answer.
+    """
+
+    keyframes: list[int]
+
+    def first(self, network_input: Any, depth: Callable[[Any], Any]) -> np.ndarray:
+        """The first usable frame (the origin, or the end of a bridge at the start)."""
+
+    def step(self, prev_input: Any, network_input: Any, answer: Any, depth: Callable[[Any], Any]) -> np.ndarray:
+        """A frame with the pose CNN's answer for the last usable frame and it."""
+
+    def bridge(self, reason: str) -> np.ndarray:
+        """A frame that cannot be used (``reason``)."""
+
+    def check(self, image: np.ndarray) -> str | None:
+        """Why the camera's ``image`` cannot be used, or None."""
+
+    def reset(self) -> None:
+        """Forget every frame seen (after the pipeline's calibration)."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -179,36 +222,74 @@ def refined_stages(stages: PipelineStages, camera, above_deg: float) -> Pipeline
                           stages.pose_host)
 
 
-def direct_stages(stages: PipelineStages, refiner) -> PipelineStages:
-    """``stages`` whose pose answers are refined by direct alignment (:mod:`dslam.vo.direct`), as
-    ``dslam vo run`` does: the accelerator job runs the pose CNN and the depth net on the previous
-    frame (so T1 includes the depth net), the host VO stage aligns (T2 includes it). ``refiner``: a
-    :class:`~dslam.vo.direct.DirectRefiner` whose camera is the left camera at the networks' size.
-    The previous pair's refined motion is the second start, as in a VO run."""
-    if stages.pose_host is not None:
-        raise ValueError("direct_stages: the stages already have a host pose stage")
-    first_cnn = stages.pose_cnn
-    previous: list[np.ndarray] = []  # the last refined motion (the host VO thread only)
+def _to_image(network_input: np.ndarray) -> np.ndarray:
+    """The ``(H, W, 3) uint8`` RGB image of a ``(1, 3, H, W)`` network input in [0, 1] (exact for
+    inputs made by :func:`preprocess_image`)."""
+    chw = np.asarray(network_input)[0]
+    return np.clip(np.rint(chw.transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)
 
-    def to_image(network_input: np.ndarray) -> np.ndarray:
-        chw = np.asarray(network_input)[0]
-        return np.clip(np.rint(chw.transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)
 
-    def pose_cnn(prev: np.ndarray, current: np.ndarray):
-        return first_cnn(prev, current), refiner.depth(to_image(prev))
+class KeyframeHost:
+    """:class:`HostVO` of the keyframe tracker (:class:`dslam.vo.keyframe.KeyframeTracker`): the
+    same tracking as ``dslam vo run``, frame by frame in the host VO thread, with the keyframes'
+    depth from the accelerator. ``tracker``: at the networks' input size."""
 
-    def pose_host(prev: np.ndarray, current: np.ndarray, answer) -> np.ndarray:
-        from dslam.geometry import vec6_from_se3
+    def __init__(self, tracker) -> None:
+        self.tracker = tracker
+        self.reset()
 
-        vec, depth = answer
-        result = refiner(to_image(prev), to_image(current), se3_from_vec6(np.asarray(vec, dtype=float)),
-                         depth_a=depth, alternative=previous[-1] if previous else None)
-        previous[:] = [result.a_from_b]
-        return vec6_from_se3(result.a_from_b)
+    @property
+    def keyframes(self) -> list[int]:
+        return self.tracker.keyframes
 
-    description = dict(stages.description, direct_refinement=True,
-                       depth_size=list(refiner.depth_size))
-    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description, pose_host)
+    def reset(self) -> None:
+        self.tracker.reset()
+        self._left_world_from_last = np.eye(4)
+
+    def _motion(self, outcome) -> np.ndarray:
+        from dslam.geometry import se3_inverse, vec6_from_se3
+
+        motion = vec6_from_se3(se3_inverse(self._left_world_from_last) @ outcome.world_from_cam)
+        self._left_world_from_last = outcome.world_from_cam
+        return motion
+
+    def first(self, network_input: np.ndarray, depth) -> np.ndarray:
+        self.tracker.depth = depth
+        return self._motion(self.tracker.track(_to_image(network_input), None))
+
+    def step(self, prev_input: np.ndarray, network_input: np.ndarray, answer, depth) -> np.ndarray:
+        self.tracker.depth = depth
+        prev_from_cam = se3_from_vec6(np.asarray(answer, dtype=float))
+        return self._motion(self.tracker.track(_to_image(network_input), prev_from_cam))
+
+    def bridge(self, reason: str) -> np.ndarray:
+        return self._motion(self.tracker.bridge(reason))
+
+    def check(self, image: np.ndarray) -> str | None:
+        from dslam.vo.keyframe import image_problem
+
+        return image_problem(image, self.tracker.config.min_contrast)
+
+
+def keyframe_stages(stages: PipelineStages, camera, depth, config=None) -> PipelineStages:
+    """``stages`` whose host VO tracks every frame against a keyframe (:mod:`dslam.vo.keyframe`),
+    as ``dslam vo run`` does: the pose CNN's answer (after ``stages``' own refinements) is the
+    initial guess, the depth CNN runs on keyframes only, on the accelerator (``depth(image (H, W,
+    3) uint8) -> (h, w) metres``, e.g. :meth:`dslam.vo.direct.DirectRefiner.depth`), and the
+    alignment runs in the host VO thread (T2). ``camera``: the left camera at the networks'
+    input size; ``config``: a :class:`~dslam.vo.keyframe.KeyframeConfig` (default: its defaults).
+    Unreadable, black or saturated frames are bridged (the report lists them)."""
+    from dslam.vo.keyframe import KeyframeConfig, KeyframeTracker
+
+    if stages.pose_host is not None or stages.host_vo is not None:
+        raise ValueError("keyframe_stages: the stages already have a host pose stage")
+    config = KeyframeConfig() if config is None else config
+    host = KeyframeHost(KeyframeTracker(camera, depth, config))
+    description = dict(stages.description, vo="keyframe", keyframe_config={
+        "max_distance_m": config.max_distance_m, "max_rotation_deg": config.max_rotation_deg,
+        "min_overlap": config.min_overlap, "max_frames": config.max_frames})
+    return PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host, description,
+                          host_vo=host, depth_cnn=depth)
 
 
 Backend = Literal["torch", "onnxruntime"]
@@ -311,3 +392,32 @@ def _default_runners_factory() -> Callable[..., tuple[Callable, Callable]]:
     if factory is None:
         raise ValueError("backend 'onnxruntime': dslam.runtime.models has no pipeline_runners(pose_net, recognizer, precision=)")
     return factory
+
+
+#: The robots' VO (``dslam agent --vo``, ``dslam bench pipeline --vo``, ``dslam vo run --vo``):
+#: ``keyframe`` (:mod:`dslam.vo.keyframe`, the default) or ``posenet`` (the pose net alone, with
+#: its de-rotation refinement; for comparison).
+VO_METHODS = ("keyframe", "posenet")
+
+
+def vo_stages(stages: PipelineStages, camera, vo: str = "keyframe", refine_above_deg: float | None = None,
+              depth_model: str | Path | None = None, keyframe_config=None) -> PipelineStages:
+    """``stages`` with the VO a robot runs: the de-rotation refinement of turning pairs above
+    ``refine_above_deg`` (:func:`refined_stages`; ``None``: none), then, for ``vo="keyframe"``,
+    keyframe tracking with the depth net of ``depth_model`` (default: the shipped one) on the
+    accelerator (:func:`keyframe_stages`). ``camera``: the left camera at the networks' size. The
+    one place the agents and the pipeline benchmark make their VO."""
+    if vo not in VO_METHODS:
+        raise ValueError(f"vo must be one of {VO_METHODS}, got {vo!r}")
+    if refine_above_deg is not None:
+        stages = refined_stages(stages, camera, refine_above_deg)
+    if vo == "keyframe":
+        from dslam.vo.direct import DirectRefiner
+
+        refiner = DirectRefiner.load(camera, depth_model)
+        stages = keyframe_stages(stages, camera, refiner.depth, keyframe_config)
+        stages = PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host,
+                                dict(stages.description, depth_size=list(refiner.depth_size),
+                                     depth_backend=refiner.backend),
+                                host_vo=stages.host_vo, depth_cnn=stages.depth_cnn)
+    return stages

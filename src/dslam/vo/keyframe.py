@@ -56,20 +56,26 @@ class KeyframeConfig:
     A frame becomes a keyframe when, against the current keyframe, it has moved more than
     ``max_distance_m`` or turned more than ``max_rotation_deg``, when fewer than ``min_overlap``
     of the keyframe's finest-level points are still inside it, when ``max_frames`` frames have
-    passed since the keyframe, or when its alignment was not accepted. ``direct``: the alignment's
-    settings. ``min_contrast``: a grey image whose standard deviation (in [0, 1]) is below this is
+    passed since the keyframe, or when its alignment was not accepted. An alignment is not
+    accepted when :func:`~dslam.vo.direct.align_to` rejects it, or when the motion it implies from
+    the last tracked frame differs from the pose net's answer for that pair by more than
+    ``max_net_change_m`` or ``max_net_change_deg`` (the net's answer bounds what the images may
+    say, as in the per-pair refinement; without it a constant-velocity start could run away on
+    ambiguous images). ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation (in [0, 1]) is below this is
     black, saturated or blank and is bridged instead of tracked.
     """
 
     max_distance_m: float = 3.0
-    max_rotation_deg: float = 6.0
+    max_rotation_deg: float = 3.0
     min_overlap: float = 0.5
     max_frames: int = 10
+    max_net_change_m: float = 2.0
+    max_net_change_deg: float = 5.0
     min_contrast: float = 0.02
     direct: DirectConfig = field(default_factory=DirectConfig)
 
     def __post_init__(self) -> None:
-        for name in ("max_distance_m", "max_rotation_deg"):
+        for name in ("max_distance_m", "max_rotation_deg", "max_net_change_m", "max_net_change_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"KeyframeConfig: {name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.min_overlap < 1:
@@ -122,6 +128,20 @@ def image_problem(image: np.ndarray, min_contrast: float) -> str | None:
         kind = "black" if mean < 0.1 else "saturated" if mean > 0.9 else "blank"
         return f"{kind} image (grey mean {mean:.2f}, standard deviation {spread:.3f} < {min_contrast})"
     return None
+
+
+def _rigid(pose: np.ndarray) -> np.ndarray:
+    """``pose`` with its rotation projected back onto SO(3) (nearest rotation, by SVD). Poses here
+    are composed and inverted (by transposing the rotation) at every frame: without this, rounding
+    errors of the rotation part grow with every keyframe until the trajectory explodes."""
+    out = np.array(pose, dtype=float)
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    rotation = u @ vt
+    if np.linalg.det(rotation) < 0:
+        rotation = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    out[:3, :3] = rotation
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 def _motion_size(motion: np.ndarray) -> tuple[float, float]:
@@ -184,7 +204,7 @@ class KeyframeTracker:
     def bridge(self, reason: str) -> TrackResult:
         """A frame that cannot be used: its pose continues the last motion (constant velocity)."""
         index = self._frames
-        world_from_cam = self._world_from_last @ self._velocity
+        world_from_cam = _rigid(self._world_from_last @ self._velocity)
         self.bridged.append((index, reason))
         self._advance(world_from_cam, used=False)
         return TrackResult(index, world_from_cam, False, FrameStatus.BRIDGED, reason)
@@ -219,17 +239,24 @@ class KeyframeTracker:
         tick = time.perf_counter()
         result: DirectResult = align_to(self._keyframe, image, guess, self.config.direct, alternative=constant_velocity)
         align_ms = (time.perf_counter() - tick) * 1e3
-        keyframe_from_cam = result.a_from_b
-        world_from_cam = self._world_from_keyframe @ keyframe_from_cam
+        config = self.config
+        accepted, reason = result.accepted, result.reason
+        if accepted:
+            moved_m, turned_deg = _motion_size(se3_inverse(guess) @ result.a_from_b)
+            if moved_m > config.max_net_change_m or turned_deg > config.max_net_change_deg:
+                accepted = False
+                reason = (f"the alignment moved the pose net's answer by {moved_m:.2f} m / {turned_deg:.2f} deg, more than "
+                          f"{config.max_net_change_m} m / {config.max_net_change_deg} deg")
+        keyframe_from_cam = result.a_from_b if accepted else guess
+        world_from_cam = _rigid(self._world_from_keyframe @ keyframe_from_cam)
         overlap = result.points / max(self._keyframe.finest_points, 1) if result.points else 0.0
         moved_m, turned_deg = _motion_size(keyframe_from_cam)
-        config = self.config
-        new_keyframe = (not result.accepted or moved_m > config.max_distance_m or turned_deg > config.max_rotation_deg
+        new_keyframe = (not accepted or moved_m > config.max_distance_m or turned_deg > config.max_rotation_deg
                         or overlap < config.min_overlap or index - self._keyframe_frame >= config.max_frames)
         depth_ms = self._make_keyframe(image, world_from_cam) if new_keyframe else 0.0
         self._advance(world_from_cam, used=True)
-        status = FrameStatus.TRACKED if result.accepted else FrameStatus.POSE_NET
-        return TrackResult(index, world_from_cam, new_keyframe, status, "" if result.accepted else result.reason,
+        status = FrameStatus.TRACKED if accepted else FrameStatus.POSE_NET
+        return TrackResult(index, world_from_cam, new_keyframe, status, "" if accepted else reason,
                            overlap, depth_ms, align_ms)
 
 
