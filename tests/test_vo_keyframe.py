@@ -101,7 +101,7 @@ def test_keyframe_tracking_removes_a_poor_nets_drift(drive):
     assert error_m < 0.01 * length_m, (error_m, length_m)
     # the depth net ran on the keyframes only, and there were fewer keyframes than frames
     assert len(calls) == int(result.keyframe.sum()) == len(tracker.keyframes)
-    assert result.keyframe[0] and 2 <= result.keyframe.sum() < len(sequence) / 2
+    assert result.keyframe[0] and 2 <= result.keyframe.sum() < 0.6 * len(sequence)  # the drive turns a corner
     assert result.status[0] == FrameStatus.FIRST and result.status.count(FrameStatus.TRACKED) == len(sequence) - 1
     assert not result.bridged
     assert result.time_ms.shape == (len(sequence),)

@@ -61,7 +61,10 @@ class KeyframeConfig:
     the last tracked frame differs from the pose net's answer for that pair by more than
     ``max_net_change_m`` or ``max_net_change_deg`` (the net's answer bounds what the images may
     say, as in the per-pair refinement; without it a constant-velocity start could run away on
-    ambiguous images). ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation (in [0, 1]) is below this is
+    ambiguous images). ``both_ways``: when a tracked frame becomes the next keyframe, also align the
+    previous keyframe to it through the *new* keyframe's depth, and keep the mean of the two
+    estimates of their relative pose (the two depth maps' errors partly cancel; one more
+    alignment per keyframe). ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation (in [0, 1]) is below this is
     black, saturated or blank and is bridged instead of tracked.
     """
 
@@ -71,6 +74,7 @@ class KeyframeConfig:
     max_frames: int = 10
     max_net_change_m: float = 2.0
     max_net_change_deg: float = 5.0
+    both_ways: bool = True
     min_contrast: float = 0.02
     direct: DirectConfig = field(default_factory=DirectConfig)
 
@@ -172,6 +176,7 @@ class KeyframeTracker:
         """Forget everything: the next frame tracked is the origin."""
         self._frames = 0
         self._keyframe: Reference | None = None
+        self._keyframe_image: np.ndarray | None = None
         self._world_from_keyframe = np.eye(4)
         self._keyframe_frame = -1
         self._world_from_last = np.eye(4)  # the last frame's pose, used or bridged
@@ -189,6 +194,7 @@ class KeyframeTracker:
         tick = time.perf_counter()
         depth = self.depth(image)
         self._keyframe = reference(image, depth, self.camera, self.config.direct)
+        self._keyframe_image = image
         self._world_from_keyframe = world_from_cam.copy()
         self._keyframe_frame = self._frames
         self.keyframes.append(self._frames)
@@ -200,6 +206,19 @@ class KeyframeTracker:
         if used:
             self._world_from_used = world_from_cam
         self._frames += 1
+
+    def _fused(self, previous_image: np.ndarray, world_from_previous: np.ndarray,
+               previous_from_new: np.ndarray) -> np.ndarray:
+        """The new keyframe's pose from both alignments (:class:`KeyframeConfig` ``both_ways``)."""
+        from dslam.geometry import se3_from_vec6, vec6_from_se3
+
+        back = align_to(self._keyframe, previous_image, se3_inverse(previous_from_new), self.config.direct)
+        if back.accepted:
+            mean = 0.5 * (vec6_from_se3(previous_from_new) + vec6_from_se3(se3_inverse(back.a_from_b)))
+            previous_from_new = se3_from_vec6(mean)
+        world_from_cam = _rigid(world_from_previous @ previous_from_new)
+        self._world_from_keyframe = world_from_cam.copy()
+        return world_from_cam
 
     def bridge(self, reason: str) -> TrackResult:
         """A frame that cannot be used: its pose continues the last motion (constant velocity)."""
@@ -253,7 +272,14 @@ class KeyframeTracker:
         moved_m, turned_deg = _motion_size(keyframe_from_cam)
         new_keyframe = (not accepted or moved_m > config.max_distance_m or turned_deg > config.max_rotation_deg
                         or overlap < config.min_overlap or index - self._keyframe_frame >= config.max_frames)
-        depth_ms = self._make_keyframe(image, world_from_cam) if new_keyframe else 0.0
+        depth_ms = 0.0
+        if new_keyframe:
+            previous_image, world_from_previous = self._keyframe_image, self._world_from_keyframe
+            depth_ms = self._make_keyframe(image, world_from_cam)
+            if accepted and config.both_ways:
+                tick = time.perf_counter()
+                world_from_cam = self._fused(previous_image, world_from_previous, keyframe_from_cam)
+                align_ms += (time.perf_counter() - tick) * 1e3
         self._advance(world_from_cam, used=True)
         status = FrameStatus.TRACKED if accepted else FrameStatus.POSE_NET
         return TrackResult(index, world_from_cam, new_keyframe, status, "" if accepted else reason,
