@@ -4,9 +4,11 @@ For each sequence (KITTI layout, with ground truth; by default the simulated KIT
 routes in test worlds): KITTI t_err / r_err (the devkit metric, no alignment: both methods give
 metric scale), ATE after an SE(3) fit, and the median milliseconds per frame (one thread; image
 reading excluded), for the net's first answers, with de-rotation refinement of turning pairs
-(``dslam.vo.cnn``) and with direct refinement by the depth net's depth after it (``dslam.vo.direct``;
-`dslam vo run`'s default; its ms/frame is the whole time: pose net, depth net and alignment). Writes the trajectory figure (the paper's fig. 7) per sequence, the
-per-length errors, and ``table2.json`` into ``--out``.
+(``dslam.vo.cnn``), and for the keyframe VO the robots and `dslam vo run` run by default
+(``dslam.vo.keyframe``: every frame tracked against a keyframe with the depth net's depth), with
+the pose net in fp32 (torch) and in int8 (ONNX Runtime, as the robots run it; its ms/frame is the
+whole time: pose net, keyframe depth, alignment). Writes the trajectory figure (the paper's fig. 7)
+per sequence, the per-length errors, and ``table2.json`` into ``--out``.
 
 Render the default sequences first (test worlds: seeds below 1000)::
 
@@ -34,7 +36,8 @@ from dslam.vo.classical import run_classical_vo
 from dslam.vo.cnn import DEFAULT_REFINE_ABOVE_DEG, load_pose_net, open_sequence_for, run_cnn_vo
 
 #: What the issue quotes of the published Depth-VO-Feat results on real KITTI 09/10 (not re-measured).
-PUBLISHED = "Depth-VO-Feat on real KITTI 09/10: about 11-12 % t_err and 3.5-3.9 deg/100 m r_err (as quoted in the issue)"
+PUBLISHED = ("Published on real KITTI 09 / 10 (not re-measured; real KITTI is not available here): Depth-VO-Feat about "
+             "11-12 % t_err and 3.5-3.9 deg/100 m; DF-VO 2.47 % / 0.30 and 1.96 % / 0.31 deg/100 m")
 
 
 def evaluate(name: str, truth: np.ndarray, estimate: np.ndarray, ms: np.ndarray) -> dict:
@@ -53,9 +56,8 @@ def main() -> int:
     parser.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
                         help="also run the CNN with de-rotation refinement above DEG degrees, as `dslam vo run` does "
                              f"by default ({DEFAULT_REFINE_ABOVE_DEG:g}); 0: skip that row")
-    parser.add_argument("--no-direct", action="store_true",
-                        help="skip the row with direct refinement (the depth net's depth, dslam.vo.direct), which "
-                             "`dslam vo run` adds by default after the de-rotation refinement")
+    parser.add_argument("--no-keyframe", action="store_true",
+                        help="skip the keyframe VO rows (dslam.vo.keyframe, the robots' and `dslam vo run`'s default)")
     parser.add_argument("--max-frames", type=int, help="only the first frames of each sequence (smoke runs)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -77,21 +79,30 @@ def main() -> int:
             row["refined_pairs"] = int(refined.refined.sum())
             rows.append(row)
             trajectories["pose CNN, refined"] = refined.world_from_cam
-        if not args.no_direct:
+        if not args.no_keyframe:
+            from dslam.geometry import se3_from_vec6
+            from dslam.runtime.models import load_pose_runner
+            from dslam.vo.cnn import pose_between, refining
             from dslam.vo.direct import DirectRefiner
+            from dslam.vo.keyframe import KeyframeTracker, run_keyframe_vo
 
-            refiner = DirectRefiner.load(cnn_sequence.camera)
-            direct = run_cnn_vo(cnn_sequence, net, max_frames=args.max_frames,
-                                refine_above_deg=args.refine_rotation if args.refine_rotation > 0 else None,
-                                direct=refiner)
-            row = evaluate("pose CNN + depth net, direct refinement" +
-                           (f" (after de-rotation above {args.refine_rotation:g} deg)" if args.refine_rotation > 0 else ""),
-                           truth, direct.world_from_cam, direct.time_ms)
-            row.update(direct_kept_pairs=int(direct.direct.sum()), pairs=int(len(direct.direct)),
-                       pose_ms=float(np.median(direct.pair_time_ms)), depth_ms=float(np.median(direct.depth_time_ms)),
-                       align_ms=float(np.median(direct.align_time_ms)))
-            rows.append(row)
-            trajectories["pose CNN + direct"] = direct.world_from_cam
+            depth_net = DirectRefiner.load(cnn_sequence.camera)
+            runner = load_pose_runner("int8", threads=1)
+            estimators = {"fp32": lambda a, b: pose_between(net, a, b),
+                          "int8": lambda a, b: se3_from_vec6(np.asarray(runner(a, b), dtype=float))}
+            for precision, estimate in estimators.items():
+                if args.refine_rotation > 0:
+                    estimate = refining(estimate, cnn_sequence.camera, args.refine_rotation)
+                result = run_keyframe_vo(cnn_sequence, estimate, KeyframeTracker(cnn_sequence.camera, depth_net.depth),
+                                         max_frames=args.max_frames)
+                row = evaluate(f"keyframe VO (pose net {precision} + depth net keyframes + direct tracking)", truth,
+                               result.world_from_cam, result.time_ms[1:])
+                row.update(keyframes=int(result.keyframe.sum()), ms_p95=float(np.percentile(result.time_ms[1:], 95)),
+                           pose_ms=float(np.median(result.pose_time_ms[1:])),
+                           depth_ms_per_keyframe=float(np.median(result.depth_time_ms[result.keyframe])),
+                           align_ms=float(np.median(result.align_time_ms[1:])))
+                rows.append(row)
+                trajectories[f"keyframe VO {precision}"] = result.world_from_cam
         if not args.no_classical:
             classical = run_classical_vo(KittiSequence.open(folder), max_frames=args.max_frames)
             rows.append(evaluate("classical (ORB + essential matrix, stereo scale)", truth, classical.world_from_cam,
