@@ -90,7 +90,8 @@ def test_host_vo_stage_sees_every_frame_and_its_depth_jobs_run_on_the_accelerato
     host = FakeHost()
     stages = PipelineStages(lambda image: int(image[0, 0, 0]), lambda a, b: STEP, lambda x: x, lambda x: np.ones(2),
                             host_vo=host, depth_cnn=lambda index: 100 + index)
-    report = Pipeline(Unreadable(8, {3}), stages, config()).run()
+    outputs = []
+    report = Pipeline(Unreadable(8, {3}), stages, config(), on_output=outputs.append).run()
     kinds = [call[0] for call in host.calls]
     assert kinds == ["first", "step", "step", "bridge", "step", "bridge", "step", "step"]
     assert host.calls[4] == ("step", 2, 4) and host.calls[6] == ("step", 4, 6)  # pairs skip the bridged frames
@@ -98,6 +99,8 @@ def test_host_vo_stage_sees_every_frame_and_its_depth_jobs_run_on_the_accelerato
     depth_events = [e for e in report.events if e.job == "depth_cnn"]
     assert [e.frame for e in depth_events] == [0, 2, 4, 6] and {e.thread for e in depth_events} == {"accelerator"}
     assert report.keyframes == (0, 2, 4, 6)
+    assert [o.frame for o in outputs if getattr(o, "keyframe", False)] == [0, 2, 4, 6]
+    assert [o.frame for o in outputs if getattr(o, "bridged", None)] == [3, 5]
     assert [frame for frame, _ in report.bridged] == [3, 5] and report.bridged[1][1] == "black image (test)"
     with pytest.raises(ValueError, match="depth_cnn"):
         PipelineStages(lambda x: x, lambda a, b: STEP, lambda x: x, lambda x: x, host_vo=host)

@@ -120,7 +120,9 @@ class PoseOutput:
     ``world_from_cam`` (4, 4): camera-0 pose, the first frame the identity. ``cam_prev_from_cam``
     (4, 4): the motion from the previous frame (camera 0), ``None`` for frame 0. ``arrival_s``:
     when the frame entered the pipeline (its due time when paced); ``out_s``: when this pose was
-    composed; ``late``: the frame was handed over late (module docstring).
+    composed; ``late``: the frame was handed over late (module docstring). ``keyframe``: the host
+    VO stage made this frame a keyframe; ``bridged``: why the frame could not be used (its pose
+    is bridged), else None.
     """
 
     frame: int
@@ -129,6 +131,8 @@ class PoseOutput:
     arrival_s: float
     out_s: float
     late: bool
+    keyframe: bool = False
+    bridged: str | None = None
 
     @property
     def latency_ms(self) -> float:
@@ -843,22 +847,26 @@ class Pipeline:
                 left_world_from_cam = left_world_new
                 if not isinstance(answer, str):
                     left_world_from_used = left_world_new
-                if host is not None and len(host.keyframes) > keyframes_before:
+                is_keyframe = host is not None and len(host.keyframes) > keyframes_before
+                if is_keyframe:
                     self._keyframes.append(frame.index)
                 last_motion = vec6_from_se3(left_prev_from_cam)
                 world_from_cam = self._cam0_from_left @ left_world_from_cam @ self._left_from_cam0
-                self._finish_pose(log, frame, world_from_cam, cam0_prev_from_cam if have_pose else None, post.end_s)
+                self._finish_pose(log, frame, world_from_cam, cam0_prev_from_cam if have_pose else None, post.end_s,
+                                  is_keyframe, answer if isinstance(answer, str) else None)
                 have_pose = True
                 scheduler.record(Stage.T2, pre_ms + post.duration_ms - self._host_wait_ms)
         self._board.put("pose", _END)
         log.frame = None
         self._outputs.put(_END)
 
-    def _finish_pose(self, log: _ThreadLog, frame: _Frame, world_from_cam: np.ndarray, prev_from_cam: np.ndarray | None, out_s: float) -> None:
+    def _finish_pose(self, log: _ThreadLog, frame: _Frame, world_from_cam: np.ndarray, prev_from_cam: np.ndarray | None,
+                     out_s: float, keyframe: bool = False, bridged: str | None = None) -> None:
         self._world_from_cam[frame.index] = world_from_cam
         self._pose_out_s[frame.index] = out_s
         self._slots.release()
-        self._emit(log, PoseOutput(frame.index, world_from_cam, prev_from_cam, frame.arrival_s, out_s, frame.late))
+        self._emit(log, PoseOutput(frame.index, world_from_cam, prev_from_cam, frame.arrival_s, out_s, frame.late,
+                                   keyframe, bridged))
 
     def _accelerator(self, log: _ThreadLog) -> None:
         stages = self.stages
