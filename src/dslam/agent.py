@@ -135,7 +135,8 @@ class _Outbox:
 
 
 def pipeline_figures(report) -> dict:
-    """Table I of one run: median and p95 of T0..T3 (ms), T_f, the final N, late frames, VO latency."""
+    """Table I of one run: median and p95 of T0..T3 (ms), T_f, the final N, late frames, VO latency,
+    keyframes (their depth-CNN job times) and bridged frames (the first 20 with their reasons)."""
     figures: dict = {}
     for stage, stats in report.stage_stats().items():
         figures[f"{stage.value}_ms"] = None if stats is None else stats.median_ms
@@ -151,7 +152,14 @@ def pipeline_figures(report) -> dict:
         "vo_latency_p95_ms": float(np.percentile(latency, 95)) if latency.size else None,
         "cpu_use": report.cpu_use,
         "wall_s": report.wall_s,
+        "keyframes": len(report.keyframes),
+        "keyframe_rate": len(report.keyframes) / report.frames if report.frames else 0.0,
+        "bridged_frames": len(report.bridged),
+        "bridged": [{"frame": frame, "reason": reason} for frame, reason in report.bridged[:20]],
     })
+    depth_ms = report.job_times_ms("depth_cnn")
+    figures["depth_cnn_ms"] = float(np.median(depth_ms)) if depth_ms else None
+    figures["depth_cnn_p95_ms"] = float(np.percentile(depth_ms, 95)) if depth_ms else None
     return figures
 
 
