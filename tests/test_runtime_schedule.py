@@ -219,3 +219,11 @@ def test_scheduler_runs_netvlad_as_rarely_as_n_max_allows():
     feed(scheduler, PAPER_TIMES, 2)
     assert scheduler.update(0.0) == 5
     assert not scheduler.solution.feasible and "N = 8" in scheduler.solution.reason
+
+
+def test_scheduler_gives_the_vo_room_when_it_cannot_keep_up():
+    """The host VO alone slower than the camera: no N exists, NetVLAD runs as rarely as n_max allows."""
+    scheduler = AdaptiveScheduler(SchedulerConfig(frame_period_ms=50.0, n_max=12, window=2, min_samples=1))
+    feed(scheduler, StageTimes(20.0, 5.0, 58.0, 3.0), 2)
+    assert scheduler.update(0.0) == 12
+    assert not scheduler.solution.feasible and "host VO" in scheduler.solution.reason

@@ -497,9 +497,9 @@ class AdaptiveScheduler:
                 if not self._infeasible_logged:
                     logger.warning("schedule at t=%.3f s: %s; N stays %d", now_s, solution.reason, self._n)
                     self._infeasible_logged = True
-                vo_keeps_up = all(value is not None for value in solution.n_per_inequality.values())
-                if config.n_max is not None and vo_keeps_up:
-                    # NetVLAD needs more than n_max: run it as rarely as allowed
+                if config.n_max is not None:
+                    # NetVLAD needs more than n_max, or the VO alone cannot keep up (a loaded machine):
+                    # either way run NetVLAD as rarely as allowed, leaving the most time to the VO
                     self._set(now_s, config.n_max, times, solution.reason)
                 self._down = None
                 return self._n
