@@ -8,6 +8,10 @@
 ``dslam quantize vo --model posenet.pt --depth-model CKPT --data SEQ [SEQ ...] --steps N --out DIR``
     Fixed-point fine-tuning (forward in fixed point, backward in float) with the depth model's
     loss; a run folder like the float trainer's, resumable with ``--resume``.
+``dslam quantize depth [--model depthnet.pt] --data SEQ [SEQ ...] --out DIR [--validation SEQ ...]``
+    Post-training fixed point of the depth net of the direct refinement (finest inverse depth at
+    416x128): ``DIR/depthnet.int8.onnx`` and ``.fp32.onnx`` with cards holding the accuracy
+    against fp32 on the validation sequences and the one-thread timing of both.
 
 See ``docs/quant.md``.
 """
@@ -64,6 +68,44 @@ def register(subparsers) -> None:
     tune.add_argument("--validation-frames", type=int, default=200, help="frames of each validation sequence (default 200)")
     tune.add_argument("--no-progress", action="store_true", help="no progress bar")
     vo.set_defaults(func=run_quantize_vo)
+    _register_depth(sub)
+
+
+DEPTH_DESCRIPTION = (
+    "Post-training 8-bit fixed point of the depth net used by the direct refinement (finest inverse depth only), "
+    "as for `quantize place`: calibrate on frames spread over the sequences, export depthnet.int8.onnx and "
+    "depthnet.fp32.onnx with JSON cards. With --validation (sequences of another world and route; with the "
+    "simulator's depth/ also abs_rel against the truth), the card holds int8 against fp32 depth differences; it "
+    "always holds the one-thread ONNX Runtime timing of both files and the machine. See docs/quant.md."
+)
+
+
+def _register_depth(sub) -> None:
+    from dslam.cli._args import image_size
+
+    depth = sub.add_parser("depth", help="post-training fixed point of the depth net (direct refinement)",
+                           description=DEPTH_DESCRIPTION)
+    depth.add_argument("--model", type=Path, default=None,
+                       help="depth-net file (training checkpoint or depthnet.pt; default: the shipped depthnet.pt)")
+    _common(depth)
+    depth.add_argument("--size", type=image_size, default=None, metavar="WxH",
+                       help="input size of the net, multiples of 32 (default 416x128, the direct refinement's)")
+    depth.add_argument("--head", choices=("float", "int8"), default="float",
+                       help="the last conv's pre-sigmoid output: its int32 accumulator read back (float, default) "
+                            "or quantized to 8 bits")
+    depth.add_argument("--float-layers", nargs="*", default=None, metavar="CONV",
+                       help="convolutions kept in floating point (default: enc1_1 dec5_fuse, the two at full "
+                            "resolution, slower in int8 than in float in ONNX Runtime); given with no names: none, "
+                            "every convolution in int8")
+    depth.add_argument("--reduce-range", action="store_true",
+                       help="7-bit weights: no int16 saturation on x86 CPUs without VNNI (AVX2 only)")
+    depth.add_argument("--validation", type=Path, nargs="+", default=[], metavar="SEQ",
+                       help="held-out sequences (another world and route) for the card's accuracy")
+    depth.add_argument("--validation-frames", type=int, default=50,
+                       help="validation frames spread over those sequences (default 50)")
+    depth.add_argument("--timing-runs", type=int, default=30,
+                       help="timed runs of each file, one thread, side by side (default 30; 0: no timing)")
+    depth.set_defaults(func=run_quantize_depth)
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -149,4 +191,48 @@ def run_quantize_vo(args: argparse.Namespace) -> int:
         shown = {k: v for k, v in report.items() if k != "sequence" and isinstance(v, float)}
         print(f"  validation {report['sequence']}: " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
     print(f"wrote {result.pose_net_file} (fixed-point torch model) and {result.int8_onnx} (card {result.int8_card.name})")
+    return 0
+
+
+def run_quantize_depth(args: argparse.Namespace) -> int:
+    import torch
+
+    from dslam.quant.depth import DEFAULT_FLOAT_LAYERS, quantize_depth_model
+    from dslam.vo.direct import DEFAULT_DEPTH_SIZE
+
+    _check_common(args)
+    size = args.size or DEFAULT_DEPTH_SIZE
+    width, height = size
+    if width % 32 or height % 32:
+        raise ValueError(f"--size must be multiples of 32 (the depth net halves it five times), got {width}x{height}")
+    if args.validation_frames < 1 or args.timing_runs < 0:
+        raise ValueError(f"--validation-frames must be >= 1 and --timing-runs >= 0, got {args.validation_frames} "
+                         f"and {args.timing_runs}")
+    torch.set_num_threads(args.threads)
+    result = quantize_depth_model(
+        args.model, args.data, args.out, frames=args.frames, size=size, head=args.head,
+        weight_bits=7 if args.reduce_range else 8,
+        float_layers=DEFAULT_FLOAT_LAYERS if args.float_layers is None else args.float_layers,
+        validation=args.validation, validation_frames=args.validation_frames, timing_runs=args.timing_runs,
+        camera=args.camera, command=sys.argv,
+    )
+    _print_plan(result.plan)
+    check = result.onnx_check
+    print(f"ONNX Runtime vs PyTorch fixed point on {check['inputs']} inputs: inverse depth max relative difference "
+          f"{check['max_rel_diff']:.3g} (median {check['median_rel_diff']:.3g})")
+    if result.accuracy is not None:
+        rel = result.accuracy["relative_difference"]
+        print(f"int8 vs fp32 depth on {result.accuracy['frames']} validation frames: |d_int8 - d_fp32| / d_fp32 "
+              f"median {rel['median']:.4f}, p90 {rel['p90']:.4f}")
+        truth = result.accuracy.get("abs_rel_vs_truth")
+        if truth is not None:
+            print(f"abs_rel against the true depth ({truth['frames']} frames): fp32 {truth['fp32']:.4f}, "
+                  f"int8 {truth['int8']:.4f}")
+    if result.timing is not None:
+        t = result.timing
+        print(f"one thread, median of {t['runs']}: fp32 {t['fp32_ms']:.2f} ms, int8 {t['int8_ms']:.2f} ms "
+              f"(CPU time {t['fp32_cpu_ms']:.2f} / {t['int8_cpu_ms']:.2f} ms)")
+    print(f"AVX2 without VNNI: {result.avx2['verdict']} (largest pair sum {result.avx2['max_bound']}, "
+          f"{result.avx2['worst_layer']})")
+    print(f"wrote {result.int8_onnx} (card {result.int8_card.name}) and {result.fp32_onnx}")
     return 0

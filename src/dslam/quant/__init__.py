@@ -9,6 +9,7 @@ parts (VLAD, PCA whitening, pose composition) stay in floating point.
 * :mod:`dslam.quant.calibrate`: each tensor's ``f`` from the float model on calibration frames.
 * :mod:`dslam.quant.ptq`: post-training quantization to files (``dslam quantize place``, ``vo --ptq-only``).
 * :mod:`dslam.quant.finetune`: fixed-point fine-tuning of the pose net (``dslam quantize vo``).
+* :mod:`dslam.quant.depth`: post-training fixed point of the depth net (``dslam quantize depth``).
 * :mod:`dslam.quant.export`: QCDQ ONNX (int8) and float ONNX; :mod:`dslam.runtime.models` runs them.
 * :mod:`dslam.quant.bench`: fp32 against int8 latency (``dslam bench models``).
 

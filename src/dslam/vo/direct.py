@@ -41,6 +41,8 @@ from dslam.geometry import PinholeCamera, se3_inverse
 __all__ = [
     "DEFAULT_DEPTH_SIZE",
     "DEPTH_BACKENDS",
+    "DEPTH_PRECISIONS",
+    "SHIPPED_DEPTH_INT8",
     "SHIPPED_DEPTH_WEIGHTS",
     "DirectConfig",
     "DirectRefiner",
@@ -50,6 +52,7 @@ __all__ = [
     "align_to",
     "depth_inference",
     "grey",
+    "int8_depth_file",
     "load_depth_net",
     "reference",
 ]
@@ -58,6 +61,10 @@ __all__ = [
 SHIPPED_DEPTH_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "depthnet.pt"
 #: ``(width, height)`` the depth net runs at for the refinement (its training size in stages 1-2).
 DEFAULT_DEPTH_SIZE = (416, 128)
+#: The shipped depth net in 8-bit fixed point at its card's size (``dslam quantize depth``, ``docs/quant.md``).
+SHIPPED_DEPTH_INT8 = SHIPPED_DEPTH_WEIGHTS.with_name("depthnet.int8.onnx")
+#: ``DirectRefiner.load(precision=...)``: the float net (exported in memory) or an int8 ONNX file.
+DEPTH_PRECISIONS = ("fp32", "int8")
 
 
 @dataclass(frozen=True)
@@ -452,11 +459,17 @@ DEPTH_BACKENDS = ("onnxruntime", "torch")
 
 
 def depth_inference(depth_net, backend: str = "onnxruntime", threads: int = 1):
-    """``infer((1, 3, h, w) float32 in [0, 1]) -> (h, w) inverse depth`` of ``depth_net``'s finest output."""
+    """``infer((1, 3, h, w) float32 in [0, 1]) -> (h, w) inverse depth`` of ``depth_net``'s finest output.
+
+    ``depth_net`` may also be the path of an ONNX file taking ``(1, 3, h, w)`` images and giving
+    ``(1, 1, h, w)`` inverse depth (``depthnet.int8.onnx`` of ``dslam quantize depth``), run by ONNX
+    Runtime; ``infer.size`` is then its ``(w, h)``."""
     import torch
 
     if backend not in DEPTH_BACKENDS:
         raise ValueError(f"depth backend must be one of {DEPTH_BACKENDS}, got {backend!r}")
+    if isinstance(depth_net, (str, Path)):
+        return _onnx_file_inference(Path(depth_net), backend, threads)
     if backend == "torch":
         def infer(batch: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
@@ -490,6 +503,56 @@ def depth_inference(depth_net, backend: str = "onnxruntime", threads: int = 1):
     return infer
 
 
+def _onnx_file_inference(path: Path, backend: str, threads: int):
+    from dslam.onnx_session import make_session
+
+    if backend != "onnxruntime":
+        raise ValueError(f"{path}: an ONNX depth file runs in ONNX Runtime, not with backend {backend!r}")
+    session = make_session(path, threads=threads)
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    shape = inputs[0].shape if len(inputs) == 1 and len(outputs) == 1 else None
+    if shape is None or len(shape) != 4 or shape[1] != 3 or not all(isinstance(d, int) for d in shape[2:]):
+        raise ValueError(f"{path}: not a depth-net file (one (B, 3, H, W) input, one output; got "
+                         f"{[i.shape for i in inputs]} -> {[o.shape for o in outputs]})")
+    name = inputs[0].name
+
+    def infer(batch: np.ndarray) -> np.ndarray:
+        return session.run(None, {name: batch})[0][0, 0]
+
+    infer.size = (int(shape[3]), int(shape[2]))
+    return infer
+
+
+def int8_depth_file(depth_model: str | Path | None = None, size: tuple[int, int] = DEFAULT_DEPTH_SIZE) -> Path:
+    """The int8 depth file for ``depth_model`` at ``size``: the file itself when it is an ``.onnx``,
+    else :data:`SHIPPED_DEPTH_INT8`, whose card must be for ``size`` and, when ``depth_model`` names
+    float weights, for those weights (``float_weights_sha256``). ``ValueError`` / ``FileNotFoundError``
+    say how to make a fitting file otherwise."""
+    import json
+
+    make = "make one with `dslam quantize depth [--model WEIGHTS] --size WxH --data SEQ ... --out DIR`"
+    if depth_model is not None and Path(depth_model).suffix == ".onnx":
+        path = Path(depth_model)
+        if not path.is_file():
+            raise FileNotFoundError(f"int8 depth file not found: {path}")
+    else:
+        path = SHIPPED_DEPTH_INT8
+        if not path.is_file():
+            raise FileNotFoundError(f"no shipped int8 depth net {path}: {make}")
+    card_file = path.with_name(path.name.removesuffix(".onnx") + ".json")
+    card = json.loads(card_file.read_text()) if card_file.is_file() else {}
+    if "size" in card and tuple(card["size"]) != tuple(size):
+        raise ValueError(f"{path} is the depth net at {card['size'][0]}x{card['size'][1]} (its card), not "
+                         f"{size[0]}x{size[1]}: {make}, or use precision='fp32'")
+    if depth_model is not None and path == SHIPPED_DEPTH_INT8:
+        from dslam.runtime.models import weights_fingerprint
+
+        if weights_fingerprint(load_depth_net(depth_model)) != card.get("float_weights_sha256"):
+            raise ValueError(f"{path} was not made from the weights of {depth_model}: {make} with "
+                             f"--model {depth_model}, or use precision='fp32'")
+    return path
+
+
 class DirectRefiner:
     """The depth net plus :func:`align`: ``refiner(image_a, image_b, a_from_b)`` refines a pose-net
     answer for two frames at ``camera``'s size.
@@ -497,28 +560,43 @@ class DirectRefiner:
     ``depth(image)`` runs the depth net at its configured size (``load_depth_net(size=...)``) on the
     image resized to it and returns metres at that size (:func:`align` resizes it); ``backend``:
     :data:`DEPTH_BACKENDS`. ``depth_ms`` / ``align_ms``: the times of the last call's two parts
-    (``depth_ms`` 0 when the call was given the depth).
+    (``depth_ms`` 0 when the call was given the depth). ``depth_net`` may also be the path of an
+    ONNX depth file (``depthnet.int8.onnx``, :func:`depth_inference`); ``depth_net`` is then ``None``
+    and ``depth_file`` that path.
     """
 
     def __init__(self, depth_net, camera: PinholeCamera, config: DirectConfig = DirectConfig(),
                  backend: str = "onnxruntime", threads: int = 1) -> None:
-        self.depth_net = depth_net.eval()
+        self.depth_file = Path(depth_net) if isinstance(depth_net, (str, Path)) else None
+        self.depth_net = None if self.depth_file is not None else depth_net.eval()
         self.camera = camera
         self.config = config
         self.backend = backend
-        self._infer = depth_inference(self.depth_net, backend, threads)
+        self._infer = depth_inference(self.depth_file or self.depth_net, backend, threads)
         self.depth_ms = 0.0
         self.align_ms = 0.0
 
     @classmethod
     def load(cls, camera: PinholeCamera, depth_model: str | Path | None = None,
-             size: tuple[int, int] = DEFAULT_DEPTH_SIZE, **options) -> "DirectRefiner":
+             size: tuple[int, int] = DEFAULT_DEPTH_SIZE, precision: str = "fp32", **options) -> "DirectRefiner":
         """A refiner with the depth net of ``depth_model`` (default: the shipped one) run at ``size``;
-        ``options``: the other constructor arguments."""
-        return cls(load_depth_net(depth_model, size=size), camera, **options)
+        ``precision``: ``"fp32"`` (the float net, exported in memory) or ``"int8"`` (:func:`int8_depth_file`:
+        ``depth_model`` itself when an ``.onnx``, else the shipped int8 file, which must fit ``size``
+        and those weights); ``options``: the other constructor arguments."""
+        if precision not in DEPTH_PRECISIONS:
+            raise ValueError(f"depth precision must be one of {DEPTH_PRECISIONS}, got {precision!r}")
+        if precision == "fp32":
+            return cls(load_depth_net(depth_model, size=size), camera, **options)
+        refiner = cls(int8_depth_file(depth_model, size), camera, **options)
+        if refiner.depth_size != tuple(size):
+            raise ValueError(f"{refiner.depth_file} takes {refiner.depth_size[0]}x{refiner.depth_size[1]} images, "
+                             f"not {size[0]}x{size[1]}")
+        return refiner
 
     @property
     def depth_size(self) -> tuple[int, int]:
+        if self.depth_net is None:
+            return self._infer.size
         return self.depth_net.config.width, self.depth_net.config.height
 
     def depth(self, image: np.ndarray) -> np.ndarray:
