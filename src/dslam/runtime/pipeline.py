@@ -290,11 +290,14 @@ class PipelineReport:
         return [event.duration_ms for event in self.events if event.job == job]
 
     def stage_stats(self) -> dict[Stage, TimingStats | None]:
-        """Median / p95 of T0..T3 over the whole run (T2: pre + post of each frame)."""
+        """Median / p95 of T0..T3 over the whole run (T2: pre + post of each frame, less its waits
+        for a depth job, ``wait_depth``; T1: the pose-CNN jobs alone, the depth jobs are
+        ``job_times_ms("depth_cnn")``)."""
         host_vo: dict[int, float] = {}
         for event in self.events:
             if event.thread == "host_vo":
-                host_vo[event.frame] = host_vo.get(event.frame, 0.0) + event.duration_ms
+                sign = -1.0 if event.job == "wait_depth" else 1.0
+                host_vo[event.frame] = host_vo.get(event.frame, 0.0) + sign * event.duration_ms
         return {
             Stage.T0: _stats(self.job_times_ms("place_cnn")),
             Stage.T1: _stats(self.job_times_ms("pose_cnn")),
@@ -703,7 +706,10 @@ class Pipeline:
             tick = self._now()
             self._board.put("depth", _Job(frame, (network_input,), tick))
             _, answer, _ = self._vo_inbox.take(("depth",))
-            self._host_wait_ms += (self._now() - tick) * 1e3
+            end = self._now()
+            self._host_wait_ms += (end - tick) * 1e3
+            # inside the frame's "post" job: stage_stats takes it out of T2
+            self._logs["host_vo"].events.append(StageEvent("host_vo", "wait_depth", frame, tick, tick, end, 0.0))
             return answer.value
 
         return depth

@@ -24,7 +24,9 @@ JOB_COLOURS: dict[str, tuple[str, str]] = {
     "pose_cnn": ("#ef6c00", "pose CNN (T1)"),
     "place_cnn": ("#c62828", "place CNN (T0)"),
     "pre": ("#64b5f6", "VO pre-processing (T2)"),
-    "post": ("#1565c0", "VO pose composition (T2)"),
+    "post": ("#1565c0", "VO tracking + composition (T2)"),
+    "depth_cnn": ("#ffb74d", "depth CNN, keyframes (in T1)"),
+    "wait_depth": ("#e0e0e0", "VO waits for keyframe depth"),
     "vlad_pca": ("#2e7d32", "VLAD + PCA (T3)"),
 }
 
