@@ -28,6 +28,7 @@ answer; kornia offers the warps, not the solver.
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,8 @@ __all__ = [
     "load_depth_net",
     "reference",
 ]
+
+_EXPORT_LOCK = threading.Lock()
 
 #: The shipped depth net (trained with the shipped pose net, ``docs/training.md``).
 SHIPPED_DEPTH_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "depthnet.pt"
@@ -491,7 +494,8 @@ def depth_inference(depth_net, backend: str = "onnxruntime", threads: int = 1):
 
     example = torch.zeros(1, 3, depth_net.config.height, depth_net.config.width)
     buffer = io.BytesIO()
-    with warnings.catch_warnings():
+    # torch's ONNX exporter keeps global state: two robots of one process (threads) must take turns
+    with _EXPORT_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(Finest(depth_net).eval(), (example,), buffer, dynamo=False, opset_version=17,
                           input_names=["images"], output_names=["inv_depth"])
@@ -585,6 +589,8 @@ class DirectRefiner:
         and those weights); ``options``: the other constructor arguments."""
         if precision not in DEPTH_PRECISIONS:
             raise ValueError(f"depth precision must be one of {DEPTH_PRECISIONS}, got {precision!r}")
+        if depth_model is not None and Path(depth_model).suffix == ".onnx":
+            precision = "int8"  # an exported file runs as it is, whatever it holds
         if precision == "fp32":
             return cls(load_depth_net(depth_model, size=size), camera, **options)
         refiner = cls(int8_depth_file(depth_model, size), camera, **options)
