@@ -31,8 +31,10 @@ from dslam.comm.messages import (
     MessageType,
     NonFiniteValue,
     Odometry,
+    OdometryBatch,
     OversizedMessage,
     PlaceCode,
+    TYPE_VERSIONS,
     TruncatedMessage,
     UnknownMessageType,
     UnsupportedVersion,
@@ -110,6 +112,124 @@ def test_odometry_round_trip(common, frame_index, relative, absolute):
         assert out.world_from_cam is None
     else:
         assert np.allclose(out.world_from_cam, absolute, atol=1e-9)
+
+
+@given(headers(), st.integers(0, 2**32 - 200_000), st.lists(st.integers(1, 3), min_size=0, max_size=20),
+       st.integers(0, 2**31))
+@settings(max_examples=150, deadline=None)
+def test_odometry_batch_round_trip(common, first, steps, seed):
+    rng = np.random.default_rng(seed)
+    frames = first + np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)
+    times = common["time_s"] + np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 0.2, len(steps)))])
+    motions = np.array([se3_from_vec6(np.r_[rng.normal(size=3), rng.normal(size=3) * 0.1]) for _ in frames])
+    message = OdometryBatch.of(common["robot"], common["seq"], frames, times, motions)
+    data = encode(message)
+    assert len(data) == 25 + len(common["robot"]) + 30 * len(frames)
+    assert data[2] == 2 == TYPE_VERSIONS[MessageType.ODOMETRY_BATCH]  # a version-2 type
+    out = decode(data)
+    assert isinstance(out, OdometryBatch) and (out.robot, out.seq, out.frame) == (common["robot"], common["seq"], first)
+    np.testing.assert_array_equal(out.frames, frames)
+    assert out.time_s == common["time_s"]
+    assert np.allclose(out.times_s, times, rtol=0, atol=1e-5)  # float32 offsets of < 4 s (and float64 at 1e10 s)
+    assert np.allclose(out.cam_prev_from_cam, motions, atol=2e-6)  # float32, as Odometry
+    assert encode(out) == data  # canonical
+    per_frame = out.odometry()
+    assert [m.frame for m in per_frame] == frames.tolist() and all(m.seq == common["seq"] for m in per_frame)
+    assert np.allclose(per_frame[-1].cam_prev_from_cam, out.cam_prev_from_cam[-1])
+
+
+def test_odometry_batch_sizes():
+    motions = np.stack([se3_from_vec6(np.array([0.0, 0.0, 0.6, 0.0, 0.02, 0.0]))] * 10)
+    ten = encode(OdometryBatch.of("r0", 1, np.arange(10), np.arange(10) * 0.05, motions))
+    single = encode(Odometry(robot="r0", seq=1, frame=0, cam_prev_from_cam=motions[0]))
+    assert (len(ten), len(single)) == (327, 56)
+    assert len(encode(OdometryBatch.of("r0", 1, np.arange(5), np.arange(5) * 0.1, motions[:5]))) == 177
+
+
+def test_version_1_types_are_unchanged_and_each_type_has_one_version():
+    data = encode(Odometry(robot="r0", seq=1, frame=0, cam_prev_from_cam=np.eye(4)))
+    assert data[2] == 1  # the bytes a version-1 peer sends and reads
+    assert {TYPE_VERSIONS[t] for t in MessageType if t is not MessageType.ODOMETRY_BATCH} == {1}
+    batch = bytearray(encode(OdometryBatch.of("r0", 1, [4, 5], [0.0, 0.1], np.stack([np.eye(4)] * 2))))
+    batch[2] = 1
+    with pytest.raises(UnsupportedVersion, match="OdometryBatch: travels as wire version 2, got version 1"):
+        decode(reframe(bytes(batch)))
+
+
+def test_a_version_1_decoder_refuses_a_batch_by_its_version(monkeypatch):
+    """What a peer of the old protocol does with the new message: a clear version error."""
+    import dslam.comm.messages as messages
+
+    data = encode(OdometryBatch.of("r0", 1, [4, 5], [0.0, 0.1], np.stack([np.eye(4)] * 2)))
+    monkeypatch.setattr(messages, "SUPPORTED_VERSIONS", frozenset({1}))
+    with pytest.raises(UnsupportedVersion, match=r"wire version 2 \(this decoder reads \[1\]\)"):
+        decode(data)
+
+
+@pytest.mark.parametrize("build, error, words", [
+    (lambda: OdometryBatch.of("r0", 1, [], [], np.zeros((0, 4, 4))), InvalidField, "frames"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 3], [0.0, 0.1], np.stack([np.eye(4)] * 2)), InvalidField, "increasing"),
+    (lambda: OdometryBatch.of("r0", 1, [0, 70_000], [0.0, 0.1], np.stack([np.eye(4)] * 2)), InvalidField, "65535"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 4], [0.1, 0.0], np.stack([np.eye(4)] * 2)), InvalidField, "decrease"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 4], [0.0, np.nan], np.stack([np.eye(4)] * 2)), NonFiniteValue, "times_s"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 4], [0.0, 1e5], np.stack([np.eye(4)] * 2)), InvalidField, "span"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 4], [0.0, 0.1], np.stack([np.eye(4)] * 3)), InvalidField, "(2, 4, 4)"),
+    (lambda: OdometryBatch.of("r0", 1, [3, 4], [0.0, 0.1], np.stack([np.eye(4), 2 * np.eye(4)])), InvalidField,
+     "cam_prev_from_cam[1]"),
+    (lambda: OdometryBatch(robot="r0", frames=[3, 4], time_offsets_s=[0.5, 0.6], cam_prev_from_cam=np.stack([np.eye(4)] * 2)),
+     InvalidField, "first frame's offset"),
+])
+def test_invalid_batches_cannot_be_built(build, error, words):
+    with pytest.raises(error) as info:
+        build()
+    assert words in str(info.value), str(info.value)
+
+
+def batch_payload(count: int, vec6s, deltas, offsets) -> bytes:
+    return (struct.pack("<H", count) + vec6_bytes(vec6s) + np.asarray(deltas, "<u2").tobytes()
+            + np.asarray(offsets, "<f4").tobytes())
+
+
+BATCH = int(MessageType.ODOMETRY_BATCH)
+STEP = [0.0, 0.0, 0.6, 0.0, 0.02, 0.0]
+BATCH_REJECTIONS = [
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1]), version=2)[:-2], TruncatedMessage, "OdometryBatch"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1])[:-2], version=2), TruncatedMessage, "1 time offsets"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1]) + b"\0", version=2), LengthMismatch, "OdometryBatch"),
+    (frame(BATCH, batch_payload(0, np.zeros((0, 6)), [], []), version=2), InvalidField, "frame count 0"),
+    (frame(BATCH, struct.pack("<H", 5000), version=2), OversizedMessage, "5000 frames"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [0], [0.1]), version=2), InvalidField, "delta 0"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [65535], [0.1]), version=2, frame_index=2**32 - 10), InvalidField,
+     "beyond"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [np.nan]), version=2), NonFiniteValue, "time_offsets_s"),
+    (frame(BATCH, batch_payload(3, [STEP] * 3, [1, 1], [0.2, 0.1]), version=2), InvalidField, "decrease"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [-0.1]), version=2), InvalidField, "decrease"),
+    (frame(BATCH, batch_payload(2, [STEP, [0, 0, np.inf, 0, 0, 0]], [1], [0.1]), version=2), NonFiniteValue,
+     "cam_prev_from_cam[1] (frame 4)"),
+    (frame(BATCH, batch_payload(2, [STEP, [0, 0, 0, 4.0, 0, 0]], [1], [0.1]), version=2), InvalidField, "angle"),
+    (frame(BATCH, batch_payload(2, [STEP, [1e9, 0, 0, 0, 0, 0]], [1], [0.1]), version=2), InvalidField, "translation"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1]), version=1), UnsupportedVersion, "version 2"),
+]
+
+
+def test_well_formed_raw_batch_decodes():
+    out = decode(frame(BATCH, batch_payload(3, [STEP] * 3, [1, 2], [0.1, 0.3]), version=2))
+    assert isinstance(out, OdometryBatch) and out.frames.tolist() == [3, 4, 6]
+    assert np.allclose(out.times_s, [1.5, 1.6, 1.8]) and np.isclose(out.cam_prev_from_cam[2][2, 3], 0.6)
+
+
+@pytest.mark.parametrize("data, error, words", BATCH_REJECTIONS, ids=[f"{e.__name__}:{w}" for _, e, w in BATCH_REJECTIONS])
+def test_batch_rejections_name_what_was_wrong(data, error, words):
+    with pytest.raises(error) as info:
+        decode(data)
+    assert words in str(info.value), str(info.value)
+
+
+def test_every_prefix_of_a_batch_is_truncated():
+    data = encode(OdometryBatch.of("r0", 1, [4, 5, 7], [0.0, 0.1, 0.3], np.stack([np.eye(4)] * 3)))
+    for n in range(len(data)):
+        with pytest.raises(TruncatedMessage):
+            decode(data[:n])
 
 
 @given(headers(), uint32, st.integers(1, 300), st.integers(0, 2**31), st.sampled_from(list(CodeEncoding)))
@@ -443,8 +563,9 @@ def test_arbitrary_bytes_never_crash(data):
 @given(st.binary(max_size=120))
 @settings(max_examples=300, deadline=None)
 def test_bytes_after_a_valid_header_prefix_never_crash(tail):
-    for type_byte in range(1, 8):
-        _decode_or_message_error(b"DS\x01" + bytes([type_byte]) + tail)
+    for type_byte in range(1, 10):
+        for version in (1, 2):
+            _decode_or_message_error(b"DS" + bytes([version, type_byte]) + tail)
 
 
 _CORPUS = sample_messages(np.random.default_rng(123))

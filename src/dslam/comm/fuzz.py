@@ -42,8 +42,10 @@ from dslam.comm.messages import (
     ImageRequest,
     MapUpdate,
     MessageError,
+    TYPE_VERSIONS,
     MessageType,
     Odometry,
+    OdometryBatch,
     PlaceCode,
     decode,
     encode,
@@ -79,7 +81,8 @@ def _random_image(rng: np.random.Generator, width: int, height: int, color: bool
 
 def sample_messages(rng: np.random.Generator) -> list[bytes]:
     """One valid encoded message of every type and variant (code encodings, image formats,
-    colour and gray, with and without optional fields), random fields from ``rng``."""
+    colour and gray, with and without optional fields, odometry batches of one and of several
+    frames), random fields from ``rng``."""
     robot = "r" + str(int(rng.integers(0, 100)))
     seq = int(rng.integers(0, 2**32))
     frame = int(rng.integers(0, 100_000))
@@ -101,6 +104,11 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
         Ack(**common, acked_seq=int(rng.integers(0, 2**32))),
         Heartbeat(**common, frame=frame, last_seq=int(rng.integers(0, 2**32))),
     ]
+    for n_frames in (1, int(rng.integers(2, 12))):
+        frames = frame + np.cumsum(rng.integers(1, 3, n_frames)) - 1
+        times = time_s + np.cumsum(rng.uniform(0, 0.1, n_frames)) * (np.arange(n_frames) > 0)
+        messages.append(OdometryBatch.of(robot, seq, frames, times,
+                                         np.array([_random_pose(rng, 2.0) for _ in range(n_frames)])))
     for image_format in ImageFormat:
         for color in (False, True):
             image = _random_image(rng, int(rng.integers(8, 40)), int(rng.integers(8, 24)), color)
@@ -159,7 +167,9 @@ def generate_inputs(n_inputs: int, seed: int = 0) -> Iterator[tuple[str, bytes]]
         if kind == "random":
             yield kind, rng.bytes(int(rng.integers(0, 200)))
         elif kind == "prefixed":
-            head = MAGIC + bytes([WIRE_VERSION, int(rng.choice([t.value for t in MessageType] + [0, 200]))])
+            type_byte = int(rng.choice([t.value for t in MessageType] + [0, 200]))
+            version = TYPE_VERSIONS.get(type_byte, WIRE_VERSION) if rng.random() < 0.9 else int(rng.integers(0, 4))
+            head = MAGIC + bytes([version, type_byte])
             yield kind, head + rng.bytes(int(rng.integers(0, 120)))
         else:
             base = corpus[int(rng.integers(0, len(corpus)))]

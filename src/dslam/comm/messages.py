@@ -1,12 +1,12 @@
 """The binary messages robots and the server exchange, and their strict codec.
 
-Wire format (version 1, little-endian)
---------------------------------------
+Wire format (versions 1 and 2, little-endian)
+---------------------------------------------
 Every message is one fixed 29-byte header, the robot id, then a type-specific payload::
 
     offset size  field
     0      2     magic            b"DS"
-    2      1     version          1 (:data:`WIRE_VERSION`)
+    2      1     version          the version that introduced the type (:data:`TYPE_VERSIONS`)
     3      1     type             :class:`MessageType`
     4      1     robot id length  n, 1..32
     5      4     seq              uint32, the sender's sequence number (see below)
@@ -30,6 +30,12 @@ acknowledge the highest contiguous number (an :class:`Ack` of 0 means "nothing y
 server numbers its own messages (map updates, acks, image requests) with its own counter.
 ``time_s`` is the capture time of the frame (the sequence's clock, ``times.txt``) for
 messages that carry a frame, and the sender's clock (UNIX seconds) for the others.
+
+Versions: each type travels under exactly one version, the one that introduced it. Types 1-7
+(version 1) are byte for byte what version-1 peers send and read; :class:`OdometryBatch`
+(type 8) is version 2, so a version-1 decoder refuses it with "wire version 2 (this decoder
+reads [1])" instead of misreading it, while still reading everything else. This decoder reads
+both versions and refuses a type under a version other than its own (:class:`UnsupportedVersion`).
 
 The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
 bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
@@ -71,6 +77,7 @@ __all__ = [
     "MAX_ABS_TRANSLATION_M",
     "MESSAGE_CLASSES",
     "ROBOT_ID_PATTERN",
+    "TYPE_VERSIONS",
     "WIRE_VERSION",
     "Ack",
     "BadMagic",
@@ -91,6 +98,7 @@ __all__ = [
     "MessageType",
     "NonFiniteValue",
     "Odometry",
+    "OdometryBatch",
     "OversizedMessage",
     "PlaceCode",
     "TruncatedMessage",
@@ -103,9 +111,10 @@ __all__ = [
 ]
 
 MAGIC = b"DS"
-WIRE_VERSION = 1
+#: The newest wire version (the one :class:`OdometryBatch` introduced).
+WIRE_VERSION = 2
 #: Versions this decoder reads.
-SUPPORTED_VERSIONS = frozenset({WIRE_VERSION})
+SUPPORTED_VERSIONS = frozenset({1, 2})
 
 # magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
 _HEADER = struct.Struct("<2sBBBIIdII")
@@ -201,6 +210,7 @@ class MessageType(enum.IntEnum):
     MAP_UPDATE = 5
     ACK = 6
     HEARTBEAT = 7
+    ODOMETRY_BATCH = 8
 
     @property
     def label(self) -> str:
@@ -235,7 +245,8 @@ class ImageFormat(enum.IntEnum):
 class DecodeLimits:
     """What :func:`decode` accepts at most; anything larger raises :class:`OversizedMessage`.
 
-    The defaults fit a 608x160 image with a wide margin and a map update with 20,000 poses.
+    The defaults fit a 608x160 image with a wide margin, a map update with 20,000 poses and an
+    odometry batch of 4,096 frames.
     """
 
     max_message_bytes: int = 2 * 1024 * 1024
@@ -244,6 +255,7 @@ class DecodeLimits:
     max_image_height: int = 4096
     max_image_pixels: int = 4096 * 2048
     max_map_poses: int = 20_000
+    max_batch_frames: int = 4096
 
 
 DEFAULT_LIMITS = DecodeLimits()
@@ -399,6 +411,8 @@ class Message:
     TYPE: ClassVar[MessageType]
     #: Whether the header's frame field carries this type's ``frame`` (else it must be 0).
     HAS_FRAME: ClassVar[bool] = False
+    #: Whether the header's frame field carries the first of several frames (:class:`OdometryBatch`).
+    FIRST_FRAME_IN_HEADER: ClassVar[bool] = False
 
     robot: str
     seq: int = 0
@@ -455,6 +469,120 @@ class Odometry(Message):
         if self.world_from_cam is not None:
             out += _vec6s_from_poses(self.world_from_cam).astype("<f8").tobytes()
         return out
+
+
+#: Largest time offset (s) of a frame in an :class:`OdometryBatch` after its first frame.
+MAX_BATCH_SPAN_S = 3600.0
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class OdometryBatch(Message):
+    """The VO results of several frames of one robot in one message (wire version 2).
+
+    Each frame means exactly what one :class:`Odometry` of it means (the server ingests a batch
+    as its frames' odometry, one by one); the batch only saves the header, the robot id and the
+    checksum of every frame but the first, and sends each frame number and time as a delta.
+
+    Attributes:
+        frames: (N,) strictly increasing frame indices, 1 <= N <= 65535; the header's frame
+            field carries ``frames[0]``; consecutive frames at most 65535 apart.
+        cam_prev_from_cam: (N, 4, 4) motion of each frame from its previous frame (``frame - 1``,
+            not the previous entry), 6 float32 each on the wire as in :class:`Odometry`.
+        time_offsets_s: (N,) float32 seconds of each frame after ``time_s`` (the first frame's
+            time): ``offsets[0] == 0``, non-decreasing, at most :data:`MAX_BATCH_SPAN_S`.
+            :attr:`times_s` gives the frames' times.
+
+    Payload: ``N`` (uint16), N x 6 float32 (the motions), (N - 1) uint16 frame deltas (frame i
+    minus frame i - 1, >= 1), (N - 1) float32 time offsets: 2 + 24 N + 6 (N - 1) bytes, so
+    25 + n + 30 N bytes in all for a robot id of n characters (N = 10, ``r0``: 327 bytes,
+    against 560 for ten :class:`Odometry`; N = 5: 177 against 280).
+    """
+
+    TYPE = MessageType.ODOMETRY_BATCH
+    FIRST_FRAME_IN_HEADER = True
+
+    frames: np.ndarray
+    cam_prev_from_cam: np.ndarray
+    time_offsets_s: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        frames = np.asarray(self.frames)
+        if frames.ndim != 1 or not 1 <= frames.size <= 65535 or not np.issubdtype(frames.dtype, np.integer):
+            raise InvalidField(f"OdometryBatch.frames: expected (N,) integers with 1 <= N <= 65535, got "
+                               f"{frames.shape} {frames.dtype}")
+        frames = frames.astype(np.int64)
+        if frames.min() < 0 or frames.max() > _UINT32_MAX:
+            raise InvalidField(f"OdometryBatch.frames: frame indices outside [0, {_UINT32_MAX}]")
+        steps = np.diff(frames)
+        if np.any(steps <= 0):
+            raise InvalidField("OdometryBatch.frames: frame indices are not strictly increasing")
+        if np.any(steps > 65535):
+            raise InvalidField("OdometryBatch.frames: consecutive frames more than 65535 apart")
+        offsets = np.zeros(frames.size) if self.time_offsets_s is None else np.asarray(self.time_offsets_s)
+        if offsets.shape != frames.shape or not np.issubdtype(offsets.dtype, np.number) or np.iscomplexobj(offsets):
+            raise InvalidField(f"OdometryBatch.time_offsets_s: expected ({frames.size},) seconds, got "
+                               f"{offsets.shape} {offsets.dtype}")
+        _check_finite("OdometryBatch.time_offsets_s", offsets)
+        _check_offsets("OdometryBatch.time_offsets_s", offsets.astype(np.float64))
+        motions = _check_poses("OdometryBatch.cam_prev_from_cam", self.cam_prev_from_cam)
+        if motions.shape[0] != frames.size:
+            raise InvalidField(f"OdometryBatch.cam_prev_from_cam: expected ({frames.size}, 4, 4), got {motions.shape}")
+        offsets = offsets.astype(np.float32)
+        frames.setflags(write=False)
+        offsets.setflags(write=False)
+        _set(self, "frames", frames)
+        _set(self, "time_offsets_s", offsets)
+        _set(self, "cam_prev_from_cam", motions)
+
+    @classmethod
+    def of(cls, robot: str, seq: int, frames, times_s, cam_prev_from_cam) -> "OdometryBatch":
+        """The batch of ``frames`` taken at ``times_s`` (absolute seconds; the first becomes the
+        header's ``time_s``, the others float32 offsets from it)."""
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        if times.size == 0:
+            raise InvalidField("OdometryBatch.frames: expected (N,) integers with 1 <= N <= 65535, got (0,)")
+        _check_finite("OdometryBatch.times_s", times)
+        return cls(robot=robot, seq=seq, time_s=float(times[0]), frames=frames, time_offsets_s=times - times[0],
+                   cam_prev_from_cam=cam_prev_from_cam)
+
+    @property
+    def frame(self) -> int:
+        """The first frame (the header's frame field)."""
+        return int(self.frames[0])
+
+    @property
+    def header_frame(self) -> int:
+        return int(self.frames[0])
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """(N,) float64 capture times of the frames: ``time_s + time_offsets_s``."""
+        return self.time_s + self.time_offsets_s.astype(np.float64)
+
+    def odometry(self) -> list[Odometry]:
+        """The batch as one :class:`Odometry` per frame (same robot and seq), what the server ingests."""
+        return [Odometry(robot=self.robot, seq=self.seq, time_s=float(t), frame=int(f), cam_prev_from_cam=m)
+                for f, t, m in zip(self.frames, self.times_s, self.cam_prev_from_cam)]
+
+    def _payload(self) -> bytes:
+        n = self.frames.size
+        return b"".join([
+            struct.pack("<H", n),
+            _vec6s_from_poses(self.cam_prev_from_cam).astype("<f4").tobytes(),
+            np.diff(self.frames).astype("<u2").tobytes(),
+            self.time_offsets_s[1:].astype("<f4").tobytes(),
+        ])
+
+
+def _check_offsets(where: str, offsets: np.ndarray) -> None:
+    """Time offsets of a batch (finite, float64): first 0, non-decreasing, at most MAX_BATCH_SPAN_S."""
+    if offsets[0] != 0.0:
+        raise InvalidField(f"{where}: the first frame's offset is {offsets[0]}, must be 0")
+    if np.any(np.diff(offsets) < 0):
+        raise InvalidField(f"{where}: time offsets decrease")
+    if offsets[-1] > MAX_BATCH_SPAN_S:
+        raise InvalidField(f"{where}: {offsets[-1]} s beyond the batch span of {MAX_BATCH_SPAN_S:g} s")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -710,8 +838,11 @@ class Heartbeat(Message):
 
 
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
-    cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat)
+    cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch)
 }
+
+#: The wire version each type travels under: the version that introduced it (module docstring).
+TYPE_VERSIONS: dict[MessageType, int] = {kind: 2 if kind is MessageType.ODOMETRY_BATCH else 1 for kind in MessageType}
 
 
 # --------------------------------------------------------------------------------------------
@@ -725,7 +856,7 @@ def encode(message: Message) -> bytes:
     robot = message.robot.encode("ascii")
     payload = message._payload()
     head = _HEADER.pack(
-        MAGIC, WIRE_VERSION, int(message.TYPE), len(robot), message.seq, message.header_frame,
+        MAGIC, TYPE_VERSIONS[message.TYPE], int(message.TYPE), len(robot), message.seq, message.header_frame,
         message.time_s, len(payload), 0,
     )
     crc = zlib.crc32(payload, zlib.crc32(robot, zlib.crc32(head[:_CRC_OFFSET])))
@@ -773,6 +904,8 @@ def decode_header(data: bytes | bytearray | memoryview, limits: DecodeLimits = D
     except ValueError:
         raise UnknownMessageType(f"message: unknown type {type_byte}") from None
     name = MESSAGE_CLASSES[kind].__name__
+    if version != TYPE_VERSIONS[kind]:
+        raise UnsupportedVersion(f"{name}: travels as wire version {TYPE_VERSIONS[kind]}, got version {version}")
     if not 1 <= robot_len <= 32:
         raise InvalidField(f"{name}: robot id length {robot_len} outside 1..32")
     expected = HEADER_BYTES + robot_len + payload_len
@@ -791,7 +924,7 @@ def decode_header(data: bytes | bytearray | memoryview, limits: DecodeLimits = D
         raise InvalidField(f"{name}.robot: not ASCII") from None
     validate_robot_id(robot, f"{name}.robot")
     _check_time(f"{name}.time_s", time_s)
-    if not MESSAGE_CLASSES[kind].HAS_FRAME and frame != 0:
+    if not (MESSAGE_CLASSES[kind].HAS_FRAME or MESSAGE_CLASSES[kind].FIRST_FRAME_IN_HEADER) and frame != 0:
         raise InvalidField(f"{name}: header frame {frame} must be 0 for a message without a frame")
     return Header(version, kind, robot, seq, frame, time_s, payload_len, HEADER_BYTES + robot_len)
 
@@ -967,6 +1100,28 @@ def _decode_heartbeat(r: _PayloadReader, h: Header, common: dict, limits: Decode
     return Heartbeat(**common, frame=h.frame, last_seq=last_seq, finished=bool(flags & 1))
 
 
+def _decode_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> OdometryBatch:
+    (count,) = r.unpack("<H", "frame count")
+    if count == 0:
+        raise InvalidField("OdometryBatch: frame count 0 (at least one frame)")
+    if count > limits.max_batch_frames:
+        raise OversizedMessage(f"OdometryBatch: {count} frames beyond the limit of {limits.max_batch_frames}")
+    vec6s = r.array("<f4", 6 * count, f"{count} motions").reshape(count, 6)
+    deltas = r.array("<u2", count - 1, f"{count - 1} frame deltas").astype(np.int64)
+    offsets = r.array("<f4", count - 1, f"{count - 1} time offsets")
+    if np.any(deltas == 0):
+        raise InvalidField("OdometryBatch.frames: frame delta 0 (frames must be strictly increasing)")
+    frames = h.frame + np.concatenate([[0], np.cumsum(deltas)])
+    if frames[-1] > _UINT32_MAX:
+        raise InvalidField(f"OdometryBatch.frames: last frame {int(frames[-1])} beyond {_UINT32_MAX}")
+    _check_finite("OdometryBatch.time_offsets_s", offsets)  # before any cast (signalling NaNs)
+    offsets = np.concatenate([[0.0], offsets.astype(np.float64)])
+    _check_offsets("OdometryBatch.time_offsets_s", offsets)
+    _check_vec6s("OdometryBatch.cam_prev_from_cam", vec6s, lambda i: f"OdometryBatch.cam_prev_from_cam[{i}] "
+                 f"(frame {int(frames[i])})")
+    return OdometryBatch(**common, frames=frames, time_offsets_s=offsets, cam_prev_from_cam=_poses_from_vec6s(vec6s))
+
+
 _DECODERS = {
     MessageType.ODOMETRY: _decode_odometry,
     MessageType.PLACE_CODE: _decode_place_code,
@@ -975,4 +1130,5 @@ _DECODERS = {
     MessageType.MAP_UPDATE: _decode_map_update,
     MessageType.ACK: _decode_ack,
     MessageType.HEARTBEAT: _decode_heartbeat,
+    MessageType.ODOMETRY_BATCH: _decode_odometry_batch,
 }
