@@ -3,10 +3,14 @@
 An :class:`Agent` runs :class:`dslam.runtime.pipeline.Pipeline` over its camera (a sequence in
 KITTI layout, paced at the camera rate) and sends what the paper's robots send:
 
-* every frame: its VO result, :class:`~dslam.comm.Odometry` (the relative pose
-  ``cam_prev_from_cam``, 56 bytes) on ``dslam/robot/<id>/odom``;
-* every N frames: its place code, :class:`~dslam.comm.PlaceCode` (128-D float16 by default) on
-  ``dslam/robot/<id>/code``;
+* its VO result of every frame (the relative pose ``cam_prev_from_cam``), several consecutive
+  frames to one :class:`~dslam.comm.OdometryBatch` (at most 10 frames or 0.5 s, 327 bytes for
+  10 frames against 560 as single :class:`~dslam.comm.Odometry`; :class:`~dslam.comm.policy.OdometryBatcher`)
+  on ``dslam/robot/<id>/odom``;
+* the place codes the pipeline makes (every N frames), but only when the robot has moved on
+  since the last code it sent: 2 m or 10 degrees by its own odometry
+  (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D int8 by
+  default, 166 bytes) on ``dslam/robot/<id>/code``;
 * a :class:`~dslam.comm.Heartbeat` every ``heartbeat_s`` (the last sequence number sent);
 * on request only: the left image of a frame at 608x160 (JPEG or WebP, as the request asks),
   answered by a queryable on ``dslam/robot/<id>/image``.
@@ -41,7 +45,20 @@ from pathlib import Path
 
 import numpy as np
 
-from dslam.comm import KEYS, Ack, CodeEncoding, Heartbeat, ImageReply, ImageRequest, MapUpdate, Message, Odometry, PlaceCode
+from dslam.comm import (
+    KEYS,
+    Ack,
+    CodeEncoding,
+    Heartbeat,
+    ImageReply,
+    ImageRequest,
+    MapUpdate,
+    Message,
+    Odometry,
+    OdometryBatch,
+    PlaceCode,
+)
+from dslam.comm.policy import CodeGate, CodeGateConfig, OdometryBatcher, OdometryBatcherConfig, PendingBatch
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
@@ -67,7 +84,12 @@ class AgentConfig:
     ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4). ``n_max``: the largest period
     the online choice may take (when the pose CNN barely keeps up with the camera, eqs. 2-3 ask
     for a huge N; beyond ~16 frames, 0.8 s at 20 fps, codes are too sparse to find places).
-    ``code_encoding``: float16 or int8 codes. ``server_wait_s``: how long to wait for the server
+    ``code_encoding``: int8 (default, 166 bytes a 128-D code, reconstructed to cosine 0.99999 of
+    the float code, see ``docs/comm.md``) or float16 (290 bytes). ``code_gate``: when a code is
+    sent (default: 2 m or 10 degrees since the last code sent, :class:`~dslam.comm.policy.CodeGateConfig`;
+    ``CodeGateConfig(0, 0)`` sends every code the pipeline makes). ``odometry_batch``: how
+    odometry is batched (default 10 frames or 0.5 s; ``max_frames=1`` sends one
+    :class:`~dslam.comm.Odometry` per frame, the protocol before). ``server_wait_s``: how long to wait for the server
     before starting. ``resend_after_s``: resend unacknowledged messages older than this.
     ``release_timeout_s``: after the last frame, how long to wait for the server to let go.
     ``out_dir``: where the agent writes its trajectory, pipeline report and traffic.
@@ -93,7 +115,9 @@ class AgentConfig:
     allow_random_weights: bool = False
     fixed_n: int | None = None
     n_max: int = 16
-    code_encoding: CodeEncoding = CodeEncoding.FLOAT16
+    code_encoding: CodeEncoding = CodeEncoding.INT8
+    code_gate: CodeGateConfig = CodeGateConfig()
+    odometry_batch: OdometryBatcherConfig = OdometryBatcherConfig()
     heartbeat_s: float = 1.0
     server_wait_s: float = 30.0
     resend_after_s: float = 3.0
@@ -194,6 +218,10 @@ class Agent:
         self._acked = threading.Condition()
         self.transport: Transport | None = None
         self.start_frame = 0
+        self.code_gate = CodeGate(config.code_gate)
+        self.batcher = OdometryBatcher(config.odometry_batch)
+        self._batch_lock = threading.Lock()  # the pipeline's thread adds, the heartbeat thread flushes late batches
+        self.sent_counts = {"odometry_frames": 0, "odometry_messages": 0, "codes": 0, "codes_skipped": 0}
 
     # -- messages ---------------------------------------------------------------------------
 
@@ -207,6 +235,33 @@ class Agent:
         self.transport.publish(message)
         if keep:
             self.outbox.add(message, time.monotonic())
+
+    def _send_odometry(self, batch: PendingBatch | None) -> None:
+        """One batch (or, with ``max_frames`` 1, one :class:`Odometry`) with its own sequence number;
+        call with ``_batch_lock`` held, so that batches are numbered in frame order."""
+        if batch is None or not len(batch):
+            return
+        robot = self.config.robot
+        if self.config.odometry_batch.max_frames == 1 and len(batch) == 1:
+            message: Message = Odometry(robot=robot, seq=self._next_seq(), time_s=batch.times_s[0], frame=batch.frames[0],
+                                        cam_prev_from_cam=batch.cam_prev_from_cam[0])
+        else:
+            message = OdometryBatch.of(robot, self._next_seq(), batch.frames, batch.times_s, np.stack(batch.cam_prev_from_cam))
+        self.sent_counts["odometry_frames"] += len(batch)
+        self.sent_counts["odometry_messages"] += 1
+        self._send(message)
+
+    def _flush_odometry(self, now_s: float | None = None) -> None:
+        """Send the batch being gathered: all of it (``now_s`` None), or only if it waited too long."""
+        with self._batch_lock:
+            self._send_odometry(self.batcher.flush() if now_s is None else self.batcher.due(now_s))
+
+    def _send_codes(self, decided, period_s: float) -> None:
+        for frame, code in decided:
+            self.sent_counts["codes"] += 1
+            self._send(PlaceCode(robot=self.config.robot, seq=self._next_seq(), time_s=frame * period_s, frame=frame,
+                                 code=code, encoding=self.config.code_encoding))
+        self.sent_counts["codes_skipped"] = self.code_gate.skipped
 
     def _on_ack(self, message: Message, key: str) -> None:
         if isinstance(message, Ack):
@@ -260,7 +315,8 @@ class Agent:
             full = SequenceSource.open(config.sequence, frames=config.frames)
             width, height = stages.description.get("size", NETWORK_SIZE)
             camera = full.sequence.native_camera.scaled(width, height)
-            stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model)
+            with _BUILD_LOCK:  # the depth net's ONNX export (torch.onnx) is not thread-safe either
+                stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model)
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq
@@ -270,16 +326,19 @@ class Agent:
 
             def on_output(output) -> None:
                 frame = start + output.frame
-                if isinstance(output, PoseOutput):
-                    if output.cam_prev_from_cam is None and frame > 0:
-                        return  # the first frame of a resumed run: its motion is already on the server
-                    frame_box[0] = frame
-                    motion = np.eye(4) if output.cam_prev_from_cam is None else output.cam_prev_from_cam
-                    self._send(Odometry(robot=config.robot, seq=self._next_seq(), time_s=frame * period_s,
-                                        frame=frame, cam_prev_from_cam=motion))
-                elif isinstance(output, CodeOutput):
-                    self._send(PlaceCode(robot=config.robot, seq=self._next_seq(), time_s=frame * period_s,
-                                         frame=frame, code=output.code, encoding=config.code_encoding))
+                with self._batch_lock:  # one sender at a time: numbers follow frames
+                    if isinstance(output, PoseOutput):
+                        decided = self.code_gate.on_pose(frame, output.world_from_cam)
+                        if output.cam_prev_from_cam is not None or frame == 0:  # else: the first frame of a
+                            frame_box[0] = frame                              # resumed run, already on the server
+                            motion = np.eye(4) if output.cam_prev_from_cam is None else output.cam_prev_from_cam
+                            for batch in self.batcher.add(frame, frame * period_s, motion, time.monotonic()):
+                                self._send_odometry(batch)
+                    elif isinstance(output, CodeOutput):
+                        decided = self.code_gate.on_code(frame, output.code)
+                    else:
+                        return
+                    self._send_codes(decided, period_s)
 
             source = _OffsetSource(full, start)
             pipeline_config = PipelineConfig(
@@ -288,9 +347,15 @@ class Agent:
             )
             pipeline = Pipeline(source, stages, pipeline_config, on_output=on_output, cam0_from_left=full.cam0_from_left)
             stop_heartbeats = threading.Event()
+            next_beat = [time.monotonic() + config.heartbeat_s]
 
             def heartbeats() -> None:
-                while not stop_heartbeats.wait(config.heartbeat_s):
+                while not stop_heartbeats.wait(min(config.heartbeat_s, config.odometry_batch.max_wait_s or 0.1)):
+                    self._flush_odometry(time.monotonic())
+                    now = time.monotonic()
+                    if now < next_beat[0]:
+                        continue
+                    next_beat[0] = now + config.heartbeat_s
                     for message in self.outbox.due(time.monotonic(), config.resend_after_s):
                         transport.publish(message)
                     transport.publish(Heartbeat(robot=config.robot, seq=0, time_s=time.time() % 1e6,
@@ -303,6 +368,9 @@ class Agent:
             finally:
                 stop_heartbeats.set()
                 beat.join()
+            with self._batch_lock:  # the end of the camera: what still waits goes out before the finished heartbeat
+                self._send_codes(self.code_gate.flush(), period_s)
+                self._send_odometry(self.batcher.flush())
             released = self._finish(transport, start + report.frames - 1)
             self.transport = None
             traffic = transport.traffic
@@ -364,6 +432,7 @@ class Agent:
             "resent": self.outbox.resent,
             "unacknowledged": len(self.outbox),
             "images_served": self.images_served,
+            "sent": dict(self.sent_counts),
             "anchored": bool(self.map_update is not None and self.map_update.anchored),
             "map_version": None if self.map_update is None else self.map_update.version,
             "pipeline": pipeline_figures(report),

@@ -58,6 +58,9 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
                         help="where loop verification and pose-graph optimisation run: process (default: a worker thread, "
                              "the optimisation in a child process, so ingestion never waits), thread (a worker thread only; "
                              "GTSAM holds the GIL), inline (on the thread that takes the messages, deterministic)")
+    parser.add_argument("--ack-interval", type=float, default=0.5, metavar="S",
+                        help="acknowledge each robot at most every S seconds, sooner after 20 messages (default 0.5; "
+                             "0: at every batch)")
 
 
 def register(subparsers) -> None:
@@ -77,7 +80,8 @@ def register(subparsers) -> None:
 
     agent = subparsers.add_parser("agent", help="run one robot (VO + place codes over Zenoh)",
                                   description="Run one robot: the per-robot pipeline over a KITTI-layout sequence, "
-                                              "publishing odometry every frame and a place code every N frames, "
+                                              "publishing its odometry in batches of a few frames and a place code whenever it has moved on "
+                                              "(2 m or 10 degrees by default), "
                                               "serving images when the server asks.")
     agent.add_argument("--robot", required=True, help="robot id ([a-z0-9_-], at most 32 characters)")
     agent.add_argument("--sequence", required=True, type=Path, help="the robot's camera: a KITTI-layout sequence folder")
@@ -102,7 +106,15 @@ def register(subparsers) -> None:
                        help="keyframe: every frame tracked against a keyframe by direct alignment with the depth net's "
                             "depth (default, as dslam vo run); posenet: the pose net alone, for comparison")
     agent.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
-    agent.add_argument("--code", choices=("float16", "int8"), default="float16", help="place-code encoding on the wire (default float16)")
+    agent.add_argument("--code", choices=("float16", "int8"), default="int8",
+                       help="place-code encoding on the wire (default int8, 166 bytes; float16 290 bytes)")
+    agent.add_argument("--code-distance", type=float, default=2.0, metavar="M",
+                       help="send a place code only after moving M metres since the last code sent (default 2; "
+                            "0 with --code-rotation 0: every code)")
+    agent.add_argument("--code-rotation", type=float, default=10.0, metavar="DEG",
+                       help="... or turning DEG degrees (default 10)")
+    agent.add_argument("--odom-batch", type=int, default=10, metavar="FRAMES",
+                       help="odometry of up to FRAMES frames (and 0.5 s) per message (default 10; 1: one message a frame)")
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
     agent.add_argument("--release-timeout", type=float, default=120.0,
                        help="seconds to wait for the server's release after the last frame (default 120)")
@@ -163,6 +175,7 @@ def _auth_settings(path: Path | None, role: str, robot: str | None = None,
 
 def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.comm import ImageFormat
+    from dslam.comm.policy import AckPacerConfig
     from dslam.server.heap import HeapConfig
     from dslam.server.loops import LoopWorkerConfig
     from dslam.server.merge import ServerConfig
@@ -177,7 +190,9 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
                               server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
                               image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops),
-                              heap=HeapConfig(enabled=not args.no_heap_tuning, mmap_threshold=args.heap_mmap_threshold))
+                              heap=HeapConfig(enabled=not args.no_heap_tuning, mmap_threshold=args.heap_mmap_threshold),
+                              acks=AckPacerConfig(min_interval_s=args.ack_interval,
+                                                  max_messages=20 if args.ack_interval > 0 else 1))
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 
@@ -215,6 +230,7 @@ def run_server(args: argparse.Namespace) -> int:
 def run_agent(args: argparse.Namespace) -> int:
     from dslam.agent import Agent, AgentConfig
     from dslam.comm import CodeEncoding
+    from dslam.comm.policy import CodeGateConfig, OdometryBatcherConfig
     from dslam.comm.transport import TransportConfig
 
     if not args.serve and not args.connect:
@@ -240,6 +256,8 @@ def run_agent(args: argparse.Namespace) -> int:
         precision=args.precision, pose_model=args.pose_model, place_model=args.place_model,
         allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
         code_encoding=CodeEncoding.INT8 if args.code == "int8" else CodeEncoding.FLOAT16,
+        code_gate=CodeGateConfig(min_distance_m=args.code_distance, min_rotation_deg=args.code_rotation),
+        odometry_batch=OdometryBatcherConfig(max_frames=args.odom_batch),
         release_timeout_s=args.release_timeout, out_dir=args.out,
         refine_above_deg=None if args.no_refine else args.refine_rotation,
         vo=args.vo,

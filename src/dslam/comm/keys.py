@@ -3,8 +3,9 @@
 Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-z0-9_-]{1,32}``)::
 
     key                               message        direction           how
-    <root>/robot/<id>/odom            Odometry       agent -> server     put, every frame
-    <root>/robot/<id>/code            PlaceCode      agent -> server     put, every N frames
+    <root>/robot/<id>/odom            OdometryBatch  agent -> server     put, every few frames (or Odometry,
+                                                                         one frame each)
+    <root>/robot/<id>/code            PlaceCode      agent -> server     put, when the robot has moved on
     <root>/robot/<id>/heartbeat       Heartbeat      agent -> server     put, periodic
     <root>/robot/<id>/image           ImageRequest   server -> agent     get (query payload)
                                       ImageReply     agent -> server     reply of the agent's queryable
@@ -58,7 +59,7 @@ class Channel(enum.Enum):
 
 
 _CHANNEL_TYPES = {
-    Channel.ODOM: frozenset({MessageType.ODOMETRY}),
+    Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH}),
     Channel.CODE: frozenset({MessageType.PLACE_CODE}),
     Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT}),
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),

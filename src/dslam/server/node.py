@@ -9,7 +9,9 @@ Subscriptions on ``dslam/robot/*/odom``, ``.../code`` and ``.../heartbeat`` feed
 inbox; the ingestion thread (the one in :meth:`ServerNode.run`) takes the messages in arrival
 order, in batches of at most ``batch_max``, and calls the map server:
 
-* :class:`~dslam.comm.Odometry` -> :meth:`MapServer.add_odometry`;
+* :class:`~dslam.comm.Odometry` -> :meth:`MapServer.add_odometry`; an
+  :class:`~dslam.comm.OdometryBatch` is the same, frame by frame (one sequence number for
+  the batch; each frame de-duplicated and stored as if it had come alone);
 * :class:`~dslam.comm.PlaceCode` -> :meth:`MapServer.on_code`; each image the new candidates
   need goes to the loop runner (:mod:`dslam.server.loops`), which asks the robot for it (a
   query on ``dslam/robot/<id>/image``), verifies the candidates it completes and re-optimises
@@ -36,7 +38,10 @@ Durability and acknowledgements
 With ``store`` on (the default) every batch is written to ``out_dir/server.sqlite``
 (:mod:`dslam.server.store`) in one transaction, and only after that transaction has committed
 does the worker acknowledge each robot's highest contiguous sequence number
-(:class:`~dslam.comm.Ack` on ``dslam/robot/<id>/ack``). An acknowledged message is therefore on
+(:class:`~dslam.comm.Ack` on ``dslam/robot/<id>/ack``). Acknowledgements are cumulative and
+paced (``ServerNodeConfig.acks``, :class:`~dslam.comm.policy.AckPacer`): at most one per robot
+every 0.5 s, sooner after 20 more messages, at once for a release or a resume answer; one
+held back goes out at the next batch or idle tick (0.1 s) after its interval. An acknowledged message is therefore on
 disk; an unacknowledged one stays in its agent's outbox and is sent again. A server started on
 a folder that holds a store resumes from it (:func:`~dslam.server.store.restore_map_server`):
 same map, same loop decisions, same duplicate filter; the images that pending candidates still
@@ -97,8 +102,10 @@ from dslam.comm import (
     MapUpdate,
     Message,
     Odometry,
+    OdometryBatch,
     PlaceCode,
 )
+from dslam.comm.policy import AckPacer, AckPacerConfig
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.server.graph import PoseGraphResult
 from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
@@ -133,6 +140,8 @@ class ServerNodeConfig:
     run, how long to wait for the loop work still queued. ``latency_samples``: how many of the
     latest ingestion latencies ``summary()["ingest"]`` keeps. ``heap``: how the C allocator is
     tuned and trimmed in this process and the optimiser process (:mod:`dslam.server.heap`).
+    ``acks``: how often each robot is acknowledged (:class:`~dslam.comm.policy.AckPacerConfig`,
+    default at most every 0.5 s or every 20 messages; ``AckPacerConfig(0, 1)``: at every batch).
     """
 
     transport: TransportConfig = field(default_factory=lambda: TransportConfig.listening(7447))
@@ -152,6 +161,7 @@ class ServerNodeConfig:
     drain_timeout_s: float = 600.0
     heap: HeapConfig = HeapConfig()
     latency_samples: int = 200_000
+    acks: AckPacerConfig = AckPacerConfig()
 
     @property
     def store_path(self) -> Path:
@@ -234,6 +244,8 @@ class ServerNode:
         self._trimmer = HeapTrimmer(config.heap.trim_every_s if config.heap.enabled else 0.0)
         self._lock = threading.RLock()  # around every call into self.map (the loop worker shares it)
         self.progress: dict[str, _RobotProgress] = {}
+        self._pacer = AckPacer(config.acks)
+        self.acks_sent = 0
         self.store: ServerStore | None = None
         self.restored: dict | None = None
         if config.store:
@@ -317,7 +329,9 @@ class ServerNode:
                 if deadline is not None and time.monotonic() > deadline:
                     log.warning("server: timeout after %.0f s, writing what it has", timeout_s)
                     break
-                self.step(wait_s=0.1)
+                if self.step(wait_s=0.1) == 0:
+                    for robot, progress in self.progress.items():  # acks held back by the pacer
+                        self._acknowledge(robot, progress)
                 self._trimmer.maybe_trim()
                 if self._all_done():
                     self._loops.drain(self.config.drain_timeout_s)
@@ -391,18 +405,10 @@ class ServerNode:
             return
         try:
             if isinstance(message, Odometry):
-                with self._lock:
-                    duplicate = self.map.has_odometry(message.robot, message.frame)
-                    due = not duplicate and self.map.add_odometry(message.robot, message.frame,
-                                                                  message.cam_prev_from_cam, message.time_s)
-                if duplicate:
-                    self._frame_duplicate(message.robot)
-                else:
-                    if self.store is not None:
-                        self.store.add_odometry(message.robot, message.frame, message.seq, message.time_s,
-                                                message.cam_prev_from_cam)
-                    if due:
-                        self._loops.request_optimisation()
+                self._odometry(message)
+            elif isinstance(message, OdometryBatch):
+                for single in message.odometry():  # frame by frame, as if each had come alone
+                    self._odometry(single)
             elif isinstance(message, PlaceCode):
                 with self._lock:
                     duplicate = self.map.has_code(message.robot, message.frame)
@@ -428,6 +434,20 @@ class ServerNode:
                                         f"{type(err).__name__}: {err}")
             log.exception("server: handling %s failed", type(message).__name__)
 
+    def _odometry(self, message: Odometry) -> None:
+        with self._lock:
+            duplicate = self.map.has_odometry(message.robot, message.frame)
+            due = not duplicate and self.map.add_odometry(message.robot, message.frame,
+                                                          message.cam_prev_from_cam, message.time_s)
+        if duplicate:
+            self._frame_duplicate(message.robot)
+        else:
+            if self.store is not None:
+                self.store.add_odometry(message.robot, message.frame, message.seq, message.time_s,
+                                        message.cam_prev_from_cam)
+            if due:
+                self._loops.request_optimisation()
+
     def _frame_duplicate(self, robot: str) -> None:
         self.frame_duplicates[robot] = self.frame_duplicates.get(robot, 0) + 1
 
@@ -442,7 +462,7 @@ class ServerNode:
             end = self.map.frames_received(robot) - 1
             start = max((f for f in self.map.code_frames(robot) if f <= end), default=0)
         self.resumes[robot] = self.resumes.get(robot, 0) + 1
-        self._acknowledge(robot, progress)
+        self._acknowledge(robot, progress, force=True)
         return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
                          last_seq=progress.contiguous, finished=progress.finished_seq is not None)
 
@@ -515,12 +535,17 @@ class ServerNode:
             self._saved_version, self._saved_anchor = version, anchor
         self.store.commit()
 
-    def _acknowledge(self, robot: str, progress: _RobotProgress) -> None:
+    def _acknowledge(self, robot: str, progress: _RobotProgress, force: bool = False) -> None:
+        """Acknowledge ``robot`` up to its highest contiguous number, when the pacer says so
+        (``force``: now, e.g. a release or a resume answer)."""
         limit = progress.contiguous
         if progress.finished_seq is not None and not progress.released:
             limit = min(limit, progress.finished_seq - 1)  # the finished heartbeat is acked at release
-        if limit > progress.acked:
+        now = time.monotonic()
+        if self._pacer.should_send(robot, limit, progress.acked, now, force=force):
             progress.acked = limit
+            self._pacer.sent(robot, now)
+            self.acks_sent += 1
             self.transport.publish(Ack(robot=robot, time_s=time.time() - self._started_s, acked_seq=limit))
 
     def _all_done(self) -> bool:
@@ -536,7 +561,7 @@ class ServerNode:
     def _release_all(self) -> None:
         for robot, progress in self.progress.items():
             progress.released = True
-            self._acknowledge(robot, progress)
+            self._acknowledge(robot, progress, force=True)
 
     # -- outputs ----------------------------------------------------------------------------
 
@@ -560,6 +585,7 @@ class ServerNode:
             "duplicates": {robot: p.duplicates for robot, p in self.progress.items()},
             "frame_duplicates": dict(self.frame_duplicates),
             "resumes": dict(self.resumes),
+            "acks_sent": self.acks_sent,
             "inbox_dropped": self.inbox_dropped,
             "max_inbox": self.max_inbox,
             "frames": frames,

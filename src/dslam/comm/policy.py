@@ -1,0 +1,258 @@
+"""What a robot sends, and when: pure decision rules the agent applies before its transport.
+
+Nothing here touches the network or a clock of its own (times are passed in), so every rule is
+tested without a transport (``tests/test_comm_policy.py``):
+
+* :class:`CodeGate`: a place code goes out only when the robot has moved on since the last code
+  it *sent*: at least ``min_distance_m`` metres away from it, or turned at least
+  ``min_rotation_deg`` degrees, by its own odometry.
+* :class:`OdometryBatcher`: consecutive frames' odometry gathered into one
+  :class:`~dslam.comm.OdometryBatch` of at most ``max_frames`` frames spanning at most
+  ``max_span_s`` seconds of capture time (or waiting at most ``max_wait_s`` of the sender's
+  clock), flushed at the end of the run.
+* :class:`AckPacer`: the server's side: one cumulative acknowledgement per robot per
+  ``min_interval_s`` or per ``max_messages`` newly acknowledged messages, whichever first.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["AckPacer", "AckPacerConfig", "CodeGate", "CodeGateConfig", "OdometryBatcher", "OdometryBatcherConfig",
+           "PendingBatch"]
+
+
+# --------------------------------------------------------------------------------------------
+# place codes
+
+
+@dataclass(frozen=True)
+class CodeGateConfig:
+    """When a robot sends a place code (see :class:`CodeGate`).
+
+    ``min_distance_m`` (default 2 m) and ``min_rotation_deg`` (default 10 degrees): a code is
+    sent when the robot is at least that far from, or turned at least that much relative to,
+    the pose of the last code it sent. Why 2 m: the place-recognition radius is 6 m (a revisit
+    counts when two codes are taken within 6 m of each other), so with a code at least every
+    2 m of travel (plus the pipeline's spacing, a few frames) every stretch of a revisit has a
+    code of each pass within about 1-2 m of each other, far inside the radius; a larger D
+    saves bytes but starts to leave revisits that pass a place only briefly (a crossing) with no
+    pair of codes close enough. Why 10 degrees: a robot turning on the spot sees new places
+    without moving (the place CNN's field of view is about 80 degrees wide at 608x160, so 10
+    degrees keeps most of each view shared with the previous code's). ``0`` and ``0`` send every
+    code the pipeline makes (the behaviour before this gate).
+    """
+
+    min_distance_m: float = 2.0
+    min_rotation_deg: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("min_distance_m", "min_rotation_deg"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"CodeGateConfig.{name}: expected a finite number >= 0, got {value!r}")
+
+
+def _motion(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Distance (m) and rotation angle (degrees) between two (4, 4) poses."""
+    rel = np.linalg.solve(a, b)
+    cos = (np.trace(rel[:3, :3]) - 1.0) / 2.0
+    return float(np.linalg.norm(rel[:3, 3])), math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+
+
+class CodeGate:
+    """Decides which place codes go out (rule in :class:`CodeGateConfig`).
+
+    Feed it every pose (:meth:`on_pose`, frames in increasing order, ``world_from_cam`` in the
+    robot's own odometry frame) and every code the pipeline makes (:meth:`on_code`); each call
+    returns the ``(frame, code)`` pairs decided to be sent now, in frame order. A code waits
+    until the pose of its own frame is known (the place CNN may be ahead of the VO), so the
+    decision depends only on the odometry and the code frames, never on timing: two runs with
+    the same odometry send the same codes. :meth:`flush` decides what still waits (the end of
+    the run) with the latest pose. The first code is always sent.
+    """
+
+    def __init__(self, config: CodeGateConfig = CodeGateConfig(), keep_poses: int = 512) -> None:
+        self.config = config
+        self._keep = keep_poses
+        self._poses: dict[int, np.ndarray] = {}
+        self._latest: tuple[int, np.ndarray] | None = None
+        self._waiting: list[tuple[int, np.ndarray]] = []
+        self._last_sent: np.ndarray | None = None
+        self.sent = 0
+        self.skipped = 0
+
+    def on_pose(self, frame: int, world_from_cam: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        pose = np.asarray(world_from_cam, dtype=float)
+        self._poses[int(frame)] = pose
+        self._latest = (int(frame), pose)
+        if len(self._poses) > self._keep:
+            for old in sorted(self._poses)[: len(self._poses) - self._keep]:
+                del self._poses[old]
+        return self._decide(up_to=int(frame))
+
+    def on_code(self, frame: int, code: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        self._waiting.append((int(frame), code))
+        self._waiting.sort(key=lambda item: item[0])
+        return self._decide(up_to=None if self._latest is None else self._latest[0])
+
+    def flush(self) -> list[tuple[int, np.ndarray]]:
+        """Decide every waiting code (with its pose if known, else the latest pose)."""
+        return self._decide(up_to=None, everything=True)
+
+    def _decide(self, up_to: int | None, everything: bool = False) -> list[tuple[int, np.ndarray]]:
+        out = []
+        while self._waiting and (everything or (up_to is not None and self._waiting[0][0] <= up_to)):
+            frame, code = self._waiting.pop(0)
+            pose = self._poses.get(frame)
+            if pose is None:
+                pose = None if self._latest is None else self._latest[1]
+            if self._wanted(pose):
+                self._last_sent = pose if pose is not None else self._last_sent
+                self.sent += 1
+                out.append((frame, code))
+            else:
+                self.skipped += 1
+        return out
+
+    def _wanted(self, pose: np.ndarray | None) -> bool:
+        if self._last_sent is None or pose is None:
+            return True
+        distance, angle = _motion(self._last_sent, pose)
+        return distance >= self.config.min_distance_m or angle >= self.config.min_rotation_deg
+
+
+# --------------------------------------------------------------------------------------------
+# odometry
+
+
+@dataclass(frozen=True)
+class OdometryBatcherConfig:
+    """How odometry is batched (see :class:`OdometryBatcher`). ``max_frames`` (default 10; 1
+    sends every frame on its own, as an :class:`~dslam.comm.Odometry`), ``max_span_s`` (0.5 s
+    of capture time from the batch's first frame to its last), ``max_wait_s`` (0.5 s of the
+    sender's clock since the first frame was added: a stalled camera does not hold odometry
+    back)."""
+
+    max_frames: int = 10
+    max_span_s: float = 0.5
+    max_wait_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or not 1 <= self.max_frames <= 4096:
+            raise ValueError(f"OdometryBatcherConfig.max_frames: expected 1..4096, got {self.max_frames!r}")
+        for name in ("max_span_s", "max_wait_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 <= value <= 3600):
+                raise ValueError(f"OdometryBatcherConfig.{name}: expected 0..3600 s, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PendingBatch:
+    """Frames ready to go: ``frames`` (N,), ``times_s`` (N,), ``cam_prev_from_cam`` (N, 4, 4)."""
+
+    frames: list[int]
+    times_s: list[float]
+    cam_prev_from_cam: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+class OdometryBatcher:
+    """Gathers consecutive frames' odometry (rule in :class:`OdometryBatcherConfig`).
+
+    :meth:`add` returns the batches that are complete (at most two: the one a frame that cannot
+    join it closes, and the one it fills), :meth:`due` the batch that has waited too long on the
+    sender's clock, :meth:`flush` what is left. Frames must increase; a frame more than 65535
+    after the previous one, or a time earlier than the batch's first, starts a new batch.
+    """
+
+    def __init__(self, config: OdometryBatcherConfig = OdometryBatcherConfig()) -> None:
+        self.config = config
+        self._frames: list[int] = []
+        self._times: list[float] = []
+        self._motions: list[np.ndarray] = []
+        self._started_s = 0.0
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def add(self, frame: int, time_s: float, cam_prev_from_cam: np.ndarray, now_s: float) -> list[PendingBatch]:
+        out = []
+        if self._frames:
+            step = int(frame) - self._frames[-1]
+            if step <= 0:
+                raise ValueError(f"OdometryBatcher: frame {frame} after frame {self._frames[-1]}")
+            if step > 65535 or time_s < self._times[-1]:
+                out.append(self._take())
+        if not self._frames:
+            self._started_s = now_s
+        self._frames.append(int(frame))
+        self._times.append(float(time_s))
+        self._motions.append(np.asarray(cam_prev_from_cam, dtype=float))
+        if len(self._frames) >= self.config.max_frames or self._times[-1] - self._times[0] >= self.config.max_span_s:
+            out.append(self._take())
+        return out
+
+    def due(self, now_s: float) -> PendingBatch | None:
+        """The batch, when its first frame was added ``max_wait_s`` or more before ``now_s``."""
+        if self._frames and now_s - self._started_s >= self.config.max_wait_s:
+            return self._take()
+        return None
+
+    def flush(self) -> PendingBatch | None:
+        return self._take() if self._frames else None
+
+    def _take(self) -> PendingBatch:
+        batch = PendingBatch(self._frames, self._times, self._motions)
+        self._frames, self._times, self._motions = [], [], []
+        return batch
+
+
+# --------------------------------------------------------------------------------------------
+# acknowledgements (server side)
+
+
+@dataclass(frozen=True)
+class AckPacerConfig:
+    """How often the server acknowledges a robot (see :class:`AckPacer`): at most once per
+    ``min_interval_s`` (default 0.5 s), sooner when ``max_messages`` (20) more are acknowledged
+    since the last ack. ``0`` and ``1``: an ack at every change (the behaviour before)."""
+
+    min_interval_s: float = 0.5
+    max_messages: int = 20
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.min_interval_s, (int, float)) and math.isfinite(self.min_interval_s)
+                and 0 <= self.min_interval_s <= 60):
+            raise ValueError(f"AckPacerConfig.min_interval_s: expected 0..60 s, got {self.min_interval_s!r}")
+        if isinstance(self.max_messages, bool) or not isinstance(self.max_messages, int) or self.max_messages < 1:
+            raise ValueError(f"AckPacerConfig.max_messages: expected an integer >= 1, got {self.max_messages!r}")
+
+
+class AckPacer:
+    """Per robot: whether a cumulative ack of ``limit`` should go out now.
+
+    :meth:`should_send` is True when ``limit`` is above the last ack sent and either ``force``
+    (release, a resume), ``max_messages`` numbers have been added since the last ack, or
+    ``min_interval_s`` has passed since it. A held-back ack is not lost: the caller asks again
+    (the server does at every batch and every idle tick of 0.1 s), so it goes out at most
+    ``min_interval_s`` (plus a tick) late.
+    """
+
+    def __init__(self, config: AckPacerConfig = AckPacerConfig()) -> None:
+        self.config = config
+        self._last_s: dict[str, float] = {}
+
+    def should_send(self, robot: str, limit: int, acked: int, now_s: float, force: bool = False) -> bool:
+        if limit <= acked:
+            return False
+        if force or limit - acked >= self.config.max_messages:
+            return True
+        return now_s - self._last_s.get(robot, -math.inf) >= self.config.min_interval_s
+
+    def sent(self, robot: str, now_s: float) -> None:
+        self._last_s[robot] = now_s
