@@ -22,6 +22,7 @@ import time
 import pytest
 
 from test_node_support import (  # noqa: F401 - node_assets is a fixture
+    CODE_GATE_OFF,
     CODE_PERIOD,
     SCENE_FRAMES,
     REPO,
@@ -158,7 +159,7 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
                          "--connect", f"tcp/{SERVER_IP}:{PORT}", "--out", str(tmp_path / robot), "--backend", "torch",
                          "--precision", "fp32", "--fps", "2", "--pose-model", str(node_assets["drive_pose"]),
                          "--allow-random-weights", "--n", str(CODE_PERIOD), "--release-timeout", "300",
-                         "--server-wait", "60"], tmp_path / f"{robot}.log", env)
+                         "--server-wait", "60", *CODE_GATE_OFF], tmp_path / f"{robot}.log", env)
         for robot in ("r0", "r1")
     ]
     samples: list[tuple[float, int, int]] = []  # (time, bytes the robots sent, bytes the server sent)

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dslam.comm import KEYS, Ack, Heartbeat, Odometry, PlaceCode, encode
+from dslam.comm import KEYS, Ack, Heartbeat, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm.policy import AckPacerConfig, OdometryBatcherConfig
 from dslam.comm.messages import HEADER_BYTES
 from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
 from dslam.geometry import se3_from_vec6
@@ -227,7 +228,9 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         robot: Agent(AgentConfig(robot=robot, sequence=node_assets["scene"] / f"robot_{robot[1:]}",
                                  transport=TransportConfig.connecting(port), realtime=False, backend="torch",
                                  precision="fp32", pose_model=node_assets["drive_pose"], allow_random_weights=True,
-                                 fixed_n=CODE_PERIOD, out_dir=tmp_path / robot, resend_after_s=1.0))
+                                 fixed_n=CODE_PERIOD, out_dir=tmp_path / robot, resend_after_s=1.0,
+                                 # batches closed by frames only (this slow pipeline would close them on the clock)
+                                 odometry_batch=OdometryBatcherConfig(max_wait_s=600.0)))
         for robot in ("r0", "r1")
     }
     reports: dict = {}
@@ -238,12 +241,20 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         thread.join(180)
     server_thread.join(60)
     assert set(reports) == {"r0", "r1"} and server_result
-    expected_codes = list(range(0, SCENE_FRAMES, CODE_PERIOD))
+    scheduled = set(range(0, SCENE_FRAMES, CODE_PERIOD))
     with ServerStore(out / "server.sqlite") as store:
         for robot, report in reports.items():
             assert report["released"] and report["unacknowledged"] == 0 and report["acked_seq"] == report["last_seq"]
             assert store.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
-            assert store.code_frames(robot).tolist() == expected_codes
+            # the code gate (2 m / 10 degrees since the last code sent) picks among the scheduled codes;
+            # every code it sent is on the server
+            sent = agents[robot].code_frames_sent
+            assert sent[0] == 0 and set(sent) <= scheduled and len(sent) >= 2
+            assert store.code_frames(robot).tolist() == sorted(sent)
+            assert report["sent"]["codes"] + report["sent"]["codes_skipped"] == len(scheduled)
+            # odometry in batches of 10 frames (20 fps: 0.45 s, under the 0.5 s span)
+            assert report["sent"]["odometry_frames"] == SCENE_FRAMES
+            assert report["sent"]["odometry_messages"] == SCENE_FRAMES // 10
             assert (tmp_path / robot / "odometry.txt").is_file() and (tmp_path / robot / "agent.json").is_file()
     assert server_result["frames"] == {"r0": SCENE_FRAMES, "r1": SCENE_FRAMES}
     assert server_result["internal_errors"] == [] and server_result["transport_errors"]["counts"] == {}

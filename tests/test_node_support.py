@@ -17,6 +17,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SCENE_FRAMES = 60
 CODE_PERIOD = 5  # fixed NetVLAD period N: the code frames do not depend on timings
+#: The process tests send every scheduled code (no distance gate): with the random-weight nets the
+#: robots' odometry is arbitrary, and what these tests check is that nothing sent is lost across
+#: kills, restarts and cuts (odometry batches, paced acks, outbox), against a fixed set of frames.
+#: The gate itself is tested in tests/test_comm_policy.py and, end to end, in tests/test_node.py.
+CODE_GATE_OFF = ("--code-distance", "0", "--code-rotation", "0")
 
 
 def _env() -> dict[str, str]:
@@ -86,7 +91,7 @@ def agent_args(robot: str, port: int, out: Path, assets: dict[str, Path], *extra
                          "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out), "--backend", "torch",
                          "--precision", "fp32", "--offline", "--pose-model", str(assets["drive_pose"]),
                          "--allow-random-weights", "--n", str(CODE_PERIOD), "--resend-after", "1.0",
-                         "--release-timeout", "180", *extra)
+                         "--release-timeout", "180", *CODE_GATE_OFF, *extra)
 
 
 def start(args: list[str], log: Path) -> subprocess.Popen:

@@ -222,6 +222,7 @@ class Agent:
         self.batcher = OdometryBatcher(config.odometry_batch)
         self._batch_lock = threading.Lock()  # the pipeline's thread adds, the heartbeat thread flushes late batches
         self.sent_counts = {"odometry_frames": 0, "odometry_messages": 0, "codes": 0, "codes_skipped": 0}
+        self.code_frames_sent: list[int] = []
 
     # -- messages ---------------------------------------------------------------------------
 
@@ -259,6 +260,7 @@ class Agent:
     def _send_codes(self, decided, period_s: float) -> None:
         for frame, code in decided:
             self.sent_counts["codes"] += 1
+            self.code_frames_sent.append(frame)
             self._send(PlaceCode(robot=self.config.robot, seq=self._next_seq(), time_s=frame * period_s, frame=frame,
                                  code=code, encoding=self.config.code_encoding))
         self.sent_counts["codes_skipped"] = self.code_gate.skipped
