@@ -117,6 +117,44 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
         assert store.progress()["r0"].finished_seq == finished
 
 
+def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_and_paced(tmp_path):
+    port = free_tcp_port()
+    node, thread, result = start_server(tmp_path / "server", port, acks=AckPacerConfig(min_interval_s=0.5, max_messages=20))
+    robot = FakeRobot("r0", port)
+
+    def batch(frames: list[int]) -> OdometryBatch:
+        message = OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+                                   np.stack([motion(f) for f in frames]))
+        robot.transport.publish(message)
+        return message
+
+    try:
+        first = batch(list(range(0, 10)))
+        batch(list(range(10, 15)))
+        robot.transport.publish(first)  # a resend: the same seq, dropped whole
+        batch(list(range(13, 20)))  # overlapping frames under a new seq (a replay): 13, 14 dropped, 15..19 kept
+        for frame in range(20, 40):  # 20 single messages within well under a second
+            robot.odometry(frame)
+        last = robot.seq
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == last)
+        finished = robot.finish(39)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished), robot.acks
+        thread.join(WAIT_S)
+        assert not thread.is_alive()
+    finally:
+        robot.close()
+    assert result["frames"] == {"r0": 40}
+    assert result["duplicates"] == {"r0": 1} and result["frame_duplicates"] == {"r0": 2}
+    # 23 data messages + the finished heartbeat, acknowledged cumulatively: far fewer acks than messages
+    assert robot.acks == sorted(robot.acks) and robot.acks[-1] == finished == 24
+    assert len(robot.acks) <= 8, robot.acks
+    assert result["acks_sent"] == len(robot.acks)
+    with ServerStore(tmp_path / "server" / "server.sqlite") as store:
+        assert store.odometry_frames("r0").tolist() == list(range(40))
+    trajectory = np.loadtxt(tmp_path / "server" / "robot_r0_odometry.txt").reshape(-1, 3, 4)
+    assert np.allclose(trajectory[-1, 2, 3], sum(motion(f)[2, 3] for f in range(40)), atol=1.0)  # the motions went in
+
+
 BAD_INPUTS = {
     "truncated": lambda good: good[: HEADER_BYTES - 3],
     "bad_checksum": lambda good: good[:-1] + bytes([good[-1] ^ 0xFF]),
