@@ -6,7 +6,7 @@ Sections (all on one machine, Zenoh over 127.0.0.1 with scouting off):
    header-prefixed, mutated and re-framed valid messages): accepted, rejected by reason,
    crashes (anything but a ``MessageError``; must be 0, else the exit status is 1), time.
 2. **sizes**: encoded bytes of every message type as the system sends them (odometry with and
-   without the absolute pose, a 128-D code in float16 and int8 with its reconstruction
+   without the absolute pose, odometry batches of 1, 5 and 10 frames, a 128-D code in float16 and int8 with its reconstruction
    error, image request, map update with 0 and 100 corrected poses, ack, heartbeat).
 3. **images**: a 608x160 frame as JPEG and WebP at quality 30/50/75/90, bytes and PSNR
    against the original, encode and decode time: a frame rendered by ``dslam.sim`` (colour,
@@ -47,6 +47,7 @@ from dslam.comm.messages import (
     ImageRequest,
     MapUpdate,
     Odometry,
+    OdometryBatch,
     PlaceCode,
     decode,
     encode,
@@ -114,6 +115,10 @@ def bench_sizes() -> dict:
         "ack": Ack(**common, acked_seq=1233),
         "heartbeat": Heartbeat(**common, frame=10, last_seq=1233),
     }
+    for n_frames in (1, 5, 10):  # 10 frames: 0.5 s at 20 fps; 5 frames: 0.5 s at KITTI's 10 Hz
+        messages[f"odometry_batch_{n_frames}_frames"] = OdometryBatch.of(
+            "r0", 1234, np.arange(10, 10 + n_frames), 123.4 + 0.05 * np.arange(n_frames),
+            np.array([_pose(10 + i) for i in range(n_frames)]))
     for n_poses in (0, 100):
         messages[f"map_update_{n_poses}_poses"] = MapUpdate(
             **common, version=3, anchored=True, world_from_origin=_pose(3, 50.0), frames=np.arange(n_poses),
