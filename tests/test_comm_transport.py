@@ -21,6 +21,7 @@ from dslam.comm.messages import (
     ImageRequest,
     MapUpdate,
     Odometry,
+    OdometryBatch,
     PlaceCode,
     encode,
 )
@@ -144,6 +145,7 @@ def test_pub_sub_every_published_type(pair):
         Heartbeat(robot="r0", seq=3, frame=1, time_s=0.2, last_seq=2),
         Ack(robot="r0", seq=1, time_s=5.0, acked_seq=2),
         MapUpdate(robot="r0", seq=2, time_s=5.0, version=1, anchored=True, world_from_origin=pose),
+        OdometryBatch.of("r0", 4, [2, 3, 4], [0.2, 0.3, 0.4], np.stack([pose] * 3)),
     ]
     for message in messages:
         assert agent.wait_for_subscribers(KEYS.for_message(message), WAIT_S)
@@ -156,6 +158,8 @@ def test_pub_sub_every_published_type(pair):
     assert by_type[PlaceCode][0].encoding is CodeEncoding.INT8
     assert by_type[MapUpdate][1] == "dslam/map/r0"
     assert by_type[Ack][0].acked_seq == 2
+    batch, key = by_type[OdometryBatch]
+    assert key == "dslam/robot/r0/odom" and batch.frames.tolist() == [2, 3, 4] and np.allclose(batch.times_s, [0.2, 0.3, 0.4])
     sent, received = agent.traffic.totals()["sent"], server.traffic.totals()["received"]
     assert sent["by_kind"] == received["by_kind"] and sent["bytes"] == sum(sizes)
     assert received["by_robot"] == {"r0": {"bytes": sum(sizes), "messages": len(messages)}}
