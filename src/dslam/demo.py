@@ -357,7 +357,9 @@ class _ProgressMonitor:
 
     def _on_odometry(self, message, key: str) -> None:
         with self._lock:
-            self.frames[message.robot] = max(self.frames.get(message.robot, 0), int(message.frame) + 1)
+            frames = getattr(message, "frames", None)  # an OdometryBatch: its last frame
+            last = int(frames[-1]) if frames is not None else int(message.frame)
+            self.frames[message.robot] = max(self.frames.get(message.robot, 0), last + 1)
 
     def _on_map(self, message, key: str) -> None:
         with self._lock:
