@@ -122,13 +122,15 @@ def test_odometry_batch_round_trip(common, first, steps, seed):
     frames = first + np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)
     times = common["time_s"] + np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 0.2, len(steps)))])
     motions = np.array([se3_from_vec6(np.r_[rng.normal(size=3), rng.normal(size=3) * 0.1]) for _ in frames])
-    message = OdometryBatch.of(common["robot"], common["seq"], frames, times, motions)
+    keyframes = rng.random(len(frames)) < 0.3
+    message = OdometryBatch.of(common["robot"], common["seq"], frames, times, motions, keyframes=keyframes)
     data = encode(message)
-    assert len(data) == 25 + len(common["robot"]) + 30 * len(frames)
+    assert len(data) == 25 + len(common["robot"]) + 30 * len(frames) + (len(frames) + 7) // 8
     assert data[2] == 2 == TYPE_VERSIONS[MessageType.ODOMETRY_BATCH]  # a version-2 type
     out = decode(data)
     assert isinstance(out, OdometryBatch) and (out.robot, out.seq, out.frame) == (common["robot"], common["seq"], first)
     np.testing.assert_array_equal(out.frames, frames)
+    np.testing.assert_array_equal(out.keyframes, keyframes)
     assert out.time_s == common["time_s"]
     assert np.allclose(out.times_s, times, rtol=0, atol=1e-5)  # float32 offsets of < 4 s (and float64 at 1e10 s)
     assert np.allclose(out.cam_prev_from_cam, motions, atol=2e-6)  # float32, as Odometry
@@ -142,8 +144,8 @@ def test_odometry_batch_sizes():
     motions = np.stack([se3_from_vec6(np.array([0.0, 0.0, 0.6, 0.0, 0.02, 0.0]))] * 10)
     ten = encode(OdometryBatch.of("r0", 1, np.arange(10), np.arange(10) * 0.05, motions))
     single = encode(Odometry(robot="r0", seq=1, frame=0, cam_prev_from_cam=motions[0]))
-    assert (len(ten), len(single)) == (327, 56)
-    assert len(encode(OdometryBatch.of("r0", 1, np.arange(5), np.arange(5) * 0.1, motions[:5]))) == 177
+    assert (len(ten), len(single)) == (329, 56)
+    assert len(encode(OdometryBatch.of("r0", 1, np.arange(5), np.arange(5) * 0.1, motions[:5]))) == 178
 
 
 def test_version_1_types_are_unchanged_and_each_type_has_one_version():
@@ -185,8 +187,9 @@ def test_invalid_batches_cannot_be_built(build, error, words):
     assert words in str(info.value), str(info.value)
 
 
-def batch_payload(count: int, vec6s, deltas, offsets) -> bytes:
-    return (struct.pack("<H", count) + vec6_bytes(vec6s) + np.asarray(deltas, "<u2").tobytes()
+def batch_payload(count: int, vec6s, deltas, offsets, keyframe_bits: bytes | None = None) -> bytes:
+    bits = bytes((count + 7) // 8) if keyframe_bits is None else keyframe_bits
+    return (struct.pack("<H", count) + bits + vec6_bytes(vec6s) + np.asarray(deltas, "<u2").tobytes()
             + np.asarray(offsets, "<f4").tobytes())
 
 
@@ -209,12 +212,15 @@ BATCH_REJECTIONS = [
     (frame(BATCH, batch_payload(2, [STEP, [0, 0, 0, 4.0, 0, 0]], [1], [0.1]), version=2), InvalidField, "angle"),
     (frame(BATCH, batch_payload(2, [STEP, [1e9, 0, 0, 0, 0, 0]], [1], [0.1]), version=2), InvalidField, "translation"),
     (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1]), version=1), UnsupportedVersion, "version 2"),
+    (frame(BATCH, batch_payload(2, [STEP] * 2, [1], [0.1], keyframe_bits=b"\x04"), version=2), InvalidField,
+     "bits set after the last of 2 frames"),
 ]
 
 
 def test_well_formed_raw_batch_decodes():
-    out = decode(frame(BATCH, batch_payload(3, [STEP] * 3, [1, 2], [0.1, 0.3]), version=2))
+    out = decode(frame(BATCH, batch_payload(3, [STEP] * 3, [1, 2], [0.1, 0.3], keyframe_bits=b"\x05"), version=2))
     assert isinstance(out, OdometryBatch) and out.frames.tolist() == [3, 4, 6]
+    assert out.keyframes.tolist() == [True, False, True]
     assert np.allclose(out.times_s, [1.5, 1.6, 1.8]) and np.isclose(out.cam_prev_from_cam[2][2, 3], 0.6)
 
 

@@ -247,7 +247,8 @@ class Agent:
             message: Message = Odometry(robot=robot, seq=self._next_seq(), time_s=batch.times_s[0], frame=batch.frames[0],
                                         cam_prev_from_cam=batch.cam_prev_from_cam[0])
         else:
-            message = OdometryBatch.of(robot, self._next_seq(), batch.frames, batch.times_s, np.stack(batch.cam_prev_from_cam))
+            message = OdometryBatch.of(robot, self._next_seq(), batch.frames, batch.times_s, np.stack(batch.cam_prev_from_cam),
+                                       keyframes=batch.keyframes)
         self.sent_counts["odometry_frames"] += len(batch)
         self.sent_counts["odometry_messages"] += 1
         self._send(message)
@@ -334,7 +335,8 @@ class Agent:
                         if output.cam_prev_from_cam is not None or frame == 0:  # else: the first frame of a
                             frame_box[0] = frame                              # resumed run, already on the server
                             motion = np.eye(4) if output.cam_prev_from_cam is None else output.cam_prev_from_cam
-                            for batch in self.batcher.add(frame, frame * period_s, motion, time.monotonic()):
+                            for batch in self.batcher.add(frame, frame * period_s, motion, time.monotonic(),
+                                                          keyframe=output.keyframe):
                                 self._send_odometry(batch)
                     elif isinstance(output, CodeOutput):
                         decided = self.code_gate.on_code(frame, output.code)

@@ -108,7 +108,8 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
         frames = frame + np.cumsum(rng.integers(1, 3, n_frames)) - 1
         times = time_s + np.cumsum(rng.uniform(0, 0.1, n_frames)) * (np.arange(n_frames) > 0)
         messages.append(OdometryBatch.of(robot, seq, frames, times,
-                                         np.array([_random_pose(rng, 2.0) for _ in range(n_frames)])))
+                                         np.array([_random_pose(rng, 2.0) for _ in range(n_frames)]),
+                                         keyframes=rng.random(n_frames) < 0.4))
     for image_format in ImageFormat:
         for color in (False, True):
             image = _random_image(rng, int(rng.integers(8, 40)), int(rng.integers(8, 24)), color)

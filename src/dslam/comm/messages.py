@@ -491,11 +491,17 @@ class OdometryBatch(Message):
         time_offsets_s: (N,) float32 seconds of each frame after ``time_s`` (the first frame's
             time): ``offsets[0] == 0``, non-decreasing, at most :data:`MAX_BATCH_SPAN_S`.
             :attr:`times_s` gives the frames' times.
+        keyframes: (N,) bool, whether the sender's VO made each frame a keyframe (default all
+            False). A restarted robot's VO reproduces its odometry exactly only from a keyframe,
+            so the server resumes a robot from a frame that is both a code frame and a keyframe
+            (:mod:`dslam.server.node`).
 
-    Payload: ``N`` (uint16), N x 6 float32 (the motions), (N - 1) uint16 frame deltas (frame i
-    minus frame i - 1, >= 1), (N - 1) float32 time offsets: 2 + 24 N + 6 (N - 1) bytes, so
-    25 + n + 30 N bytes in all for a robot id of n characters (N = 10, ``r0``: 327 bytes,
-    against 560 for ten :class:`Odometry`; N = 5: 177 against 280).
+    Payload: ``N`` (uint16), ceil(N / 8) bytes of keyframe bits (bit ``i % 8`` of byte ``i // 8``:
+    frame i is a keyframe; the bits after the last frame must be 0), N x 6 float32 (the motions),
+    (N - 1) uint16 frame deltas (frame i minus frame i - 1, >= 1), (N - 1) float32 time
+    offsets: 2 + ceil(N / 8) + 24 N + 6 (N - 1) bytes, so 25 + n + 30 N + ceil(N / 8) bytes in
+    all for a robot id of n characters (N = 10, ``r0``: 329 bytes, against 560 for ten
+    :class:`Odometry`; N = 5: 178 against 280; N = 1: 58).
     """
 
     TYPE = MessageType.ODOMETRY_BATCH
@@ -504,6 +510,7 @@ class OdometryBatch(Message):
     frames: np.ndarray
     cam_prev_from_cam: np.ndarray
     time_offsets_s: np.ndarray | None = None
+    keyframes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -529,6 +536,13 @@ class OdometryBatch(Message):
         if motions.shape[0] != frames.size:
             raise InvalidField(f"OdometryBatch.cam_prev_from_cam: expected ({frames.size}, 4, 4), got {motions.shape}")
         offsets = offsets.astype(np.float32)
+        keyframes = np.zeros(frames.size, bool) if self.keyframes is None else np.asarray(self.keyframes)
+        if keyframes.shape != frames.shape or keyframes.dtype != bool:
+            raise InvalidField(f"OdometryBatch.keyframes: expected ({frames.size},) bool, got {keyframes.shape} "
+                               f"{keyframes.dtype}")
+        keyframes = keyframes.copy()
+        keyframes.setflags(write=False)
+        _set(self, "keyframes", keyframes)
         frames.setflags(write=False)
         offsets.setflags(write=False)
         _set(self, "frames", frames)
@@ -536,7 +550,7 @@ class OdometryBatch(Message):
         _set(self, "cam_prev_from_cam", motions)
 
     @classmethod
-    def of(cls, robot: str, seq: int, frames, times_s, cam_prev_from_cam) -> "OdometryBatch":
+    def of(cls, robot: str, seq: int, frames, times_s, cam_prev_from_cam, keyframes=None) -> "OdometryBatch":
         """The batch of ``frames`` taken at ``times_s`` (absolute seconds; the first becomes the
         header's ``time_s``, the others float32 offsets from it)."""
         times = np.asarray(times_s, dtype=np.float64).reshape(-1)
@@ -544,6 +558,7 @@ class OdometryBatch(Message):
             raise InvalidField("OdometryBatch.frames: expected (N,) integers with 1 <= N <= 65535, got (0,)")
         _check_finite("OdometryBatch.times_s", times)
         return cls(robot=robot, seq=seq, time_s=float(times[0]), frames=frames, time_offsets_s=times - times[0],
+                   keyframes=None if keyframes is None else np.asarray(keyframes, dtype=bool),
                    cam_prev_from_cam=cam_prev_from_cam)
 
     @property
@@ -569,6 +584,7 @@ class OdometryBatch(Message):
         n = self.frames.size
         return b"".join([
             struct.pack("<H", n),
+            np.packbits(self.keyframes, bitorder="little").tobytes(),
             _vec6s_from_poses(self.cam_prev_from_cam).astype("<f4").tobytes(),
             np.diff(self.frames).astype("<u2").tobytes(),
             self.time_offsets_s[1:].astype("<f4").tobytes(),
@@ -1106,6 +1122,11 @@ def _decode_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: D
         raise InvalidField("OdometryBatch: frame count 0 (at least one frame)")
     if count > limits.max_batch_frames:
         raise OversizedMessage(f"OdometryBatch: {count} frames beyond the limit of {limits.max_batch_frames}")
+    bits = r.array("<u1", (count + 7) // 8, "keyframe bits")
+    keyframes = np.unpackbits(bits, bitorder="little")
+    if keyframes[count:].any():
+        raise InvalidField(f"OdometryBatch.keyframes: bits set after the last of {count} frames")
+    keyframes = keyframes[:count].astype(bool)
     vec6s = r.array("<f4", 6 * count, f"{count} motions").reshape(count, 6)
     deltas = r.array("<u2", count - 1, f"{count - 1} frame deltas").astype(np.int64)
     offsets = r.array("<f4", count - 1, f"{count - 1} time offsets")
@@ -1119,7 +1140,8 @@ def _decode_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: D
     _check_offsets("OdometryBatch.time_offsets_s", offsets)
     _check_vec6s("OdometryBatch.cam_prev_from_cam", vec6s, lambda i: f"OdometryBatch.cam_prev_from_cam[{i}] "
                  f"(frame {int(frames[i])})")
-    return OdometryBatch(**common, frames=frames, time_offsets_s=offsets, cam_prev_from_cam=_poses_from_vec6s(vec6s))
+    return OdometryBatch(**common, frames=frames, time_offsets_s=offsets, cam_prev_from_cam=_poses_from_vec6s(vec6s),
+                         keyframes=keyframes)
 
 
 _DECODERS = {

@@ -151,11 +151,13 @@ class OdometryBatcherConfig:
 
 @dataclass(frozen=True)
 class PendingBatch:
-    """Frames ready to go: ``frames`` (N,), ``times_s`` (N,), ``cam_prev_from_cam`` (N, 4, 4)."""
+    """Frames ready to go: ``frames`` (N,), ``times_s`` (N,), ``cam_prev_from_cam`` (N, 4, 4),
+    ``keyframes`` (N,) whether the VO made each a keyframe."""
 
     frames: list[int]
     times_s: list[float]
     cam_prev_from_cam: list[np.ndarray]
+    keyframes: list[bool]
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -175,12 +177,14 @@ class OdometryBatcher:
         self._frames: list[int] = []
         self._times: list[float] = []
         self._motions: list[np.ndarray] = []
+        self._keyframes: list[bool] = []
         self._started_s = 0.0
 
     def __len__(self) -> int:
         return len(self._frames)
 
-    def add(self, frame: int, time_s: float, cam_prev_from_cam: np.ndarray, now_s: float) -> list[PendingBatch]:
+    def add(self, frame: int, time_s: float, cam_prev_from_cam: np.ndarray, now_s: float,
+            keyframe: bool = False) -> list[PendingBatch]:
         out = []
         if self._frames:
             step = int(frame) - self._frames[-1]
@@ -193,6 +197,7 @@ class OdometryBatcher:
         self._frames.append(int(frame))
         self._times.append(float(time_s))
         self._motions.append(np.asarray(cam_prev_from_cam, dtype=float))
+        self._keyframes.append(bool(keyframe))
         if len(self._frames) >= self.config.max_frames or self._times[-1] - self._times[0] >= self.config.max_span_s:
             out.append(self._take())
         return out
@@ -207,8 +212,8 @@ class OdometryBatcher:
         return self._take() if self._frames else None
 
     def _take(self) -> PendingBatch:
-        batch = PendingBatch(self._frames, self._times, self._motions)
-        self._frames, self._times, self._motions = [], [], []
+        batch = PendingBatch(self._frames, self._times, self._motions, self._keyframes)
+        self._frames, self._times, self._motions, self._keyframes = [], [], [], []
         return batch
 
 

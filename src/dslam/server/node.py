@@ -56,7 +56,12 @@ number it has processed from that robot (the agent numbers on from there; number
 never arrived are given up, their content comes again from the replay) and whose ``frame`` is
 the last frame with a place code at or before the end of the robot's contiguous odometry (0 when
 there is none): the agent replays its camera from that frame, so that everything after it is
-sent again and nothing is missing, and the place-code schedule stays where it was.
+sent again and nothing is missing, and the place-code schedule stays where it was. Among those
+frames it prefers the last one that the robot's VO made a keyframe (the keyframe bits of
+:class:`~dslam.comm.OdometryBatch`): a keyframe VO restarted at one of its own keyframes gives
+exactly the odometry it gave the first time, restarted elsewhere it differs until it picks up
+the same keyframes again. The keyframe bits are kept in memory only (after a server restart the
+rule falls back to the last code frame; storing them is to do).
 ``finished`` says the server already has the robot's finished heartbeat.
 
 End of a run
@@ -245,6 +250,8 @@ class ServerNode:
         self._lock = threading.RLock()  # around every call into self.map (the loop worker shares it)
         self.progress: dict[str, _RobotProgress] = {}
         self._pacer = AckPacer(config.acks)
+        #: per robot, the frames its VO made keyframes (from OdometryBatch; in memory only)
+        self.keyframes: dict[str, set[int]] = {}
         self.acks_sent = 0
         self.store: ServerStore | None = None
         self.restored: dict | None = None
@@ -407,6 +414,8 @@ class ServerNode:
             if isinstance(message, Odometry):
                 self._odometry(message)
             elif isinstance(message, OdometryBatch):
+                self.keyframes.setdefault(message.robot, set()).update(
+                    int(f) for f, k in zip(message.frames, message.keyframes) if k)
                 for single in message.odometry():  # frame by frame, as if each had come alone
                     self._odometry(single)
             elif isinstance(message, PlaceCode):
@@ -460,7 +469,12 @@ class ServerNode:
         progress.acked = min(progress.acked, progress.contiguous - 1)
         with self._lock:
             end = self.map.frames_received(robot) - 1
-            start = max((f for f in self.map.code_frames(robot) if f <= end), default=0)
+            codes = [f for f in self.map.code_frames(robot) if f <= end]
+        # a keyframe VO reproduces its odometry exactly only when restarted at one of its keyframes:
+        # prefer the last code frame that was also a keyframe (when the robot says which they are)
+        keyframes = self.keyframes.get(robot, set())
+        both = [f for f in codes if f in keyframes]
+        start = max(both) if both else max(codes, default=0)
         self.resumes[robot] = self.resumes.get(robot, 0) + 1
         self._acknowledge(robot, progress, force=True)
         return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
