@@ -118,7 +118,7 @@ def bench_sizes() -> dict:
     for n_frames in (1, 5, 10):  # 10 frames: 0.5 s at 20 fps; 5 frames: 0.5 s at KITTI's 10 Hz
         messages[f"odometry_batch_{n_frames}_frames"] = OdometryBatch.of(
             "r0", 1234, np.arange(10, 10 + n_frames), 123.4 + 0.05 * np.arange(n_frames),
-            np.array([_pose(10 + i) for i in range(n_frames)]))
+            np.array([_pose(10 + i) for i in range(n_frames)]), keyframes=np.arange(n_frames) % 3 == 0)
     for n_poses in (0, 100):
         messages[f"map_update_{n_poses}_poses"] = MapUpdate(
             **common, version=3, anchored=True, world_from_origin=_pose(3, 50.0), frames=np.arange(n_poses),

@@ -155,6 +155,33 @@ def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_an
     assert np.allclose(trajectory[-1, 2, 3], sum(motion(f)[2, 3] for f in range(40)), atol=1.0)  # the motions went in
 
 
+def test_resume_prefers_a_code_frame_that_was_a_keyframe(tmp_path):
+    port = free_tcp_port()
+    node, thread, _ = start_server(tmp_path / "server", port, expect=None)
+    robot = FakeRobot("r0", port)
+    codes = np.random.default_rng(1).normal(size=(20, 8)).astype(np.float32)
+    try:
+        frames = list(range(20))
+        robot.transport.publish(OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+                                                 np.stack([motion(f) for f in frames]),
+                                                 keyframes=[f % 3 == 0 for f in frames]))
+        for frame in range(0, 20, 5):
+            robot.code(frame, codes[frame])
+        last = robot.seq
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == last)
+        answer = robot.resume()
+        # code frames 0, 5, 10, 15; keyframes 0, 3, ..., 18: the last frame that is both is 15
+        assert answer is not None and answer.frame == 15 and answer.last_seq == last
+        node.keyframes["r0"] = {0, 6, 12, 18}  # the codes 5, 10, 15 were not keyframes: 0
+        assert robot.resume().frame == 0
+        node.keyframes.pop("r0")  # nothing known (single Odometry messages, a restarted server): the last code frame
+        assert robot.resume().frame == 15
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+
+
 BAD_INPUTS = {
     "truncated": lambda good: good[: HEADER_BYTES - 3],
     "bad_checksum": lambda good: good[:-1] + bytes([good[-1] ^ 0xFF]),

@@ -4,7 +4,7 @@ An :class:`Agent` runs :class:`dslam.runtime.pipeline.Pipeline` over its camera 
 KITTI layout, paced at the camera rate) and sends what the paper's robots send:
 
 * its VO result of every frame (the relative pose ``cam_prev_from_cam``), several consecutive
-  frames to one :class:`~dslam.comm.OdometryBatch` (at most 10 frames or 0.5 s, 327 bytes for
+  frames to one :class:`~dslam.comm.OdometryBatch` (at most 10 frames or 0.5 s, 329 bytes for
   10 frames against 560 as single :class:`~dslam.comm.Odometry`; :class:`~dslam.comm.policy.OdometryBatcher`)
   on ``dslam/robot/<id>/odom``;
 * the place codes the pipeline makes (every N frames), but only when the robot has moved on
