@@ -9,8 +9,8 @@ KITTI layout, paced at the camera rate) and sends what the paper's robots send:
   on ``dslam/robot/<id>/odom``;
 * the place codes the pipeline makes (every N frames), but only when the robot has moved on
   since the last code it sent: 2 m or 10 degrees by its own odometry
-  (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D int8 by
-  default, 166 bytes) on ``dslam/robot/<id>/code``;
+  (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D float16 by
+  default, 290 bytes; int8, 166 bytes, on request) on ``dslam/robot/<id>/code``;
 * a :class:`~dslam.comm.Heartbeat` every ``heartbeat_s`` (the last sequence number sent);
 * on request only: the left image of a frame at 608x160 (JPEG or WebP, as the request asks),
   answered by a queryable on ``dslam/robot/<id>/image``.
@@ -84,8 +84,9 @@ class AgentConfig:
     ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4). ``n_max``: the largest period
     the online choice may take (when the pose CNN barely keeps up with the camera, eqs. 2-3 ask
     for a huge N; beyond ~16 frames, 0.8 s at 20 fps, codes are too sparse to find places).
-    ``code_encoding``: int8 (default, 166 bytes a 128-D code, reconstructed to cosine 0.99999 of
-    the float code, see ``docs/comm.md``) or float16 (290 bytes). ``code_gate``: when a code is
+    ``code_encoding``: float16 (default, 290 bytes a 128-D code) or int8 (166 bytes,
+    reconstructed to cosine 0.99999 of the float code; not the default until its place-recognition
+    recall is measured, see ``docs/comm.md``, "Data efficiency"). ``code_gate``: when a code is
     sent (default: 2 m or 10 degrees since the last code sent, :class:`~dslam.comm.policy.CodeGateConfig`;
     ``CodeGateConfig(0, 0)`` sends every code the pipeline makes). ``odometry_batch``: how
     odometry is batched (default 10 frames or 0.5 s; ``max_frames=1`` sends one
@@ -115,7 +116,7 @@ class AgentConfig:
     allow_random_weights: bool = False
     fixed_n: int | None = None
     n_max: int = 16
-    code_encoding: CodeEncoding = CodeEncoding.INT8
+    code_encoding: CodeEncoding = CodeEncoding.FLOAT16
     code_gate: CodeGateConfig = CodeGateConfig()
     odometry_batch: OdometryBatcherConfig = OdometryBatcherConfig()
     heartbeat_s: float = 1.0
