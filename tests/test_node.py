@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dslam.comm import KEYS, Ack, Heartbeat, Odometry, PlaceCode, encode
+from dslam.comm import KEYS, Ack, Heartbeat, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm.policy import AckPacerConfig, OdometryBatcherConfig
 from dslam.comm.messages import HEADER_BYTES
 from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
 from dslam.geometry import se3_from_vec6
@@ -114,6 +115,71 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
     with ServerStore(out / "server.sqlite") as store:
         assert store.odometry_frames("r0").tolist() == list(range(6))
         assert store.progress()["r0"].finished_seq == finished
+
+
+def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_and_paced(tmp_path):
+    port = free_tcp_port()
+    node, thread, result = start_server(tmp_path / "server", port, acks=AckPacerConfig(min_interval_s=0.5, max_messages=20))
+    robot = FakeRobot("r0", port)
+
+    def batch(frames: list[int]) -> OdometryBatch:
+        message = OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+                                   np.stack([motion(f) for f in frames]))
+        robot.transport.publish(message)
+        return message
+
+    try:
+        first = batch(list(range(0, 10)))
+        batch(list(range(10, 15)))
+        robot.transport.publish(first)  # a resend: the same seq, dropped whole
+        batch(list(range(13, 20)))  # overlapping frames under a new seq (a replay): 13, 14 dropped, 15..19 kept
+        for frame in range(20, 40):  # 20 single messages within well under a second
+            robot.odometry(frame)
+        last = robot.seq
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == last)
+        finished = robot.finish(39)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished), robot.acks
+        thread.join(WAIT_S)
+        assert not thread.is_alive()
+    finally:
+        robot.close()
+    assert result["frames"] == {"r0": 40}
+    assert result["duplicates"] == {"r0": 1} and result["frame_duplicates"] == {"r0": 2}
+    # 23 data messages + the finished heartbeat, acknowledged cumulatively: far fewer acks than messages
+    assert robot.acks == sorted(robot.acks) and robot.acks[-1] == finished == 24
+    assert len(robot.acks) <= 8, robot.acks
+    assert result["acks_sent"] == len(robot.acks)
+    with ServerStore(tmp_path / "server" / "server.sqlite") as store:
+        assert store.odometry_frames("r0").tolist() == list(range(40))
+    trajectory = np.loadtxt(tmp_path / "server" / "robot_r0_odometry.txt").reshape(-1, 3, 4)
+    assert np.allclose(trajectory[-1, 2, 3], sum(motion(f)[2, 3] for f in range(40)), atol=1.0)  # the motions went in
+
+
+def test_resume_prefers_a_code_frame_that_was_a_keyframe(tmp_path):
+    port = free_tcp_port()
+    node, thread, _ = start_server(tmp_path / "server", port, expect=None)
+    robot = FakeRobot("r0", port)
+    codes = np.random.default_rng(1).normal(size=(20, 8)).astype(np.float32)
+    try:
+        frames = list(range(20))
+        robot.transport.publish(OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+                                                 np.stack([motion(f) for f in frames]),
+                                                 keyframes=[f % 3 == 0 for f in frames]))
+        for frame in range(0, 20, 5):
+            robot.code(frame, codes[frame])
+        last = robot.seq
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == last)
+        answer = robot.resume()
+        # code frames 0, 5, 10, 15; keyframes 0, 3, ..., 18: the last frame that is both is 15
+        assert answer is not None and answer.frame == 15 and answer.last_seq == last
+        node.keyframes["r0"] = {0, 6, 12, 18}  # the codes 5, 10, 15 were not keyframes: 0
+        assert robot.resume().frame == 0
+        node.keyframes.pop("r0")  # nothing known (single Odometry messages, a restarted server): the last code frame
+        assert robot.resume().frame == 15
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
 
 
 BAD_INPUTS = {
@@ -227,7 +293,9 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         robot: Agent(AgentConfig(robot=robot, sequence=node_assets["scene"] / f"robot_{robot[1:]}",
                                  transport=TransportConfig.connecting(port), realtime=False, backend="torch",
                                  precision="fp32", pose_model=node_assets["drive_pose"], allow_random_weights=True,
-                                 fixed_n=CODE_PERIOD, out_dir=tmp_path / robot, resend_after_s=1.0))
+                                 fixed_n=CODE_PERIOD, out_dir=tmp_path / robot, resend_after_s=1.0,
+                                 # batches closed by frames only (this slow pipeline would close them on the clock)
+                                 odometry_batch=OdometryBatcherConfig(max_wait_s=600.0)))
         for robot in ("r0", "r1")
     }
     reports: dict = {}
@@ -238,12 +306,20 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         thread.join(180)
     server_thread.join(60)
     assert set(reports) == {"r0", "r1"} and server_result
-    expected_codes = list(range(0, SCENE_FRAMES, CODE_PERIOD))
+    scheduled = set(range(0, SCENE_FRAMES, CODE_PERIOD))
     with ServerStore(out / "server.sqlite") as store:
         for robot, report in reports.items():
             assert report["released"] and report["unacknowledged"] == 0 and report["acked_seq"] == report["last_seq"]
             assert store.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
-            assert store.code_frames(robot).tolist() == expected_codes
+            # the code gate (2 m / 10 degrees since the last code sent) picks among the scheduled codes;
+            # every code it sent is on the server
+            sent = agents[robot].code_frames_sent
+            assert sent[0] == 0 and set(sent) <= scheduled and len(sent) >= 2
+            assert store.code_frames(robot).tolist() == sorted(sent)
+            assert report["sent"]["codes"] + report["sent"]["codes_skipped"] == len(scheduled)
+            # odometry in batches of 10 frames (20 fps: 0.45 s, under the 0.5 s span)
+            assert report["sent"]["odometry_frames"] == SCENE_FRAMES
+            assert report["sent"]["odometry_messages"] == SCENE_FRAMES // 10
             assert (tmp_path / robot / "odometry.txt").is_file() and (tmp_path / robot / "agent.json").is_file()
     assert server_result["frames"] == {"r0": SCENE_FRAMES, "r1": SCENE_FRAMES}
     assert server_result["internal_errors"] == [] and server_result["transport_errors"]["counts"] == {}
