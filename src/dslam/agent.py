@@ -82,8 +82,11 @@ class AgentConfig:
     ``pose_model`` / ``place_model``: model files (default: the shipped ones).
     ``allow_random_weights``: run even when no trained weights ship (timing tests only).
     ``fixed_n``: NetVLAD period (default: chosen online by eqs. 2-4). ``n_max``: the largest period
-    the online choice may take (when the pose CNN barely keeps up with the camera, eqs. 2-3 ask
-    for a huge N; beyond ~16 frames, 0.8 s at 20 fps, codes are too sparse to find places).
+    the online choice may take (when the VO barely keeps up with the camera, eqs. 2-3 ask for a
+    huge N, and when it cannot keep up at all the scheduler goes to ``n_max``): 6 frames, because
+    a KITTI-like drive moves about 1 m a frame and the place radius is 6 m (at 16, the session-6
+    value, a loaded machine's robots sent a code every ~16 m and the KITTI 00 split found 3-4
+    inter-robot loops instead of 9).
     ``code_encoding``: float16 (default, 290 bytes a 128-D code) or int8 (166 bytes,
     reconstructed to cosine 0.99999 of the float code; not the default until its place-recognition
     recall is measured, see ``docs/comm.md``, "Data efficiency"). ``code_gate``: when a code is
@@ -115,7 +118,7 @@ class AgentConfig:
     place_model: Path | None = None
     allow_random_weights: bool = False
     fixed_n: int | None = None
-    n_max: int = 16
+    n_max: int = 6
     code_encoding: CodeEncoding = CodeEncoding.FLOAT16
     code_gate: CodeGateConfig = CodeGateConfig()
     odometry_batch: OdometryBatcherConfig = OdometryBatcherConfig()
