@@ -148,7 +148,11 @@ def test_agent_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # no
     assert store_contents(out) == expected_store()
     report_map_difference(base_out, out, result)
     assert store_rebuilds_map_m(out) < 1e-6
-    assert odometry_difference_m(base_out, out) < 1e-9
+    # the restarted robot's keyframe VO starts from a keyframe frame but without its in-memory state
+    # (the last motion, the constant-velocity start; the previous keyframe for the both-ways
+    # alignment): the motions right after the restart agree within the alignment's convergence
+    # (16 micrometres measured), not to the last bit as the pose net alone did
+    assert odometry_difference_m(base_out, out) < 1e-3
     assert result["internal_errors"] == []
 
 
