@@ -483,7 +483,7 @@ class Pipeline:
         self._slots = _Slots(config.max_in_flight)
         self._vo_inbox = _Mailbox({"depth": None, "result": None, "frame": config.max_in_flight + 1}, self._now)
         self._board = _Mailbox({"depth": None, "pose": config.max_in_flight + 1, "place": config.place_queue}, self._now)
-        self._depth_ms = 0.0  # depth-CNN time not yet added to a T1 sample (the accelerator thread only)
+        self._depth_jobs: deque[tuple[int, float]] = deque(maxlen=8)  # (frame, ms) of the latest depth jobs (accelerator only)
         self._host_wait_ms = 0.0  # host VO time spent waiting for a depth job (the host VO thread only)
         self._bridged: list[tuple[int, str]] = []
         self._keyframes: list[int] = []
@@ -699,6 +699,15 @@ class Pipeline:
             return answer
         return self.stages.pose_host(prev_input, current, answer)
 
+    def _depth_per_frame_ms(self, frame: int) -> float:
+        """The depth CNN's accelerator time per frame lately: the latest depth jobs' time over the
+        frames they span (eqs. 2-3 are about throughput: keyframe depth amortised over the frames,
+        not a spike on every third T1 sample)."""
+        if not self._depth_jobs:
+            return 0.0
+        span = max(frame - self._depth_jobs[0][0], 1)
+        return sum(ms for _, ms in self._depth_jobs) / span
+
     def _depth_on_accelerator(self, frame: int) -> Callable[[Any], Any]:
         """``depth(input)`` for the host VO stage: runs ``stages.depth_cnn`` as an accelerator job
         (first in line) and waits for its answer; the host VO thread blocks meanwhile."""
@@ -888,12 +897,11 @@ class Pipeline:
                 continue
             if lane == "depth":
                 value, event = log.run("depth_cnn", job.frame, put_s, lambda j=job: stages.depth_cnn(*j.inputs))
-                self._depth_ms += event.duration_ms  # counted in the next pose job's T1 sample
+                self._depth_jobs.append((job.frame, event.duration_ms))
                 self._vo_inbox.put("depth", _Result(job.frame, value))
             elif lane == "pose":
                 value, event = log.run("pose_cnn", job.frame, put_s, lambda j=job: stages.pose_cnn(*j.inputs))
-                scheduler.record(Stage.T1, event.duration_ms + self._depth_ms)
-                self._depth_ms = 0.0
+                scheduler.record(Stage.T1, event.duration_ms + self._depth_per_frame_ms(job.frame))
                 self._vo_inbox.put("result", _Result(job.frame, value))
             else:
                 value, event = log.run("place_cnn", job.frame, put_s, lambda j=job: stages.place_cnn(*j.inputs))

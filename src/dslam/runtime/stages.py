@@ -20,8 +20,8 @@ and with real models here (:func:`torch_stages`, :func:`onnx_stages`, :func:`bui
   :func:`keyframe_stages`: keyframe-based direct tracking) that sees every frame in order: the
   first usable one, each pose-CNN answer, and the frames to bridge; it may ask for
   ``depth_cnn(image)`` (accelerator, first in line) through the ``depth`` callable it is given:
-  the host VO thread waits for it, the wait is not counted in T2, and the depth job's time is
-  added to the next T1 sample
+  the host VO thread waits for it, the wait is not counted in T2, and the depth jobs' time is
+  added to the T1 samples amortised over the frames they span (the scheduler plans throughput)
 
 Real stages resize each frame to the networks' size (:data:`NETWORK_SIZE` by default) and run
 the project's models in torch (:func:`torch_stages`) or the CNNs in ONNX Runtime
