@@ -159,7 +159,10 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
                          "--connect", f"tcp/{SERVER_IP}:{PORT}", "--out", str(tmp_path / robot), "--backend", "torch",
                          "--precision", "fp32", "--fps", "2", "--pose-model", str(node_assets["drive_pose"]),
                          "--allow-random-weights", "--n", str(CODE_PERIOD), "--release-timeout", "300",
-                         "--server-wait", "60", *CODE_GATE_OFF], tmp_path / f"{robot}.log", env)
+                         "--server-wait", "60", *CODE_GATE_OFF,
+                         # the link is under test, not the VO: keep the synthetic drive of the random
+                         # pose net (node_support.make_pose_nets), which the server's loops agree with
+                         "--vo", "posenet"], tmp_path / f"{robot}.log", env)
         for robot in ("r0", "r1")
     ]
     samples: list[tuple[float, int, int]] = []  # (time, bytes the robots sent, bytes the server sent)
