@@ -39,7 +39,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from dslam.geometry import se3_from_vec6
+from dslam.geometry import se3_from_vec6, se3_inverse, vec6_from_se3
 
 __all__ = [
     "NETWORK_SIZE",
@@ -199,7 +199,6 @@ def refined_stages(stages: PipelineStages, camera, above_deg: float) -> Pipeline
     more than ``above_deg`` degrees (:func:`dslam.vo.cnn.refine_by_derotation`, what
     ``dslam vo run`` does). ``camera``: the left camera at the networks' input size. The second
     run belongs to the same accelerator job, so T1 includes it for the frames it touches."""
-    from dslam.geometry import vec6_from_se3
     from dslam.vo.cnn import check_refine_threshold, refine_by_derotation, rotation_angle_deg
 
     check_refine_threshold(above_deg)
@@ -247,8 +246,6 @@ class KeyframeHost:
         self._left_world_from_last = np.eye(4)
 
     def _motion(self, outcome) -> np.ndarray:
-        from dslam.geometry import se3_inverse, vec6_from_se3
-
         motion = vec6_from_se3(se3_inverse(self._left_world_from_last) @ outcome.world_from_cam)
         self._left_world_from_last = outcome.world_from_cam
         return motion
