@@ -107,6 +107,37 @@ def test_keyframe_tracking_removes_a_poor_nets_drift(drive):
     assert result.time_ms.shape == (len(sequence),)
 
 
+def test_a_net_metres_off_is_overruled_when_images_and_velocity_agree(drive):
+    """In sharp turns the pose net's translation can be metres off for a few frames in a row; an
+    alignment that leaves the net's answer but lands near the constant-velocity motion of two
+    tracked frames is kept (only the net's answer bounded it before: those frames fell back to it)."""
+    _, sequence, depths = drive
+    depth, _ = _true_depth(depths)
+    good = _biased_net(sequence, scale=1.0, yaw_rad=0.0)
+    frame_of = {_key(sequence.frame(i).left): i for i in range(len(sequence))}
+    wrong = set(range(8, 12))  # a straight stretch of the drive
+
+    def estimate(image_a, image_b):
+        motion = good(image_a, image_b)
+        if frame_of[_key(image_b)] in wrong:
+            motion = motion.copy()
+            motion[0, 3] += 2.6  # 2.6 m sideways: more than max_net_change_m
+        return motion
+
+    result = run_keyframe_vo(sequence, estimate, KeyframeTracker(sequence.camera, depth))
+    truth = sequence.poses
+    steps_true = se3_inverse(truth[:-1]) @ truth[1:]
+    steps = se3_inverse(result.world_from_cam[:-1]) @ result.world_from_cam[1:]
+    step_error = np.linalg.norm(steps[:, :3, 3] - steps_true[:, :3, 3], axis=1)
+    assert all(result.status[i] == FrameStatus.TRACKED for i in wrong), [result.status[i] for i in sorted(wrong)]
+    assert step_error[7:11].max() < 0.1, step_error[7:11]
+    # without the constant velocity (the frame before was not tracked) the bound still holds:
+    # a net whose answers are all off is not overruled on the first frames
+    off = run_keyframe_vo(sequence, lambda a, b: good(a, b) @ se3_from_vec6(np.array([2.6, 0, 0, 0, 0, 0.0])),
+                          KeyframeTracker(sequence.camera, depth))
+    assert off.status[1] == FrameStatus.POSE_NET
+
+
 def test_keyframes_follow_the_distance_rule(drive):
     _, sequence, depths = drive
     depth, _ = _true_depth(depths)

@@ -61,11 +61,15 @@ class KeyframeConfig:
     the last tracked frame differs from the pose net's answer for that pair by more than
     ``max_net_change_m`` or ``max_net_change_deg`` (the net's answer bounds what the images may
     say, as in the per-pair refinement; without it a constant-velocity start could run away on
-    ambiguous images). ``both_ways``: when a tracked frame becomes the next keyframe, also align the
-    previous keyframe to it through the *new* keyframe's depth, and keep the mean of the two
-    estimates of their relative pose (the two depth maps' errors partly cancel; one more
-    alignment per keyframe). ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation (in [0, 1]) is below this is
-    black, saturated or blank and is bridged instead of tracked.
+    ambiguous images) *and*, when the last two frames were tracked, from the constant-velocity
+    guess by more than ``max_velocity_change_m`` / ``max_velocity_change_deg`` (in sharp turns the
+    net's translation is metres off while the images and the last tracked motion agree: refusing
+    those alignments put 2.5-2.9 m errors on four frames of a 3.8 deg/frame turn of KITTI 00).
+    ``both_ways``: when a tracked frame becomes the next keyframe, also align the previous keyframe
+    to it through the *new* keyframe's depth, and keep the mean of the two estimates of their
+    relative pose (the two depth maps' errors partly cancel; one more alignment per keyframe).
+    ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation
+    (in [0, 1]) is below this is black, saturated or blank and is bridged instead of tracked.
     """
 
     max_distance_m: float = 3.0
@@ -74,12 +78,15 @@ class KeyframeConfig:
     max_frames: int = 10
     max_net_change_m: float = 2.0
     max_net_change_deg: float = 5.0
+    max_velocity_change_m: float = 0.5
+    max_velocity_change_deg: float = 2.0
     both_ways: bool = True
     min_contrast: float = 0.02
     direct: DirectConfig = field(default_factory=DirectConfig)
 
     def __post_init__(self) -> None:
-        for name in ("max_distance_m", "max_rotation_deg", "max_net_change_m", "max_net_change_deg"):
+        for name in ("max_distance_m", "max_rotation_deg", "max_net_change_m", "max_net_change_deg",
+                     "max_velocity_change_m", "max_velocity_change_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"KeyframeConfig: {name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.min_overlap < 1:
@@ -182,6 +189,8 @@ class KeyframeTracker:
         self._world_from_last = np.eye(4)  # the last frame's pose, used or bridged
         self._world_from_used = np.eye(4)  # the last frame that was tracked (the pose net's "prev")
         self._velocity = np.eye(4)         # last_from_frame of the last step (constant velocity)
+        self._velocity_tracked = False     # that step was tracked (both its ends aligned), not guessed
+        self._last_tracked = False         # the last frame was aligned to a keyframe (or is the origin)
         self.keyframes: list[int] = []
         self.bridged: list[tuple[int, str]] = []
 
@@ -200,7 +209,9 @@ class KeyframeTracker:
         self.keyframes.append(self._frames)
         return (time.perf_counter() - tick) * 1e3
 
-    def _advance(self, world_from_cam: np.ndarray, used: bool) -> None:
+    def _advance(self, world_from_cam: np.ndarray, used: bool, tracked: bool = False) -> None:
+        self._velocity_tracked = tracked and self._last_tracked
+        self._last_tracked = tracked
         self._velocity = se3_inverse(self._world_from_last) @ world_from_cam
         self._world_from_last = world_from_cam
         if used:
@@ -249,7 +260,7 @@ class KeyframeTracker:
             depth_ms = self._make_keyframe(image, world_from_cam)
             status = FrameStatus.FIRST if index == 0 else FrameStatus.POSE_NET
             reason = "" if index == 0 else "no pose-net answer: a new keyframe"
-            self._advance(world_from_cam, used=True)
+            self._advance(world_from_cam, used=True, tracked=index == 0)
             return TrackResult(index, world_from_cam, True, status, reason, depth_ms=depth_ms)
         keyframe_from_used = se3_inverse(self._world_from_keyframe) @ self._world_from_used
         keyframe_from_last = se3_inverse(self._world_from_keyframe) @ self._world_from_last
@@ -262,10 +273,17 @@ class KeyframeTracker:
         accepted, reason = result.accepted, result.reason
         if accepted:
             moved_m, turned_deg = _motion_size(se3_inverse(guess) @ result.a_from_b)
-            if moved_m > config.max_net_change_m or turned_deg > config.max_net_change_deg:
+            near_net = moved_m <= config.max_net_change_m and turned_deg <= config.max_net_change_deg
+            near_velocity = False
+            if not near_net and self._velocity_tracked:
+                # In sharp turns the net's translation can be metres off while the images and the
+                # last tracked motion agree: a result near the constant velocity is accepted too.
+                cv_m, cv_deg = _motion_size(se3_inverse(constant_velocity) @ result.a_from_b)
+                near_velocity = cv_m <= config.max_velocity_change_m and cv_deg <= config.max_velocity_change_deg
+            if not (near_net or near_velocity):
                 accepted = False
                 reason = (f"the alignment moved the pose net's answer by {moved_m:.2f} m / {turned_deg:.2f} deg, more than "
-                          f"{config.max_net_change_m} m / {config.max_net_change_deg} deg")
+                          f"{config.max_net_change_m} m / {config.max_net_change_deg} deg, and is not near the constant velocity")
         keyframe_from_cam = result.a_from_b if accepted else guess
         world_from_cam = _rigid(self._world_from_keyframe @ keyframe_from_cam)
         overlap = result.points / max(self._keyframe.finest_points, 1) if result.points else 0.0
@@ -280,7 +298,7 @@ class KeyframeTracker:
                 tick = time.perf_counter()
                 world_from_cam = self._fused(previous_image, world_from_previous, keyframe_from_cam)
                 align_ms += (time.perf_counter() - tick) * 1e3
-        self._advance(world_from_cam, used=True)
+        self._advance(world_from_cam, used=True, tracked=accepted)
         status = FrameStatus.TRACKED if accepted else FrameStatus.POSE_NET
         return TrackResult(index, world_from_cam, new_keyframe, status, "" if accepted else reason,
                            overlap, depth_ms, align_ms)
