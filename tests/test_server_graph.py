@@ -127,3 +127,29 @@ def test_bad_input():
         GraphConfig(robust="cauchy")
     with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
         optimise_pose_graph({"R0": np.eye(4)}, [])
+
+
+def test_a_robot_whose_odometry_drifts_10_to_15_percent_still_merges(scene):
+    """Scale and yaw drift injected into a good trajectory (a weaker VO, or one on real frames):
+    its true loops stay inliers (not switched off because the odometry drifted) and the merge
+    removes most of the error."""
+    truth, odometry, true_loops, _, keyframes = scene
+    rng = np.random.default_rng(11)
+    drifting = dict(odometry)
+    # robot 1: 12 % short and turning 0.05 deg a frame too much (5 deg per 100 m)
+    drifting["R1"] = drifting_odometry(truth["R1"], rng, translation_noise_frac=0.01, yaw_bias_deg=0.05)
+    steps = np.linalg.inv(drifting["R1"][:-1]) @ drifting["R1"][1:]
+    steps[:, :3, 3] *= 0.88
+    poses = [np.eye(4)]
+    for step in steps:
+        poses.append(poses[-1] @ step)
+    drifting["R1"] = np.stack(poses)
+    raw = ate(truth["R1"], drifting["R1"]).rmse_m
+    result = optimise_pose_graph(drifting, true_loops, keyframes=keyframes)
+    assert result.joined == ("R0", "R1")
+    assert result.loop_inlier.all(), result.loop_weights
+    merged = _merged_ate(result, truth)
+    assert raw > 10.0 and merged < 0.25 * raw, (raw, merged)
+    # an SE(3) graph cannot absorb the scale drift: TLS switches most of the true loops off
+    rigid = optimise_pose_graph(drifting, true_loops, GraphConfig(similarity=False), keyframes=keyframes)
+    assert rigid.loop_inlier.sum() < 0.5 * len(true_loops)

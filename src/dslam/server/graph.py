@@ -1,5 +1,15 @@
 """The multi-robot pose graph (GTSAM 4.3): odometry chains, loop factors, GNC outlier rejection.
 
+Nodes are Sim(3) (``gtsam.Similarity3``, :class:`GraphConfig` ``similarity``, the default) or
+SE(3) (``Pose3``). A monocular robot's metric scale comes from its networks and drifts along the
+way (on the validation route KITTI 06 the VO's scale wanders as a random walk of about 0.2 % per
+frame, ``odometry_sigma_log_scale``; on real KITTI frames it was 11 % off): a Sim(3) node carries
+a scale that stretches the odometry after it, so a robot whose odometry is 10-15 % off still
+fits its true loops, which an SE(3) graph can only meet by bending and which TLS then switches
+off as outliers (``tests/test_server_graph.py``). Loops are metric (the pose CNN): their
+relative scale is 1 (``loop_sigma_log_scale``). On the KITTI 00 split with today's VO (about 3 %
+scale error) the two give about the same map (``docs/server.md``).
+
 Frames and names
 ----------------
 Each robot ``r`` reports odometry in its own frame: ``origin_r_from_cam[f]`` (N, 4, 4), the first
@@ -79,6 +89,9 @@ class GraphConfig:
     gnc_when_needed: bool = True
     join_prior_sigma_m: float = 1e4
     join_prior_sigma_rad: float = 1e2
+    similarity: bool = True
+    odometry_sigma_log_scale: float = 0.002
+    loop_sigma_log_scale: float = 0.05
 
     def __post_init__(self) -> None:
         if self.robust not in ("gnc", "none"):
@@ -92,6 +105,8 @@ class GraphConfig:
             self.loop_sigma_rotation_deg,
             self.join_prior_sigma_m,
             self.join_prior_sigma_rad,
+            self.odometry_sigma_log_scale,
+            self.loop_sigma_log_scale,
         )
         if min(sigmas) <= 0:
             raise ValueError(f"GraphConfig: every sigma must be positive, got {sigmas}")
@@ -142,11 +157,59 @@ class PoseGraphResult:
     not_joined: tuple[RobotId, ...] = field(default=())
 
 
-def _noise(sigma_rotation_rad: float, sigma_translation_m: float):
+def _noise(sigma_rotation_rad: float, sigma_translation_m: float, sigma_log_scale: float | None = None):
     import gtsam
 
-    # GTSAM's Pose3 tangent order: rotation (rx, ry, rz) first, then translation.
-    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sigma_rotation_rad), np.full(3, sigma_translation_m)])
+    # GTSAM's Pose3 tangent order: rotation (rx, ry, rz) first, then translation; Similarity3 adds
+    # the log of the scale last.
+    sigmas = np.r_[np.full(3, sigma_rotation_rad), np.full(3, sigma_translation_m)]
+    if sigma_log_scale is not None:
+        sigmas = np.r_[sigmas, sigma_log_scale]
+    return gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+
+
+class _Group:
+    """The node type of the graph: ``Pose3`` (SE(3)) or ``Similarity3`` (Sim(3): a scale per node).
+
+    A Sim(3) node ``(R, t, s)`` maps a point ``p`` of its camera to ``s (R p + t)`` in the common
+    frame: the camera sits at ``s t``, turned by ``R``, and the odometry after it (metric, from the
+    robot) is stretched by ``s``. Poses handed in and out are always SE(3) 4x4 matrices."""
+
+    def __init__(self, similarity: bool) -> None:
+        import gtsam
+
+        self.similarity = similarity
+        self.gtsam = gtsam
+
+    def value(self, pose: np.ndarray, scale: float = 1.0):
+        gtsam = self.gtsam
+        if not self.similarity:
+            return gtsam.Pose3(pose)
+        return gtsam.Similarity3(gtsam.Rot3(pose[:3, :3]), np.asarray(pose[:3, 3], dtype=float) / scale, float(scale))
+
+    def prior(self, key: int, pose: np.ndarray, noise):
+        gtsam = self.gtsam
+        factor = gtsam.PriorFactorSimilarity3 if self.similarity else gtsam.PriorFactorPose3
+        return factor(key, self.value(pose), noise)
+
+    def between(self, first: int, second: int, measured: np.ndarray, noise):
+        gtsam = self.gtsam
+        factor = gtsam.BetweenFactorSimilarity3 if self.similarity else gtsam.BetweenFactorPose3
+        return factor(first, second, self.value(measured), noise)
+
+    def noise(self, sigma_rotation_rad: float, sigma_translation_m: float, sigma_log_scale: float):
+        return _noise(sigma_rotation_rad, sigma_translation_m, sigma_log_scale if self.similarity else None)
+
+    def read(self, values, key: int) -> tuple[np.ndarray, float]:
+        """``(common_from_cam 4x4 SE(3), scale)`` of a node."""
+        if not self.similarity:
+            return values.atPose3(key).matrix(), 1.0
+        node = values.atSimilarity3(key)
+        scale = float(node.scale())
+        pose = np.eye(4)
+        pose[:3, :3] = node.rotation().matrix()
+        pose[:3, 3] = scale * np.asarray(node.translation(), dtype=float)
+        return pose, scale
 
 
 def _join_order(
@@ -252,6 +315,7 @@ def optimise_pose_graph(
             return known[-1] @ se3_inverse(poses[robot][len(known) - 1]) @ poses[robot][frame]
         return common_from_origin[robot] @ poses[robot][frame]
 
+    group = _Group(config.similarity)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     known_inliers: list[int] = []
@@ -260,35 +324,30 @@ def optimise_pose_graph(
     for robot in joined_by:
         frames = nodes[robot]
         for frame in frames:
-            values.insert(key(robot, frame), gtsam.Pose3(initial_pose(robot, frame)))
+            values.insert(key(robot, frame), group.value(initial_pose(robot, frame)))
         first = frames[0]
-        if robot == anchor:  # the common frame is the anchor's origin
-            prior_noise, prior_pose = _noise(1e-6, 1e-6), poses[robot][first]
+        if robot == anchor:  # the common frame is the anchor's origin (at the robot's own scale)
+            prior_noise, prior_pose = group.noise(1e-6, 1e-6, 1e-6), poses[robot][first]
         else:
-            prior_noise, prior_pose = _noise(config.join_prior_sigma_rad, config.join_prior_sigma_m), initial_pose(robot, first)
+            prior_noise = group.noise(config.join_prior_sigma_rad, config.join_prior_sigma_m, config.join_prior_sigma_rad)
+            prior_pose = initial_pose(robot, first)
         known_inliers.append(graph.size())
-        graph.add(gtsam.PriorFactorPose3(key(robot, first), gtsam.Pose3(prior_pose), prior_noise))
+        graph.add(group.prior(key(robot, first), prior_pose, prior_noise))
         for start, stop in zip(frames[:-1], frames[1:]):
             steps = np.sqrt(stop - start)
             measured = se3_inverse(poses[robot][start]) @ poses[robot][stop]
             known_inliers.append(graph.size())
-            graph.add(
-                gtsam.BetweenFactorPose3(
-                    key(robot, start),
-                    key(robot, stop),
-                    gtsam.Pose3(measured),
-                    _noise(odometry_sigma_rot * steps, config.odometry_sigma_translation_m * steps),
-                )
-            )
-    loop_noise = _noise(np.radians(config.loop_sigma_rotation_deg), config.loop_sigma_translation_m)
+            graph.add(group.between(
+                key(robot, start), key(robot, stop), measured,
+                group.noise(odometry_sigma_rot * steps, config.odometry_sigma_translation_m * steps,
+                            config.odometry_sigma_log_scale * steps),
+            ))
+    loop_noise = group.noise(np.radians(config.loop_sigma_rotation_deg), config.loop_sigma_translation_m,
+                             config.loop_sigma_log_scale)
     for number, loop in enumerate(loops):
         if in_graph[number]:
             loop_factor_of[number] = graph.size()
-            graph.add(
-                gtsam.BetweenFactorPose3(
-                    key(loop.robot_a, loop.frame_a), key(loop.robot_b, loop.frame_b), gtsam.Pose3(loop.a_from_b), loop_noise
-                )
-            )
+            graph.add(group.between(key(loop.robot_a, loop.frame_a), key(loop.robot_b, loop.frame_b), loop.a_from_b, loop_noise))
 
     error_initial = float(graph.error(values))
     weights = np.full(len(loops), np.nan)
@@ -336,11 +395,16 @@ def optimise_pose_graph(
     for robot in joined:
         frames = nodes[robot]
         raw = poses[robot]
-        corrected_keys = np.stack([result.atPose3(key(robot, frame)).matrix() for frame in frames])
-        corrections = corrected_keys @ se3_inverse(raw[frames])  # common_from_origin seen at each keyframe
+        read = [group.read(result, key(robot, frame)) for frame in frames]
+        corrected_keys = np.stack([pose for pose, _ in read])
+        scales = np.array([scale for _, scale in read])
         owner = np.searchsorted(frames, np.arange(len(raw)), side="right") - 1
-        out_poses[robot] = corrections[owner] @ raw
-        out_origin[robot] = corrections[0]
+        # each frame moves with the keyframe before it; under Sim(3) its odometry since that
+        # keyframe is stretched by the keyframe's scale
+        key_from_frame = se3_inverse(raw[frames])[owner] @ raw
+        key_from_frame[:, :3, 3] *= scales[owner][:, None]
+        out_poses[robot] = corrected_keys[owner] @ key_from_frame
+        out_origin[robot] = corrected_keys[0] @ se3_inverse(raw[frames[0]])
     return PoseGraphResult(
         anchor=anchor,
         joined=joined,
