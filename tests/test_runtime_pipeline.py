@@ -442,3 +442,23 @@ def test_host_pose_stage_sees_each_pairs_inputs_and_its_answer_is_composed():
         left.append(left[-1] @ se3_from_vec6(2 * STEP))
     np.testing.assert_allclose(report.world_from_cam, np.stack(left), atol=1e-9)
     assert min(e.duration_ms for e in report.events if e.job == "post" and e.frame > 0) >= 2.0
+
+
+def test_place_codes_are_phase_locked_to_the_frame_index():
+    """Two runs whose N settles at 6 at different frames describe the same frames afterwards."""
+    from dslam.runtime.pipeline import place_frame_due
+
+    def code_frames(change_at):
+        frames, since = [], 0
+        for index in range(120):
+            n = 2 if index < change_at else 6
+            due = index == 0 or place_frame_due(index, n, since)
+            since = 0 if due else since + 1
+            if due:
+                frames.append(index)
+        return np.array(frames)
+
+    early, late = code_frames(11), code_frames(37)
+    assert set(early[early >= 40]) == set(late[late >= 40]) == set(range(42, 120, 6))
+    for frames in (early, late):
+        assert np.diff(frames).max() < 12  # never a gap of 2N

@@ -97,6 +97,7 @@ __all__ = [
     "PoseOutput",
     "SequenceSource",
     "StageEvent",
+    "place_frame_due",
     "build_stages",
     "onnx_stages",
     "preprocess_image",
@@ -107,6 +108,15 @@ __all__ = [
 
 #: The four threads, in the order the timeline draws them.
 THREADS = ("camera", "accelerator", "host_vo", "host_netvlad")
+
+
+def place_frame_due(index: int, n: int, since_place: int) -> bool:
+    """Whether frame ``index`` gets a place code at the current ``N``, ``since_place`` frames after
+    the last one: the frames that are multiples of N, phase-locked to the frame index rather than
+    to the last code, so two runs whose N settles to the same value at different moments describe
+    the same frames from then on (the server then sees the same places: the map stops depending
+    on when N changed). A change of N never leaves a gap of 2N frames or more."""
+    return index % n == 0 or since_place + 1 >= 2 * n
 
 
 # ------------------------------------------------------------------------------------------------
@@ -812,7 +822,7 @@ class Pipeline:
                         waiting.append([frame, pre.duration_ms, None, problem])
                     else:
                         n = scheduler.update(self._now())
-                        is_place = frame.index == 0 or since_place + 1 >= n
+                        is_place = place_frame_due(frame.index, n, since_place)
                         since_place = 0 if is_place else since_place + 1
                         inputs = (prev_input, network_input)
                         if prev_input is None:
