@@ -81,9 +81,8 @@ def test_inline_runner_is_the_offline_merge(scene):
     offline = merge_offline(robots, token, TrueEstimator(truth))
     assert decisions(server) == decisions(offline)
     assert stats["mode"] == "inline" and stats["verifications"] == len(offline.loops) > 0
-    assert server.version == offline.version + 1  # + the final optimise_now
-    assert published and published[-1].version == offline.version
-    offline.optimise()
+    assert server.version == offline.version  # both end with one fresh optimisation
+    assert published and published[-1].version == offline.version - 1
     for name in NAMES:
         np.testing.assert_array_equal(server.common_trajectory(name), offline.common_trajectory(name))
 

@@ -188,7 +188,7 @@ class LoopRunner(Protocol):
     def request_optimisation(self) -> None: ...
     def idle(self) -> bool: ...
     def drain(self, timeout_s: float | None = None) -> bool: ...
-    def optimise_now(self) -> list[MapUpdate]: ...
+    def optimise_now(self) -> list[MapUpdate]: ...  # the final one: fresh, not warm-started
     def queue_depth(self) -> int: ...
     def stats(self) -> dict: ...
     def close(self) -> None: ...
@@ -268,10 +268,10 @@ class _LoopSteps:
                 accepted |= self.server.record_verification(job.number, result)
         return accepted
 
-    def optimise(self, solve: Callable[[GraphProblem], PoseGraphResult]) -> list[MapUpdate]:
+    def optimise(self, solve: Callable[[GraphProblem], PoseGraphResult], fresh: bool = False) -> list[MapUpdate]:
         """Take the problem under the lock, ``solve`` it outside, apply it under the lock."""
         with self.lock:
-            problem = self.server.graph_problem()
+            problem = self.server.graph_problem(fresh)
         if problem is None:
             return []
         tick = time.perf_counter()
@@ -305,7 +305,7 @@ class InlineLoops:
         return True
 
     def optimise_now(self) -> list[MapUpdate]:
-        return self._steps.optimise(solve_graph_problem)
+        return self._steps.optimise(solve_graph_problem, fresh=True)
 
     def queue_depth(self) -> int:
         return 0
@@ -411,9 +411,10 @@ class LoopWorker:
 
     def optimise_now(self) -> list[MapUpdate]:
         """One optimisation on the caller's thread (its solve in the child process in
-        ``process`` mode), e.g. the final one after :meth:`drain`. Returns the updates (the
-        caller publishes them)."""
-        return self._steps.optimise(self._solve)
+        ``process`` mode), e.g. the final one after :meth:`drain`: from the odometry and the
+        joining loops, not the last map (:meth:`MapServer.optimise` ``fresh``), so the final map
+        does not depend on the order the loops came in. Returns the updates (the caller publishes them)."""
+        return self._steps.optimise(self._solve, fresh=True)
 
     def stats(self) -> dict:
         out = self._steps.counters.to_dict(self.config.mode)

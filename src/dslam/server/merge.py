@@ -425,22 +425,24 @@ class MapServer:
         self._warm_start = None if warm_start is None else {robot: np.asarray(p) for robot, p in warm_start.items()}
         return self._optimise()
 
-    def optimise(self) -> list[MapUpdate]:
+    def optimise(self, fresh: bool = False) -> list[MapUpdate]:
         """Re-optimise the pose graph over every odometry frame received so far (e.g. once at the
         end of a run, so that the final map does not depend on when the last loop arrived).
-        Returns the map updates, none when there is no verified loop."""
-        return self._optimise()
+        ``fresh``: start from the odometry and the joining loops, not from the last map (the final
+        map then depends only on the odometry and the verified loops, not on the order in which
+        the loops came and were optimised). Returns the map updates, none when there is no verified loop."""
+        return self._optimise(fresh)
 
     # -- the map ----------------------------------------------------------------------------
 
-    def _optimise(self) -> list[MapUpdate]:
-        problem = self.graph_problem()
+    def _optimise(self, fresh: bool = False) -> list[MapUpdate]:
+        problem = self.graph_problem(fresh)
         return [] if problem is None else self.apply_graph(problem, problem.solve())
 
-    def graph_problem(self) -> GraphProblem | None:
+    def graph_problem(self, fresh: bool = False) -> GraphProblem | None:
         """A copy of what an optimisation needs now (every odometry frame received, every verified
-        loop, the last solution as the warm start); None when there is nothing to optimise (no
-        verified loop, or no odometry of the anchor)."""
+        loop, the last solution as the warm start unless ``fresh``); None when there is nothing to
+        optimise (no verified loop, or no odometry of the anchor)."""
         trajectories = {robot: np.stack(state.origin_from_cam) for robot, state in self._robots.items() if state.origin_from_cam}
         if self._anchor not in trajectories or not self._constraints:
             return None
@@ -452,7 +454,7 @@ class MapServer:
             loops=tuple(loop for _, loop in self._constraints),
             numbers=tuple(number for number, _ in self._constraints),
             keyframes={robot: np.asarray(state.code_frames, dtype=np.int64) for robot, state in self._robots.items()},
-            initial_common_from_cam=self.map.common_from_cam if self.map is not None else self._warm_start,
+            initial_common_from_cam=None if fresh else self.map.common_from_cam if self.map is not None else self._warm_start,
             config=self.config.graph,
         )
 
@@ -595,7 +597,9 @@ def merge_offline(
     Frame ``t`` of every robot (in the order of ``robots``) is sent at step ``t``: odometry
     first, then the code if the frame has one; each image request is answered at once with
     ``images(robot, frame)``. The first robot is the anchor unless ``config.anchor`` says
-    otherwise. Returns the server, holding the merged map (``server.map``) and the loop records.
+    otherwise. Ends, as the live server does, with one optimisation from the odometry and the
+    joining loops (``MapServer.optimise(fresh=True)``). Returns the server, holding the merged map
+    (``server.map``) and the loop records.
     """
     if not robots:
         raise ValueError("merge_offline: no robots")
@@ -626,6 +630,7 @@ def merge_offline(
             if t in code_rows[robot]:
                 for request in server.on_code(robot, t, run.codes[code_rows[robot][t]]):
                     server.on_image(request.robot, request.frame, images(request.robot, request.frame))
+    server.optimise(fresh=True)  # the final map, as the live server makes it
     return server
 
 
