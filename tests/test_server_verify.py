@@ -97,6 +97,23 @@ def test_photometric_check_prefers_the_true_pose():
     assert verify_candidate(img_a, img_b, _fixed(wrong), VerifyConfig(photometric=False), depth, CAMERA).accepted
 
 
+def test_depth_refines_the_nets_answers_and_tightens_the_agreement():
+    true = se3_from_vec6([0.8, 0.0, 0.0, 0.0, 0.0, 0.0])  # camera b 0.8 m to the right of a
+    img_a = _texture(3)
+    img_b = _view_from(img_a, true)
+    depth = lambda image: np.full(image.shape[:2], WALL_M, np.float32)  # noqa: E731
+    # the net: 0.25 m too far one way, 0.1 m too short the other (consistent to 0.35 m: passes 0.5 m)
+    forward = se3_from_vec6([1.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+    backward = se3_inverse(se3_from_vec6([0.7, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    plain = verify_candidate(img_a, img_b, _fixed(forward, backward))
+    assert plain.accepted and not plain.refined and abs(plain.a_from_b[0, 3] - 0.8) > 0.05
+    refined = verify_candidate(img_a, img_b, _fixed(forward, backward), depth=depth, camera=CAMERA)
+    assert refined.accepted and refined.refined and refined.reason == "ok"
+    assert abs(refined.a_from_b[0, 3] - 0.8) < 0.05 and refined.fb_translation_m < 0.1
+    off = verify_candidate(img_a, img_b, _fixed(forward, backward), VerifyConfig(refine=False), depth, CAMERA)
+    assert not off.refined and off.a_from_b[0, 3] == pytest.approx(plain.a_from_b[0, 3])
+
+
 def test_photometric_errors_check_sizes():
     with pytest.raises(ValueError, match="same size"):
         photometric_errors(_texture(0), _texture(0)[:32], np.ones((64, 128)), CAMERA, np.eye(4))

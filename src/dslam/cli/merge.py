@@ -44,7 +44,10 @@ def register(subparsers) -> None:
     parser.add_argument("--sequences", nargs="+", required=True, type=_named_paths, metavar="NAME=DIR", help="each robot's KITTI-layout sequence folder (images sent on request; poses.txt, if present, for the ATE)")
     parser.add_argument("--out", required=True, type=Path, help="output folder (merged trajectories, loops.json, merge.json, merged.png)")
     parser.add_argument("--model", type=Path, help="pose-net file for the relative poses (default: the shipped weights)")
-    parser.add_argument("--depth-model", type=Path, help="training checkpoint with a depth net: adds the photometric check")
+    parser.add_argument("--depth-model", type=Path,
+                        help="depth net that refines and checks each loop by direct alignment (default: the shipped one)")
+    parser.add_argument("--no-depth", action="store_true",
+                        help="verify loops with the pose net's answers alone (no refinement, no photometric check)")
     parser.add_argument("--camera", choices=("auto", "color", "gray"), default="auto", help="which left camera to read (default auto: colour if present)")
     parser.add_argument("--max-distance", type=float, default=0.3, help="cosine distance under which two place codes match (default 0.3)")
     parser.add_argument("--min-support", type=int, default=2, help="consistent neighbouring matches a candidate needs (default 2)")
@@ -80,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         pose_net_path=args.model,
         depth_net_path=args.depth_model,
+        use_depth=not args.no_depth,
         config=replace(base, candidates=candidates),
         camera_kind=args.camera,
     )

@@ -715,6 +715,7 @@ def run_merge(
     config: ServerConfig = ServerConfig(),
     camera_kind: str = "auto",
     estimate: PoseEstimator | None = None,
+    use_depth: bool = True,
 ) -> dict:
     """``dslam merge``: read the robots' files, merge them offline, write the outputs.
 
@@ -724,7 +725,8 @@ def run_merge(
     are sent on request. ``estimate=None`` loads the pose net (``pose_net_path``, default the
     shipped weights; :class:`~dslam.vo.cnn.NoShippedWeightsError` when there are none) and reads
     images at its input size; a given ``estimate`` gets the images at their native size.
-    ``depth_net_path``: a training checkpoint whose depth net enables the photometric check.
+    ``use_depth``: refine and check each loop with the depth net (``depth_net_path``, default the
+    shipped one, as the robots run it: :mod:`dslam.server.verify` steps 0 and 3).
     Ground truth for the ATE figures comes from the sequences' poses when all have them (moved
     into one world by their ``world_from_origin.txt`` when all have that file). Returns the summary.
     """
@@ -744,11 +746,12 @@ def run_merge(
         net = load_pose_net(pose_net_path)
         estimate = estimator_from_pose_net(net)
         image_size = (net.config.width, net.config.height)
-    if depth_net_path is not None:
-        from dslam.server.verify import depth_from_depth_net, load_depth_net
-
-        depth = depth_from_depth_net(load_depth_net(depth_net_path))
     sequences = {name: KittiSequence.open(sequence_dirs[name], camera=camera_kind, size=image_size, load_right=False) for name in names}
+    if use_depth:
+        from dslam.vo.direct import DirectRefiner
+
+        # the robots' depth net (at its own size) refines and checks each loop (dslam.server.verify)
+        depth = DirectRefiner.load(sequences[names[0]].camera, depth_net_path).depth
     robots: dict[str, RobotInput] = {}
     for name in names:
         poses = read_kitti_poses(trajectory_paths[name]).poses

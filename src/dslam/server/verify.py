@@ -7,6 +7,14 @@ a, metres), the same net that does the odometry, fed the two images in the order
 was trained on consecutive frames, so on a wrong match (or a pair too far apart) it still
 answers something; the checks below decide whether the answer is worth a pose-graph factor:
 
+0. **Refinement with depth** (needs ``depth(img) -> metres`` and the camera, ``refine``): each
+   of the net's two answers is refined by direct image alignment (:func:`dslam.vo.direct.align`,
+   the robots' own tracking) with the depth of its first image, started from that answer and from
+   the inverse of the other order's; when both orders explain the images better than their start,
+   they replace the net's answers and the forward-backward check below uses the tighter
+   ``max_refined_fb_translation_m`` / ``max_refined_fb_rotation_deg`` (0.3 m, 1 deg): two
+   alignments through two different depth maps agree only on a true loop. When either alignment
+   fails, the net's answers and bounds are used as before (``Verification.refined`` says which).
 1. **Forward-backward consistency.** ``b_from_a = estimate(img_b, img_a)`` is run too and
    ``a_from_b @ b_from_a`` must be close to the identity: translation <= ``max_fb_translation_m``
    (0.5 m) and rotation angle <= ``max_fb_rotation_deg`` (2 deg). A net that has not seen such a
@@ -72,6 +80,9 @@ class VerifyConfig:
     photometric: bool = True
     max_photometric_ratio: float = 0.9
     min_valid_fraction: float = 0.3
+    refine: bool = True
+    max_refined_fb_translation_m: float = 0.3
+    max_refined_fb_rotation_deg: float = 1.0
 
     def __post_init__(self) -> None:
         for item in fields(self):
@@ -108,6 +119,7 @@ class Verification:
     photometric_error_identity: float = float("nan")
     photometric_ratio: float = float("nan")
     valid_fraction: float = float("nan")
+    refined: bool = False
 
     def to_dict(self) -> dict:
         """JSON-ready numbers (poses as nested lists)."""
@@ -169,6 +181,26 @@ def photometric_errors(
     return error_pose, error_identity, used / (height * width)
 
 
+def _depth_at(depth: DepthFn, image: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """``depth(image)`` at the image's size (the depth net may run at its own, smaller size)."""
+    import cv2
+
+    out = np.asarray(depth(image), dtype=np.float32)
+    if out.shape != (camera.height, camera.width):
+        out = cv2.resize(out, (camera.width, camera.height), interpolation=cv2.INTER_NEAREST)
+    return out
+
+
+def _aligned(img_a, img_b, depth_a, camera, a_from_b, alternative) -> np.ndarray | None:
+    """The direct alignment of ``img_b`` to ``img_a`` (:func:`dslam.vo.direct.align`, the robots'
+    tracking) from the net's answer and from the other order's; None when it does not explain the
+    images better than where it started."""
+    from dslam.vo.direct import align
+
+    result = align(img_a, img_b, depth_a, camera, a_from_b, alternative=alternative)
+    return result.a_from_b if result.accepted else None
+
+
 def verify_candidate(
     img_a: np.ndarray,
     img_b: np.ndarray,
@@ -180,13 +212,26 @@ def verify_candidate(
     """Estimate ``a_from_b`` for an image pair and verify it (see the module docstring).
 
     The photometric check runs when ``config.photometric`` is on and both ``depth`` and
-    ``camera`` (intrinsics of the images as given) are provided.
+    ``camera`` (intrinsics of the images as given) are provided; with both and ``config.refine``,
+    each order is first refined by direct alignment with its first image's depth (module
+    docstring, step 0).
     """
     forward = np.asarray(estimate(img_a, img_b), dtype=float)
     backward = np.asarray(estimate(img_b, img_a), dtype=float)
     nan = float("nan")
     if not (is_se3(forward, atol=1e-4) and is_se3(backward, atol=1e-4)):
         return Verification(False, "invalid-pose", np.full((4, 4), nan), forward, backward, nan, nan, nan, nan)
+    depth_a = depth_b = None
+    refined = False
+    max_fb_m, max_fb_deg = config.max_fb_translation_m, config.max_fb_rotation_deg
+    if config.refine and depth is not None and camera is not None:
+        depth_a, depth_b = _depth_at(depth, img_a, camera), _depth_at(depth, img_b, camera)
+        forward_refined = _aligned(img_a, img_b, depth_a, camera, forward, se3_inverse(backward))
+        backward_refined = _aligned(img_b, img_a, depth_b, camera, backward, se3_inverse(forward))
+        if forward_refined is not None and backward_refined is not None:
+            # both orders explained the images better than the net: their agreement decides
+            forward, backward, refined = forward_refined, backward_refined, True
+            max_fb_m, max_fb_deg = config.max_refined_fb_translation_m, config.max_refined_fb_rotation_deg
     loop = forward @ backward
     fb_translation_m = float(np.linalg.norm(loop[:3, 3]))
     fb_rotation_deg = float(np.degrees(rotation_angle(loop)))
@@ -201,16 +246,19 @@ def verify_candidate(
         fb_rotation_deg=fb_rotation_deg,
         translation_m=translation_m,
         rotation_deg=rotation_deg,
+        refined=refined,
     )
-    if fb_translation_m > config.max_fb_translation_m or fb_rotation_deg > config.max_fb_rotation_deg:
-        return Verification(False, "forward-backward", **numbers)
+    if fb_translation_m > max_fb_m or fb_rotation_deg > max_fb_deg:
+        return Verification(False, "forward-backward-refined" if refined else "forward-backward", **numbers)
     if translation_m > config.max_translation_m:
         return Verification(False, "translation", **numbers)
     if rotation_deg > config.max_rotation_deg:
         return Verification(False, "rotation", **numbers)
     if not (config.photometric and depth is not None and camera is not None):
         return Verification(True, "ok", **numbers)
-    error_pose, error_identity, valid_fraction = photometric_errors(img_a, img_b, depth(img_a), camera, a_from_b)
+    if depth_a is None:
+        depth_a = _depth_at(depth, img_a, camera)
+    error_pose, error_identity, valid_fraction = photometric_errors(img_a, img_b, depth_a, camera, a_from_b)
     ratio = error_pose / error_identity if error_identity > 0 else (1.0 if error_pose > 0 else 0.0)
     photometric = dict(
         photometric_checked=True,
