@@ -7,10 +7,13 @@ Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-
                                                                          one frame each)
     <root>/robot/<id>/code            PlaceCode      agent -> server     put, when the robot has moved on
     <root>/robot/<id>/heartbeat       Heartbeat      agent -> server     put, periodic
+                                      MapRequest     agent -> server     put, when its map view needs a full update
     <root>/robot/<id>/image           ImageRequest   server -> agent     get (query payload)
                                       ImageReply     agent -> server     reply of the agent's queryable
     <root>/robot/<id>/ack             Ack            server -> agent     put, after storing
-    <root>/map/<id>                   MapUpdate      server -> agents    put, when the map changes
+    <root>/map/<id>                   MapDelta       server -> agents    put, when the map changes (at most every
+                                                                         few seconds; or MapUpdate, the full
+                                                                         version-1 update)
 
 Every payload is one message of :mod:`dslam.comm.messages`, whose ``robot`` must equal the
 ``<id>`` of its key (:func:`KeyScheme.check`): a receiver rejects a message published under
@@ -61,10 +64,10 @@ class Channel(enum.Enum):
 _CHANNEL_TYPES = {
     Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH}),
     Channel.CODE: frozenset({MessageType.PLACE_CODE}),
-    Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT}),
+    Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT, MessageType.MAP_REQUEST}),
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),
     Channel.ACK: frozenset({MessageType.ACK}),
-    Channel.MAP: frozenset({MessageType.MAP_UPDATE}),
+    Channel.MAP: frozenset({MessageType.MAP_UPDATE, MessageType.MAP_DELTA}),
 }
 
 #: The channel each message type is published on.

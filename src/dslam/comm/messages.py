@@ -1,7 +1,7 @@
 """The binary messages robots and the server exchange, and their strict codec.
 
-Wire format (versions 1 and 2, little-endian)
----------------------------------------------
+Wire format (versions 1 to 3, little-endian)
+--------------------------------------------
 Every message is one fixed 29-byte header, the robot id, then a type-specific payload::
 
     offset size  field
@@ -33,9 +33,10 @@ messages that carry a frame, and the sender's clock (UNIX seconds) for the other
 
 Versions: each type travels under exactly one version, the one that introduced it. Types 1-7
 (version 1) are byte for byte what version-1 peers send and read; :class:`OdometryBatch`
-(type 8) is version 2, so a version-1 decoder refuses it with "wire version 2 (this decoder
-reads [1])" instead of misreading it, while still reading everything else. This decoder reads
-both versions and refuses a type under a version other than its own (:class:`UnsupportedVersion`).
+(type 8) is version 2; :class:`MapDelta` and :class:`MapRequest` (types 9 and 10) are version
+3. An older decoder refuses a newer type with "wire version 3 (this decoder reads [1, 2])"
+instead of misreading it, while still reading everything else. This decoder reads versions 1
+to 3 and refuses a type under a version other than its own (:class:`UnsupportedVersion`).
 
 The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
 bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
@@ -92,6 +93,8 @@ __all__ = [
     "ImageRequest",
     "InvalidField",
     "LengthMismatch",
+    "MapDelta",
+    "MapRequest",
     "MapUpdate",
     "Message",
     "MessageError",
@@ -111,10 +114,10 @@ __all__ = [
 ]
 
 MAGIC = b"DS"
-#: The newest wire version (the one :class:`OdometryBatch` introduced).
-WIRE_VERSION = 2
+#: The newest wire version (the one :class:`MapDelta` and :class:`MapRequest` introduced).
+WIRE_VERSION = 3
 #: Versions this decoder reads.
-SUPPORTED_VERSIONS = frozenset({1, 2})
+SUPPORTED_VERSIONS = frozenset({1, 2, 3})
 
 # magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
 _HEADER = struct.Struct("<2sBBBIIdII")
@@ -211,6 +214,8 @@ class MessageType(enum.IntEnum):
     ACK = 6
     HEARTBEAT = 7
     ODOMETRY_BATCH = 8
+    MAP_DELTA = 9
+    MAP_REQUEST = 10
 
     @property
     def label(self) -> str:
@@ -245,8 +250,8 @@ class ImageFormat(enum.IntEnum):
 class DecodeLimits:
     """What :func:`decode` accepts at most; anything larger raises :class:`OversizedMessage`.
 
-    The defaults fit a 608x160 image with a wide margin, a map update with 20,000 poses and an
-    odometry batch of 4,096 frames.
+    The defaults fit a 608x160 image with a wide margin, a map update (or delta) with 20,000
+    poses and an odometry batch of 4,096 frames.
     """
 
     max_message_bytes: int = 2 * 1024 * 1024
@@ -807,6 +812,187 @@ class MapUpdate(Message):
 _MAP_POSE_DTYPE = np.dtype([("frame", "<u4"), ("vec6", "<f8", (6,))])
 
 
+#: Largest (absolute) quantized value of a :class:`MapDelta` entry (int16, symmetric).
+MAP_DELTA_QUANT_MAX = 32767
+
+
+def _check_step(where: str, value: object) -> float:
+    """A quantization step: a finite positive number, kept as the float32 it travels as."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InvalidField(f"{where}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise NonFiniteValue(f"{where}: {value} is not finite")
+    as_float32 = float(np.float32(value)) if abs(value) < 3.4e38 else math.inf
+    if not 0.0 < as_float32 < math.inf:
+        raise InvalidField(f"{where}: {value} must be a positive float32")
+    return as_float32
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MapDelta(Message):
+    """What changed in where the server places ``robot``, since the map version the robot holds
+    (wire version 3; :mod:`dslam.comm.mapview` builds and applies it).
+
+    The robot's *map view* is its ``world_from_origin`` plus the poses of the keyframes it was
+    sent (:class:`dslam.comm.mapview.MapView`). A delta applies only on top of ``base_version``
+    (the version the view must hold, else the robot asks for a full update with a
+    :class:`MapRequest`); a ``full`` delta replaces the view whatever it holds.
+
+    Attributes:
+        version: the server's map version this delta brings the view to (uint32).
+        base_version: the version it applies on (uint32; 0 for a full delta; a delta's
+            ``version`` is above its ``base_version``).
+        full: the view is replaced (emptied first), not updated.
+        anchored: whether ``robot`` is in the common frame (as :class:`MapUpdate`).
+        world_from_origin: (4, 4), or None when unchanged (a full delta always carries it),
+            6 float64 on the wire.
+        frames: (N,) strictly increasing frames of the entries (new or moved keyframes).
+        translation_step_m, rotation_step_rad: the quantization steps (float32 on the wire).
+        quantized: (N, 6) int16: entry i's pose relative to its *reference*, in steps:
+            ``world_from_cam = reference @ [R(q[3:] * rotation_step) | q[:3] * translation_step]``
+            (rotation vector, translation in the reference camera's frame). The reference is the
+            view's pose of that frame when it holds it, else its nearest earlier frame (entries
+            before it in this delta applied first), else ``world_from_origin``. Rows of wide
+            entries are 0.
+        wide: (N,) bool: entry i travels as an absolute ``world_from_cam`` instead (its delta
+            does not fit int16).
+        wide_world_from_cam: (W, 4, 4) the wide entries' poses, W = ``wide.sum()``, in entry order.
+
+    Error bound: a quantized entry's position is within ``sqrt(3) / 2 * translation_step_m``
+    and its rotation within ``sqrt(3) / 2 * rotation_step_rad`` of the pose it encodes (the
+    rotation-vector map is 1-Lipschitz into SO(3)), whatever the reference's own error; wide
+    entries and ``world_from_origin`` are exact to float64.
+
+    Payload: ``version``, ``base_version`` (uint32), ``flags`` (uint8: bit 0 anchored, bit 1 full,
+    bit 2 world_from_origin present, bit 3 frame deltas are uint32), the two steps (float32),
+    [6 float64 world_from_origin], ``N`` (uint32), then when N > 0: the first frame (uint32),
+    N - 1 frame deltas (uint16, or uint32 with bit 3; >= 1), ceil(N / 8) bytes of wide bits
+    (bit i % 8 of byte i // 8), (N - W) x 6 int16, W x 6 float64: 21 [+ 48] bytes, plus
+    2 + 14 N + ceil(N / 8) + 36 W when N > 0 (uint16 deltas); so 52 bytes in all for robot ``r0``
+    with nothing, 69 with one moved keyframe, 54 + 14 N + ceil(N / 8) with N and no origin.
+    """
+
+    TYPE = MessageType.MAP_DELTA
+
+    version: int
+    base_version: int = 0
+    full: bool = False
+    anchored: bool = True
+    world_from_origin: np.ndarray | None = None
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    translation_step_m: float = 0.002
+    rotation_step_rad: float = 5e-5
+    quantized: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), dtype=np.int16))
+    wide: np.ndarray | None = None
+    wide_world_from_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "version", _check_uint("MapDelta.version", self.version))
+        _set(self, "base_version", _check_uint("MapDelta.base_version", self.base_version))
+        _set(self, "full", bool(self.full))
+        _set(self, "anchored", bool(self.anchored))
+        if self.full and self.base_version != 0:
+            raise InvalidField(f"MapDelta: a full delta has base_version 0, got {self.base_version}")
+        if self.full and self.world_from_origin is None:
+            raise InvalidField("MapDelta: a full delta carries world_from_origin")
+        if not self.full and self.version <= self.base_version:
+            raise InvalidField(f"MapDelta: version {self.version} is not after base_version {self.base_version}")
+        if self.world_from_origin is not None:
+            _set(self, "world_from_origin", _check_pose("MapDelta.world_from_origin", self.world_from_origin))
+        _set(self, "translation_step_m", _check_step("MapDelta.translation_step_m", self.translation_step_m))
+        _set(self, "rotation_step_rad", _check_step("MapDelta.rotation_step_rad", self.rotation_step_rad))
+        frames = np.asarray(self.frames)
+        if frames.ndim != 1 or (frames.size and not np.issubdtype(frames.dtype, np.integer)):
+            raise InvalidField(f"MapDelta.frames: expected (N,) integers, got {frames.shape} {frames.dtype}")
+        frames = frames.astype(np.int64)
+        if frames.size and (frames.min() < 0 or frames.max() > _UINT32_MAX):
+            raise InvalidField(f"MapDelta.frames: frame indices outside [0, {_UINT32_MAX}]")
+        if np.any(np.diff(frames) <= 0):
+            raise InvalidField("MapDelta.frames: frame indices are not strictly increasing")
+        n = frames.size
+        quantized = np.asarray(self.quantized)
+        if quantized.shape != (n, 6) or (n and not np.issubdtype(quantized.dtype, np.integer)):
+            raise InvalidField(f"MapDelta.quantized: expected ({n}, 6) integers, got {quantized.shape} {quantized.dtype}")
+        if n and np.abs(quantized.astype(np.int64)).max() > MAP_DELTA_QUANT_MAX:
+            raise InvalidField(f"MapDelta.quantized: values beyond +-{MAP_DELTA_QUANT_MAX} (int16)")
+        quantized = quantized.astype(np.int16)
+        wide = np.zeros(n, bool) if self.wide is None else np.asarray(self.wide)
+        if wide.shape != (n,) or wide.dtype != bool:
+            raise InvalidField(f"MapDelta.wide: expected ({n},) bool, got {wide.shape} {wide.dtype}")
+        wide = wide.copy()
+        if np.any(quantized[wide] != 0):
+            raise InvalidField("MapDelta.quantized: rows of wide entries must be 0")
+        absolute = np.asarray(self.wide_world_from_cam, dtype=np.float64)
+        count = int(wide.sum())
+        if absolute.shape != (count, 4, 4):
+            raise InvalidField(f"MapDelta.wide_world_from_cam: expected ({count}, 4, 4) for {count} wide entries, "
+                               f"got {absolute.shape}")
+        absolute = _check_poses("MapDelta.wide_world_from_cam", absolute)
+        _check_vec6s("MapDelta.quantized", self._dequantized(quantized[~wide]),
+                     lambda i: f"MapDelta.quantized (frame {int(frames[~wide][i])})")
+        for array in (frames, quantized, wide):
+            array.setflags(write=False)
+        _set(self, "frames", frames)
+        _set(self, "quantized", quantized)
+        _set(self, "wide", wide)
+        _set(self, "wide_world_from_cam", absolute)
+
+    def _dequantized(self, rows: np.ndarray) -> np.ndarray:
+        steps = np.array([self.translation_step_m] * 3 + [self.rotation_step_rad] * 3)
+        return rows.astype(np.float64).reshape(-1, 6) * steps
+
+    def relative_vec6s(self) -> np.ndarray:
+        """(N, 6) float64 ``[t, rotvec]`` of every entry relative to its reference (wide rows: NaN)."""
+        out = np.full((self.frames.size, 6), np.nan)
+        out[~self.wide] = self._dequantized(self.quantized[~self.wide])
+        return out
+
+    def _payload(self) -> bytes:
+        n = self.frames.size
+        deltas = np.diff(self.frames)
+        wide_deltas = bool(deltas.size and deltas.max() > 65535)
+        flags = ((1 if self.anchored else 0) | (2 if self.full else 0) | (4 if self.world_from_origin is not None else 0)
+                 | (8 if wide_deltas else 0))
+        parts = [struct.pack("<IIBff", self.version, self.base_version, flags, self.translation_step_m,
+                             self.rotation_step_rad)]
+        if self.world_from_origin is not None:
+            parts.append(_vec6s_from_poses(self.world_from_origin).astype("<f8").tobytes())
+        parts.append(struct.pack("<I", n))
+        if n:
+            parts.append(struct.pack("<I", int(self.frames[0])))
+            parts.append(deltas.astype("<u4" if wide_deltas else "<u2").tobytes())
+            parts.append(np.packbits(self.wide, bitorder="little").tobytes())
+            parts.append(self.quantized[~self.wide].astype("<i2").tobytes())
+            parts.append(_vec6s_from_poses(self.wide_world_from_cam).astype("<f8").tobytes())
+        return b"".join(parts)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MapRequest(Message):
+    """``robot`` asks for a full map update (wire version 3): its view is missing (a restart) or
+    a :class:`MapDelta` did not apply on what it holds (a lost delta). The server answers with a
+    full :class:`MapDelta` on ``dslam/map/<id>``.
+
+    Attributes:
+        held_version: the map version the robot holds (0: none).
+
+    Payload: ``held_version`` (uint32), 4 bytes.
+    """
+
+    TYPE = MessageType.MAP_REQUEST
+
+    held_version: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "held_version", _check_uint("MapRequest.held_version", self.held_version))
+
+    def _payload(self) -> bytes:
+        return struct.pack("<I", self.held_version)
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Ack(Message):
     """The server has every data message of ``robot`` with ``seq <= acked_seq`` (0: none yet).
@@ -854,11 +1040,17 @@ class Heartbeat(Message):
 
 
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
-    cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch)
+    cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch,
+                              MapDelta, MapRequest)
 }
 
 #: The wire version each type travels under: the version that introduced it (module docstring).
-TYPE_VERSIONS: dict[MessageType, int] = {kind: 2 if kind is MessageType.ODOMETRY_BATCH else 1 for kind in MessageType}
+TYPE_VERSIONS: dict[MessageType, int] = {
+    **{kind: 1 for kind in MessageType},
+    MessageType.ODOMETRY_BATCH: 2,
+    MessageType.MAP_DELTA: 3,
+    MessageType.MAP_REQUEST: 3,
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -1144,6 +1336,52 @@ def _decode_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: D
                          keyframes=keyframes)
 
 
+def _decode_map_delta(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> MapDelta:
+    version, base_version, flags, translation_step, rotation_step = r.unpack("<IIBff", "versions, flags and steps")
+    if flags & ~0x0F:
+        raise InvalidField(f"MapDelta: unknown flag bits {flags:#04x}")
+    origin = None
+    if flags & 4:
+        origin = _pose_from_wire("MapDelta.world_from_origin", r.array("<f8", 6, "world_from_origin"))
+    (count,) = r.unpack("<I", "entry count")
+    if count > limits.max_map_poses:
+        raise OversizedMessage(f"MapDelta: {count} entries beyond the limit of {limits.max_map_poses}")
+    frames = np.zeros(0, dtype=np.int64)
+    wide = np.zeros(0, dtype=bool)
+    quantized = np.zeros((0, 6), dtype=np.int16)
+    absolute = np.zeros((0, 4, 4))
+    if count:
+        (first,) = r.unpack("<I", "first frame")
+        deltas = r.array("<u4" if flags & 8 else "<u2", count - 1, f"{count - 1} frame deltas").astype(np.int64)
+        if np.any(deltas == 0):
+            raise InvalidField("MapDelta.frames: frame delta 0 (frames must be strictly increasing)")
+        frames = first + np.concatenate([[0], np.cumsum(deltas)])
+        if frames[-1] > _UINT32_MAX:
+            raise InvalidField(f"MapDelta.frames: last frame {int(frames[-1])} beyond {_UINT32_MAX}")
+        bits = np.unpackbits(r.array("<u1", (count + 7) // 8, "wide bits"), bitorder="little")
+        if bits[count:].any():
+            raise InvalidField(f"MapDelta.wide: bits set after the last of {count} entries")
+        wide = bits[:count].astype(bool)
+        n_wide = int(wide.sum())
+        rows = r.array("<i2", 6 * (count - n_wide), f"{count - n_wide} quantized entries").reshape(-1, 6)
+        vec6s = r.array("<f8", 6 * n_wide, f"{n_wide} wide entries").reshape(-1, 6)
+        wide_frames = frames[wide]
+        _check_vec6s("MapDelta.wide_world_from_cam", vec6s,
+                     lambda i: f"MapDelta.wide_world_from_cam[{i}] (frame {int(wide_frames[i])})")
+        absolute = _poses_from_vec6s(vec6s)
+        quantized = np.zeros((count, 6), dtype=np.int16)
+        quantized[~wide] = rows
+    return MapDelta(**common, version=version, base_version=base_version, full=bool(flags & 2),
+                    anchored=bool(flags & 1), world_from_origin=origin, frames=frames,
+                    translation_step_m=translation_step, rotation_step_rad=rotation_step, quantized=quantized,
+                    wide=wide, wide_world_from_cam=absolute)
+
+
+def _decode_map_request(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> MapRequest:
+    (held,) = r.unpack("<I", "held_version")
+    return MapRequest(**common, held_version=held)
+
+
 _DECODERS = {
     MessageType.ODOMETRY: _decode_odometry,
     MessageType.PLACE_CODE: _decode_place_code,
@@ -1153,4 +1391,6 @@ _DECODERS = {
     MessageType.ACK: _decode_ack,
     MessageType.HEARTBEAT: _decode_heartbeat,
     MessageType.ODOMETRY_BATCH: _decode_odometry_batch,
+    MessageType.MAP_DELTA: _decode_map_delta,
+    MessageType.MAP_REQUEST: _decode_map_request,
 }

@@ -47,6 +47,7 @@ from dslam.comm.messages import (
     DEFAULT_LIMITS,
     DecodeLimits,
     Heartbeat,
+    MapRequest,
     Message,
     MessageError,
     decode,
@@ -381,12 +382,13 @@ class Transport:
         """Encode and put ``message`` on its key (:meth:`KeyScheme.for_message`, or ``key``).
 
         Data messages block when Zenoh's queues are full (congestion control BLOCK) rather than
-        being dropped; heartbeats are dropped instead. Returns the bytes sent.
+        being dropped; heartbeats and map requests (both repeated while they matter) are dropped
+        instead. Returns the bytes sent.
         """
         self._require_open()
         key = key if key is not None else self.keys.for_message(message)
         data = encode(message)
-        self._publisher(key, block=not isinstance(message, Heartbeat)).put(data)
+        self._publisher(key, block=not isinstance(message, (Heartbeat, MapRequest))).put(data)
         self.traffic.record("sent", message.TYPE.label, message.robot, len(data))
         return len(data)
 

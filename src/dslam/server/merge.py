@@ -153,6 +153,9 @@ class MapUpdate:
     ``common_from_robot_origin`` (4, 4): where the robot's odometry frame sits in the common
     frame. ``keyframes`` (K,) and ``common_from_cam`` (K, 4, 4): the corrected poses of the
     graph's nodes of this robot. ``version``: counts the optimisations (increasing).
+    ``trajectory_common_from_cam`` (N, 4, 4): every frame of the optimised trajectory (frames
+    between nodes move with the node before them), so that a frame that was a node before
+    (the last frame of an earlier optimisation) can still be compared; None when not given.
     """
 
     robot: RobotId
@@ -160,6 +163,7 @@ class MapUpdate:
     common_from_robot_origin: np.ndarray
     keyframes: np.ndarray
     common_from_cam: np.ndarray
+    trajectory_common_from_cam: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -484,6 +488,7 @@ class MapServer:
                 result.common_from_robot_origin[robot],
                 result.keyframes[robot],
                 result.common_from_cam[robot][result.keyframes[robot]],
+                result.common_from_cam[robot],
             )
             for robot in result.joined
         ]
