@@ -6,7 +6,8 @@ import pytest
 import zenoh
 
 from dslam.comm.keys import KEYS, Channel, KeyMismatch, KeyScheme
-from dslam.comm.messages import Ack, Heartbeat, ImageReply, ImageRequest, InvalidField, MapUpdate, Odometry, PlaceCode
+from dslam.comm.messages import (Ack, Heartbeat, ImageReply, ImageRequest, InvalidField, MapDelta, MapRequest, MapUpdate,
+                                 Odometry, PlaceCode)
 
 
 def test_documented_keys():
@@ -29,6 +30,8 @@ def test_every_message_has_its_key():
         ImageReply(robot="r3", frame=1, image=np.zeros((8, 8), np.uint8)): "dslam/robot/r3/image",
         Ack(robot="r3", acked_seq=4): "dslam/robot/r3/ack",
         MapUpdate(robot="r3", version=1, anchored=False, world_from_origin=pose): "dslam/map/r3",
+        MapDelta(robot="r3", version=2, base_version=1): "dslam/map/r3",
+        MapRequest(robot="r3", held_version=1): "dslam/robot/r3/heartbeat",
     }
     for message, key in cases.items():
         assert KEYS.for_message(message) == key

@@ -25,6 +25,8 @@ from dslam.comm.messages import (
     ImageRequest,
     InvalidField,
     LengthMismatch,
+    MapDelta,
+    MapRequest,
     MapUpdate,
     Message,
     MessageError,
@@ -151,7 +153,9 @@ def test_odometry_batch_sizes():
 def test_version_1_types_are_unchanged_and_each_type_has_one_version():
     data = encode(Odometry(robot="r0", seq=1, frame=0, cam_prev_from_cam=np.eye(4)))
     assert data[2] == 1  # the bytes a version-1 peer sends and reads
-    assert {TYPE_VERSIONS[t] for t in MessageType if t is not MessageType.ODOMETRY_BATCH} == {1}
+    assert {TYPE_VERSIONS[t] for t in MessageType if t < MessageType.ODOMETRY_BATCH} == {1}
+    assert TYPE_VERSIONS[MessageType.ODOMETRY_BATCH] == 2
+    assert TYPE_VERSIONS[MessageType.MAP_DELTA] == TYPE_VERSIONS[MessageType.MAP_REQUEST] == 3
     batch = bytearray(encode(OdometryBatch.of("r0", 1, [4, 5], [0.0, 0.1], np.stack([np.eye(4)] * 2))))
     batch[2] = 1
     with pytest.raises(UnsupportedVersion, match="OdometryBatch: travels as wire version 2, got version 1"):
@@ -315,6 +319,173 @@ def test_map_update_round_trip(common, version, anchored, world_from_origin, n_p
     np.testing.assert_array_equal(out.frames, frames)
     assert np.allclose(out.world_from_origin, world_from_origin, atol=1e-9)
     assert np.allclose(out.world_from_cam, world_from_cam, atol=1e-9)
+
+
+@given(headers(), st.integers(1, 2**32 - 1), st.booleans(), st.booleans(), st.one_of(st.none(), poses(100.0, 3.1)),
+       st.lists(st.integers(1, 70_000), min_size=0, max_size=12), st.integers(0, 2**31))
+@settings(max_examples=150, deadline=None)
+def test_map_delta_round_trip(common, version, full, anchored, origin, steps, seed):
+    rng = np.random.default_rng(seed)
+    if full and origin is None:
+        origin = np.eye(4)
+    frames = int(rng.integers(0, 1000)) + np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)[: len(steps)]
+    n = len(frames)
+    wide = rng.random(n) < 0.3
+    quantized = rng.integers(-32767, 32768, (n, 6))
+    quantized[:, 3:] //= 20  # rotation vectors within pi at the default 5e-5 rad step
+    quantized[wide] = 0
+    absolute = np.array([se3_from_vec6(np.r_[rng.normal(size=3) * 500, rng.normal(size=3) * 0.5])
+                         for _ in range(int(wide.sum()))]).reshape(-1, 4, 4)
+    message = MapDelta(**common, version=version, base_version=0 if full else version - 1, full=full, anchored=anchored,
+                       world_from_origin=origin, frames=frames, quantized=quantized, wide=wide,
+                       wide_world_from_cam=absolute)
+    data = encode(message)
+    wide_deltas = bool(n > 1 and np.diff(frames).max() > 65535)
+    expected = 52 + (48 if origin is not None else 0) + (
+        (4 + (n - 1) * (4 if wide_deltas else 2) + (n + 7) // 8 + 12 * (n - wide.sum()) + 48 * wide.sum()) if n else 0)
+    assert len(data) == expected + len(common["robot"]) - 2
+    assert data[2] == 3 == TYPE_VERSIONS[MessageType.MAP_DELTA]
+    out = decode(data)
+    assert isinstance(out, MapDelta) and (out.version, out.base_version, out.full, out.anchored) == (
+        version, message.base_version, full, anchored)
+    np.testing.assert_array_equal(out.frames, frames)
+    np.testing.assert_array_equal(out.quantized, quantized)
+    np.testing.assert_array_equal(out.wide, wide)
+    assert np.allclose(out.wide_world_from_cam, absolute, atol=1e-9)
+    assert (out.world_from_origin is None) == (origin is None)
+    if origin is not None:
+        assert np.allclose(out.world_from_origin, origin, atol=1e-9)
+    assert (out.translation_step_m, out.rotation_step_rad) == (message.translation_step_m, message.rotation_step_rad)
+    if origin is None and not wide.any():  # canonical; float64 poses go through a rotation matrix and back
+        assert encode(out) == data
+    relative = out.relative_vec6s()
+    assert np.isnan(relative[wide]).all() and np.allclose(relative[~wide, :3], quantized[~wide, :3] * np.float32(0.002))
+
+
+@given(headers(), uint32)
+@settings(max_examples=30, deadline=None)
+def test_map_request_round_trip(common, held):
+    data = encode(MapRequest(**common, held_version=held))
+    assert len(data) == HEADER_BYTES + len(common["robot"]) + 4 and data[2] == 3
+    out = decode(data)
+    assert isinstance(out, MapRequest) and out.held_version == held and encode(out) == data
+
+
+def test_a_version_2_decoder_refuses_the_version_3_types(monkeypatch):
+    import dslam.comm.messages as messages
+
+    delta = encode(MapDelta(robot="r0", version=2, base_version=1))
+    request = encode(MapRequest(robot="r0", held_version=1))
+    monkeypatch.setattr(messages, "SUPPORTED_VERSIONS", frozenset({1, 2}))
+    for data in (delta, request):
+        with pytest.raises(UnsupportedVersion, match=r"wire version 3 \(this decoder reads \[1, 2\]\)"):
+            decode(data)
+    assert isinstance(decode(encode(Ack(robot="r0", acked_seq=1))), Ack)  # the older types still read
+
+
+@pytest.mark.parametrize("build, error, words", [
+    (lambda: MapDelta(robot="r0", version=3, base_version=3), InvalidField, "not after base_version"),
+    (lambda: MapDelta(robot="r0", version=3, full=True), InvalidField, "carries world_from_origin"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, full=True, world_from_origin=np.eye(4)), InvalidField,
+     "base_version 0"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4, 4], quantized=np.zeros((2, 6))), InvalidField,
+     "increasing"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4], quantized=np.zeros((2, 6), int)), InvalidField,
+     "(1, 6)"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4], quantized=[[40000, 0, 0, 0, 0, 0]]),
+     InvalidField, "int16"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4], quantized=[[0, 0, 0, 30000, 30000, 0]],
+                      rotation_step_rad=1e-4), InvalidField, "angle"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4], quantized=[[1, 0, 0, 0, 0, 0]],
+                      wide=np.array([True]), wide_world_from_cam=[np.eye(4)]), InvalidField, "rows of wide entries"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, frames=[4], quantized=[[0] * 6], wide=np.array([True])),
+     InvalidField, "1 wide entries"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, translation_step_m=0.0), InvalidField,
+     "translation_step_m"),
+    (lambda: MapDelta(robot="r0", version=3, base_version=1, rotation_step_rad=float("nan")), NonFiniteValue,
+     "rotation_step_rad"),
+    (lambda: MapRequest(robot="r0", held_version=-1), InvalidField, "held_version"),
+])
+def test_invalid_map_deltas_cannot_be_built(build, error, words):
+    with pytest.raises(error) as info:
+        build()
+    assert words in str(info.value), str(info.value)
+
+
+def delta_payload(flags: int = 1, version: int = 5, base: int = 4, steps=(0.002, 5e-5), origin=None, count=None,
+                  frames=(), wide_bits: bytes | None = None, rows=None, wide_vec6s=None, delta_dtype="<u2") -> bytes:
+    frames = list(frames)
+    n = len(frames) if count is None else count
+    out = struct.pack("<IIBff", version, base, flags, *steps)
+    if origin is not None:
+        out += vec6_bytes(origin, "<f8")
+    out += struct.pack("<I", n)
+    if frames:
+        out += struct.pack("<I", frames[0]) + np.diff(frames).astype(delta_dtype).tobytes()
+        out += bytes((len(frames) + 7) // 8) if wide_bits is None else wide_bits
+        out += np.asarray(rows if rows is not None else np.zeros((len(frames), 6)), "<i2").tobytes()
+        if wide_vec6s is not None:
+            out += vec6_bytes(wide_vec6s, "<f8")
+    return out
+
+
+DELTA = int(MessageType.MAP_DELTA)
+DELTA_REJECTIONS = [
+    (frame(DELTA, delta_payload(flags=0x11), version=3, frame_index=0), InvalidField, "unknown flag bits"),
+    (frame(DELTA, delta_payload(frames=[3, 5]), version=2, frame_index=0), UnsupportedVersion, "version 3"),
+    (frame(DELTA, delta_payload(frames=[3, 5]), version=3, frame_index=7), InvalidField, "frame 7 must be 0"),
+    (frame(DELTA, delta_payload(frames=[3, 5])[:-1], version=3, frame_index=0), TruncatedMessage, "quantized entries"),
+    (frame(DELTA, delta_payload(frames=[3, 5]) + b"\0", version=3, frame_index=0), LengthMismatch, "MapDelta"),
+    (frame(DELTA, delta_payload(frames=[3, 3]), version=3, frame_index=0), InvalidField, "delta 0"),
+    (frame(DELTA, delta_payload(count=30_000), version=3, frame_index=0), OversizedMessage, "30000 entries"),
+    (frame(DELTA, delta_payload(frames=[3, 5], wide_bits=b"\x04"), version=3, frame_index=0), InvalidField,
+     "bits set after the last of 2 entries"),
+    (frame(DELTA, delta_payload(frames=[3, 5], wide_bits=b"\x02", rows=np.zeros((1, 6)),
+                                wide_vec6s=[0, np.nan, 0, 0, 0, 0]), version=3, frame_index=0), NonFiniteValue,
+     "wide_world_from_cam[0] (frame 5)"),
+    (frame(DELTA, delta_payload(frames=[3, 5], wide_bits=b"\x02", rows=np.zeros((1, 6)),
+                                wide_vec6s=[0, 0, 0, 4.0, 0, 0]), version=3, frame_index=0), InvalidField, "angle"),
+    (frame(DELTA, delta_payload(steps=(np.inf, 5e-5)), version=3, frame_index=0), NonFiniteValue, "translation_step_m"),
+    (frame(DELTA, delta_payload(steps=(0.002, -1.0)), version=3, frame_index=0), InvalidField, "rotation_step_rad"),
+    (frame(DELTA, delta_payload(frames=[3], rows=[[0, 0, 0, -32768, 0, 0]]), version=3, frame_index=0), InvalidField,
+     "int16"),
+    (frame(DELTA, delta_payload(frames=[3], rows=[[0, 0, 0, 32767, 32767, 0]], steps=(0.002, 1e-4)), version=3,
+           frame_index=0), InvalidField, "MapDelta.quantized (frame 3)"),
+    (frame(DELTA, delta_payload(frames=[3], rows=[[32767, 0, 0, 0, 0, 0]], steps=(1e3, 5e-5)), version=3,
+           frame_index=0), InvalidField, "translation"),
+    (frame(DELTA, delta_payload(flags=5, origin=[0, 0, np.inf, 0, 0, 0]), version=3, frame_index=0), NonFiniteValue,
+     "world_from_origin"),
+    (frame(DELTA, delta_payload(flags=3), version=3, frame_index=0), InvalidField, "base_version 0"),
+    (frame(DELTA, delta_payload(flags=3, base=0), version=3, frame_index=0), InvalidField, "carries world_from_origin"),
+    (frame(DELTA, delta_payload(base=5), version=3, frame_index=0), InvalidField, "not after base_version"),
+    (frame(DELTA, delta_payload(frames=[2**32 - 3, 2**32 + 2], delta_dtype="<u4", flags=9), version=3, frame_index=0),
+     InvalidField, "beyond"),
+    (frame(int(MessageType.MAP_REQUEST), b"\0\0\0", version=3, frame_index=0), TruncatedMessage, "held_version"),
+]
+
+
+def test_well_formed_raw_delta_decodes():
+    data = frame(DELTA, delta_payload(flags=9, frames=[3, 70_003], wide_bits=b"\x01", rows=[[0, 0, 500, 0, 20, 0]],
+                                      wide_vec6s=[1, 2, 3, 0, 0, 0.5], delta_dtype="<u4"), version=3, frame_index=0)
+    out = decode(data)
+    assert isinstance(out, MapDelta) and out.frames.tolist() == [3, 70_003] and out.wide.tolist() == [True, False]
+    assert out.quantized[1].tolist() == [0, 0, 500, 0, 20, 0] and np.allclose(out.wide_world_from_cam[0][:3, 3], [1, 2, 3])
+
+
+@pytest.mark.parametrize("data, error, words", DELTA_REJECTIONS, ids=[f"{e.__name__}:{w}" for _, e, w in DELTA_REJECTIONS])
+def test_delta_rejections_name_what_was_wrong(data, error, words):
+    with pytest.raises(error) as info:
+        decode(data)
+    assert words in str(info.value), str(info.value)
+
+
+def test_every_prefix_of_a_delta_is_truncated():
+    data = encode(MapDelta(robot="r0", version=4, base_version=2, world_from_origin=np.eye(4), frames=[3, 9],
+                           quantized=[[1, 2, 3, 4, 5, 6], [0] * 6], wide=np.array([False, True]),
+                           wide_world_from_cam=[np.eye(4)]))
+    for n in range(len(data)):
+        with pytest.raises(TruncatedMessage):
+            decode(data[:n])
 
 
 @given(headers(), uint32, uint32)
@@ -569,8 +740,8 @@ def test_arbitrary_bytes_never_crash(data):
 @given(st.binary(max_size=120))
 @settings(max_examples=300, deadline=None)
 def test_bytes_after_a_valid_header_prefix_never_crash(tail):
-    for type_byte in range(1, 10):
-        for version in (1, 2):
+    for type_byte in range(1, 12):
+        for version in (1, 2, 3):
             _decode_or_message_error(b"DS" + bytes([version, type_byte]) + tail)
 
 

@@ -185,3 +185,56 @@ def test_offline_input_is_checked(scene):
         merge_offline(bad, token, TrueEstimator(truth))
     with pytest.raises(ValueError, match="anchor"):
         merge_offline(robots, token, TrueEstimator(truth), ServerConfig(anchor="R7"))
+
+
+def test_a_neighbouring_candidate_reuses_a_cached_image():
+    """Three robots on one square: the third pass of a place is matched against an image the
+    server fetched for the second pass; with the cache it is not asked for again."""
+    import threading
+    from collections import Counter
+
+    from dslam.server.loops import LoopWorkerConfig, make_loop_runner
+
+    names = ("R0", "R1", "R2")
+    rng = np.random.default_rng(3)
+    route = polyline_route(SQUARE)[:-1]
+    truth = {"R0": route, "R1": np.roll(route, -302, axis=0), "R2": np.roll(route, -150, axis=0)}
+    model = PlaceCodeModel.random(rng)
+    odometry = {name: drifting_odometry(poses, rng) for name, poses in truth.items()}
+    codes = {name: model.codes(poses[::EVERY], rng) for name, poses in truth.items()}
+
+    def tokens(robot: str, frame: int) -> np.ndarray:
+        return np.array([[[names.index(robot), frame // 256, frame % 256]]], dtype=np.uint8)
+
+    def estimate(image_a, image_b):
+        (a, fa), (b, fb) = ((names[int(i[0, 0, 0])], int(i[0, 0, 1]) * 256 + int(i[0, 0, 2])) for i in (image_a, image_b))
+        return relative_se3(truth[a][fa], truth[b][fb])
+
+    def run(cache: int):
+        server = MapServer(estimate, ServerConfig(image_cache_per_robot=cache))
+        asked: Counter = Counter()
+
+        def fetch(robot, frame):
+            asked[(robot, frame)] += 1
+            return tokens(robot, frame)
+
+        runner = make_loop_runner(server, threading.RLock(), fetch, lambda updates: None, LoopWorkerConfig(mode="inline"))
+        for t in range(len(route)):
+            for name in names:
+                step = np.eye(4) if t == 0 else np.linalg.solve(odometry[name][t - 1], odometry[name][t])
+                server.add_odometry(name, t, step, t / 10)
+                if t % EVERY == 0:
+                    for request in server.on_code(name, t, codes[name][t // EVERY]):
+                        runner.submit_fetch(request.robot, request.frame)
+                    assert all(len([k for k in server.cached_images() if k[0] == r]) <= cache for r in names)
+        return server, asked, runner.stats()
+
+    without, asked_without, _ = run(0)
+    with_cache, asked_with, stats = run(8)
+    assert without.summary()["loops_by_status"] == with_cache.summary()["loops_by_status"]
+    assert with_cache.summary()["loops_by_status"]["verified"] == len(with_cache.loops) >= 20
+    assert max(asked_without.values()) == 2 and max(asked_with.values()) == 1  # every image asked for once
+    hits = with_cache.summary()["image_cache"]["hits"]
+    assert hits >= 1 and stats["images_from_memory"] == hits
+    assert sum(asked_with.values()) == len(asked_with) == len(asked_without)  # the same images, each fetched once
+    assert with_cache.held_images() == set() and len(with_cache.cached_images()) == 3 * 8

@@ -16,7 +16,13 @@ KITTI layout, paced at the camera rate) and sends what the paper's robots send:
   answered by a queryable on ``dslam/robot/<id>/image``.
 
 It listens to its acknowledgements (``dslam/robot/<id>/ack``) and map updates
-(``dslam/map/<id>``): where the server has placed it in the common frame.
+(``dslam/map/<id>``): where the server has placed it in the common frame. It keeps its **map
+view** (:class:`~dslam.comm.mapview.MapView`: ``world_from_origin`` and the corrected pose of
+every keyframe the server sent) and applies each :class:`~dslam.comm.MapDelta` on top of the
+version it holds; a delta built on another version (one was lost, or the robot restarted and
+holds nothing) is not applied, and the robot asks for a full update with a
+:class:`~dslam.comm.MapRequest` on its heartbeat key, at most once per ``heartbeat_s``, until
+one arrives. The view it ends with is written to ``map_update.json``.
 
 Every data message goes through an outbox until the server acknowledges it (the server
 acknowledges only what it has committed to its store). Zenoh drops what is published while the
@@ -52,12 +58,15 @@ from dslam.comm import (
     Heartbeat,
     ImageReply,
     ImageRequest,
+    MapDelta,
+    MapRequest,
     MapUpdate,
     Message,
     Odometry,
     OdometryBatch,
     PlaceCode,
 )
+from dslam.comm.mapview import MapView
 from dslam.comm.policy import CodeGate, CodeGateConfig, OdometryBatcher, OdometryBatcherConfig, PendingBatch
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
@@ -217,7 +226,11 @@ class Agent:
         self._seq_lock = threading.Lock()
         self.outbox = _Outbox()
         self.acked_seq = 0
-        self.map_update: MapUpdate | None = None
+        self.map_view = MapView()
+        self._map_lock = threading.Lock()
+        self._map_wanted = False  # a delta did not apply: ask for a full update
+        self._map_asked_s = -float("inf")
+        self.map_counts = {"applied": 0, "full": 0, "gaps": 0, "requests": 0}
         self.images_served = 0
         self._acked = threading.Condition()
         self.transport: Transport | None = None
@@ -278,8 +291,28 @@ class Agent:
             self.outbox.acknowledge(message.acked_seq)
 
     def _on_map(self, message: Message, key: str) -> None:
-        if isinstance(message, MapUpdate) and (self.map_update is None or message.version >= self.map_update.version):
-            self.map_update = message
+        if not isinstance(message, (MapDelta, MapUpdate)):
+            return
+        with self._map_lock:
+            if self.map_view.apply(message):
+                self.map_counts["applied"] += 1
+                if isinstance(message, MapUpdate) or message.full:
+                    self.map_counts["full"] += 1
+                    self._map_wanted = False
+            else:
+                self.map_counts["gaps"] += 1
+                self._map_wanted = True
+
+    def _ask_for_map(self, now_s: float) -> None:
+        """After a gap: a :class:`~dslam.comm.MapRequest`, at most once per ``heartbeat_s``."""
+        with self._map_lock:
+            if not self._map_wanted or now_s - self._map_asked_s < self.config.heartbeat_s:
+                return
+            self._map_asked_s = now_s
+            self.map_counts["requests"] += 1
+            held = self.map_view.version if self.map_view.held else 0
+        assert self.transport is not None
+        self.transport.publish(MapRequest(robot=self.config.robot, time_s=time.time() % 1e6, held_version=held))
 
     def _serve_image(self, request: Message, key: str) -> ImageReply | None:
         if not isinstance(request, ImageRequest) or request.robot != self.config.robot:
@@ -360,6 +393,7 @@ class Agent:
             def heartbeats() -> None:
                 while not stop_heartbeats.wait(min(config.heartbeat_s, config.odometry_batch.max_wait_s or 0.1)):
                     self._flush_odometry(time.monotonic())
+                    self._ask_for_map(time.monotonic())
                     now = time.monotonic()
                     if now < next_beat[0]:
                         continue
@@ -425,6 +459,7 @@ class Agent:
                 if not self._acked.wait(timeout=min(remaining, self.config.resend_after_s)):
                     for message in self.outbox.due(time.monotonic(), self.config.resend_after_s):
                         transport.publish(message)
+                    self._ask_for_map(time.monotonic())
         return True
 
     def _report(self, report, released: bool, traffic) -> dict:
@@ -441,8 +476,9 @@ class Agent:
             "unacknowledged": len(self.outbox),
             "images_served": self.images_served,
             "sent": dict(self.sent_counts),
-            "anchored": bool(self.map_update is not None and self.map_update.anchored),
-            "map_version": None if self.map_update is None else self.map_update.version,
+            "anchored": bool(self.map_view.held and self.map_view.anchored),
+            "map_version": self.map_view.version if self.map_view.held else None,
+            "map_view": {**self.map_counts, "keyframes": len(self.map_view)},
             "pipeline": pipeline_figures(report),
             "stages": report.stages,
             "traffic": traffic.totals(),
@@ -456,9 +492,15 @@ class Agent:
             np.save(out / "codes.npy", report.codes)
             np.save(out / "codes.frames.npy", report.code_frames)
             traffic.save(out / "traffic.json")
-            if self.map_update is not None:
+            if self.map_view.held:
+                with self._map_lock:
+                    view = self.map_view.copy()
                 (out / "map_update.json").write_text(json.dumps({
-                    "version": self.map_update.version, "anchored": self.map_update.anchored,
-                    "world_from_origin": self.map_update.world_from_origin.tolist()}, indent=1))
+                    "version": view.version, "anchored": view.anchored,
+                    "world_from_origin": view.world_from_origin.tolist(),
+                    "what": "the robot's map view: world_from_cam of each keyframe the server sent, in the common "
+                            "frame (rows of 12: the 3x4 matrix row-major, as KITTI poses)",
+                    "frames": view.frames.tolist(),
+                    "world_from_cam": view.poses()[:, :3, :].reshape(-1, 12).tolist()}, indent=1))
             (out / "agent.json").write_text(json.dumps(summary, indent=1, default=str))
         return summary

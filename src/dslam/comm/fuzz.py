@@ -40,6 +40,8 @@ from dslam.comm.messages import (
     ImageFormat,
     ImageReply,
     ImageRequest,
+    MapDelta,
+    MapRequest,
     MapUpdate,
     MessageError,
     TYPE_VERSIONS,
@@ -82,7 +84,8 @@ def _random_image(rng: np.random.Generator, width: int, height: int, color: bool
 def sample_messages(rng: np.random.Generator) -> list[bytes]:
     """One valid encoded message of every type and variant (code encodings, image formats,
     colour and gray, with and without optional fields, odometry batches of one and of several
-    frames), random fields from ``rng``."""
+    frames, map deltas full and partial, with wide entries and wide frame gaps), random fields
+    from ``rng``."""
     robot = "r" + str(int(rng.integers(0, 100)))
     seq = int(rng.integers(0, 2**32))
     frame = int(rng.integers(0, 100_000))
@@ -110,6 +113,20 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
         messages.append(OdometryBatch.of(robot, seq, frames, times,
                                          np.array([_random_pose(rng, 2.0) for _ in range(n_frames)]),
                                          keyframes=rng.random(n_frames) < 0.4))
+    version = int(rng.integers(1, 2**31))
+    for full, n_entries, gap in ((True, int(rng.integers(1, 8)), 40), (False, int(rng.integers(1, 6)), 40),
+                                 (False, 0, 1), (False, 3, 100_000)):
+        frames = frame + np.cumsum(rng.integers(1, gap + 1, n_entries)) - 1
+        wide = rng.random(n_entries) < 0.3
+        quantized = rng.integers(-32767, 32768, (n_entries, 6))
+        quantized[:, 3:] //= 20  # rotation vectors within pi at the default step
+        quantized[wide] = 0
+        messages.append(MapDelta(
+            **common, version=version, base_version=0 if full else int(rng.integers(0, version)), full=full,
+            anchored=bool(rng.integers(0, 2)), world_from_origin=_random_pose(rng, 100.0) if full or n_entries == 0 else None,
+            frames=frames, quantized=quantized, wide=wide,
+            wide_world_from_cam=np.array([_random_pose(rng, 500.0) for _ in range(int(wide.sum()))]).reshape(-1, 4, 4)))
+    messages.append(MapRequest(**common, held_version=int(rng.integers(0, 2**32))))
     for image_format in ImageFormat:
         for color in (False, True):
             image = _random_image(rng, int(rng.integers(8, 40)), int(rng.integers(8, 24)), color)

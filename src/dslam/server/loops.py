@@ -199,6 +199,7 @@ class _Counters:
 
     def __init__(self) -> None:
         self.fetches = 0
+        self.from_memory = 0
         self.fetches_failed = 0
         self.dropped_queue_full = 0
         self.verifications = 0
@@ -218,6 +219,7 @@ class _Counters:
         return {
             "mode": mode.value,
             "fetches": self.fetches,
+            "images_from_memory": self.from_memory,
             "fetches_failed": self.fetches_failed,
             "dropped_queue_full": self.dropped_queue_full,
             "verifications": self.verifications,
@@ -238,13 +240,19 @@ class _LoopSteps:
         self.counters = _Counters()
 
     def fetch_and_verify(self, robot: str, frame: int) -> bool:
-        """Fetch one image, verify the candidates it completes; True when a loop was accepted."""
-        self.counters.fetches += 1
-        try:
-            image = self.fetch(robot, frame)
-        except Exception as err:  # noqa: BLE001 - a failed fetch is the robot's problem, not the server's
-            self.report_error(f"fetch {robot}/{frame}", err)
-            image = None
+        """Fetch one image (from the map server's memory when it holds or caches it, else from
+        the robot), verify the candidates it completes; True when a loop was accepted."""
+        with self.lock:
+            image = self.server.image_in_memory(robot, frame)
+        if image is None:
+            self.counters.fetches += 1
+            try:
+                image = self.fetch(robot, frame)
+            except Exception as err:  # noqa: BLE001 - a failed fetch is the robot's problem, not the server's
+                self.report_error(f"fetch {robot}/{frame}", err)
+                image = None
+        else:
+            self.counters.from_memory += 1
         with self.lock:
             if image is None:
                 self.counters.fetches_failed += 1

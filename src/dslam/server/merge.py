@@ -27,9 +27,14 @@ and :meth:`MapServer.apply_graph`. ``on_odometry`` and ``on_image`` are exactly 
 in a row. The map server holds no lock: whoever calls it from two threads serialises the calls
 (the parts that take long, ``verify`` and ``GraphProblem.solve``, need no lock).
 
-**Images are kept only while a pending candidate needs them**: an image that no pending
-candidate asked for is dropped on arrival, and each image is released as soon as the last
-candidate that needed it is decided (:meth:`MapServer.held_images` says what is held).
+**Images**: an image that no pending candidate asked for is dropped on arrival; an image is
+*held* while a pending candidate needs it (:meth:`MapServer.held_images`), and besides, the last
+``ServerConfig.image_cache_per_robot`` images received of each robot (8) stay in a small cache
+(least recently used out first), so that a neighbouring candidate that needs the same keyframe
+image again gets it from memory instead of asking the robot (:meth:`MapServer.image_in_memory`,
+which the loop runner asks before any request; hits counted in ``summary()["image_cache"]``).
+Memory: at most 8 images per robot in the cache (292 kB each at 608x160 RGB: 2.3 MB per robot)
+plus the held ones (two per pending candidate, at most ``max_pending`` = 16 candidates).
 
 State for tests and reports: :attr:`MapServer.loops` (one :class:`LoopRecord` per candidate, with
 its status and reason), :meth:`MapServer.summary`, :attr:`MapServer.map` (the last
@@ -37,7 +42,7 @@ its status and reason), :meth:`MapServer.summary`, :attr:`MapServer.map` (the la
 """
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -75,6 +80,8 @@ class ServerConfig:
     ``code_dim``: length of the place codes. ``max_pending``: candidates waiting for images at
     most; more are dropped (a robot that never answers cannot make the server hoard images).
     ``anchor``: the robot whose origin is the common frame (default: the first robot heard from).
+    ``image_cache_per_robot``: images of each robot kept after their candidates are decided, for
+    a neighbouring candidate to reuse (module docstring; 0: none).
     """
 
     code_dim: int = 128
@@ -83,6 +90,13 @@ class ServerConfig:
     graph: GraphConfig = GraphConfig()
     max_pending: int = 16
     anchor: RobotId | None = None
+    image_cache_per_robot: int = 8
+
+    def __post_init__(self) -> None:
+        if isinstance(self.image_cache_per_robot, bool) or not isinstance(self.image_cache_per_robot, int) \
+                or self.image_cache_per_robot < 0:
+            raise ValueError(f"ServerConfig.image_cache_per_robot: expected an integer >= 0, got "
+                             f"{self.image_cache_per_robot!r}")
 
 
 @dataclass(frozen=True)
@@ -238,6 +252,8 @@ class MapServer:
         self._anchor: RobotId | None = config.anchor
         self._robots: dict[RobotId, _RobotState] = {}
         self._images: dict[tuple[RobotId, int], np.ndarray] = {}
+        self._recent: dict[RobotId, OrderedDict[int, np.ndarray]] = {}  # the image cache, per robot, LRU
+        self.image_cache_hits = 0
         self._requested: set[tuple[RobotId, int]] = set()
         self._constraints: list[tuple[int, LoopConstraint]] = []  # (record number, loop)
         self._in_last_graph: set[int] = set()
@@ -300,10 +316,14 @@ class MapServer:
             if self.pending_count() > self.config.max_pending:
                 record.status, record.reason = LoopStatus.DROPPED, f"more than {self.config.max_pending} candidates pending"
                 continue
-            for key in record.needs:
-                if key not in self._images and key not in self._requested:
+            missing = [key for key in record.needs if key not in self._images]
+            for key in missing:
+                if key not in self._requested:
                     self._requested.add(key)
                     requests.append(ImageRequest(*key))
+            if not missing:  # both images held already (for other candidates): no arrival would complete it,
+                self._requested.add(record.needs[0])  # so "fetch" one of them (from memory, image_in_memory)
+                requests.append(ImageRequest(*record.needs[0]))
         return requests
 
     def on_image(self, robot: RobotId, frame: int, image: np.ndarray) -> list[MapUpdate]:
@@ -328,6 +348,7 @@ class MapServer:
             return []
         self._requested.discard(key)
         self._images[key] = np.asarray(image)
+        self._remember(key, self._images[key])
         jobs = []
         for record in waiting:
             if key in record.needs and all(need in self._images for need in record.needs):
@@ -367,6 +388,32 @@ class MapServer:
             record = self.loops[number]
             if record.status is LoopStatus.PENDING:
                 record.status, record.reason = LoopStatus.DROPPED, reason
+
+    def _remember(self, key: tuple[RobotId, int], image: np.ndarray) -> None:
+        """Put an image into the cache (the newest of its robot), dropping that robot's oldest beyond the bound."""
+        if self.config.image_cache_per_robot == 0:
+            return
+        recent = self._recent.setdefault(key[0], OrderedDict())
+        recent[key[1]] = image
+        recent.move_to_end(key[1])
+        while len(recent) > self.config.image_cache_per_robot:
+            recent.popitem(last=False)
+
+    def image_in_memory(self, robot: RobotId, frame: int) -> np.ndarray | None:
+        """The image of ``(robot, frame)`` if the server holds it or has it in its cache (a hit,
+        counted, and the image becomes the robot's most recent), else None: ask the robot."""
+        key = (robot, int(frame))
+        image = self._images.get(key)
+        if image is None:
+            image = self._recent.get(robot, {}).get(key[1])
+        if image is not None:
+            self.image_cache_hits += 1
+            self._remember(key, image)
+        return image
+
+    def cached_images(self) -> set[tuple[RobotId, int]]:
+        """The (robot, frame) images in the cache now (held ones may be in it too)."""
+        return {(robot, frame) for robot, recent in self._recent.items() for frame in recent}
 
     def _release_images(self) -> None:
         still_needed = {need for record in self.loops if record.status is LoopStatus.PENDING
@@ -565,6 +612,8 @@ class MapServer:
             "inter_robot_loops_rejected": sum(record.status in (LoopStatus.REJECTED, LoopStatus.OUTLIER) for record in inter),
             "rejection_reasons": dict(reasons),
             "images_held": len(self._images),
+            "image_cache": {"hits": self.image_cache_hits, "images": sum(len(r) for r in self._recent.values()),
+                            "per_robot": self.config.image_cache_per_robot},
             "unrequested_images": self.unrequested_images,
             "optimisations": self.version,
             "last_optimise_ms": None if self.map is None else self.map.optimise_time_ms,

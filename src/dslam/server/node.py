@@ -17,7 +17,13 @@ order, in batches of at most ``batch_max``, and calls the map server:
   query on ``dslam/robot/<id>/image``), verifies the candidates it completes and re-optimises
   the graph. A robot that does not answer within ``request_timeout_s`` has the candidates that
   needed it dropped (they are counted, never waited for forever);
-* every map update is published on ``dslam/map/<id>`` (:class:`~dslam.comm.MapUpdate`).
+* every optimisation's map goes to the map feed (:mod:`dslam.server.mapfeed`), which publishes
+  on ``dslam/map/<id>`` a :class:`~dslam.comm.MapDelta` against what that robot holds (new
+  keyframes and keyframes moved beyond 5 cm / 0.1 degree), at most one per robot every 2 s
+  (``ServerNodeConfig.map_updates``); a :class:`~dslam.comm.MapRequest` from a robot (on its
+  heartbeat key: a lost delta) and a resume query (a restarted robot) make its next message a
+  full one. The main thread publishes what is due at every batch and idle tick (0.1 s); the
+  final map after the last optimisation goes out at once, before the robots are released.
 
 Where the loop work runs is ``ServerNodeConfig.loops.mode``: on a second thread with the
 optimisations in a child process (``process``, the default: ingestion never waits for the pose
@@ -60,8 +66,8 @@ sent again and nothing is missing, and the place-code schedule stays where it wa
 frames it prefers the last one that the robot's VO made a keyframe (the keyframe bits of
 :class:`~dslam.comm.OdometryBatch`): a keyframe VO restarted at one of its own keyframes gives
 exactly the odometry it gave the first time, restarted elsewhere it differs until it picks up
-the same keyframes again. The keyframe bits are kept in memory only (after a server restart the
-rule falls back to the last code frame; storing them is to do).
+the same keyframes again. The keyframe bits are stored with the odometry
+(:mod:`dslam.server.store`), so a restarted server keeps this rule.
 ``finished`` says the server already has the robot's finished heartbeat.
 
 End of a run
@@ -104,7 +110,7 @@ from dslam.comm import (
     ImageFormat,
     ImageReply,
     ImageRequest,
-    MapUpdate,
+    MapRequest,
     Message,
     Odometry,
     OdometryBatch,
@@ -115,6 +121,7 @@ from dslam.comm.transport import Transport, TransportConfig
 from dslam.server.graph import PoseGraphResult
 from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
 from dslam.server.loops import LoopWorkerConfig, make_loop_runner
+from dslam.server.mapfeed import MapFeed, MapFeedConfig
 from dslam.server.merge import MapServer, ServerConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
@@ -134,8 +141,9 @@ class ServerNodeConfig:
     ``out_dir``: where the outputs (and the store) go. ``expect_robots``: finish after this many
     robots have finished (``None``: run until :meth:`ServerNode.stop`). ``image_format`` /
     ``image_quality``: what the server asks the robots to send. ``request_timeout_s``: how long
-    an image request may take. ``publish_poses``: include the corrected keyframe poses in map
-    updates (else only each robot's transform into the common frame). ``inbox_size``: messages
+    an image request may take. ``map_updates``: what each robot is told of the map and how often
+    (:class:`~dslam.server.mapfeed.MapFeedConfig`: deltas within 5 cm / 0.1 degree, at most every
+    2 s, keyframe poses included; ``deltas=False`` for version-1 robots). ``inbox_size``: messages
     waiting for the worker. ``store``: persist the state in ``out_dir/server.sqlite`` and resume
     from it (see the module docstring); ``store_config``: its durability setting.
     ``batch_max``: messages processed per transaction (and per round of acknowledgements).
@@ -156,7 +164,7 @@ class ServerNodeConfig:
     image_format: ImageFormat = ImageFormat.JPEG
     image_quality: int = 75
     request_timeout_s: float = 5.0
-    publish_poses: bool = True
+    map_updates: MapFeedConfig = MapFeedConfig()
     inbox_size: int = 100_000
     store: bool = True
     store_config: StoreConfig = StoreConfig()
@@ -250,8 +258,10 @@ class ServerNode:
         self._lock = threading.RLock()  # around every call into self.map (the loop worker shares it)
         self.progress: dict[str, _RobotProgress] = {}
         self._pacer = AckPacer(config.acks)
-        #: per robot, the frames its VO made keyframes (from OdometryBatch; in memory only)
+        #: per robot, the frames its VO made keyframes (from OdometryBatch; also in the store)
         self.keyframes: dict[str, set[int]] = {}
+        self.map_feed = MapFeed(config.map_updates)
+        self.map_requests: dict[str, int] = {}
         self.acks_sent = 0
         self.store: ServerStore | None = None
         self.restored: dict | None = None
@@ -263,6 +273,7 @@ class ServerNode:
                 tick = time.perf_counter()
                 self.map = restore_map_server(self.store, estimate, config.server, depth=depth, camera=camera)
                 self.progress = {robot: _RobotProgress.from_row(row) for robot, row in self.store.progress().items()}
+                self.keyframes = self.store.keyframe_frames()
                 self.restored = {"from": str(config.store_path), "inputs": self.store.counts(),
                                  "loops": len(self.map.loops), "restore_ms": 1e3 * (time.perf_counter() - tick)}
                 log.info("server: resumed from %s (%s)", config.store_path, self.restored)
@@ -339,10 +350,12 @@ class ServerNode:
                 if self.step(wait_s=0.1) == 0:
                     for robot, progress in self.progress.items():  # acks held back by the pacer
                         self._acknowledge(robot, progress)
+                self._send_map_updates()
                 self._trimmer.maybe_trim()
                 if self._all_done():
                     self._loops.drain(self.config.drain_timeout_s)
                     self._publish_updates(self._loops.optimise_now())
+                    self._send_map_updates(force=True)  # the final map, before the release
                     self._commit()
                     self._release_all()
                     break
@@ -414,10 +427,8 @@ class ServerNode:
             if isinstance(message, Odometry):
                 self._odometry(message)
             elif isinstance(message, OdometryBatch):
-                self.keyframes.setdefault(message.robot, set()).update(
-                    int(f) for f, k in zip(message.frames, message.keyframes) if k)
-                for single in message.odometry():  # frame by frame, as if each had come alone
-                    self._odometry(single)
+                for single, keyframe in zip(message.odometry(), message.keyframes):  # frame by frame, as if each
+                    self._odometry(single, bool(keyframe))                              # had come alone
             elif isinstance(message, PlaceCode):
                 with self._lock:
                     duplicate = self.map.has_code(message.robot, message.frame)
@@ -429,6 +440,9 @@ class ServerNode:
                         self.store.add_code(message.robot, message.frame, message.seq, message.code)
                     for request in requests:
                         self._loops.submit_fetch(request.robot, request.frame)
+            elif isinstance(message, MapRequest):
+                self.map_requests[message.robot] = self.map_requests.get(message.robot, 0) + 1
+                self.map_feed.request_full(message.robot, message.held_version)
             elif isinstance(message, Heartbeat):
                 if message.finished:
                     progress.finished_seq = message.last_seq
@@ -443,7 +457,7 @@ class ServerNode:
                                         f"{type(err).__name__}: {err}")
             log.exception("server: handling %s failed", type(message).__name__)
 
-    def _odometry(self, message: Odometry) -> None:
+    def _odometry(self, message: Odometry, keyframe: bool = False) -> None:
         with self._lock:
             duplicate = self.map.has_odometry(message.robot, message.frame)
             due = not duplicate and self.map.add_odometry(message.robot, message.frame,
@@ -451,9 +465,11 @@ class ServerNode:
         if duplicate:
             self._frame_duplicate(message.robot)
         else:
+            if keyframe:
+                self.keyframes.setdefault(message.robot, set()).add(int(message.frame))
             if self.store is not None:
                 self.store.add_odometry(message.robot, message.frame, message.seq, message.time_s,
-                                        message.cam_prev_from_cam)
+                                        message.cam_prev_from_cam, keyframe=keyframe)
             if due:
                 self._loops.request_optimisation()
 
@@ -476,6 +492,7 @@ class ServerNode:
         both = [f for f in codes if f in keyframes]
         start = max(both) if both else max(codes, default=0)
         self.resumes[robot] = self.resumes.get(robot, 0) + 1
+        self.map_feed.request_full(robot)  # a (re)started robot holds no map: its next update is a full one
         self._acknowledge(robot, progress, force=True)
         return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
                          last_seq=progress.contiguous, finished=progress.finished_seq is not None)
@@ -507,14 +524,13 @@ class ServerNode:
         return reply.image
 
     def _publish_updates(self, updates) -> None:
+        """An optimisation's map updates (any thread): to the feed, which sends them when due."""
         for update in updates:
-            poses = self.config.publish_poses
-            message = MapUpdate(
-                robot=update.robot, time_s=time.time() - self._started_s, version=update.version, anchored=True,
-                world_from_origin=update.common_from_robot_origin,
-                frames=update.keyframes if poses else np.zeros(0, dtype=np.int64),
-                world_from_cam=update.common_from_cam if poses else np.zeros((0, 4, 4)),
-            )
+            self.map_feed.offer(update)
+
+    def _send_map_updates(self, force: bool = False) -> None:
+        """Publish the map messages that are due (the main thread; ``force``: all, now)."""
+        for message in self.map_feed.due(time.monotonic(), time.time() - self._started_s, force=force):
             self.transport.publish(message)
 
     @staticmethod
@@ -600,6 +616,7 @@ class ServerNode:
             "frame_duplicates": dict(self.frame_duplicates),
             "resumes": dict(self.resumes),
             "acks_sent": self.acks_sent,
+            "map_updates": {**self.map_feed.stats(), "requests": dict(self.map_requests)},
             "inbox_dropped": self.inbox_dropped,
             "max_inbox": self.max_inbox,
             "frames": frames,

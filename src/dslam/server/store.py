@@ -3,7 +3,9 @@
 What is stored (one file, ``server.sqlite`` in the server's output folder)
 -------------------------------------------------------------------------
 ``odometry``   every odometry message processed: robot, frame, seq, time, ``cam_prev_from_cam``
-               (16 float64, row-major), and ``arrival`` (the order the server processed inputs);
+               (16 float64, row-major), ``arrival`` (the order the server processed inputs) and
+               ``keyframe`` (the robot's VO made the frame a keyframe: the bits of an
+               :class:`~dslam.comm.OdometryBatch`; 0 for single odometry messages);
 ``codes``      every place code processed: robot, frame, seq, arrival, the code (float32);
 ``loops``      every loop candidate with its status, reason, GNC weight and the verification
                numbers (JSON), including the relative pose ``a_from_b`` a verified loop puts in
@@ -23,6 +25,15 @@ A restart (:func:`restore_map_server`) replays odometry and codes in their origi
 fresh :class:`~dslam.server.merge.MapServer` (the candidate detector is deterministic, so the
 same candidates come back with the same numbers), then puts the stored loop decisions back
 (:meth:`MapServer.restore_loops`) and optimises once.
+
+Schema versions
+---------------
+``meta.schema_version`` says which schema a file has. This server writes version 2 and opens
+version 1 files (made before the keyframe bits were stored) by migrating them in place, in one
+transaction: ``ALTER TABLE odometry ADD COLUMN keyframe INTEGER NOT NULL DEFAULT 0``, then
+``schema_version`` 2. Their odometry has no keyframe bits (0: unknown), so a robot resumed from
+such a store restarts at its last code frame, as before. A file of a newer version than this
+server reads is refused (:class:`StoreError`), never changed.
 
 Why SQLite
 ----------
@@ -53,13 +64,14 @@ from dslam.server.verify import PoseEstimator, Verification
 
 __all__ = ["MapState", "RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "restore_map_server"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS odometry (
     robot TEXT NOT NULL, frame INTEGER NOT NULL, seq INTEGER NOT NULL, time_s REAL NOT NULL,
-    arrival INTEGER NOT NULL, cam_prev_from_cam BLOB NOT NULL, PRIMARY KEY (robot, frame));
+    arrival INTEGER NOT NULL, cam_prev_from_cam BLOB NOT NULL, keyframe INTEGER NOT NULL DEFAULT 0,
+    PRIMARY KEY (robot, frame));
 CREATE TABLE IF NOT EXISTS codes (
     robot TEXT NOT NULL, frame INTEGER NOT NULL, seq INTEGER NOT NULL, arrival INTEGER NOT NULL,
     code BLOB NOT NULL, PRIMARY KEY (robot, frame));
@@ -143,8 +155,11 @@ class ServerStore:
         if found is None:
             self._set_meta("schema_version", str(SCHEMA_VERSION))
             self._db.commit()
+        elif int(found) == 1:
+            self._migrate_from_1()
         elif int(found) != SCHEMA_VERSION:
-            raise StoreError(f"{self.path}: store schema version {found}, this server reads {SCHEMA_VERSION}")
+            raise StoreError(f"{self.path}: store schema version {found}, this server reads 1 and {SCHEMA_VERSION}")
+        self.migrated_from = None if found is None or int(found) == SCHEMA_VERSION else int(found)
         row = self._db.execute(
             "SELECT MAX(a) FROM (SELECT MAX(arrival) AS a FROM odometry UNION ALL SELECT MAX(arrival) FROM codes)"
         ).fetchone()
@@ -159,6 +174,18 @@ class ServerStore:
 
     def _set_meta(self, key: str, value: str) -> None:
         self._db.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+    def _migrate_from_1(self) -> None:
+        """Schema 1 -> 2: the keyframe bit of every odometry row (0 for the rows already there)."""
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(odometry)")}
+        try:
+            if "keyframe" not in columns:
+                self._db.execute("ALTER TABLE odometry ADD COLUMN keyframe INTEGER NOT NULL DEFAULT 0")
+            self._set_meta("schema_version", str(SCHEMA_VERSION))
+            self._db.commit()
+        except sqlite3.DatabaseError as err:
+            self._db.rollback()
+            raise StoreError(f"{self.path}: could not migrate the store from schema version 1 ({err})") from None
 
     def commit(self) -> None:
         """Make everything written since the last commit durable (one transaction)."""
@@ -185,11 +212,13 @@ class ServerStore:
 
     # -- writing ----------------------------------------------------------------------------
 
-    def add_odometry(self, robot: str, frame: int, seq: int, time_s: float, cam_prev_from_cam: np.ndarray) -> None:
+    def add_odometry(self, robot: str, frame: int, seq: int, time_s: float, cam_prev_from_cam: np.ndarray,
+                     keyframe: bool = False) -> None:
         self._db.execute(
-            "INSERT INTO odometry (robot, frame, seq, time_s, arrival, cam_prev_from_cam) VALUES (?, ?, ?, ?, ?, ?)",
+            "INSERT INTO odometry (robot, frame, seq, time_s, arrival, cam_prev_from_cam, keyframe) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?)",
             (robot, int(frame), int(seq), float(time_s), self._next_arrival,
-             np.ascontiguousarray(cam_prev_from_cam, dtype="<f8").tobytes()),
+             np.ascontiguousarray(cam_prev_from_cam, dtype="<f8").tobytes(), 1 if keyframe else 0),
         )
         self._next_arrival += 1
 
@@ -252,6 +281,13 @@ class ServerStore:
         """(N,) frames of ``robot`` with stored odometry, increasing."""
         return np.array([f for (f,) in self._db.execute("SELECT frame FROM odometry WHERE robot = ? ORDER BY frame", (robot,))],
                         dtype=np.int64)
+
+    def keyframe_frames(self) -> dict[str, set[int]]:
+        """Per robot, the frames with stored odometry that its VO made keyframes."""
+        out: dict[str, set[int]] = {}
+        for robot, frame in self._db.execute("SELECT robot, frame FROM odometry WHERE keyframe != 0"):
+            out.setdefault(str(robot), set()).add(int(frame))
+        return out
 
     def code_frames(self, robot: str) -> np.ndarray:
         """(M,) frames of ``robot`` with a stored code, increasing."""
