@@ -104,7 +104,7 @@ def test_the_view_stays_within_the_tolerance_through_many_optimisations(drive):
             assert mirror.version == views[update.robot].version
             np.testing.assert_array_equal(mirror.poses(), views[update.robot].poses())
     counts = feed.stats()
-    assert counts["full"] == 2 and counts["delta"] > 20  # one full per robot, deltas after
+    assert counts["full_messages"] == 2 and counts["delta_messages"] > 20  # one full per robot, deltas after
     assert counts["unchanged"] > 0  # optimisations that moved nothing beyond the tolerance: no message
     # the deltas carry only what moved: a small fraction of the full updates' bytes
     assert delta_bytes < 0.15 * full_bytes, (delta_bytes, full_bytes)
@@ -142,7 +142,7 @@ def test_a_lost_delta_and_a_restart_are_repaired_by_a_full_update(drive):
                 continue  # the robot does not know yet
             check_within_tolerance(views[update.robot], update)
     assert lost is not None and restarted is not None and requests == 2
-    assert feed.stats()["full"] == 4
+    assert feed.stats()["full_messages"] == 4
 
 
 def test_a_request_naming_the_held_version_is_ignored_and_a_full_one_is_sent_otherwise(drive):

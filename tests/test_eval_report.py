@@ -10,7 +10,7 @@ import pytest
 from dslam.comm import TrafficLog
 from dslam.data.images import write_image
 from dslam.data.kitti import write_calib, write_times
-from dslam.data.trajectory import write_kitti_poses
+from dslam.data.trajectory import read_kitti_poses, write_kitti_poses
 from dslam.eval.report import (
     MESSAGE_KINDS,
     RobotFiles,
@@ -161,7 +161,8 @@ def test_summarise_traffic_counts_what_was_sent_once():
     traffic = summarise_traffic(_server_and_agent_logs())
     assert list(traffic.bytes_by_kind)[: len(MESSAGE_KINDS)] == list(MESSAGE_KINDS)
     assert traffic.bytes_by_kind == {"odometry": 224, "place_code": 290, "image_request": 33, "image_reply": 10_000,
-                                     "map_update": 500, "ack": 70, "heartbeat": 0, "odometry_batch": 0}
+                                     "map_update": 500, "ack": 70, "heartbeat": 0, "odometry_batch": 0,
+                                     "map_delta": 0, "map_request": 0}
     assert traffic.messages_by_kind["odometry"] == 4 and traffic.total_bytes == 11_117
     assert traffic.bytes_by_robot["r0"]["odometry"] == 224 and traffic.bytes_by_robot["r0"]["ack"] == 35
     assert traffic.bytes_by_robot["r1"] == {**dict.fromkeys(MESSAGE_KINDS, 0), "ack": 35, "map_update": 500,
@@ -246,8 +247,25 @@ def test_image_message_bytes_are_what_the_agent_sends(run_files):
 
 
 def test_evaluate_run_on_files(run_files, tmp_path):
-    evaluation = evaluate_run(run_files)
+    # r1's final map view: three of its merged poses, one off by 3 cm (what the map deltas may leave)
+    merged_r1 = read_kitti_poses(run_files.server_dir / "robot_r1_merged.txt").poses
+    view = merged_r1[[0, 2, 5]].copy()
+    view[1, 0, 3] += 0.03
+    view_file = run_files.robots[1].agent_dir / "map_update.json"
+    view_file.write_text(json.dumps({"version": 4, "frames": [0, 2, 5],
+                                     "world_from_cam": view[:, :3, :].reshape(-1, 12).tolist()}))
+    try:
+        evaluation = evaluate_run(run_files)
+    finally:
+        view_file.unlink()
     metrics = run_metrics(evaluation)
+    assert list(metrics["map_views"]["robots"]) == ["r1"]
+    check = metrics["map_views"]["robots"]["r1"]
+    assert (check["keyframes"], check["version"]) == (3, 4) and check["max_distance_m"] == pytest.approx(0.03, abs=1e-6)
+    per_km = metrics["bytes_per_robot_km"]
+    assert per_km["robot_km"] == pytest.approx(sum(r["path_length_m"] for r in metrics["robots"].values()) / 1e3)
+    assert per_km["total"] == pytest.approx(11_117 / per_km["robot_km"])
+    assert per_km["image_reply"] == pytest.approx(10_000 / per_km["robot_km"])
     for key in ("ate_merged_m", "ate_single_m", "inter_robot_loops_verified", "inter_robot_loops_rejected", "bytes",
                 "N", "false_loops_accepted", "bytes_per_loop", "table1"):
         assert key in metrics, key

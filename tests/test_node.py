@@ -9,11 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dslam.comm import KEYS, Ack, Heartbeat, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm import KEYS, Ack, Heartbeat, MapDelta, MapRequest, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm.mapview import MapDeltaConfig, MapView
 from dslam.comm.policy import AckPacerConfig, OdometryBatcherConfig
 from dslam.comm.messages import HEADER_BYTES
 from dslam.comm.transport import Transport, TransportConfig, free_tcp_port
 from dslam.geometry import se3_from_vec6
+from dslam.server.mapfeed import MapFeedConfig
+from dslam.server.merge import MapUpdate as ServerMapUpdate
 from dslam.server.merge import ServerConfig
 from dslam.server.node import ServerNode, ServerNodeConfig
 from dslam.server.store import ServerStore
@@ -174,12 +177,91 @@ def test_resume_prefers_a_code_frame_that_was_a_keyframe(tmp_path):
         assert answer is not None and answer.frame == 15 and answer.last_seq == last
         node.keyframes["r0"] = {0, 6, 12, 18}  # the codes 5, 10, 15 were not keyframes: 0
         assert robot.resume().frame == 0
-        node.keyframes.pop("r0")  # nothing known (single Odometry messages, a restarted server): the last code frame
+        node.keyframes.pop("r0")  # nothing known (single Odometry messages, a schema-1 store): the last code frame
         assert robot.resume().frame == 15
         node.stop()
         thread.join(WAIT_S)
     finally:
         robot.close()
+    # the keyframe bits are in the store: a restarted server resumes the robot at the same frame
+    port = free_tcp_port()
+    node, thread, _ = start_server(tmp_path / "server", port, expect=None)
+    robot = FakeRobot("r0", port)
+    try:
+        assert node.restored is not None and node.keyframes == {"r0": set(range(0, 20, 3))}
+        answer = robot.resume()
+        assert answer is not None and answer.frame == 15 and answer.last_seq == last
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+
+
+def synthetic_map(version: int, frames: int = 60, bend_deg: float = 0.0) -> ServerMapUpdate:
+    """A map of robot r0 as the map server returns it: a straight drive bent by ``bend_deg`` after
+    frame 30 (a loop closure), nodes every 5 frames and the last frame."""
+    poses = np.stack([se3_from_vec6(np.array([0.0, 0.0, 0.8 * f, 0.0, 0.0, 0.0])) for f in range(frames)])
+    bend = se3_from_vec6(np.array([0.0, 0.0, 0.0, 0.0, np.radians(bend_deg), 0.0]))
+    poses[30:] = poses[29] @ bend @ np.linalg.inv(poses[29]) @ poses[30:]
+    nodes = np.unique(np.r_[np.arange(0, frames, 5), frames - 1])
+    origin = se3_from_vec6(np.array([3.0, 0.0, 1.0, 0.0, 0.2, 0.0]))
+    trajectory = origin @ poses
+    return ServerMapUpdate("r0", version, origin, nodes, trajectory[nodes], trajectory)
+
+
+def test_map_deltas_reach_the_robot_and_a_gap_or_a_resume_brings_a_full_update(tmp_path):
+    port = free_tcp_port()
+    node, thread, _ = start_server(tmp_path / "server", port, expect=None,
+                                   map_updates=MapFeedConfig(min_interval_s=0.2))
+    robot = FakeRobot("r0", port)
+    received: list = []
+    robot.transport.subscribe(KEYS.map("r0"), lambda message, key: received.append(message))
+    view = MapView()
+    tolerance = MapDeltaConfig()
+
+    def offer_and_receive(update: ServerMapUpdate, lose: bool = False):
+        count = len(received)
+        node._publish_updates([update])  # as the loop worker does after an optimisation
+        assert wait_until(lambda: len(received) > count), "no map message"
+        message = received[-1]
+        return message, (None if lose else view.apply(message))
+
+    try:
+        robot.odometry(0)
+        first, applied = offer_and_receive(synthetic_map(1, frames=40))
+        assert applied and isinstance(first, MapDelta) and first.full and first.frames.size == 9
+        second, applied = offer_and_receive(synthetic_map(2, frames=60, bend_deg=2.0))  # 20 new frames, a bend
+        assert applied and not second.full and second.base_version == 1
+        assert view.deviation(np.arange(60), synthetic_map(2, frames=60, bend_deg=2.0).trajectory_common_from_cam)[0] \
+            <= tolerance.tolerance_m
+        # updates offered faster than the interval are coalesced: the robot gets the newest map only
+        node._publish_updates([synthetic_map(3, frames=60, bend_deg=2.5)])
+        node._publish_updates([synthetic_map(4, frames=60, bend_deg=3.0)])
+        assert wait_until(lambda: len(received) == 3) and received[-1].version == 4
+        assert view.apply(received[-1])
+        assert not wait_until(lambda: len(received) > 3, timeout_s=0.6)
+        # a lost delta (version 5 never reaches the view): the next one does not apply
+        offer_and_receive(synthetic_map(5, frames=60, bend_deg=3.2), lose=True)
+        lost, applied = offer_and_receive(synthetic_map(6, frames=60, bend_deg=3.5))
+        assert not applied and lost.base_version == 5 and view.version == 4
+        robot.transport.publish(MapRequest(robot="r0", time_s=1.0, held_version=view.version))
+        assert wait_until(lambda: node.map_requests.get("r0") == 1)
+        repaired, applied = offer_and_receive(synthetic_map(7, frames=60, bend_deg=3.5))
+        assert applied and repaired.full and view.version == 7
+        final = synthetic_map(8, frames=60, bend_deg=4.0)
+        # a restarted robot asks where it stands: its next map update is a full one
+        robot.resume()
+        after_resume, applied = offer_and_receive(final)
+        assert after_resume.full and applied
+        distance, angle = view.deviation(np.arange(60), final.trajectory_common_from_cam)
+        assert distance <= tolerance.tolerance_m and angle <= tolerance.tolerance_deg
+        assert set(final.keyframes.tolist()) <= set(view.frames.tolist())
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    summary = json.loads((tmp_path / "server" / "summary.json").read_text())["map_updates"]
+    assert summary["protocol"] == "delta" and summary["full_messages"] == 3 and summary["requests"] == {"r0": 1}
 
 
 BAD_INPUTS = {
@@ -324,3 +406,14 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
     assert server_result["frames"] == {"r0": SCENE_FRAMES, "r1": SCENE_FRAMES}
     assert server_result["internal_errors"] == [] and server_result["transport_errors"]["counts"] == {}
     assert (out / "robot_r0_merged.txt").is_file()
+    # every robot in the map ends with a map view within the deltas' tolerance of the server's final map
+    from dslam.data.trajectory import read_kitti_poses
+    from dslam.eval.report import check_map_view
+
+    tolerance = MapDeltaConfig()
+    for robot in server_result["joined"]:
+        check = check_map_view(robot, tmp_path / robot / "map_update.json",
+                               read_kitti_poses(out / f"robot_{robot}_merged.txt").poses)
+        assert check.keyframes >= 2 and check.max_distance_m <= tolerance.tolerance_m, check
+        assert check.max_angle_deg <= tolerance.tolerance_deg, check
+        assert reports[robot]["map_view"]["gaps"] == 0

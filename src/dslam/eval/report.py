@@ -22,6 +22,10 @@ Everything here is a plain function on those files or on arrays:
   were sent (every process's ``sent`` records: together, everything put on the network once);
 * :func:`loop_payloads`: the bytes spent on the relative pose of each verified inter-robot loop
   (the two :class:`~dslam.comm.ImageReply` messages), against Cieslewski et al.'s stereo DSLAM;
+* :func:`bytes_per_robot_km`: the traffic per kilometre driven by one robot, in all and per type;
+* :func:`check_map_view`: a robot's final map view (``map_update.json``, the keyframe poses the
+  server sent it) against the server's final merged trajectory: the largest deviation, which
+  the map deltas keep within their tolerance (5 cm, 0.1 degree, :mod:`dslam.comm.mapview`);
 * :func:`table1`: the pipeline figures of every robot next to the paper's Table I;
 * :func:`evaluate_run` does all of it; :func:`run_metrics` flattens it for ``metrics.json``;
   :func:`save_merged_map_figure` (fig. 9), :func:`save_traffic_figure` (fig. 10) and
@@ -54,12 +58,15 @@ __all__ = [
     "LoopCheck",
     "LoopPayload",
     "LoopSummary",
+    "MapViewCheck",
     "MergedAte",
     "RobotFiles",
     "RunEvaluation",
     "RunFiles",
     "TrafficSummary",
     "check_loops",
+    "bytes_per_robot_km",
+    "check_map_view",
     "cieslewski_query_bytes",
     "evaluate_run",
     "image_message_bytes",
@@ -81,7 +88,8 @@ __all__ = [
 FALSE_LOOP_DISTANCE_M = 10.0
 
 #: The message types of :mod:`dslam.comm`, as traffic logs label them, in the order reports list them.
-MESSAGE_KINDS = ("odometry", "odometry_batch", "place_code", "image_request", "image_reply", "map_update", "ack", "heartbeat")
+MESSAGE_KINDS = ("odometry", "odometry_batch", "place_code", "image_request", "image_reply", "map_update", "map_delta",
+                 "map_request", "ack", "heartbeat")
 
 #: Keypoints per frame assumed for Cieslewski et al.'s stereo DSLAM: ORB-SLAM2's setting for KITTI.
 CIESLEWSKI_N_KP = 2000
@@ -439,6 +447,50 @@ def summarise_traffic(logs: Iterable[TrafficLog]) -> TrafficSummary:
 # Bytes for a relative pose, against the anchors
 
 
+def bytes_per_robot_km(traffic: TrafficSummary, path_length_m: Mapping[str, float]) -> dict:
+    """Bytes per robot-kilometre (what the run sent, over the kilometres all its robots drove
+    together): ``total`` and one entry per message type, with ``robot_km`` itself; None
+    values when the robots did not move."""
+    robot_km = float(sum(path_length_m.values())) / 1e3
+    per = {kind: (count / robot_km if robot_km > 0 else None) for kind, count in traffic.bytes_by_kind.items()}
+    return {"robot_km": robot_km, "total": traffic.total_bytes / robot_km if robot_km > 0 else None, **per}
+
+
+@dataclass(frozen=True)
+class MapViewCheck:
+    """A robot's final map view against the server's final map: ``keyframes`` held, the view's
+    ``version``, and the largest position (m) and rotation (degrees) deviation over them."""
+
+    robot: str
+    keyframes: int
+    version: int
+    max_distance_m: float
+    max_angle_deg: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_map_view(robot: str, map_view_path: Path, merged_common_from_cam: np.ndarray) -> MapViewCheck:
+    """Compare ``map_update.json`` (an agent's final map view, :mod:`dslam.agent`) with the server's
+    merged trajectory of that robot (every frame, common frame, ``robot_<id>_merged.txt``).
+    Frames of the view beyond the merged trajectory raise ``ValueError``."""
+    from dslam.comm.mapview import pose_deviation
+
+    view = _read_json(Path(map_view_path), f"map view of robot {robot}")
+    frames = np.asarray(view.get("frames", []), dtype=np.int64)
+    rows = np.asarray(view.get("world_from_cam", []), dtype=float).reshape(-1, 3, 4)
+    if len(rows) != len(frames):
+        raise ValueError(f"{map_view_path}: {len(frames)} frames but {len(rows)} poses")
+    if frames.size and frames.max() >= len(merged_common_from_cam):
+        raise ValueError(f"{map_view_path}: frame {int(frames.max())} beyond the {len(merged_common_from_cam)} merged poses")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = rows
+    distance, angle = pose_deviation(poses, np.asarray(merged_common_from_cam)[frames])
+    return MapViewCheck(robot, int(frames.size), int(view.get("version", 0)),
+                        float(distance.max()) if frames.size else 0.0, float(angle.max()) if frames.size else 0.0)
+
+
 def cieslewski_query_bytes(n_kp: int = CIESLEWSKI_N_KP, word_ids: bool = False) -> int:
     """Bytes of one relative-pose query of Cieslewski et al.'s stereo DSLAM (ICRA 2018):
     ``9 + n_kp * 44`` with full ORB descriptors, ``9 + n_kp * 14`` with visual-word ids."""
@@ -585,6 +637,7 @@ class RunEvaluation:
     table1: dict
     server_summary: dict
     agents: dict[str, dict]
+    map_views: dict[str, MapViewCheck] = field(default_factory=dict)
 
 
 def evaluate_run(files: RunFiles, image_format: str = "jpeg", image_quality: int = 75,
@@ -615,6 +668,11 @@ def evaluate_run(files: RunFiles, image_format: str = "jpeg", image_quality: int
         merged_file = server / f"robot_{robot.robot}_merged.txt"
         merged_est[robot.robot] = _read_poses(merged_file, "merged trajectory") if merged_file.is_file() else None
     merged = merged_ate(gt_world, merged_est)
+    map_views = {
+        robot.robot: check_map_view(robot.robot, Path(robot.agent_dir) / "map_update.json", merged_est[robot.robot])
+        for robot in files.robots
+        if merged_est[robot.robot] is not None and (Path(robot.agent_dir) / "map_update.json").is_file()
+    }
     loops = check_loops(_read_json(server / "loops.json", "server loops"), gt_world, false_distance_m)
     traffic = summarise_traffic(logs)
     sequences = {r.robot: Path(r.sequence) for r in files.robots}
@@ -624,7 +682,7 @@ def evaluate_run(files: RunFiles, image_format: str = "jpeg", image_quality: int
     return RunEvaluation(
         robots=tuple(r.robot for r in files.robots), ate_single_m=ate_single, path_length_m=path_length,
         frames=frames, world_from_cam_gt=gt_world, merged=merged, loops=loops, traffic=traffic, payloads=payloads,
-        table1=table1(agents), server_summary=summary, agents=agents,
+        table1=table1(agents), server_summary=summary, agents=agents, map_views=map_views,
     )
 
 
@@ -653,7 +711,13 @@ def run_metrics(evaluation: RunEvaluation) -> dict:
         "inter_robot_loops_rejected": e.loops.rejected,
         "false_loops_accepted": e.loops.false_accepted,
         "bytes": bytes_by_kind,
+        "bytes_per_robot_km": bytes_per_robot_km(e.traffic, e.path_length_m),
         "bytes_by_robot": e.traffic.bytes_by_robot,
+        "map_views": {
+            "what": "each robot's final map view (the keyframe poses the server sent it, map_update.json) against "
+                    "the server's final merged trajectory: the largest deviation over its keyframes",
+            "robots": {robot: check.to_dict() for robot, check in e.map_views.items()},
+        },
         "N": {r: e.table1["robots"][r]["N"] for r in e.robots},
         "bytes_per_loop": e.payloads,
         "table1": e.table1,
@@ -667,8 +731,9 @@ def run_metrics(evaluation: RunEvaluation) -> dict:
             for r in e.robots
         },
         "server": {k: e.server_summary.get(k) for k in ("anchor", "codes", "candidates", "loops_by_status",
-                                                          "rejection_reasons", "image_requests", "optimisations",
-                                                          "last_optimise_ms", "joined", "duplicates", "handler_errors")},
+                                                          "rejection_reasons", "image_requests", "image_cache",
+                                                          "optimisations", "last_optimise_ms", "joined", "duplicates",
+                                                          "map_updates", "handler_errors")},
     }
 
 
@@ -843,9 +908,10 @@ def write_report_html(path: str | Path, metrics: Mapping, figures: Mapping[str, 
                   f"{loops['intra_robot_false_loops_accepted']}).</p>")
     kinds = [k for k in m["bytes"] if k != "total"]
     traffic = m["traffic"]
-    traffic_rows = [(html.escape(k), _fmt(m["bytes"][k]), _fmt(traffic["messages_by_kind"].get(k)),
+    per_km = m.get("bytes_per_robot_km", {})
+    traffic_rows = [(html.escape(k), _fmt(m["bytes"][k]), _fmt(traffic["messages_by_kind"].get(k)), _fmt(per_km.get(k), 0),
                      *(_fmt(m["bytes_by_robot"].get(r, {}).get(k)) for r in robots)) for k in kinds]
-    traffic_rows.append(("<b>total</b>", f"<b>{_fmt(m['bytes']['total'])}</b>", "",
+    traffic_rows.append(("<b>total</b>", f"<b>{_fmt(m['bytes']['total'])}</b>", "", _fmt(per_km.get("total"), 0),
                          *(_fmt(sum(m["bytes_by_robot"].get(r, {}).values())) for r in robots)))
     payload = m["bytes_per_loop"]
     anchors = payload["cieslewski"]
@@ -880,7 +946,8 @@ img{{max-width:100%}}figure{{margin:1.5em 0}}code{{background:#eee;padding:1px 4
 <h2>Traffic</h2>
 <p>{html.escape(traffic['counted'])}. Duration {_fmt(traffic['duration_s'], 0)} s,
 mean {_fmt(traffic['mean_bytes_per_s'], 0)} bytes/s.</p>
-{_table(("type", "bytes", "messages", *(f"bytes {r}" for r in robots)), traffic_rows)}
+{_table(("type", "bytes", "messages", f"bytes per robot-km ({_fmt(per_km.get('robot_km'), 2)} robot-km)",
+          *(f"bytes {r}" for r in robots)), traffic_rows)}
 <h3>Bytes for a relative pose, against the anchors</h3>
 <p>{html.escape(payload['what'])}; median {_fmt(payload['median_bytes'], 0)} bytes, largest {_fmt(payload['max_bytes'])}
 (target: at most {_fmt(payload['target_bytes'])} bytes, met: {_fmt(payload['within_target'])}); all image traffic per verified

@@ -118,7 +118,7 @@ class MapFeed:
         assert update is not None
         poses = self.config.poses
         if not self.config.deltas:
-            self.counts["map_update"] += 1
+            self.counts["full_messages"] += 1
             return MapUpdate(robot=robot, time_s=time_s, version=update.version, anchored=True,
                              world_from_origin=update.common_from_robot_origin,
                              frames=update.keyframes if poses else np.zeros(0, dtype=np.int64),
@@ -144,7 +144,7 @@ class MapFeed:
         received = decode(encode(delta))  # what the robot will apply, to the bit
         assert isinstance(received, MapDelta)
         mirror.apply(received)
-        self.counts["full" if delta.full else "delta"] += 1
+        self.counts["full_messages" if delta.full else "delta_messages"] += 1
         self.counts["entries"] += int(delta.frames.size)
         self.counts["wide_entries"] += int(delta.wide.sum())
         return delta
@@ -157,6 +157,6 @@ class MapFeed:
 
     def stats(self) -> dict:
         with self._lock:
-            return {"deltas": self.config.deltas, "min_interval_s": self.config.min_interval_s,
+            return {"protocol": "delta" if self.config.deltas else "full", "min_interval_s": self.config.min_interval_s,
                     "tolerance_m": self.config.delta.tolerance_m, "tolerance_deg": self.config.delta.tolerance_deg,
                     **{key: int(value) for key, value in sorted(self.counts.items())}}
