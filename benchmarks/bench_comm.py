@@ -4,10 +4,13 @@ Sections (all on one machine, Zenoh over 127.0.0.1 with scouting off):
 
 1. **fuzz**: :func:`dslam.comm.fuzz.run_fuzz` over ``--fuzz`` generated inputs (random,
    header-prefixed, mutated and re-framed valid messages): accepted, rejected by reason,
-   crashes (anything but a ``MessageError``; must be 0, else the exit status is 1), time.
+   crashes (anything but a ``MessageError``; must be 0, else the exit status is 1), time; and,
+   per message type, the inputs whose header passed (they reached that type's payload
+   decoder) with their outcomes.
 2. **sizes**: encoded bytes of every message type as the system sends them (odometry with and
    without the absolute pose, odometry batches of 1, 5 and 10 frames, a 128-D code in float16 and int8 with its reconstruction
-   error, image request, map update with 0 and 100 corrected poses, ack, heartbeat).
+   error, image request, map update with 0 and 100 corrected poses, map deltas with 0, 1 and
+   100 entries and a full one of 100, a map request, ack, heartbeat).
 3. **images**: a 608x160 frame as JPEG and WebP at quality 30/50/75/90, bytes and PSNR
    against the original, encode and decode time: a frame rendered by ``dslam.sim`` (colour,
    and converted to gray) and, when ``../shared/data`` is there, real KITTI 06 frames (grayscale, resized
@@ -36,8 +39,11 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 
+from collections import Counter, defaultdict
+
 from dslam.comm.fuzz import run_fuzz
 from dslam.comm.keys import KEYS
+from dslam.comm.mapview import MapView, plan_delta
 from dslam.comm.messages import (
     Ack,
     CodeEncoding,
@@ -45,7 +51,11 @@ from dslam.comm.messages import (
     ImageFormat,
     ImageReply,
     ImageRequest,
+    MapDelta,
+    MapRequest,
     MapUpdate,
+    MessageError,
+    decode_header,
     Odometry,
     OdometryBatch,
     PlaceCode,
@@ -74,11 +84,29 @@ def quiet_stderr() -> Iterator[None]:
 
 
 def bench_fuzz(n_inputs: int, seed: int) -> dict:
-    """The fuzz run; a numpy RuntimeWarning (overflow, invalid cast) on bad input counts as a crash."""
+    """The fuzz run; a numpy RuntimeWarning (overflow, invalid cast) on bad input counts as a crash.
+    ``reached_payload``: per type, the inputs whose header checks passed, by outcome."""
+    reached: defaultdict[str, Counter] = defaultdict(Counter)
+
+    def target(data: bytes) -> None:
+        try:
+            kind = decode_header(data).message_type.label
+        except MessageError:
+            kind = None
+        try:
+            decode(data)
+        except MessageError as err:
+            if kind is not None:
+                reached[kind][err.reason] += 1
+            raise
+        if kind is not None:
+            reached[kind]["accepted"] += 1
+
     with quiet_stderr(), warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        report = run_fuzz(n_inputs, seed=seed)
-    return report.to_dict()
+        report = run_fuzz(n_inputs, seed=seed, target=target)
+    return {**report.to_dict(), "reached_payload": {kind: {"total": sum(c.values()), **dict(c.most_common())}
+                                                    for kind, c in sorted(reached.items())}}
 
 
 def _pose(seed: int, translation_m: float = 1.0) -> np.ndarray:
@@ -123,6 +151,28 @@ def bench_sizes() -> dict:
         messages[f"map_update_{n_poses}_poses"] = MapUpdate(
             **common, version=3, anchored=True, world_from_origin=_pose(3, 50.0), frames=np.arange(n_poses),
             world_from_cam=np.array([_pose(i, 50.0) for i in range(n_poses)]).reshape(n_poses, 4, 4))
+    # map deltas as the server builds them (dslam.comm.mapview): a view of 100 keyframes 6 m apart on a
+    # street-grid drive (one frame a metre, a keyframe every 6 frames)
+    from dslam.server.synthetic import grid_route
+
+    keyframes = np.arange(0, 600, 6)
+    origin = _pose(3, 50.0)
+    route = grid_route(np.random.default_rng(1), 600)
+    world = origin @ np.linalg.inv(route[0]) @ route[keyframes]  # frame 0 at the robot's origin
+    view = MapView()
+    full = plan_delta(view, robot="r0", version=1, anchored=True, world_from_origin=origin, frames=keyframes,
+                      world_from_cam=world)
+    view.apply(decode(encode(full)))
+    moved = world @ se3_from_vec6(np.array([0.3, 0.0, 0.2, 0.0, 0.01, 0.0]))  # a loop closure moves them all
+    one = world.copy()
+    one[50] = moved[50]
+    messages["map_delta_full_100_poses"] = full
+    messages["map_delta_0_poses"] = MapDelta(**common, version=2, base_version=1)
+    messages["map_delta_1_pose"] = plan_delta(view, robot="r0", version=2, anchored=True, world_from_origin=origin,
+                                              frames=keyframes, world_from_cam=one, time_s=123.4)
+    messages["map_delta_100_poses"] = plan_delta(view, robot="r0", version=2, anchored=True, world_from_origin=origin,
+                                                 frames=keyframes, world_from_cam=moved, time_s=123.4)
+    messages["map_request"] = MapRequest(**common, held_version=2)
     table = {}
     for name, message in messages.items():
         encode_us, decode_us = _codec_us(message)
@@ -282,6 +332,8 @@ def print_report(result: dict) -> None:
         print(f"\nfuzz: {f['n_inputs']} inputs in {f['elapsed_s']:.1f} s ({f['us_per_input']:.0f} us each), "
               f"crashes {f['n_crashes']}, accepted {f['n_accepted']}")
         print("  rejected: " + ", ".join(f"{k} {v}" for k, v in f["rejected"].items()))
+        for kind, outcomes in f.get("reached_payload", {}).items():
+            print(f"  reached the {kind} payload decoder: " + ", ".join(f"{k} {v}" for k, v in outcomes.items()))
         for crash in f["crashes"][:5]:
             print(f"  CRASH ({crash['input_kind']}): {crash['error']}\n{crash['traceback']}")
     if "sizes" in result:

@@ -8,11 +8,12 @@ Two fuzz runs over the seeded mutation fuzzer of :mod:`dslam.comm.fuzz`:
 2. **server**: every input through what the server's subscription does with a payload
    (``Transport._accept``: decode, key check against a key drawn from the server's own
    subscriptions, error counting) and then, when it is accepted, ``ServerNode._handle`` (the map
-   server's handlers, the duplicate filters, the SQLite store), committed every 64 inputs. Half
-   of these inputs are the mutation fuzzer's, half are *valid* messages with adversarial
-   contents (:func:`semantic_input`: repeated and out-of-order sequence numbers and frames,
-   wrong code dimensions, huge or zero codes, frames far ahead, finished heartbeats), because
-   mutated bytes rarely get past the checksum to the handlers.
+   server's handlers, the duplicate filters, the SQLite store), committed every 64 inputs (and
+   the map feed asked for what is due). Half of these inputs are the mutation fuzzer's, half
+   are *valid* messages with adversarial contents (:func:`semantic_input`: repeated and
+   out-of-order sequence numbers and frames, wrong code dimensions, huge or zero codes, frames
+   far ahead, finished heartbeats, map requests naming versions never sent, odometry batches
+   with keyframe bits), because mutated bytes rarely get past the checksum to the handlers.
 
 A *crash* is any exception other than a :class:`~dslam.comm.MessageError`, and, for the server,
 any entry in its ``internal_errors`` (the handler's own catch-all).
@@ -43,8 +44,10 @@ from dslam.comm import (
     Heartbeat,
     ImageReply,
     ImageRequest,
+    MapRequest,
     MessageError,
     Odometry,
+    OdometryBatch,
     PlaceCode,
     encode,
 )
@@ -172,7 +175,7 @@ def semantic_input(rng: np.random.Generator) -> bytes:
     robot = f"r{int(rng.integers(0, 10))}"
     seq = int(rng.integers(0, 40))  # small: duplicates and gaps are frequent
     frame = int(rng.choice([rng.integers(0, 30), rng.integers(0, 2**32)], p=[0.9, 0.1]))
-    kind = int(rng.integers(0, 3))
+    kind = int(rng.integers(0, 5))
     if kind == 0:
         vec6 = np.r_[rng.normal(0, rng.choice([0.1, 10.0, 1e5]), 3), rng.normal(0, 1.0, 3)]
         vec6[3:] *= min(1.0, (np.pi - 1e-3) / max(np.linalg.norm(vec6[3:]), 1e-12))
@@ -184,9 +187,18 @@ def semantic_input(rng: np.random.Generator) -> bytes:
         code = np.clip(rng.normal(size=dim) * scale, -6e4, 6e4).astype(np.float32)  # float16 range
         message = PlaceCode(robot=robot, seq=seq, time_s=0.0, frame=frame, code=code,
                             encoding=CodeEncoding(int(rng.integers(1, 3))))
-    else:
+    elif kind == 2:
         message = Heartbeat(robot=robot, seq=seq, time_s=0.0, frame=frame, last_seq=int(rng.integers(0, 50)),
                             finished=bool(rng.integers(0, 2)))
+    elif kind == 3:  # a map request: held versions the server never sent, or 0
+        message = MapRequest(robot=robot, time_s=0.0, held_version=int(rng.choice([0, rng.integers(0, 2**32)])))
+    else:  # a batch with keyframe bits (stored with the odometry), frames near the start or far ahead
+        count = int(rng.integers(1, 12))
+        first = min(frame, 2**32 - 1 - 3 * count)
+        frames = first + np.cumsum(rng.integers(1, 4, count)) - 1
+        message = OdometryBatch.of(robot, seq, frames, np.sort(rng.uniform(0, 1e3, count)),
+                                   np.stack([se3_from_vec6(np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.1, 3)])
+                                             for _ in range(count)]), keyframes=rng.random(count) < 0.4)
     return encode(message)
 
 
@@ -211,6 +223,7 @@ def fuzz_server(node: ServerNode, inputs: int, seed: int) -> dict:
             handled += 1
             if handled % 64 == 0:
                 node._commit()
+                node._send_map_updates()  # the map feed, as the server's main loop runs it
         except Exception as err:  # noqa: BLE001 - a crash is what the fuzzer looks for
             crashes.append(f"{type(err).__name__}: {err} (input {data.hex()[:120]})")
     node._commit()

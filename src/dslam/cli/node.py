@@ -61,6 +61,16 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--ack-interval", type=float, default=0.5, metavar="S",
                         help="acknowledge each robot at most every S seconds, sooner after 20 messages (default 0.5; "
                              "0: at every batch)")
+    parser.add_argument("--map-updates", choices=("delta", "full"), default="delta",
+                        help="delta (default): tell each robot only the keyframes that are new or moved beyond the "
+                             "tolerance (MapDelta, wire version 3); full: every keyframe pose every time (MapUpdate, "
+                             "for robots that read wire version 1 only)")
+    parser.add_argument("--map-interval", type=float, default=2.0, metavar="S",
+                        help="at most one map message per robot every S seconds, the latest map (default 2; 0: after "
+                             "every optimisation)")
+    parser.add_argument("--map-tolerance", type=float, nargs=2, default=(0.05, 0.1), metavar=("M", "DEG"),
+                        help="a keyframe the robot holds is sent again when it moved more than M metres or turned more "
+                             "than DEG degrees (default 0.05 0.1)")
 
 
 def register(subparsers) -> None:
@@ -175,9 +185,11 @@ def _auth_settings(path: Path | None, role: str, robot: str | None = None,
 
 def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.comm import ImageFormat
+    from dslam.comm.mapview import MapDeltaConfig
     from dslam.comm.policy import AckPacerConfig
     from dslam.server.heap import HeapConfig
     from dslam.server.loops import LoopWorkerConfig
+    from dslam.server.mapfeed import MapFeedConfig
     from dslam.server.merge import ServerConfig
     from dslam.server.node import STORE_FILE, ServerNode, ServerNodeConfig, pose_cnn_estimator
 
@@ -192,7 +204,10 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
                               image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops),
                               heap=HeapConfig(enabled=not args.no_heap_tuning, mmap_threshold=args.heap_mmap_threshold),
                               acks=AckPacerConfig(min_interval_s=args.ack_interval,
-                                                  max_messages=20 if args.ack_interval > 0 else 1))
+                                                  max_messages=20 if args.ack_interval > 0 else 1),
+                              map_updates=MapFeedConfig(deltas=args.map_updates == "delta", min_interval_s=args.map_interval,
+                                                        delta=MapDeltaConfig(tolerance_m=args.map_tolerance[0],
+                                                                             tolerance_deg=args.map_tolerance[1])))
     return ServerNode(config, pose_cnn_estimator(args.pose_model))
 
 
