@@ -101,10 +101,12 @@ def pose_deviation(a_world_from_cam: np.ndarray, b_world_from_cam: np.ndarray) -
     a = np.asarray(a_world_from_cam, dtype=float).reshape(-1, 4, 4)
     b = np.asarray(b_world_from_cam, dtype=float).reshape(-1, 4, 4)
     distance = np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)
-    # trace(R_a^T R_b) without forming the product
-    trace = np.einsum("nij,nij->n", a[:, :3, :3], b[:, :3, :3])
-    angle = np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
-    return distance, angle
+    rel = np.einsum("nji,njk->nik", a[:, :3, :3], b[:, :3, :3])  # R_a^T R_b
+    # atan2(sin, cos) of the angle: exact near 0, where arccos of the trace loses half the digits
+    sine = 0.5 * np.linalg.norm(np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0],
+                                          rel[:, 1, 0] - rel[:, 0, 1]], axis=1), axis=1)
+    cosine = 0.5 * (np.trace(rel, axis1=1, axis2=2) - 1.0)
+    return distance, np.degrees(np.arctan2(sine, cosine))
 
 
 def _relative_pose(reference: np.ndarray, relative_vec6: np.ndarray) -> np.ndarray:
