@@ -139,7 +139,8 @@ class RobotProgressRow:
 
 class ServerStore:
     """The SQLite file of one server (see the module docstring). Single writer: the server's
-    worker thread. Writes go into the open transaction until :meth:`commit`."""
+    worker thread. Writes go into the open transaction until :meth:`commit`. ``migrated_from``:
+    the schema version the file had when this store migrated it on opening (None: no migration)."""
 
     def __init__(self, path: str | Path, config: StoreConfig = StoreConfig()) -> None:
         self.path = Path(path)
