@@ -162,7 +162,10 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
                          "--server-wait", "60", *CODE_GATE_OFF,
                          # the link is under test, not the VO: keep the synthetic drive of the random
                          # pose net (node_support.make_pose_nets), which the server's loops agree with
-                         "--vo", "posenet"], tmp_path / f"{robot}.log", env)
+                         "--vo", "posenet",
+                         # random-weight place codes all lie within cosine 0.9999 of each other: int8
+                         # rounding reorders their neighbours (trained codes keep theirs, docs/comm.md)
+                         "--code", "float16"], tmp_path / f"{robot}.log", env)
         for robot in ("r0", "r1")
     ]
     samples: list[tuple[float, int, int]] = []  # (time, bytes the robots sent, bytes the server sent)

@@ -96,9 +96,9 @@ class AgentConfig:
     a KITTI-like drive moves about 1 m a frame and the place radius is 6 m (at 16, the session-6
     value, a loaded machine's robots sent a code every ~16 m and the KITTI 00 split found 3-4
     inter-robot loops instead of 9).
-    ``code_encoding``: float16 (default, 290 bytes a 128-D code) or int8 (166 bytes,
-    reconstructed to cosine 0.99999 of the float code; not the default until its place-recognition
-    recall is measured, see ``docs/comm.md``, "Data efficiency"). ``code_gate``: when a code is
+    ``code_encoding``: int8 (default, 166 bytes a 128-D code, reconstructed to cosine 0.99999 of
+    the float code; recall measured unchanged, ``docs/comm.md``, "Data efficiency") or float16
+    (290 bytes). ``code_gate``: when a code is
     sent (default: 2 m or 10 degrees since the last code sent, :class:`~dslam.comm.policy.CodeGateConfig`;
     ``CodeGateConfig(0, 0)`` sends every code the pipeline makes). ``odometry_batch``: how
     odometry is batched (default 10 frames or 0.5 s; ``max_frames=1`` sends one
@@ -128,7 +128,7 @@ class AgentConfig:
     allow_random_weights: bool = False
     fixed_n: int | None = None
     n_max: int = 6
-    code_encoding: CodeEncoding = CodeEncoding.FLOAT16
+    code_encoding: CodeEncoding = CodeEncoding.INT8
     code_gate: CodeGateConfig = CodeGateConfig()
     odometry_batch: OdometryBatcherConfig = OdometryBatcherConfig()
     heartbeat_s: float = 1.0

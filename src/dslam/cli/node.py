@@ -116,8 +116,8 @@ def register(subparsers) -> None:
                        help="keyframe: every frame tracked against a keyframe by direct alignment with the depth net's "
                             "depth (default, as dslam vo run); posenet: the pose net alone, for comparison")
     agent.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
-    agent.add_argument("--code", choices=("float16", "int8"), default="float16",
-                       help="place-code encoding on the wire (default float16, 290 bytes; int8 166 bytes)")
+    agent.add_argument("--code", choices=("float16", "int8"), default="int8",
+                       help="place-code encoding on the wire (default int8, 166 bytes; float16 290 bytes)")
     agent.add_argument("--code-distance", type=float, default=2.0, metavar="M",
                        help="send a place code only after moving M metres since the last code sent (default 2; "
                             "0 with --code-rotation 0: every code)")
