@@ -86,52 +86,29 @@ def run_vo(args: argparse.Namespace) -> int:
     if args.method == "cnn":
         import torch
 
-        from dslam.geometry import se3_from_vec6
-        from dslam.vo.cnn import load_pose_net, open_sequence_for, pose_between, refining, run_cnn_vo
+        from dslam.vo.cnn import run_cnn_vo, run_runner_vo
+        from dslam.vo.robot import load_pose_estimator, open_for_pose, run_robot_vo
 
         refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
                                               else args.refine_rotation)
         torch.set_num_threads(args.threads)
-        if args.model is not None and args.model.suffix == ".pt":
-            if args.precision == "int8":
-                raise ValueError(f"{args.model}: a .pt pose net runs in float (torch); for int8 pass an .onnx file made by "
-                                 "'dslam quantize vo', or leave --model out to use the shipped int8 model")
-            net = load_pose_net(args.model)
-            sequence = open_sequence_for(net, args.sequence, camera=args.camera)
-            model, timing = str(args.model), "torch, fp32"
-
-            def estimate(image_a, image_b):
-                return pose_between(net, image_a, image_b)
-        else:
-            from dslam.runtime.models import load_pose_runner
-            from dslam.vo.cnn import run_runner_vo
-
-            precision = args.precision or "int8"
-            runner = load_pose_runner(precision, args.model, threads=args.threads)
-            sequence = KittiSequence.open(args.sequence, camera=args.camera, size=runner.input_size, load_right=False)
-            model, timing = runner.source, f"ONNX Runtime, {runner.precision}"
-
-            def estimate(image_a, image_b):
-                return se3_from_vec6(np.asarray(runner(image_a, image_b), dtype=float))
+        pose = load_pose_estimator(args.model, args.precision, threads=args.threads)
+        model, timing = pose.source, pose.runtime
         if args.vo == "keyframe":
-            from dslam.vo.direct import DirectRefiner
-            from dslam.vo.keyframe import KeyframeTracker, run_keyframe_vo
-
             if args.both_orders:
                 raise ValueError("--both-orders applies to --vo posenet only")
-            depth_net = DirectRefiner.load(sequence.camera, args.depth_model)
-            tracker = KeyframeTracker(sequence.camera, depth_net.depth)
-            if refine is not None:
-                estimate = refining(estimate, sequence.camera, refine)
-            keyframe = run_keyframe_vo(sequence, estimate, tracker, max_frames=args.max_frames)
+            run = run_robot_vo(args.sequence, pose, camera=args.camera, refine_above_deg=refine,
+                               depth_model=args.depth_model, max_frames=args.max_frames)
+            sequence, keyframe, depth_net = run.sequence, run.result, run.depth
             poses, times_ms = keyframe.world_from_cam, keyframe.time_ms[1:]
             timing = f"keyframe VO per frame: pose net ({timing}), keyframe depth, alignment"
         else:
-            if args.model is not None and args.model.suffix == ".pt":
-                result = run_cnn_vo(sequence, net, max_frames=args.max_frames, both_orders=args.both_orders,
+            sequence = open_for_pose(args.sequence, pose, camera=args.camera)
+            if pose.net is not None:
+                result = run_cnn_vo(sequence, pose.net, max_frames=args.max_frames, both_orders=args.both_orders,
                                     refine_above_deg=refine)
             else:
-                result = run_runner_vo(sequence, runner, max_frames=args.max_frames, both_orders=args.both_orders,
+                result = run_runner_vo(sequence, pose.runner, max_frames=args.max_frames, both_orders=args.both_orders,
                                        refine_above_deg=refine)
             poses, times_ms = result.world_from_cam, result.pair_time_ms
             timing = f"pose net per frame pair ({timing})"
