@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dslam.cli import main
-from dslam.data.kitti import read_calib, read_depth_png, read_image, read_times
+from dslam.data.kitti import KittiSequence, read_calib, read_depth_png, read_image, read_times
 from dslam.data.trajectory import read_kitti_poses
 from dslam.geometry import relative_se3, se3_inverse
 from dslam.sim import (
@@ -20,6 +20,7 @@ from dslam.sim import (
     grid_routes,
     kitti_camera,
     kitti_route,
+    loop_route,
     path_overlap_fractions,
     render_robots,
     render_sequence,
@@ -194,6 +195,31 @@ def test_kitti_layout_is_complete_and_poses_rebased(kitti07, tmp_path):
     np.testing.assert_allclose(stored, np.where(depth < 255.99, depth, 0), atol=1 / 256)
     info = json.loads((out / "sim.json").read_text())
     assert info["source_frames"] == [200, 203] and info["size"] == [64, 24]
+
+
+def test_a_monocular_render_writes_the_left_images_only(grid_city, tmp_path):
+    routes, world = grid_city
+    camera = kitti_camera(64, 24)
+    part = routes[0].frames(20, 22)
+    out = render_sequence(world, part, tmp_path / "mono", camera, right=False)
+    assert not (out / "image_3").exists() and json.loads((out / "sim.json").read_text())["right"] is False
+    left, _, _ = Renderer(world, camera).render_stereo(routes[0].world_from_cam[21])
+    np.testing.assert_array_equal(KittiSequence.open(out, load_right=False).frame(1).left, left)
+
+
+def test_a_loop_route_comes_back_to_its_start_after_one_lap():
+    route = loop_route(200, block_m=(40.0, 30.0), speed_mps=8.0)
+    xyz = route.positions_xyz
+    speed = np.linalg.norm(np.diff(xyz, axis=0), axis=1) / 0.1
+    np.testing.assert_allclose(speed, 8.0, rtol=1e-3)
+    yaw = np.unwrap(np.arctan2(route.world_from_cam[:, 0, 2], route.world_from_cam[:, 2, 2]))
+    assert np.degrees(np.abs(np.diff(yaw)).max()) < 6.0  # arcs, never a jump of heading
+    assert np.degrees(yaw[-1] - yaw[0]) > 360.0  # more than one lap, turning right round the block
+    lap = int(np.argmin(np.linalg.norm(xyz[100:] - xyz[0], axis=1))) + 100
+    assert np.linalg.norm(xyz[lap] - xyz[0]) < 0.5 and 100 < lap < 160
+    np.testing.assert_allclose(route.world_from_cam[lap:200], route.world_from_cam[: 200 - lap], atol=0.5)
+    with pytest.raises(ValueError, match="too small"):
+        loop_route(100, block_m=(10.0, 30.0))
 
 
 def test_grid_robots_share_the_requested_fraction_of_their_paths():

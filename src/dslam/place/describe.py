@@ -56,8 +56,10 @@ def describe_sequence(
     batch: int = 8,
     camera: str = "auto",
     progress: bool = False,
+    frames: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Codes of frames ``0, every, 2*every, ...`` of a KITTI-layout sequence.
+    """Codes of frames ``0, every, 2*every, ...`` of a KITTI-layout sequence, or of the given
+    ``frames`` (frame indices, in that order; ``every`` is then ignored).
 
     Left images (``camera``: ``'auto'``, ``'color'`` or ``'gray'``, see
     :meth:`dslam.data.kitti.KittiSequence.open`) are resized to ``recognizer.input_size`` and
@@ -69,7 +71,13 @@ def describe_sequence(
     if every < 1 or batch < 1:
         raise ValueError(f"every and batch must be >= 1, got every={every}, batch={batch}")
     sequence = KittiSequence.open(sequence_dir, camera=camera, size=recognizer.input_size, load_right=False)
-    frame_indices = np.arange(0, len(sequence), every, dtype=np.int64)
+    if frames is None:
+        frame_indices = np.arange(0, len(sequence), every, dtype=np.int64)
+    else:
+        frame_indices = np.asarray(frames, dtype=np.int64).reshape(-1)
+        if frame_indices.size and (frame_indices.min() < 0 or frame_indices.max() >= len(sequence)):
+            raise ValueError(f"{sequence.path}: frames to describe must be in 0..{len(sequence) - 1}, got "
+                             f"{frame_indices.min()}..{frame_indices.max()}")
     starts = range(0, len(frame_indices), batch)
     if progress:
         from tqdm import tqdm

@@ -17,6 +17,7 @@ from dslam.sim.routes import (
     Route,
     grid_routes,
     kitti_route,
+    loop_route,
     path_overlap_fractions,
     split_route,
 )
@@ -35,6 +36,7 @@ __all__ = [
     "grid_routes",
     "kitti_camera",
     "kitti_route",
+    "loop_route",
     "path_overlap_fractions",
     "render_robots",
     "render_sequence",

@@ -105,10 +105,12 @@ def render_sequence(
     threads: int | None = None,
     progress: bool = False,
     meta: dict | None = None,
+    right: bool = True,
 ) -> Path:
     """Render every pose of ``route`` into ``out_dir`` in the KITTI odometry layout; returns ``out_dir``.
 
-    Writes ``image_2/NNNNNN.png`` (left) and ``image_3/`` (right), 8-bit RGB; ``calib.txt``
+    Writes ``image_2/NNNNNN.png`` (left) and ``image_3/`` (right; not with ``right=False``, a
+    monocular sequence in half the time), 8-bit RGB; ``calib.txt``
     (P0..P3); ``times.txt`` (0.1 s steps from 0); ``poses.txt`` (``world_from_cam`` re-based so
     the first frame is the identity, as KITTI's); ``world_from_origin.txt`` (the first frame's
     pose in the world frame); with ``depth``, ``depth/NNNNNN.png`` (KITTI depth encoding,
@@ -129,9 +131,13 @@ def render_sequence(
 
         frames = tqdm(frames, desc=f"sim {route.name}", unit="frame")
     for i in frames:
-        left, right, depth_left = renderer.render_stereo(poses[i])
+        if right:
+            left, right_image, depth_left = renderer.render_stereo(poses[i])
+            write_image(out / "image_3" / f"{i:06d}.png", right_image)
+        else:
+            views, depths = renderer.render(poses[i][None])
+            left, depth_left = views[0], depths[0]
         write_image(out / "image_2" / f"{i:06d}.png", left)
-        write_image(out / "image_3" / f"{i:06d}.png", right)
         if depth:
             write_depth_png(out / "depth" / f"{i:06d}.png", depth_left)
     write_calib(out / "calib.txt", _projections(camera, renderer.baseline_m))
@@ -150,6 +156,7 @@ def render_sequence(
         world_seed=world.seed,
         baseline_m=renderer.baseline_m,
         depth=bool(depth),
+        right=bool(right),
     )
     if route.height_correction_m is not None:
         # y added to the source poses to level KITTI's height drift (see kitti_route)

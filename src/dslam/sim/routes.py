@@ -22,6 +22,7 @@ __all__ = [
     "Route",
     "grid_routes",
     "kitti_route",
+    "loop_route",
     "path_overlap_fractions",
     "split_route",
 ]
@@ -513,6 +514,44 @@ def grid_routes(
             )
         )
     return routes
+
+
+def loop_route(
+    frames: int, block_m: tuple[float, float] = (40.0, 30.0), speed_mps: float = 8.0, road_half_width: float = 4.5,
+    name: str = "loop",
+) -> Route:
+    """A drive round one city block, lap after lap: a route that comes back to itself.
+
+    The block is a rectangle of streets ``block_m`` = (x width, z depth) metres between centrelines,
+    its corners driven as arcs of 9 m radius (at most a third of the shorter side), keeping right
+    (``road_half_width / 2`` right of the centreline, so turning right round the block). The drive
+    starts half-way along the block's west side heading +z and goes on at ``speed_mps`` (10 Hz)
+    for ``frames`` frames: after one lap (about ``2 (w + d) / speed`` seconds less the corners)
+    it drives the same streets again, the same way. The four streets run on one block further
+    each way (crossings, as in a city); the ground is flat, 1.65 m below the camera.
+    """
+    if frames < 2:
+        raise ValueError(f"need at least 2 frames, got {frames}")
+    width, depth = (float(v) for v in block_m)
+    if min(width, depth) < 2 * road_half_width + 4.0:
+        raise ValueError(f"a block of {width:g} x {depth:g} m is too small for roads {2 * road_half_width:g} m wide")
+    if not 1.0 <= speed_mps <= 30.0:
+        raise ValueError(f"speed must be 1..30 m/s, got {speed_mps}")
+    length = speed_mps * FRAME_PERIOD_S * (frames - 1)
+    lap = 2.0 * (width + depth)
+    corners = np.array([[0.0, depth], [width, depth], [width, 0.0], [0.0, 0.0]])
+    laps = int(np.ceil(length / (lap - 8.0 * road_half_width))) + 2
+    points = np.concatenate([[[0.0, depth / 2]], np.tile(corners, (laps, 1)), [[0.0, depth]]])
+    centre, tangent = _round_corners(points, min(_TURN_RADIUS_M, min(width, depth) / 3.0), 0.25)
+    flat = _Terrain(np.zeros(2), np.ones((2, 2)), np.zeros((2, 2)), CAMERA_HEIGHT_M)
+    s = np.linspace(0.0, length, frames)
+    poses = _poses_along(centre, tangent, road_half_width / 2, s, flat)
+    streets = tuple(
+        [np.array([[x, -depth], [x, 2.0 * depth]]) for x in (0.0, width)]
+        + [np.array([[-width, z], [2.0 * width, z]]) for z in (0.0, depth)]
+    )
+    return Route(name=name, world_from_cam=poses, frame_indices=np.arange(frames, dtype=np.int64), source="loop",
+                 streets=streets, ground_y_fn=flat.y, road_half_width=road_half_width)
 
 
 def _rot90(node: tuple[int, int], quarters: int) -> tuple[int, int]:
