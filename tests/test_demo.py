@@ -57,6 +57,10 @@ def test_demo_quick_runs_server_and_agents_and_leaves_nothing_behind(tmp_path, c
     robots = ["r0", "r1"]
     assert sorted(metrics["ate_single_m"]) == robots and all(v >= 0 for v in metrics["ate_single_m"].values())
     assert metrics["ate_merged_m"] is None or metrics["ate_merged_m"] >= 0
+    # loop metrics against the ground truth (dslam.eval.loops): the two robots share a corridor
+    singles = metrics["ate_single_m"].values()
+    assert min(singles) - 1e-9 <= metrics["ate_pooled_single_m"] <= max(singles) + 1e-9
+    assert metrics["loop_segments_total"] >= 1 and len(metrics["loop_segments"]["stretches"]) == metrics["loop_segments_total"]
     assert metrics["N"] == {"r0": 5, "r1": 5}
     assert set(MESSAGE_KINDS) <= set(metrics["bytes"])
     # odometry travels in batches now (issue 18); single Odometry messages only with --odom-batch 1
@@ -81,7 +85,7 @@ def test_demo_quick_runs_server_and_agents_and_leaves_nothing_behind(tmp_path, c
     for name in metrics["figures"].values():
         assert (out / name).is_file() and (out / name).with_suffix(".json").is_file()
     page = (out / "report.html").read_text()
-    assert "fig9_merged_map.png" in page and "fig10_traffic.png" in page
+    assert "fig9_merged_map.png" in page and "fig10_traffic.png" in page and "Revisit stretches" in page
     assert ("Random weights" in page) == bool(random_parts)
 
     # The scene is reused by a run with the same settings.

@@ -195,3 +195,41 @@ def test_scene_pairs_use_the_route_frames_of_sim_json_and_loop_metrics_fill_the_
     (tmp_path / "pairs.txt").write_text("290 9\n")
     listed = scene_revisit_pairs(folders, gt, loop_pairs=tmp_path / "pairs.txt")
     assert list(zip(listed.frame_q, listed.frame_r)) == [(140, 9)]
+
+
+def test_eval_loops_reads_a_demo_folder(tmp_path, capsys):
+    import json
+
+    from dslam.cli import main
+    from dslam.data.trajectory import write_kitti_poses
+
+    poses = np.tile(np.eye(4), (300, 1, 1))
+    poses[:, :3, 3] = _out_and_back()
+    robots = []
+    for k, span in enumerate(((0, 150), (150, 300))):
+        scene = tmp_path / "scene" / f"robot_{k}"
+        scene.mkdir(parents=True)
+        origin = poses[span[0]]
+        write_kitti_poses(scene / "poses.txt", np.linalg.inv(origin)[None] @ poses[span[0]:span[1]])
+        write_kitti_poses(scene / "world_from_origin.txt", origin[None])
+        (scene / "sim.json").write_text(json.dumps({"source": "route.txt", "source_frames": list(span)}))
+        agent = tmp_path / "agents" / f"r{k}"
+        agent.mkdir(parents=True)
+        write_kitti_poses(agent / "odometry.txt", np.linalg.inv(origin)[None] @ poses[span[0]:span[0] + 140])
+        robots.append({"id": k, "folder": f"robot_{k}", "frames": list(span)})
+    (tmp_path / "scene" / "robots.json").write_text(json.dumps({"robots": robots}))
+    (tmp_path / "server").mkdir()
+    loops = [{"number": 0, "robot_a": "r1", "frame_a": 129, "robot_b": "r0", "frame_b": 20, "status": "verified"},
+             {"number": 1, "robot_a": "r1", "frame_a": 100, "robot_b": "r0", "frame_b": 120, "status": "rejected"}]
+    (tmp_path / "server" / "loops.json").write_text(json.dumps(loops))
+    assert main(["eval", "loops", "--run", str(tmp_path), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    # r1's frames 140-149 were never reached: pairs of them are left out, the stretch ends at r1's frame 139
+    (stretch,) = metrics["loop_segments"]["stretches"]
+    assert stretch["robot_query"] == "r1" and stretch["query_frames"][1] <= 139
+    assert metrics["loop_segments_closed"] == 1.0 and metrics["candidate_precision"] == 0.5
+    assert metrics["ate_pooled_single_m"] == pytest.approx(0.0, abs=1e-6)
+    assert main(["eval", "loops", "--run", str(tmp_path)]) == 0
+    assert "closed by loops [0]" in capsys.readouterr().out
+    assert main(["eval", "loops", "--run", str(tmp_path / "scene")]) == 2
+    assert "robots.json" in capsys.readouterr().err

@@ -616,6 +616,7 @@ def _intro_html(metrics: dict) -> str:
 
 def run_demo(config: DemoConfig) -> dict:
     """Run the demo (see the module docstring); returns the metrics also written to ``metrics.json``."""
+    from dslam.eval.loops import run_loop_metrics
     from dslam.eval.plots import save_json
     from dslam.eval.report import RobotFiles, RunFiles, evaluate_run, run_metrics, write_report_html
 
@@ -639,6 +640,7 @@ def run_demo(config: DemoConfig) -> dict:
     evaluation = evaluate_run(files, image_format=config.image_format, image_quality=config.image_quality)
     figures = _write_figures(out, folders, evaluation, files)
     metrics = run_metrics(evaluation)
+    metrics.update(run_loop_metrics(files))  # revisit stretches closed, candidate precision / recall, pooled ATE
     times["evaluation"] = round(time.perf_counter() - start, 3)
     times["total"] = round(time.perf_counter() - start_total, 3)
     metrics.update({

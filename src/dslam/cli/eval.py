@@ -78,6 +78,39 @@ def register(subparsers) -> None:
     place.set_defaults(func=run_place)
 
     _register_relative(sub)
+    loops = sub.add_parser("loops", help="loop metrics of a demo run: revisit stretches closed, candidate "
+                                         "precision / recall, pooled raw-VO ATE (dslam.eval.loops)")
+    loops.add_argument("--run", required=True, type=Path, help="a dslam demo output folder (scene/, agents/, server/)")
+    loops.add_argument("--pairs", type=Path, help="loop pair list in the route's frame numbers (default: the KITTI "
+                                                  "route's loop_pairs_NN.txt when found, else 6 m from the positions)")
+    loops.add_argument("--json", action="store_true", help="print one JSON object (the stretches included)")
+    loops.set_defaults(func=run_loops)
+
+
+def run_loops(args: argparse.Namespace) -> int:
+    import json
+
+    from dslam.eval.loops import demo_run_files, run_loop_metrics
+
+    metrics = run_loop_metrics(demo_run_files(args.run), args.pairs)
+    if args.json:
+        print(json.dumps(metrics))
+        return 0
+    segments = metrics["loop_segments"]
+
+    def share(value):
+        return "n/a" if value is None else f"{value:.0%}"
+
+    print(f"loop metrics of {args.run} (revisits from {segments['revisits_from']})")
+    print(f"  raw VO ATE pooled over the robots (each SE(3)-aligned on its own): {metrics['ate_pooled_single_m']:.2f} m")
+    print(f"  revisit stretches closed: {metrics['loop_segments_closed_count']} of {metrics['loop_segments_total']} "
+          f"({share(metrics['loop_segments_closed'])}); candidates {segments['candidates']}, precision "
+          f"{share(metrics['candidate_precision'])}, stretches with a candidate {share(metrics['candidate_recall'])}")
+    for stretch in segments["stretches"]:
+        print(f"  {stretch['robot_query']} {stretch['query_frames'][0]}-{stretch['query_frames'][1]} on "
+              f"{stretch['robot_ref']} {stretch['ref_frames'][0]}-{stretch['ref_frames'][1]}: "
+              + (f"closed by loops {stretch['verified_loops']}" if stretch["closed"] else "open"))
+    return 0
 
 
 RELATIVE_DESCRIPTION = (

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from dslam.eval.place import LoopGroundTruth
-from dslam.eval.report import FALSE_LOOP_DISTANCE_M, LoopCheck
+from dslam.eval.report import FALSE_LOOP_DISTANCE_M, LoopCheck, RunFiles
 from dslam.eval.trajectory import ate
 
 __all__ = [
@@ -61,13 +61,15 @@ __all__ = [
     "PooledAte",
     "RevisitPairs",
     "RevisitStretch",
+    "demo_run_files",
     "kitti_loop_pairs_for",
-    "loop_metrics",
     "loop_closure_report",
+    "loop_metrics",
     "pooled_single_ate",
     "revisit_pairs_from_positions",
     "revisit_pairs_from_truth",
     "revisit_stretches",
+    "run_loop_metrics",
     "scene_revisit_pairs",
 ]
 
@@ -513,3 +515,40 @@ def loop_metrics(
                                               "candidate_precision", "candidate_recall")})
     out["loop_segments"] = summary
     return out
+
+
+def demo_run_files(out_dir: str | Path) -> RunFiles:
+    """The :class:`~dslam.eval.report.RunFiles` of a ``dslam demo`` output folder: robot k is
+    ``rK``, drove ``scene/robot_K`` (``scene/robots.json``), wrote ``agents/rK``; ``server/``."""
+    from dslam.eval.report import RobotFiles
+
+    out = Path(out_dir)
+    listing = out / "scene" / "robots.json"
+    if not listing.is_file():
+        raise FileNotFoundError(f"not a demo output folder: no {listing}")
+    try:
+        robots = json.loads(listing.read_text())["robots"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{listing}: not a robots.json of dslam sim ({err})") from None
+    return RunFiles(tuple(RobotFiles(f"r{entry['id']}", out / "scene" / entry["folder"], out / "agents" / f"r{entry['id']}")
+                          for entry in robots), out / "server")
+
+
+def run_loop_metrics(files: RunFiles, loop_pairs: str | Path | None = None) -> dict:
+    """:func:`loop_metrics` of a multi-robot run from its files (the demo's, see
+    :mod:`dslam.eval.report`): each robot's ground truth (``poses.txt`` moved into the world by
+    ``world_from_origin.txt``) and raw VO (``odometry.txt``), the server's ``loops.json``; the
+    revisit pairs of :func:`scene_revisit_pairs` (``loop_pairs``: a pair list to use instead)."""
+    from dslam.eval.report import _ground_truth, _read_json, _read_poses, check_loops
+
+    truth, odometry, sequences = {}, {}, {}
+    for robot in files.robots:
+        origin_from_cam, world_from_origin = _ground_truth(Path(robot.sequence))
+        truth[robot.robot] = world_from_origin @ origin_from_cam
+        odometry[robot.robot] = _read_poses(Path(robot.agent_dir) / "odometry.txt", f"odometry of robot {robot.robot}")
+        sequences[robot.robot] = Path(robot.sequence)
+    records = _read_json(Path(files.server_dir) / "loops.json", "server loops")
+    records = records["loops"] if isinstance(records, dict) else records
+    checks = check_loops(records, truth).checks
+    pairs = scene_revisit_pairs(sequences, truth, {robot: len(poses) for robot, poses in odometry.items()}, loop_pairs)
+    return loop_metrics(pairs, checks, truth, odometry)

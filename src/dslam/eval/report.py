@@ -906,6 +906,13 @@ def write_report_html(path: str | Path, metrics: Mapping, figures: Mapping[str, 
                   f"{loops['false_distance_m']:.0f} m apart in truth); true places rejected: {loops['true_loops_rejected']}; "
                   f"intra-robot candidates {loops['intra_robot_candidates']} (false ones accepted: "
                   f"{loops['intra_robot_false_loops_accepted']}).</p>")
+    if m.get("loop_segments") is not None:  # dslam.eval.loops.run_loop_metrics
+        closed = m["loop_segments_closed"]
+        loops_text += (f"<p>Revisit stretches of the route closed by a verified loop: {m['loop_segments_closed_count']} of "
+                       f"{m['loop_segments_total']} ({'n/a' if closed is None else f'{closed:.0%}'}); candidate precision "
+                       f"{_fmt(m['candidate_precision'])}, stretches with a candidate {_fmt(m['candidate_recall'])}; "
+                       f"raw VO ATE pooled over the robots {_fmt(m['ate_pooled_single_m'])} m "
+                       f"(revisits from {html.escape(m['loop_segments']['revisits_from'])}).</p>")
     kinds = [k for k in m["bytes"] if k != "total"]
     traffic = m["traffic"]
     per_km = m.get("bytes_per_robot_km", {})
