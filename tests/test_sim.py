@@ -213,7 +213,7 @@ def test_a_loop_route_comes_back_to_its_start_after_one_lap():
     speed = np.linalg.norm(np.diff(xyz, axis=0), axis=1) / 0.1
     np.testing.assert_allclose(speed, 8.0, rtol=1e-3)
     yaw = np.unwrap(np.arctan2(route.world_from_cam[:, 0, 2], route.world_from_cam[:, 2, 2]))
-    assert np.degrees(np.abs(np.diff(yaw)).max()) < 6.0  # arcs, never a jump of heading
+    assert np.degrees(np.abs(np.diff(yaw)).max()) < 8.0  # arcs (6.8 deg a frame on the 6.75 m lane), no jump
     assert np.degrees(yaw[-1] - yaw[0]) > 360.0  # more than one lap, turning right round the block
     lap = int(np.argmin(np.linalg.norm(xyz[100:] - xyz[0], axis=1))) + 100
     assert np.linalg.norm(xyz[lap] - xyz[0]) < 0.5 and 100 < lap < 160
