@@ -191,6 +191,11 @@ def test_scene_pairs_use_the_route_frames_of_sim_json_and_loop_metrics_fill_the_
     metrics = loop_metrics(pairs, checks, gt, {"r0": poses[:150], "r1": poses[150:]})
     assert metrics["loop_segments_total"] == 1 and metrics["loop_segments_closed"] == 1.0
     assert metrics["candidate_precision"] == 1.0 and metrics["ate_pooled_single_m"] == pytest.approx(0.0, abs=1e-9)
+    # parts that share route frames meet there: taken as separate routes
+    (folders["r1"] / "sim.json").write_text(json.dumps({"source": "my_route.txt", "source_frames": [140, 300]}))
+    shared = scene_revisit_pairs(folders, {"r0": poses[:150], "r1": poses[140:]})
+    assert "frames of one robot" in shared.source and ((shared.robot_q == 1) & (shared.frame_q == 0)).any()
+    (folders["r1"] / "sim.json").write_text(json.dumps({"source": "my_route.txt", "source_frames": [150, 300]}))
     # a pair list in the route's numbers takes over from the positions
     (tmp_path / "pairs.txt").write_text("290 9\n")
     listed = scene_revisit_pairs(folders, gt, loop_pairs=tmp_path / "pairs.txt")

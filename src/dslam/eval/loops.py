@@ -467,7 +467,7 @@ def scene_revisit_pairs(
     ``world_from_cam_gt``: robot -> (N, 4, 4) ground truth in one world; ``frames``: robot -> how
     many frames its run reached (default all). When every ``sim.json`` names one source route
     other than a grid, the robots split it: ``route_frames`` come from their ``source_frames``
-    (or ``frames``) range. ``loop_pairs``: a pair list in that route's numbers; by default the
+    ranges (parts that share frames are taken as separate routes that meet there). ``loop_pairs``: a pair list in that route's numbers; by default the
     reference data's ``loop_pairs_NN.txt`` of a KITTI route when there is one, else the positions.
     """
     from dslam.eval.place import read_loop_pairs
@@ -485,6 +485,10 @@ def scene_revisit_pairs(
                 route_frames = None
                 break
             route_frames[robot] = np.arange(int(span[0]), int(span[1]), dtype=np.int64)[: used[robot]]
+    if route_frames is not None:
+        numbers = np.concatenate(list(route_frames.values()))
+        if np.unique(numbers).size != numbers.size:
+            route_frames = None  # parts that overlap: the robots meet on the shared frames, as on separate routes
     if loop_pairs is None and route_frames is not None:
         loop_pairs = kitti_loop_pairs_for(next(iter(sources)))
     if loop_pairs is not None:
