@@ -81,7 +81,8 @@ def test_max_frames_runs_a_prefix_and_bad_inputs_name_their_path(loop_drive, tmp
 
 def test_the_pipeline_describes_every_nth_processed_frame():
     assert pipeline_code_frames(10, 3) == [0, 3, 6, 9]
-    assert pipeline_code_frames(10, 3, skip={3}) == [0, 4, 7]  # a frame the pipeline never processed
+    assert pipeline_code_frames(10, 3, skip={3}) == [0, 6, 9]  # phase-locked to the frame index
+    assert pipeline_code_frames(10, 3, skip={3, 6}) == [0, 8, 9]  # never 2 N processed frames without one
     assert pipeline_code_frames(4, 1) == [0, 1, 2, 3]
 
 

@@ -13,7 +13,9 @@ together, offline, for a user with one camera:
    shipped NetVLAD through the robots' int8 encoder (:func:`dslam.runtime.models.load_place_describer`).
 3. **Loops and the map**: :func:`dslam.server.merge.merge_offline` replays odometry and codes
    through the :class:`~dslam.server.merge.MapServer` with intra-robot loops, which asks for the
-   candidates' images, verifies them with the pose CNN and optimises the GTSAM pose graph.
+   candidates' images, verifies them with the pose CNN (each answer refined by direct alignment
+   with the depth net's depth, and checked photometrically, as ``dslam merge`` does) and
+   optimises the GTSAM pose graph (once more at the end, from the odometry and the loops).
 
 Files in ``OUT``: ``vo.txt`` (the raw VO, KITTI poses), ``slam.txt`` (every frame after the
 pose graph; the raw VO when no loop was verified), ``loops.json`` (every candidate with its fate
@@ -62,8 +64,10 @@ class SlamConfig:
     ``place_model`` / ``place_precision``: the NetVLAD recognizer (default shipped) and its
     encoder's precision. ``code_period``: the pipeline's NetVLAD period; ``code_gate``: the
     robots' gate. ``verify_model``: the server's pose net for the loops (float, default shipped);
-    ``photometric``: also run the photometric check with the shipped depth net (the live server
-    runs without it). ``server``: the map server's thresholds (intra-robot loops on).
+    ``verify_depth``: refine and check each loop with the depth net (``depth_model``) by direct
+    alignment and the photometric check, as ``dslam merge`` does (:mod:`dslam.server.verify`,
+    steps 0 and 3); False: the pose net's answers alone. ``server``: the map server's thresholds
+    (intra-robot loops on).
     ``max_frames``: the first N frames only. ``threads``: torch / ONNX Runtime threads.
     """
 
@@ -77,7 +81,7 @@ class SlamConfig:
     code_period: int = DEFAULT_CODE_PERIOD
     code_gate: CodeGateConfig = CodeGateConfig()
     verify_model: Path | None = None
-    photometric: bool = False
+    verify_depth: bool = True
     server: ServerConfig = ServerConfig()
     max_frames: int | None = None
     threads: int = 1
@@ -94,14 +98,17 @@ class SlamConfig:
 
 
 def pipeline_code_frames(frames: int, period: int, skip: set[int] | frozenset[int] = frozenset()) -> list[int]:
-    """The frames the robots' pipeline describes with a fixed NetVLAD period, its rule
-    (:class:`dslam.runtime.pipeline.Pipeline`): frame 0, then every ``period``-th frame it
-    processes (frames in ``skip``, handed over as unusable, are not processed and do not count)."""
+    """The frames the robots' pipeline describes with a fixed NetVLAD period: its own rule
+    (:func:`dslam.runtime.pipeline.place_frame_due`: multiples of ``period``, never a gap of
+    ``2 period`` processed frames) over the frames it processes (those in ``skip``, handed over as
+    unusable, are not)."""
+    from dslam.runtime.pipeline import place_frame_due
+
     out, since = [], 0
     for frame in range(frames):
         if frame in skip:
             continue
-        if frame == 0 or since + 1 >= period:
+        if place_frame_due(frame, period, since):
             out.append(frame)
             since = 0
         else:
@@ -200,12 +207,8 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
 
     verify_size = (verify_net.config.width, verify_net.config.height)
     images = KittiSequence.open(sequence_dir, camera=config.camera, size=verify_size, load_right=False)
-    depth = None
-    if config.photometric:
-        from dslam.server.verify import depth_from_depth_net
-        from dslam.vo.direct import load_depth_net
-
-        depth = depth_from_depth_net(load_depth_net(None, size=verify_size))
+    # the VO's depth net (at its own size) refines and checks each loop, as in dslam merge
+    depth = vo.depth.depth if config.verify_depth else None
     server_config = replace(config.server, code_dim=codes.shape[1], anchor=ROBOT)
     robot = RobotInput(raw, codes, code_frames, sequence.timestamps_s[:frames])
     server = merge_offline({ROBOT: robot}, lambda _robot, frame: images.frame(frame).left,
@@ -242,7 +245,7 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
         "models": {"vo_pose_net": f"{pose.source} ({pose.runtime})", "depth_net": vo.depth.backend,
                    "place": f"{config.place_model or 'shipped netvlad.pt'} ({config.place_precision} encoder)",
                    "verify_pose_net": str(config.verify_model or "shipped posenet.pt (torch, fp32)"),
-                   "photometric_check": config.photometric},
+                   "verify_with_depth": config.verify_depth},
         "server_config": {"max_distance": config.server.candidates.max_distance,
                           "min_support": config.server.candidates.min_support,
                           "exclusion_frames": config.server.candidates.exclusion_frames},

@@ -32,7 +32,8 @@ def register(subparsers) -> None:
     parser.add_argument("--camera", choices=("auto", "color", "gray"), default="auto", help="which left camera to read (default auto: colour if present)")
     parser.add_argument("--model", type=Path, help="the VO's pose net: .pt (torch) or .onnx; default the shipped ONNX model")
     parser.add_argument("--precision", choices=("int8", "fp32"), help="shipped VO pose net: int8 (default) or fp32")
-    parser.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
+    parser.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO and of the loops' refinement "
+                                                         "(default: the shipped one)")
     parser.add_argument("--no-refine", action="store_true", help="never refine turning pairs by de-rotation "
                         f"(default: above {DEFAULT_REFINE_ABOVE_DEG:g} degrees, as the robots)")
     parser.add_argument("--place-model", type=Path, help="NetVLAD recognizer (.pt; default the shipped netvlad.pt)")
@@ -42,8 +43,9 @@ def register(subparsers) -> None:
                         help="the pipeline's NetVLAD period N in frames (default 6, the robots' largest); "
                              "the robots' gate then keeps codes 2 m or 10 degrees apart")
     parser.add_argument("--verify-model", type=Path, help="the server's pose net for loops (.pt; default the shipped posenet.pt)")
-    parser.add_argument("--photometric", action="store_true",
-                        help="also check loops photometrically with the shipped depth net (the live server does not)")
+    parser.add_argument("--no-depth", action="store_true",
+                        help="verify loops with the pose net's answers alone (default: each refined by direct alignment "
+                             "with the depth net's depth and checked photometrically, as dslam merge)")
     parser.add_argument("--max-distance", type=float, default=None, help="cosine distance under which two place codes match (default 0.3)")
     parser.add_argument("--min-support", type=int, default=None, help="consistent neighbouring matches a candidate needs (default 2)")
     parser.add_argument("--exclusion-frames", type=int, default=None, help="frames closer than this never form a loop (default 100)")
@@ -67,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         refine_above_deg=None if args.no_refine else DEFAULT_REFINE_ABOVE_DEG, camera=args.camera,
         place_model=args.place_model, place_precision=args.place_precision,
         code_period=DEFAULT_CODE_PERIOD if args.code_period is None else args.code_period,
-        verify_model=args.verify_model, photometric=args.photometric, server=replace(base, candidates=candidates),
+        verify_model=args.verify_model, verify_depth=not args.no_depth, server=replace(base, candidates=candidates),
         max_frames=args.max_frames, threads=args.threads,
     )
     log = None if args.json else (lambda line: print(f"  {line}", file=sys.stderr))
