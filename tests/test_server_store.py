@@ -58,7 +58,7 @@ def test_a_store_of_a_newer_schema_is_refused_untouched(tmp_path):
     db.execute("UPDATE meta SET value = '7' WHERE key = 'schema_version'")
     db.commit()
     db.close()
-    with pytest.raises(StoreError, match="schema version 7, this server reads 1 and 2"):
+    with pytest.raises(StoreError, match="schema version 7, this server reads 1 to 3"):
         ServerStore(path)
     db = sqlite3.connect(path)
     assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0] == "7"

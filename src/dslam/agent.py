@@ -30,6 +30,15 @@ link or the server is down, so every ``resend_after_s`` the messages still unack
 sent again, until they are acknowledged (after a reconnect, or a server restart that restored
 its store); the server drops the duplicates by sequence number.
 
+After its resume query (below) the agent **joins**: it tells the server its camera with a
+:class:`~dslam.comm.Join` (the intrinsics of the 608x160 images it sends on request, scaled from
+its sequence's calibration, and the calibration's stereo baseline), a query on its heartbeat key
+that the server answers with the join it stored, after committing it. Until that answer comes the
+agent asks again at every heartbeat; it joins again whenever a Zenoh peer it had not seen at its
+last join appears (a restarted server: a new session id). A server that cannot read joins (wire
+version 3 or older) answers with an error reply naming the reason; the agent then stops asking,
+and that server verifies this robot's loops with the pose net alone, as before.
+
 Before its camera starts, the agent asks the server where it stands (:meth:`Agent.resume_point`):
 a new robot starts at frame 0; a robot restarted after a crash (its outbox lost with it) gets
 the highest sequence number the server has and the frame to replay from, numbers on from there
@@ -58,6 +67,7 @@ from dslam.comm import (
     Heartbeat,
     ImageReply,
     ImageRequest,
+    Join,
     MapDelta,
     MapRequest,
     MapUpdate,
@@ -240,6 +250,13 @@ class Agent:
         self._batch_lock = threading.Lock()  # the pipeline's thread adds, the heartbeat thread flushes late batches
         self.sent_counts = {"odometry_frames": 0, "odometry_messages": 0, "codes": 0, "codes_skipped": 0}
         self.code_frames_sent: list[int] = []
+        #: the camera of the images it serves (608x160), told to the server by the join
+        self.camera = self.sequence.camera
+        self._join_lock = threading.Lock()
+        self._join_wanted = True
+        self._join_peers: set[str] = set()  # the Zenoh peers at the last answered join
+        self.join_counts = {"asked": 0, "answered": 0, "refused": 0}
+        self.join_refusal: str | None = None
 
     # -- messages ---------------------------------------------------------------------------
 
@@ -314,6 +331,45 @@ class Agent:
         assert self.transport is not None
         self.transport.publish(MapRequest(robot=self.config.robot, time_s=time.time() % 1e6, held_version=held))
 
+    def join(self, transport: Transport, timeout_s: float) -> bool:
+        """Tell the server this robot's camera (module docstring); True once the server has answered
+        with it. A refusal for a reason only a newer server would not give (``unsupported_version``,
+        ``unknown_type``) stops further joins; anything else (a timeout, a server not up) leaves the
+        join wanted, asked again at the next heartbeat."""
+        config = self.config
+        with self._join_lock:
+            if not self._join_wanted:
+                return True
+            self.join_counts["asked"] += 1
+            join = Join.of(config.robot, self.camera, self.sequence.baseline_m, time_s=time.time() % 1e6)
+            peers = set(transport.peers())
+            errors: list[str] = []
+            reply = transport.request(KEYS.heartbeat(config.robot), join, timeout_s=timeout_s, expect=Join,
+                                      error_replies=errors)
+            if reply is not None and reply.camera() == join.camera() and reply.baseline_m == join.baseline_m:
+                self.join_counts["answered"] += 1
+                self._join_wanted = False
+                self._join_peers = peers
+                return True
+            refusal = next((text for text in errors if text.startswith(("unsupported_version", "unknown_type"))), None)
+            if refusal is not None:
+                self.join_counts["refused"] += 1
+                self.join_refusal = refusal
+                self._join_wanted = False
+                log.warning("robot %s: the server does not read joins (%s): its loops are verified without depth",
+                            config.robot, refusal)
+            return False
+
+    def _check_join(self, transport: Transport) -> None:
+        """At each heartbeat: join when wanted, or again when a peer not seen at the last join appears
+        (a restarted server)."""
+        with self._join_lock:
+            if not self._join_wanted and self.join_refusal is None and not set(transport.peers()) <= self._join_peers:
+                self._join_wanted = True
+            wanted = self._join_wanted
+        if wanted:
+            self.join(transport, timeout_s=max(1.0, self.config.heartbeat_s))
+
     def _serve_image(self, request: Message, key: str) -> ImageReply | None:
         if not isinstance(request, ImageRequest) or request.robot != self.config.robot:
             return None
@@ -352,6 +408,7 @@ class Agent:
                 raise ValueError(f"robot {config.robot}: no server subscribed to {KEYS.odom(config.robot)} within "
                                  f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
             resume = self.resume_point(transport)
+            self.join(transport, timeout_s=min(5.0, max(1.0, config.server_wait_s)))
             full = SequenceSource.open(config.sequence, frames=config.frames)
             width, height = stages.description.get("size", NETWORK_SIZE)
             camera = full.sequence.native_camera.scaled(width, height)
@@ -402,6 +459,7 @@ class Agent:
                         transport.publish(message)
                     transport.publish(Heartbeat(robot=config.robot, seq=0, time_s=time.time() % 1e6,
                                                 frame=frame_box[0], last_seq=self._seq))
+                    self._check_join(transport)
 
             beat = threading.Thread(target=heartbeats, name=f"agent-{config.robot}-heartbeat", daemon=True)
             beat.start()
@@ -475,6 +533,11 @@ class Agent:
             "resent": self.outbox.resent,
             "unacknowledged": len(self.outbox),
             "images_served": self.images_served,
+            "join": {**self.join_counts, "joined": not self._join_wanted and self.join_refusal is None,
+                     "refusal": self.join_refusal,
+                     "camera": [self.camera.fx, self.camera.fy, self.camera.cx, self.camera.cy,
+                                self.camera.width, self.camera.height],
+                     "baseline_m": self.sequence.baseline_m},
             "sent": dict(self.sent_counts),
             "anchored": bool(self.map_view.held and self.map_view.anchored),
             "map_version": self.map_view.version if self.map_view.held else None,

@@ -48,6 +48,10 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--fresh", action="store_true",
                         help="start a new map even if the output folder holds a stored one (default: resume from it)")
     parser.add_argument("--no-store", action="store_true", help="keep the state in memory only (no server.sqlite, no resume)")
+    parser.add_argument("--no-depth", action="store_true",
+                        help="verify loops with the pose net alone (default: refine each loop by direct alignment with "
+                             "the depth net's depth and check it photometrically, for robots that sent their camera; "
+                             "docs/server.md)")
     parser.add_argument("--no-heap-tuning", action="store_true",
                         help="leave glibc's allocator as it is (default: fixed mmap threshold, 2 arenas, malloc_trim "
                              "every 10 s, which keep the resident memory near what the server holds; docs/reliability.md)")
@@ -79,6 +83,8 @@ def register(subparsers) -> None:
                                                "asks for the two images, estimates the relative pose with the pose "
                                                "CNN and merges the trajectories in a robust pose graph.")
     _add_server_options(server, listen_required=True)
+    server.add_argument("--depth-model", type=Path,
+                        help="depth-net file of the loop verification (default: the shipped one, the robots' depth net)")
     server.add_argument("--connect", action="append", metavar="ENDPOINT", help="also connect to this endpoint (repeatable)")
     server.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode (default peer)")
     server.add_argument("--out", required=True, type=Path,
@@ -208,7 +214,19 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
                               map_updates=MapFeedConfig(deltas=args.map_updates == "delta", min_interval_s=args.map_interval,
                                                         delta=MapDeltaConfig(tolerance_m=args.map_tolerance[0],
                                                                              tolerance_deg=args.map_tolerance[1])))
-    return ServerNode(config, pose_cnn_estimator(args.pose_model))
+    depth_loader = None
+    if not args.no_depth:
+        from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, DirectRefiner
+
+        depth_model = args.depth_model
+        if not Path(depth_model or SHIPPED_DEPTH_WEIGHTS).is_file():  # checked now, loaded once a robot joins
+            raise ValueError(f"no depth net at {depth_model or SHIPPED_DEPTH_WEIGHTS} for the loop verification "
+                             "(pass --depth-model, or --no-depth to verify with the pose net alone)")
+
+        def depth_loader(camera):
+            return DirectRefiner.load(camera, depth_model).depth
+
+    return ServerNode(config, pose_cnn_estimator(args.pose_model), depth_loader=depth_loader)
 
 
 def run_credentials(args: argparse.Namespace) -> int:

@@ -40,6 +40,7 @@ from dslam.comm.messages import (
     ImageFormat,
     ImageReply,
     ImageRequest,
+    Join,
     MapDelta,
     MapRequest,
     MapUpdate,
@@ -127,6 +128,11 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
             frames=frames, quantized=quantized, wide=wide,
             wide_world_from_cam=np.array([_random_pose(rng, 500.0) for _ in range(int(wide.sum()))]).reshape(-1, 4, 4)))
     messages.append(MapRequest(**common, held_version=int(rng.integers(0, 2**32))))
+    for baseline_m in (0.0, float(rng.uniform(0.05, 1.0))):  # a monocular and a stereo robot's camera
+        width, height = int(rng.integers(1, 4097)), int(rng.integers(1, 4097))
+        messages.append(Join(robot=robot, time_s=time_s, fx=float(rng.uniform(1.0, 5000.0)),
+                             fy=float(rng.uniform(1.0, 5000.0)), cx=float(rng.uniform(-0.5, width - 0.5)),
+                             cy=float(rng.uniform(-0.5, height - 0.5)), width=width, height=height, baseline_m=baseline_m))
     for image_format in ImageFormat:
         for color in (False, True):
             image = _random_image(rng, int(rng.integers(8, 40)), int(rng.integers(8, 24)), color)
@@ -186,7 +192,7 @@ def generate_inputs(n_inputs: int, seed: int = 0) -> Iterator[tuple[str, bytes]]
             yield kind, rng.bytes(int(rng.integers(0, 200)))
         elif kind == "prefixed":
             type_byte = int(rng.choice([t.value for t in MessageType] + [0, 200]))
-            version = TYPE_VERSIONS.get(type_byte, WIRE_VERSION) if rng.random() < 0.9 else int(rng.integers(0, 4))
+            version = TYPE_VERSIONS.get(type_byte, WIRE_VERSION) if rng.random() < 0.9 else int(rng.integers(0, 6))
             head = MAGIC + bytes([version, type_byte])
             yield kind, head + rng.bytes(int(rng.integers(0, 120)))
         else:

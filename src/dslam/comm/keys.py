@@ -8,6 +8,9 @@ Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-
     <root>/robot/<id>/code            PlaceCode      agent -> server     put, when the robot has moved on
     <root>/robot/<id>/heartbeat       Heartbeat      agent -> server     put, periodic
                                       MapRequest     agent -> server     put, when its map view needs a full update
+                                      Join           agent -> server     get (query payload): its camera, at each
+                                                                         start; the server replies with the Join
+                                                                         it stored
     <root>/robot/<id>/image           ImageRequest   server -> agent     get (query payload)
                                       ImageReply     agent -> server     reply of the agent's queryable
     <root>/robot/<id>/ack             Ack            server -> agent     put, after storing
@@ -64,7 +67,7 @@ class Channel(enum.Enum):
 _CHANNEL_TYPES = {
     Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH}),
     Channel.CODE: frozenset({MessageType.PLACE_CODE}),
-    Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT, MessageType.MAP_REQUEST}),
+    Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT, MessageType.MAP_REQUEST, MessageType.JOIN}),
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),
     Channel.ACK: frozenset({MessageType.ACK}),
     Channel.MAP: frozenset({MessageType.MAP_UPDATE, MessageType.MAP_DELTA}),

@@ -1,6 +1,6 @@
 """The binary messages robots and the server exchange, and their strict codec.
 
-Wire format (versions 1 to 3, little-endian)
+Wire format (versions 1 to 4, little-endian)
 --------------------------------------------
 Every message is one fixed 29-byte header, the robot id, then a type-specific payload::
 
@@ -18,8 +18,8 @@ Every message is one fixed 29-byte header, the robot id, then a type-specific pa
     29+n   ...   payload
 
 The robot id is the robot the message is *about* (its subject), whoever sends it: the
-producer of an :class:`Odometry`, :class:`PlaceCode`, :class:`ImageReply` or
-:class:`Heartbeat`; the robot whose image an :class:`ImageRequest` asks for; the robot whose
+producer of an :class:`Odometry`, :class:`PlaceCode`, :class:`ImageReply`, :class:`Heartbeat`
+or :class:`Join`; the robot whose image an :class:`ImageRequest` asks for; the robot whose
 data an :class:`Ack` acknowledges; the robot a :class:`MapUpdate` places in the common frame.
 It travels as a length-prefixed string so that ids stay readable in key expressions
 (``dslam/robot/<id>/...``) while costing only their own length (2 bytes for ``"r0"``).
@@ -34,9 +34,10 @@ messages that carry a frame, and the sender's clock (UNIX seconds) for the other
 Versions: each type travels under exactly one version, the one that introduced it. Types 1-7
 (version 1) are byte for byte what version-1 peers send and read; :class:`OdometryBatch`
 (type 8) is version 2; :class:`MapDelta` and :class:`MapRequest` (types 9 and 10) are version
-3. An older decoder refuses a newer type with "wire version 3 (this decoder reads [1, 2])"
-instead of misreading it, while still reading everything else. This decoder reads versions 1
-to 3 and refuses a type under a version other than its own (:class:`UnsupportedVersion`).
+3; :class:`Join` (type 11) is version 4. An older decoder refuses a newer type with "wire
+version 4 (this decoder reads [1, 2, 3])" instead of misreading it, while still reading
+everything else. This decoder reads versions 1 to 4 and refuses a type under a version other
+than its own (:class:`UnsupportedVersion`).
 
 The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
 bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
@@ -92,6 +93,7 @@ __all__ = [
     "ImageReply",
     "ImageRequest",
     "InvalidField",
+    "Join",
     "LengthMismatch",
     "MapDelta",
     "MapRequest",
@@ -114,10 +116,10 @@ __all__ = [
 ]
 
 MAGIC = b"DS"
-#: The newest wire version (the one :class:`MapDelta` and :class:`MapRequest` introduced).
-WIRE_VERSION = 3
+#: The newest wire version (the one :class:`Join` introduced).
+WIRE_VERSION = 4
 #: Versions this decoder reads.
-SUPPORTED_VERSIONS = frozenset({1, 2, 3})
+SUPPORTED_VERSIONS = frozenset({1, 2, 3, 4})
 
 # magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
 _HEADER = struct.Struct("<2sBBBIIdII")
@@ -216,6 +218,7 @@ class MessageType(enum.IntEnum):
     ODOMETRY_BATCH = 8
     MAP_DELTA = 9
     MAP_REQUEST = 10
+    JOIN = 11
 
     @property
     def label(self) -> str:
@@ -993,6 +996,95 @@ class MapRequest(Message):
         return struct.pack("<I", self.held_version)
 
 
+#: Largest image side (pixels) a :class:`Join` may declare.
+MAX_CAMERA_SIDE = 4096
+#: Largest focal length (pixels) a :class:`Join` may declare (a 4096-pixel image then spans 2.3 deg).
+MAX_FOCAL_PX = 1e5
+#: Largest stereo baseline (m) a :class:`Join` may declare.
+MAX_BASELINE_M = 100.0
+
+
+def _check_real(where: str, value: object) -> float:
+    """A finite real number (``NonFiniteValue`` for NaN / inf, ``InvalidField`` for a non-number)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InvalidField(f"{where}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise NonFiniteValue(f"{where}: {value} is not finite")
+    return value
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Join(Message):
+    """``robot`` tells the server its camera, once per start (wire version 4): the pinhole
+    intrinsics of the images it sends on request (:class:`ImageReply`, 608x160 for the robots of
+    :mod:`dslam.agent`) and its stereo baseline. With the cameras of both robots of a loop
+    candidate the server refines the pose net's answers by direct alignment with depth
+    (:mod:`dslam.server.verify`); without them it verifies with the pose net alone.
+
+    It travels as a query on the robot's heartbeat key with ``seq`` 0 (outside the robot's data
+    sequence: a server that cannot read it leaves no gap in the acknowledgements); the server
+    answers, after committing the camera to its store, with the :class:`Join` it stored.
+
+    Attributes:
+        fx, fy: focal lengths (pixels), finite, in (0, :data:`MAX_FOCAL_PX`].
+        cx, cy: principal point (pixels, pixel centres at integers), finite, inside the image:
+            ``-0.5 <= cx <= width - 0.5``, ``-0.5 <= cy <= height - 0.5``.
+        width, height: the size of the images the robot sends, 1..:data:`MAX_CAMERA_SIDE`.
+        baseline_m: stereo baseline (m), finite, in [0, :data:`MAX_BASELINE_M`]; 0: monocular.
+
+    Payload: ``fx, fy, cx, cy`` (float64), ``width, height`` (uint16), ``baseline_m`` (float64):
+    44 bytes (75 in all for robot ``r0``).
+    """
+
+    TYPE = MessageType.JOIN
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    baseline_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        width = _check_uint("Join.width", self.width, MAX_CAMERA_SIDE, 1)
+        height = _check_uint("Join.height", self.height, MAX_CAMERA_SIDE, 1)
+        _set(self, "width", width)
+        _set(self, "height", height)
+        for name in ("fx", "fy"):
+            value = _check_real(f"Join.{name}", getattr(self, name))
+            if not 0.0 < value <= MAX_FOCAL_PX:
+                raise InvalidField(f"Join.{name}: focal length {value} px outside (0, {MAX_FOCAL_PX:g}]")
+            _set(self, name, value)
+        for name, size in (("cx", width), ("cy", height)):
+            value = _check_real(f"Join.{name}", getattr(self, name))
+            if not -0.5 <= value <= size - 0.5:
+                raise InvalidField(f"Join.{name}: principal point {value} px outside the image [-0.5, {size - 0.5}]")
+            _set(self, name, value)
+        baseline = _check_real("Join.baseline_m", self.baseline_m)
+        if not 0.0 <= baseline <= MAX_BASELINE_M:
+            raise InvalidField(f"Join.baseline_m: {baseline} m outside [0, {MAX_BASELINE_M:g}] (0: monocular)")
+        _set(self, "baseline_m", baseline)
+
+    @classmethod
+    def of(cls, robot: str, camera, baseline_m: float = 0.0, time_s: float = 0.0) -> "Join":
+        """The join of ``robot`` with ``camera`` (a :class:`~dslam.geometry.PinholeCamera` at the size
+        of the images it sends)."""
+        return cls(robot=robot, time_s=time_s, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
+                   width=camera.width, height=camera.height, baseline_m=baseline_m)
+
+    def camera(self):
+        """The intrinsics as a :class:`~dslam.geometry.PinholeCamera`."""
+        from dslam.geometry import PinholeCamera
+
+        return PinholeCamera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+
+    def _payload(self) -> bytes:
+        return struct.pack("<ddddHHd", self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.baseline_m)
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Ack(Message):
     """The server has every data message of ``robot`` with ``seq <= acked_seq`` (0: none yet).
@@ -1041,7 +1133,7 @@ class Heartbeat(Message):
 
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
     cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch,
-                              MapDelta, MapRequest)
+                              MapDelta, MapRequest, Join)
 }
 
 #: The wire version each type travels under: the version that introduced it (module docstring).
@@ -1050,6 +1142,7 @@ TYPE_VERSIONS: dict[MessageType, int] = {
     MessageType.ODOMETRY_BATCH: 2,
     MessageType.MAP_DELTA: 3,
     MessageType.MAP_REQUEST: 3,
+    MessageType.JOIN: 4,
 }
 
 
@@ -1382,6 +1475,11 @@ def _decode_map_request(r: _PayloadReader, h: Header, common: dict, limits: Deco
     return MapRequest(**common, held_version=held)
 
 
+def _decode_join(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> Join:
+    fx, fy, cx, cy, width, height, baseline = r.unpack("<ddddHHd", "camera")
+    return Join(**common, fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height, baseline_m=baseline)
+
+
 _DECODERS = {
     MessageType.ODOMETRY: _decode_odometry,
     MessageType.PLACE_CODE: _decode_place_code,
@@ -1393,4 +1491,5 @@ _DECODERS = {
     MessageType.ODOMETRY_BATCH: _decode_odometry_batch,
     MessageType.MAP_DELTA: _decode_map_delta,
     MessageType.MAP_REQUEST: _decode_map_request,
+    MessageType.JOIN: _decode_join,
 }

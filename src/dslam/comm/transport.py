@@ -537,11 +537,14 @@ class Transport:
         self.traffic.record("sent", "error_reply", self._robot_of_key(key), len(data))
 
     def request(
-        self, key: str, message: Message, *, timeout_s: float = 2.0, expect: type[Message] | None = None
+        self, key: str, message: Message, *, timeout_s: float = 2.0, expect: type[Message] | None = None,
+        error_replies: list[str] | None = None,
     ) -> Message | None:
         """Send ``message`` as a query to ``key`` and return the first valid reply (of type
         ``expect`` when given), or ``None`` when none came within ``timeout_s`` seconds or the
-        queryable answered with an error (counted in :attr:`errors` as ``error_reply``)."""
+        queryable answered with an error (counted in :attr:`errors` as ``error_reply``; its text,
+        which starts with the reason, e.g. ``unsupported_version: ...``, is appended to
+        ``error_replies`` when given)."""
         self._require_open()
         data = encode(message)
         self.traffic.record("sent", message.TYPE.label, message.robot, len(data))
@@ -551,6 +554,8 @@ class Transport:
                 text = reply.err.payload.to_bytes() if reply.err is not None else b""
                 self.traffic.record("received", "error_reply", self._robot_of_key(key), len(text))
                 self.errors.record(key, "error_reply", text.decode("utf-8", "replace"))
+                if error_replies is not None:
+                    error_replies.append(text.decode("utf-8", "replace"))
                 continue
             sample = reply.ok
             answer = self._accept(str(sample.key_expr), sample.payload.to_bytes())

@@ -204,6 +204,8 @@ class _Counters:
         self.dropped_queue_full = 0
         self.verifications = 0
         self.verify_ms_total = 0.0
+        # per kind ("with_depth" / "without_depth"): [count, wall ms, CPU ms of the worker thread]
+        self.verify_kinds: dict[str, list[float]] = {"with_depth": [0, 0.0, 0.0], "without_depth": [0, 0.0, 0.0]}
         self.optimisations = 0
         self.optimise_ms_total = 0.0
         self.optimise_ms_max = 0.0
@@ -224,6 +226,9 @@ class _Counters:
             "dropped_queue_full": self.dropped_queue_full,
             "verifications": self.verifications,
             "verify_ms_mean": self.verify_ms_total / self.verifications if self.verifications else None,
+            **{f"verify_{kind}": {"count": int(n), "wall_ms_mean": wall / n if n else None,
+                                  "cpu_ms_mean": cpu / n if n else None}
+               for kind, (n, wall, cpu) in self.verify_kinds.items()},
             "optimisations": self.optimisations,
             "optimise_ms_mean": self.optimise_ms_total / self.optimisations if self.optimisations else None,
             "optimise_ms_max": self.optimise_ms_max if self.optimisations else None,
@@ -262,7 +267,7 @@ class _LoopSteps:
             jobs = self.server.add_image(robot, frame, image)
         accepted = False
         for job in jobs:
-            tick = time.perf_counter()
+            tick, cpu_tick = time.perf_counter(), time.thread_time()
             try:
                 result = self.server.verify(job)  # no lock: reads nothing that messages change
             except Exception as err:  # noqa: BLE001 - one failed pair must not stop the worker
@@ -270,8 +275,13 @@ class _LoopSteps:
                 with self.lock:
                     self.server.abandon_verification(job.number, f"verification failed: {type(err).__name__}")
                 continue
+            wall_ms, cpu_ms = 1e3 * (time.perf_counter() - tick), 1e3 * (time.thread_time() - cpu_tick)
             self.counters.verifications += 1
-            self.counters.verify_ms_total += 1e3 * (time.perf_counter() - tick)
+            self.counters.verify_ms_total += wall_ms
+            kind = self.counters.verify_kinds["with_depth" if job.camera is not None else "without_depth"]
+            kind[0] += 1
+            kind[1] += wall_ms
+            kind[2] += cpu_ms
             with self.lock:
                 accepted |= self.server.record_verification(job.number, result)
         return accepted

@@ -36,6 +36,16 @@ which the loop runner asks before any request; hits counted in ``summary()["imag
 Memory: at most 8 images per robot in the cache (292 kB each at 608x160 RGB: 2.3 MB per robot)
 plus the held ones (two per pending candidate, at most ``max_pending`` = 16 candidates).
 
+**Cameras**: each robot's camera (:meth:`MapServer.set_camera`, from its
+:class:`~dslam.comm.Join` in the live server; the sequences' calibration offline). A candidate is
+verified with depth (refinement by direct alignment and the photometric check,
+:mod:`dslam.server.verify`) only when the map server has a depth function and both robots'
+cameras are known and equal at the size of the images received (each brought to that size with
+:meth:`~dslam.geometry.PinholeCamera.scaled`; equal: fx, fy, cx, cy within
+``ServerConfig.camera_tolerance_px``). Otherwise the pose net's answers are verified alone, and
+the reason is counted in ``summary()["verification_without_depth"]`` (``"depth off"``,
+``"camera unknown"``, ``"cameras differ"``, ``"image sizes differ"``).
+
 State for tests and reports: :attr:`MapServer.loops` (one :class:`LoopRecord` per candidate, with
 its status and reason), :meth:`MapServer.summary`, :attr:`MapServer.map` (the last
 :class:`~dslam.server.graph.PoseGraphResult`).
@@ -81,7 +91,9 @@ class ServerConfig:
     most; more are dropped (a robot that never answers cannot make the server hoard images).
     ``anchor``: the robot whose origin is the common frame (default: the first robot heard from).
     ``image_cache_per_robot``: images of each robot kept after their candidates are decided, for
-    a neighbouring candidate to reuse (module docstring; 0: none).
+    a neighbouring candidate to reuse (module docstring; 0: none). ``camera_tolerance_px``: two
+    robots' cameras are the same when fx, fy, cx and cy agree within this (pixels, at the size of
+    the images), the condition for verifying their loops with depth (module docstring).
     """
 
     code_dim: int = 128
@@ -91,8 +103,11 @@ class ServerConfig:
     max_pending: int = 16
     anchor: RobotId | None = None
     image_cache_per_robot: int = 8
+    camera_tolerance_px: float = 0.5
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.camera_tolerance_px, (int, float)) and self.camera_tolerance_px >= 0):
+            raise ValueError(f"ServerConfig.camera_tolerance_px: expected a number >= 0, got {self.camera_tolerance_px!r}")
         if isinstance(self.image_cache_per_robot, bool) or not isinstance(self.image_cache_per_robot, int) \
                 or self.image_cache_per_robot < 0:
             raise ValueError(f"ServerConfig.image_cache_per_robot: expected an integer >= 0, got "
@@ -183,11 +198,15 @@ class MapUpdate:
 @dataclass(frozen=True, eq=False)
 class VerifyJob:
     """A pending candidate whose two images are in: loop ``number``'s left images of
-    ``(robot_a, frame_a)`` and ``(robot_b, frame_b)``, ``(H, W, 3) uint8``, as received."""
+    ``(robot_a, frame_a)`` and ``(robot_b, frame_b)``, ``(H, W, 3) uint8``, as received.
+    ``camera``: the two robots' camera at the images' size when depth is used for this pair,
+    else None, and ``without_depth`` says why not (module docstring, "Cameras")."""
 
     number: int
     image_a: np.ndarray
     image_b: np.ndarray
+    camera: PinholeCamera | None = None
+    without_depth: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,8 +248,9 @@ class MapServer:
     """The server's algorithms behind three message handlers (see the module docstring).
 
     ``estimate``: the relative-pose estimator ``estimate(img_a, img_b) -> a_from_b`` (the pose
-    CNN); ``depth`` and ``camera``: for the photometric check (optional; one camera for all
-    robots, at the size of the images sent).
+    CNN); ``depth``: ``depth(image) -> metres`` for the refinement and the photometric check
+    (optional); ``camera``: the camera of every robot not given its own with :meth:`set_camera`
+    (optional; the module docstring, "Cameras", says when depth is used).
     """
 
     def __init__(
@@ -244,6 +264,9 @@ class MapServer:
         self.estimate = estimate
         self.depth = depth
         self.camera = camera
+        self.cameras: dict[RobotId, PinholeCamera] = {}
+        self.verification_without_depth: Counter[str] = Counter()
+        self._without_depth: dict[int, str | None] = {}  # loop number -> reason, until its verification is recorded
         self.detector = CandidateDetector(config.code_dim, config.candidates)
         self.loops: list[LoopRecord] = []
         self.map: PoseGraphResult | None = None
@@ -270,6 +293,35 @@ class MapServer:
             if self._anchor is None:
                 self._anchor = robot
         return self._robots[robot]
+
+    def set_camera(self, robot: RobotId, camera: PinholeCamera) -> bool:
+        """``robot``'s camera (intrinsics of the images it sends); True when it changed."""
+        if not isinstance(camera, PinholeCamera):
+            raise ValueError(f"camera of robot {robot!r}: expected a PinholeCamera, got {type(camera).__name__}")
+        changed = self.cameras.get(robot) != camera
+        self.cameras[robot] = camera
+        return changed
+
+    def camera_of(self, robot: RobotId) -> PinholeCamera | None:
+        """``robot``'s camera (:meth:`set_camera`, else the constructor's ``camera``), None when unknown."""
+        return self.cameras.get(robot, self.camera)
+
+    def _verification_camera(self, robot_a: RobotId, robot_b: RobotId, image_a: np.ndarray,
+                             image_b: np.ndarray) -> tuple[PinholeCamera | None, str | None]:
+        """``(camera, None)`` when the pair is verified with depth, else ``(None, reason)``."""
+        if self.depth is None:
+            return None, "depth off"
+        camera_a, camera_b = self.camera_of(robot_a), self.camera_of(robot_b)
+        if camera_a is None or camera_b is None:
+            return None, "camera unknown"
+        if np.shape(image_a)[:2] != np.shape(image_b)[:2]:
+            return None, "image sizes differ"
+        height, width = np.shape(image_a)[:2]
+        at_size = [c if (c.width, c.height) == (width, height) else c.scaled(width, height) for c in (camera_a, camera_b)]
+        difference = max(abs(getattr(at_size[0], name) - getattr(at_size[1], name)) for name in ("fx", "fy", "cx", "cy"))
+        if difference > self.config.camera_tolerance_px:
+            return None, "cameras differ"
+        return at_size[0], None
 
     def on_odometry(self, robot: RobotId, frame: int, prev_from_cur: np.ndarray, time_s: float) -> list[MapUpdate]:
         """Record ``cam_{frame-1}_from_cam_frame`` of ``robot``; returns map updates when a verified
@@ -353,15 +405,20 @@ class MapServer:
         for record in waiting:
             if key in record.needs and all(need in self._images for need in record.needs):
                 (key_a, key_b) = record.needs
-                jobs.append(VerifyJob(record.number, self._images[key_a], self._images[key_b]))
+                image_a, image_b = self._images[key_a], self._images[key_b]
+                camera, reason = self._verification_camera(key_a[0], key_b[0], image_a, image_b)
+                jobs.append(VerifyJob(record.number, image_a, image_b, camera, reason))
+                self._without_depth[record.number] = reason
                 self._verifying.add(record.number)
         self._release_images()
         return jobs
 
     def verify(self, job: VerifyJob) -> Verification:
-        """The pose CNN on the job's pair, verified (:func:`~dslam.server.verify.verify_candidate`).
-        Reads nothing that messages change: safe to run beside the other handlers."""
-        return verify_candidate(job.image_a, job.image_b, self.estimate, self.config.verify, self.depth, self.camera)
+        """The pose CNN on the job's pair, verified (:func:`~dslam.server.verify.verify_candidate`),
+        with depth when the job has a camera. Reads nothing that messages change: safe to run
+        beside the other handlers."""
+        depth = self.depth if job.camera is not None else None
+        return verify_candidate(job.image_a, job.image_b, self.estimate, self.config.verify, depth, job.camera)
 
     def record_verification(self, number: int, result: Verification) -> bool:
         """Put a :class:`VerifyJob`'s outcome into loop ``number``; True when it was accepted
@@ -371,6 +428,9 @@ class MapServer:
             raise ValueError(f"record_verification: loop {number} is not waiting for its verification "
                              f"(status {record.status.value})")
         self._verifying.discard(number)
+        reason = self._without_depth.pop(number, None)
+        if reason is not None:
+            self.verification_without_depth[reason] += 1
         record.verification = result
         if not result.accepted:
             record.status, record.reason = LoopStatus.REJECTED, f"verification: {result.reason}"
@@ -385,6 +445,7 @@ class MapServer:
         candidate is dropped with ``reason`` instead of waiting for ever."""
         if number in self._verifying:
             self._verifying.discard(number)
+            self._without_depth.pop(number, None)
             record = self.loops[number]
             if record.status is LoopStatus.PENDING:
                 record.status, record.reason = LoopStatus.DROPPED, reason
@@ -464,6 +525,7 @@ class MapServer:
             record.status, record.reason = stored.status, stored.reason
             record.verification, record.weight = stored.verification, stored.weight
         self._verifying.clear()
+        self._without_depth.clear()
         self._constraints = [
             (record.number, LoopConstraint(record.candidate.robot_a, record.candidate.frame_a,
                                            record.candidate.robot_b, record.candidate.frame_b,
@@ -617,6 +679,10 @@ class MapServer:
             "image_cache": {"hits": self.image_cache_hits, "images": sum(len(r) for r in self._recent.values()),
                             "per_robot": self.config.image_cache_per_robot},
             "unrequested_images": self.unrequested_images,
+            "cameras": sorted(self.cameras),
+            "verification_without_depth": dict(self.verification_without_depth),
+            "verifications_refined": sum(record.verification is not None and record.verification.refined
+                                         for record in self.loops),
             "optimisations": self.version,
             "last_optimise_ms": None if self.map is None else self.map.optimise_time_ms,
             "joined": [] if self.map is None else list(self.map.joined),
@@ -645,6 +711,7 @@ def merge_offline(
     config: ServerConfig = ServerConfig(),
     depth: DepthFn | None = None,
     camera: PinholeCamera | None = None,
+    cameras: Mapping[RobotId, PinholeCamera] | None = None,
 ) -> MapServer:
     """Replay recorded runs through a :class:`MapServer` as if the robots drove at the same time.
 
@@ -673,6 +740,8 @@ def merge_offline(
     if anchor not in robots:
         raise ValueError(f"merge_offline: anchor {anchor!r} is not one of the robots {list(robots)}")
     server = MapServer(estimate, replace(config, anchor=anchor), depth=depth, camera=camera)
+    for robot, robot_camera in (cameras or {}).items():  # each robot's own camera, where given
+        server.set_camera(robot, robot_camera)
     code_rows = {robot: {int(f): row for row, f in enumerate(run.code_frames)} for robot, run in robots.items()}
     steps = {robot: se3_inverse(run.origin_from_cam[:-1]) @ run.origin_from_cam[1:] for robot, run in robots.items()}
     for t in range(max(len(run.origin_from_cam) for run in robots.values())):
@@ -824,8 +893,8 @@ def run_merge(
     def image(robot: str, frame: int) -> np.ndarray:
         return sequences[robot].frame(frame).left
 
-    camera = sequences[names[0]].camera
-    server = merge_offline(robots, image, estimate, config, depth=depth, camera=camera)
+    cameras = {name: sequences[name].camera for name in names}  # at the size of the images sent
+    server = merge_offline(robots, image, estimate, config, depth=depth, cameras=cameras)
     ground_truth = None
     if all(sequences[name].poses is not None for name in names):
         shared = all(sequences[name].world_from_origin is not None for name in names)

@@ -70,6 +70,21 @@ the same keyframes again. The keyframe bits are stored with the odometry
 (:mod:`dslam.server.store`), so a restarted server keeps this rule.
 ``finished`` says the server already has the robot's finished heartbeat.
 
+Cameras (joins)
+---------------
+An agent tells the server its camera at every start, after its resume query, with a
+:class:`~dslam.comm.Join` sent as a query on ``dslam/robot/<id>/heartbeat`` (intrinsics at the
+size of the images it sends, and its stereo baseline). The worker sets it on the map server
+(:meth:`MapServer.set_camera`), writes it to the store, commits, and only then answers with the
+:class:`Join` it stored: the agent asks again until that answer comes (a lost query, a server not
+yet up or restarting), so an answered join is on disk like an acknowledged message, and a
+restarted server has every camera from its store. The map server verifies a candidate with depth
+only when it knows both robots' cameras and they are equal (:mod:`dslam.server.merge`,
+"Cameras"). The depth function is made once, when the first camera is known, by
+``depth_loader(camera)`` (``dslam server`` loads the shipped depth net,
+:meth:`dslam.vo.direct.DirectRefiner.load`, unless ``--no-depth``), on a thread of its own so
+that neither the message path nor the first verification waits for it longer than it must.
+
 End of a run
 ------------
 An agent whose camera has stopped sends a finished :class:`~dslam.comm.Heartbeat` carrying its
@@ -110,6 +125,7 @@ from dslam.comm import (
     ImageFormat,
     ImageReply,
     ImageRequest,
+    Join,
     MapRequest,
     Message,
     Odometry,
@@ -125,7 +141,7 @@ from dslam.server.mapfeed import MapFeed, MapFeedConfig
 from dslam.server.merge import MapServer, ServerConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
-__all__ = ["STORE_FILE", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
+__all__ = ["STORE_FILE", "LazyDepth", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
 
 log = logging.getLogger(__name__)
 
@@ -238,20 +254,92 @@ def _distribution(values) -> dict:
 
 @dataclass
 class _ResumeRequest:
+    """A query the worker answers after its next commit: a resume (``join`` None) or a join."""
+
     robot: str
     done: threading.Event = field(default_factory=threading.Event)
-    answer: Heartbeat | None = None
+    answer: Heartbeat | Join | None = None
+    join: Join | None = None
+
+
+class LazyDepth:
+    """``depth(image) -> metres``, made by ``loader(camera)`` once the first camera is known.
+
+    :meth:`prepare` (at the first join) starts the load on a daemon thread; a call before the load
+    has finished waits for it (the map server calls the depth only for robots whose cameras it
+    knows, so never before :meth:`prepare`). The depth net's output does not depend on the camera:
+    the loader takes one only because :class:`~dslam.vo.direct.DirectRefiner` does. A load that
+    fails is logged and makes every call raise (the loop worker then drops that candidate, counted).
+    """
+
+    def __init__(self, loader: Callable[[object], Callable[[np.ndarray], np.ndarray]]) -> None:
+        self._loader = loader
+        self._lock = threading.Lock()
+        self._ready = threading.Event()
+        self._depth: Callable[[np.ndarray], np.ndarray] | None = None
+        self._camera = None
+        self.error: str | None = None
+        self.load_ms: float | None = None
+        self.calls = 0
+        self.call_ms_total = 0.0
+
+    def prepare(self, camera) -> None:
+        """Start loading with ``camera`` (the first call only)."""
+        with self._lock:
+            if self._camera is not None:
+                return
+            self._camera = camera
+        threading.Thread(target=self._load, name="depth-net-load", daemon=True).start()
+
+    def _load(self) -> None:
+        tick = time.perf_counter()
+        try:
+            self._depth = self._loader(self._camera)
+        except Exception as err:  # noqa: BLE001 - the server runs on without depth
+            self.error = f"{type(err).__name__}: {err}"
+            log.exception("server: loading the depth net failed")
+        self.load_ms = 1e3 * (time.perf_counter() - tick)
+        self._ready.set()
+
+    @property
+    def loaded(self) -> bool:
+        return self._depth is not None
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        if self._camera is None:
+            raise RuntimeError("LazyDepth: called before any camera was known")
+        self._ready.wait()
+        if self._depth is None:
+            raise RuntimeError(f"the depth net did not load ({self.error})")
+        tick = time.perf_counter()
+        out = self._depth(image)
+        self.calls += 1
+        self.call_ms_total += 1e3 * (time.perf_counter() - tick)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"loaded": self.loaded, "load_ms": self.load_ms, "error": self.error, "calls": self.calls,
+                "ms_mean": self.call_ms_total / self.calls if self.calls else None}
 
 
 class ServerNode:
     """The server process's body: a :class:`Transport`, a :class:`MapServer` and one worker thread.
 
     ``estimate(img_a, img_b) -> a_from_b`` is the relative-pose estimator (the pose CNN on the two
-    images, see :func:`pose_cnn_estimator`); ``depth``/``camera`` enable the photometric check.
+    images, see :func:`pose_cnn_estimator`). Verification with depth (refinement and photometric
+    check) needs a depth function, ``depth`` or, made when the first robot joins,
+    ``depth_loader(camera) -> depth`` (module docstring, "Cameras"), and the robots' cameras: each
+    robot's join, else ``camera`` for every robot.
     """
 
     def __init__(self, config: ServerNodeConfig, estimate: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                 depth=None, camera=None) -> None:
+                 depth=None, camera=None, depth_loader=None) -> None:
+        if depth is not None and depth_loader is not None:
+            raise ValueError("ServerNode: give depth or depth_loader, not both")
+        self.lazy_depth = LazyDepth(depth_loader) if depth_loader is not None else None
+        if self.lazy_depth is not None:
+            depth = self.lazy_depth
+        self.joins: dict[str, int] = {}
         self.config = config
         self.heap_tuning = tune_heap(config.heap)  # before the transport's and the loop worker's threads
         self._trimmer = HeapTrimmer(config.heap.trim_every_s if config.heap.enabled else 0.0)
@@ -274,6 +362,10 @@ class ServerNode:
                 self.map = restore_map_server(self.store, estimate, config.server, depth=depth, camera=camera)
                 self.progress = {robot: _RobotProgress.from_row(row) for robot, row in self.store.progress().items()}
                 self.keyframes = self.store.keyframe_frames()
+                if self.lazy_depth is not None:
+                    for robot_camera in self.map.cameras.values():  # joined before the restart
+                        self.lazy_depth.prepare(robot_camera)
+                        break
                 self.restored = {"from": str(config.store_path), "inputs": self.store.counts(),
                                  "loops": len(self.map.loops), "restore_ms": 1e3 * (time.perf_counter() - tick)}
                 log.info("server: resumed from %s (%s)", config.store_path, self.restored)
@@ -315,11 +407,11 @@ class ServerNode:
         except queue.Full:
             self.inbox_dropped += 1
 
-    def _on_resume_query(self, request: Message, key: str) -> Heartbeat | None:
-        """On Zenoh's thread: an agent asks where it stands; the worker answers (module docstring)."""
-        if not isinstance(request, Heartbeat) or self._done.is_set():
+    def _on_resume_query(self, request: Message, key: str) -> Heartbeat | Join | None:
+        """On Zenoh's thread: an agent asks where it stands, or joins; the worker answers (module docstring)."""
+        if not isinstance(request, (Heartbeat, Join)) or self._done.is_set():
             return None
-        ticket = _ResumeRequest(request.robot)
+        ticket = _ResumeRequest(request.robot, join=request if isinstance(request, Join) else None)
         try:
             self._queue.put(ticket, timeout=self.config.resume_timeout_s)
         except queue.Full:
@@ -400,7 +492,7 @@ class ServerNode:
         acked = time.perf_counter()
         self._latency_ms.extend(1e3 * (acked - arrival) for arrival in arrivals)
         for ticket in resumes:
-            ticket.answer = self._resume(ticket.robot)
+            ticket.answer = self._resume(ticket.robot) if ticket.join is None else self._join(ticket.join)
             self._commit()
             ticket.done.set()
         return len(batch)
@@ -496,6 +588,20 @@ class ServerNode:
         self._acknowledge(robot, progress, force=True)
         return Heartbeat(robot=robot, seq=0, time_s=time.time() - self._started_s, frame=start,
                          last_seq=progress.contiguous, finished=progress.finished_seq is not None)
+
+    def _join(self, join: Join) -> Join:
+        """A robot's camera (module docstring, "Cameras"): into the map server and the store
+        (committed by the caller before the answer goes out); the answer is the join stored."""
+        camera = join.camera()
+        with self._lock:
+            self.map.set_camera(join.robot, camera)
+        if self.store is not None:
+            self.store.save_camera(join.robot, camera, join.baseline_m)
+        if self.lazy_depth is not None:
+            self.lazy_depth.prepare(camera)
+        self.joins[join.robot] = self.joins.get(join.robot, 0) + 1
+        log.info("server: robot %s joined with camera %s, baseline %.3f m", join.robot, camera, join.baseline_m)
+        return Join.of(join.robot, camera, join.baseline_m, time_s=time.time() - self._started_s)
 
     def _fetch_again(self, robot: str) -> None:
         """After a restart: ask ``robot`` for the images its pending candidates still need."""
@@ -615,6 +721,8 @@ class ServerNode:
             "duplicates": {robot: p.duplicates for robot, p in self.progress.items()},
             "frame_duplicates": dict(self.frame_duplicates),
             "resumes": dict(self.resumes),
+            "joins": dict(self.joins),
+            "depth_net": None if self.lazy_depth is None else self.lazy_depth.to_dict(),
             "acks_sent": self.acks_sent,
             "map_updates": {**self.map_feed.stats(), "requests": dict(self.map_requests)},
             "inbox_dropped": self.inbox_dropped,

@@ -14,6 +14,9 @@ What is stored (one file, ``server.sqlite`` in the server's output folder)
 ``progress``   per robot: the highest contiguous sequence number processed, the processed
                numbers above it, the finished heartbeat's number, duplicates dropped;
 ``graph``      the last optimised poses per robot (the warm start after a restart);
+``cameras``    per robot, the camera of its latest :class:`~dslam.comm.Join` (fx, fy, cx, cy in
+               pixels at ``width`` x ``height``, the size of the images it sends, and its stereo
+               baseline, 0 for a monocular robot): a restarted server verifies with depth at once;
 ``meta``       the schema version, the anchor, the map version.
 
 Everything the server did for one batch of messages is written in one transaction, and the
@@ -28,12 +31,17 @@ same candidates come back with the same numbers), then puts the stored loop deci
 
 Schema versions
 ---------------
-``meta.schema_version`` says which schema a file has. This server writes version 2 and opens
-version 1 files (made before the keyframe bits were stored) by migrating them in place, in one
-transaction: ``ALTER TABLE odometry ADD COLUMN keyframe INTEGER NOT NULL DEFAULT 0``, then
-``schema_version`` 2. Their odometry has no keyframe bits (0: unknown), so a robot resumed from
-such a store restarts at its last code frame, as before. A file of a newer version than this
-server reads is refused (:class:`StoreError`), never changed.
+``meta.schema_version`` says which schema a file has. This server writes version 3 and opens
+older files by migrating them in place, each step in one transaction:
+
+* 1 -> 2 (made before the keyframe bits were stored): ``ALTER TABLE odometry ADD COLUMN keyframe
+  INTEGER NOT NULL DEFAULT 0``. Their odometry has no keyframe bits (0: unknown), so a robot
+  resumed from such a store restarts at its last code frame, as before.
+* 2 -> 3 (made before the robots' cameras were stored): the ``cameras`` table, empty. Until a
+  robot joins again (its agent does at every start, and when it sees a new server) its loops are
+  verified without depth, as before.
+
+A file of a newer version than this server reads is refused (:class:`StoreError`), never changed.
 
 Why SQLite
 ----------
@@ -57,6 +65,7 @@ from typing import Protocol
 
 import numpy as np
 
+from dslam.geometry import PinholeCamera
 from dslam.server.candidates import LoopCandidate
 from dslam.server.graph import PoseGraphResult
 from dslam.server.merge import LoopRecord, LoopStatus, MapServer, ServerConfig
@@ -64,7 +73,7 @@ from dslam.server.verify import PoseEstimator, Verification
 
 __all__ = ["MapState", "RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "restore_map_server"]
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -83,6 +92,9 @@ CREATE TABLE IF NOT EXISTS progress (
     robot TEXT PRIMARY KEY, contiguous_seq INTEGER NOT NULL, processed TEXT NOT NULL,
     finished_seq INTEGER, duplicates INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS graph (robot TEXT PRIMARY KEY, common_from_cam BLOB NOT NULL, frames INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS cameras (
+    robot TEXT PRIMARY KEY, fx REAL NOT NULL, fy REAL NOT NULL, cx REAL NOT NULL, cy REAL NOT NULL,
+    width INTEGER NOT NULL, height INTEGER NOT NULL, baseline_m REAL NOT NULL);
 CREATE INDEX IF NOT EXISTS odometry_arrival ON odometry (arrival);
 CREATE INDEX IF NOT EXISTS codes_arrival ON codes (arrival);
 """
@@ -149,17 +161,19 @@ class ServerStore:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level="DEFERRED")
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute(f"PRAGMA synchronous={config.synchronous}")
+            has_meta = self._db.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone()
+            found = self._meta("schema_version") if has_meta else None
+            if found is not None and int(found) not in range(1, SCHEMA_VERSION + 1):
+                self._db.close()  # before the schema script: a file this server cannot read is left untouched
+                raise StoreError(f"{self.path}: store schema version {found}, this server reads 1 to {SCHEMA_VERSION}")
             self._db.executescript(_SCHEMA)
         except sqlite3.DatabaseError as err:
             raise StoreError(f"{self.path}: not a usable SQLite store ({err})") from None
-        found = self._meta("schema_version")
         if found is None:
             self._set_meta("schema_version", str(SCHEMA_VERSION))
             self._db.commit()
-        elif int(found) == 1:
-            self._migrate_from_1()
-        elif int(found) != SCHEMA_VERSION:
-            raise StoreError(f"{self.path}: store schema version {found}, this server reads 1 and {SCHEMA_VERSION}")
+        elif int(found) < SCHEMA_VERSION:
+            self._migrate(int(found))
         self.migrated_from = None if found is None or int(found) == SCHEMA_VERSION else int(found)
         row = self._db.execute(
             "SELECT MAX(a) FROM (SELECT MAX(arrival) AS a FROM odometry UNION ALL SELECT MAX(arrival) FROM codes)"
@@ -176,17 +190,25 @@ class ServerStore:
     def _set_meta(self, key: str, value: str) -> None:
         self._db.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
 
-    def _migrate_from_1(self) -> None:
-        """Schema 1 -> 2: the keyframe bit of every odometry row (0 for the rows already there)."""
-        columns = {row[1] for row in self._db.execute("PRAGMA table_info(odometry)")}
-        try:
-            if "keyframe" not in columns:
-                self._db.execute("ALTER TABLE odometry ADD COLUMN keyframe INTEGER NOT NULL DEFAULT 0")
-            self._set_meta("schema_version", str(SCHEMA_VERSION))
-            self._db.commit()
-        except sqlite3.DatabaseError as err:
-            self._db.rollback()
-            raise StoreError(f"{self.path}: could not migrate the store from schema version 1 ({err})") from None
+    def _migrate(self, version: int) -> None:
+        """Schema ``version`` -> :data:`SCHEMA_VERSION`, one step per transaction (module docstring).
+
+        1 -> 2: the keyframe bit of every odometry row (0 for the rows already there). 2 -> 3: the
+        ``cameras`` table (made by the schema script on opening, empty); only the version changes."""
+        while version < SCHEMA_VERSION:
+            try:
+                if version == 1:
+                    columns = {row[1] for row in self._db.execute("PRAGMA table_info(odometry)")}
+                    if "keyframe" not in columns:
+                        self._db.execute("ALTER TABLE odometry ADD COLUMN keyframe INTEGER NOT NULL DEFAULT 0")
+                elif version == 2:
+                    self._db.executescript(_SCHEMA)  # the cameras table, if the file lacks it
+                self._set_meta("schema_version", str(version + 1))
+                self._db.commit()
+            except sqlite3.DatabaseError as err:
+                self._db.rollback()
+                raise StoreError(f"{self.path}: could not migrate the store from schema version {version} ({err})") from None
+            version += 1
 
     def commit(self) -> None:
         """Make everything written since the last commit durable (one transaction)."""
@@ -259,7 +281,18 @@ class ServerStore:
                 self._db.execute("INSERT OR REPLACE INTO graph VALUES (?, ?, ?)",
                                  (robot, np.ascontiguousarray(poses, dtype="<f8").tobytes(), len(poses)))
 
+    def save_camera(self, robot: str, camera: PinholeCamera, baseline_m: float = 0.0) -> None:
+        """``robot``'s camera (its latest join), replacing the one stored."""
+        self._db.execute("INSERT OR REPLACE INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                         (robot, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+                          int(camera.width), int(camera.height), float(baseline_m)))
+
     # -- reading ----------------------------------------------------------------------------
+
+    def cameras(self) -> dict[str, tuple[PinholeCamera, float]]:
+        """Per robot, ``(camera, baseline_m)`` of its latest stored join."""
+        return {str(robot): (PinholeCamera(float(fx), float(fy), float(cx), float(cy), int(w), int(h)), float(b))
+                for robot, fx, fy, cx, cy, w, h, b in self._db.execute("SELECT * FROM cameras ORDER BY robot")}
 
     def inputs(self) -> Iterator[StoredInput]:
         """Every stored odometry message and code, in the order the server processed them."""
@@ -342,7 +375,8 @@ def restore_map_server(
     camera=None,
 ) -> MapServer:
     """A :class:`MapServer` rebuilt from ``store``: its inputs replayed in their original order,
-    the stored loop decisions put back, the graph optimised once (from the stored poses).
+    the stored loop decisions put back, the graph optimised once (from the stored poses); the
+    stored cameras set (:meth:`MapServer.set_camera`).
 
     The anchor is the stored one (a configured ``config.anchor`` that disagrees raises
     :class:`StoreError`: the common frame cannot change under a running map).
@@ -354,6 +388,8 @@ def restore_map_server(
         raise StoreError(f"{store.path}: the stored map is anchored on robot {anchor!r}, the server is configured "
                          f"with anchor {config.anchor!r}")
     server = MapServer(estimate, replace(config, anchor=anchor or config.anchor), depth=depth, camera=camera)
+    for robot, (robot_camera, _) in store.cameras().items():
+        server.set_camera(robot, robot_camera)
     for item in store.inputs():
         if item.kind == "odometry":
             server.on_odometry(item.robot, item.frame, item.value, item.time_s)
