@@ -24,6 +24,7 @@ from dslam.comm.messages import (
     ImageReply,
     ImageRequest,
     InvalidField,
+    Join,
     LengthMismatch,
     MapDelta,
     MapRequest,
@@ -483,6 +484,105 @@ def test_every_prefix_of_a_delta_is_truncated():
     data = encode(MapDelta(robot="r0", version=4, base_version=2, world_from_origin=np.eye(4), frames=[3, 9],
                            quantized=[[1, 2, 3, 4, 5, 6], [0] * 6], wide=np.array([False, True]),
                            wide_world_from_cam=[np.eye(4)]))
+    for n in range(len(data)):
+        with pytest.raises(TruncatedMessage):
+            decode(data[:n])
+
+
+# ---------------------------------------------------------------------------------------------
+# join (wire version 4)
+
+JOIN = int(MessageType.JOIN)
+
+
+def join_payload(fx=352.2, fy=305.9, cx=297.2, cy=78.5, width=608, height=160, baseline_m=0.54) -> bytes:
+    return struct.pack("<ddddHHd", fx, fy, cx, cy, width, height, baseline_m)
+
+
+@st.composite
+def cameras(draw):
+    width, height = draw(st.integers(1, 4096)), draw(st.integers(1, 4096))
+    focal = st.floats(1e-3, 1e5, allow_nan=False)
+    return dict(fx=draw(focal), fy=draw(focal), cx=draw(st.floats(-0.5, width - 0.5)),
+                cy=draw(st.floats(-0.5, height - 0.5)), width=width, height=height,
+                baseline_m=draw(st.one_of(st.just(0.0), st.floats(0.0, 100.0))))
+
+
+@given(headers(), cameras())
+@settings(max_examples=80, deadline=None)
+def test_join_round_trip(common, camera):
+    data = encode(Join(**common, **camera))
+    assert len(data) == HEADER_BYTES + len(common["robot"]) + 44 and data[2] == 4 and data[3] == 11
+    out = decode(data)
+    assert isinstance(out, Join) and encode(out) == data
+    assert {name: getattr(out, name) for name in camera} == camera  # float64 on the wire: exact
+
+
+def test_join_of_a_camera_and_back():
+    from dslam.geometry import PinholeCamera
+
+    camera = PinholeCamera(718.856, 718.856, 607.1928, 185.2157, 1241, 376).scaled(608, 160)
+    join = Join.of("r0", camera, 0.537, time_s=2.0)
+    out = decode(encode(join))
+    assert out.camera() == camera and out.baseline_m == 0.537 and out.seq == 0
+    assert len(encode(join)) == 75
+
+
+def test_a_version_3_decoder_refuses_the_join(monkeypatch):
+    import dslam.comm.messages as messages
+
+    data = encode(Join(robot="r0", fx=300.0, fy=300.0, cx=300.0, cy=80.0, width=608, height=160))
+    monkeypatch.setattr(messages, "SUPPORTED_VERSIONS", frozenset({1, 2, 3}))
+    with pytest.raises(UnsupportedVersion, match=r"wire version 4 \(this decoder reads \[1, 2, 3\]\)"):
+        decode(data)
+    assert isinstance(decode(encode(MapRequest(robot="r0", held_version=1))), MapRequest)  # the older types still read
+
+
+def test_the_join_travels_under_version_4_only():
+    data = bytearray(encode(Join(robot="r0", fx=300.0, fy=300.0, cx=300.0, cy=80.0, width=608, height=160)))
+    data[2] = 3
+    with pytest.raises(UnsupportedVersion, match="Join: travels as wire version 4, got version 3"):
+        decode(reframe(bytes(data)))
+
+
+_GOOD_JOIN = dict(fx=300.0, fy=300.0, cx=300.0, cy=80.0, width=608, height=160, baseline_m=0.5)
+
+
+@pytest.mark.parametrize("change, error, words", [
+    ({"fx": 0.0}, InvalidField, "Join.fx: focal length 0.0 px outside (0, 100000]"),
+    ({"fy": -3.0}, InvalidField, "Join.fy: focal length"),
+    ({"fx": 2e5}, InvalidField, "Join.fx"),
+    ({"fx": float("nan")}, NonFiniteValue, "Join.fx"),
+    ({"cy": float("inf")}, NonFiniteValue, "Join.cy"),
+    ({"cx": 608.0}, InvalidField, "Join.cx: principal point 608.0 px outside the image [-0.5, 607.5]"),
+    ({"cy": -1.0}, InvalidField, "Join.cy"),
+    ({"width": 0}, InvalidField, "Join.width: 0 outside [1, 4096]"),
+    ({"height": 5000}, InvalidField, "Join.height"),
+    ({"width": 608.0}, InvalidField, "Join.width: expected an integer"),
+    ({"baseline_m": -0.1}, InvalidField, "Join.baseline_m: -0.1 m outside [0, 100] (0: monocular)"),
+    ({"baseline_m": float("nan")}, NonFiniteValue, "Join.baseline_m"),
+    ({"fx": "300"}, InvalidField, "Join.fx: expected a number"),
+])
+def test_invalid_joins_cannot_be_built_or_decoded(change, error, words):
+    with pytest.raises(error) as info:
+        Join(robot="r0", **{**_GOOD_JOIN, **change})
+    assert words in str(info.value), str(info.value)
+    if isinstance(change.get("width", 1), int) and isinstance(change.get("fx", 1.0), float) \
+            and 0 <= change.get("width", 1) <= 65535 and 0 <= change.get("height", 1) <= 65535:
+        with pytest.raises(error) as info:  # the same values arriving on the wire
+            decode(frame(JOIN, join_payload(**{**_GOOD_JOIN, **change}), version=4, frame_index=0, seq=0))
+        assert words in str(info.value), str(info.value)
+
+
+def test_join_framing_rejections():
+    assert isinstance(decode(frame(JOIN, join_payload(), version=4, frame_index=0)), Join)
+    with pytest.raises(TruncatedMessage, match="camera"):
+        decode(frame(JOIN, join_payload()[:-1], version=4, frame_index=0))
+    with pytest.raises(LengthMismatch, match="Join"):
+        decode(frame(JOIN, join_payload() + b"\0", version=4, frame_index=0))
+    with pytest.raises(InvalidField, match="frame 3 must be 0"):
+        decode(frame(JOIN, join_payload(), version=4, frame_index=3))
+    data = encode(Join(robot="r0", **_GOOD_JOIN))
     for n in range(len(data)):
         with pytest.raises(TruncatedMessage):
             decode(data[:n])

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dslam.comm import KEYS, Ack, Heartbeat, MapDelta, MapRequest, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm import KEYS, Ack, Heartbeat, Join, MapDelta, MapRequest, Odometry, OdometryBatch, PlaceCode, encode
 from dslam.comm.mapview import MapDeltaConfig, MapView
 from dslam.comm.policy import AckPacerConfig, OdometryBatcherConfig
 from dslam.comm.messages import HEADER_BYTES
@@ -72,6 +72,10 @@ class FakeRobot:
     def resume(self) -> Heartbeat | None:
         return self.transport.request(KEYS.heartbeat(self.robot), Heartbeat(robot=self.robot, frame=0, last_seq=0),
                                       timeout_s=WAIT_S, expect=Heartbeat)
+
+    def join(self, camera, baseline_m: float = 0.0, errors: list[str] | None = None) -> Join | None:
+        return self.transport.request(KEYS.heartbeat(self.robot), Join.of(self.robot, camera, baseline_m),
+                                      timeout_s=WAIT_S, expect=Join, error_replies=errors)
 
     def close(self) -> None:
         self.transport.close()
@@ -417,3 +421,88 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         assert check.keyframes >= 2 and check.max_distance_m <= tolerance.tolerance_m, check
         assert check.max_angle_deg <= tolerance.tolerance_deg, check
         assert reports[robot]["map_view"]["gaps"] == 0
+    # each robot joined once with the 608x160 camera of the images it serves, kept in the store
+    assert server_result["joins"] == {"r0": 1, "r1": 1} and server_result["cameras"] == ["r0", "r1"]
+    with ServerStore(out / "server.sqlite") as store:
+        stored = store.cameras()
+    for robot, report in reports.items():
+        assert report["join"]["joined"] and report["join"]["answered"] == 1
+        camera, baseline_m = stored[robot]
+        assert camera == agents[robot].camera and (camera.width, camera.height) == (608, 160)
+        assert baseline_m == agents[robot].sequence.baseline_m
+
+
+def test_a_join_is_stored_answered_after_its_commit_and_kept_across_a_restart(tmp_path):
+    from dslam.geometry import PinholeCamera
+    from dslam.server.node import LazyDepth
+
+    camera = PinholeCamera(718.856, 718.856, 607.1928, 185.2157, 1241, 376).scaled(608, 160)
+    out = tmp_path / "server"
+    port = free_tcp_port()
+    loads = []
+
+    def loader(first_camera):  # what dslam server does with the shipped depth net, made lazily
+        loads.append(first_camera)
+        return lambda image: np.full(image.shape[:2], 10.0, np.float32)
+
+    config = ServerNodeConfig(transport=TransportConfig.listening(port), out_dir=out, expect_robots=None,
+                              server=ServerConfig(code_dim=8, anchor="r0"))
+    node = ServerNode(config, identity_estimate, depth_loader=loader)
+    thread = threading.Thread(target=lambda: node.run(timeout_s=120), daemon=True)
+    thread.start()
+    robot = FakeRobot("r0", port)
+    try:
+        assert isinstance(node.lazy_depth, LazyDepth) and not loads  # nothing loaded before a camera is known
+        answer = robot.join(camera, 0.54)
+        assert answer is not None and answer.camera() == camera and answer.baseline_m == 0.54
+        # answered means committed: a reader of the file sees the camera while the server runs
+        with ServerStore(out / "server.sqlite") as store:
+            assert store.cameras() == {"r0": (camera, 0.54)}
+        assert node.map.camera_of("r0") == camera and node.map.camera_of("r1") is None
+        assert wait_until(lambda: node.lazy_depth.loaded) and loads == [camera]
+        assert robot.join(camera, 0.54) is not None  # a repeated join (a restarted agent) is answered again
+        node.stop()
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["joins"] == {"r0": 2} and summary["cameras"] == ["r0"] and summary["depth_net"]["loaded"]
+    assert len(loads) == 1
+
+    node = ServerNode(replace_port(config, free_tcp_port()), identity_estimate, depth_loader=loader)
+    try:
+        assert node.map.camera_of("r0") == camera  # from the store
+        assert wait_until(lambda: node.lazy_depth.loaded) and len(loads) == 2  # the restarted server's own load
+    finally:
+        node.stop()
+        node.run(timeout_s=5)
+
+
+def replace_port(config: ServerNodeConfig, port: int) -> ServerNodeConfig:
+    from dataclasses import replace
+
+    return replace(config, transport=TransportConfig.listening(port))
+
+
+def test_an_older_server_refuses_the_join_with_a_reason_the_agent_reads(tmp_path, monkeypatch):
+    """A server that reads wire versions 1-3 only answers a join with an error reply naming
+    ``unsupported_version``: the agent stops joining, and nothing else changes."""
+    import dslam.comm.messages as messages
+    from dslam.geometry import PinholeCamera
+
+    port = free_tcp_port()
+    node, thread, result = start_server(tmp_path / "server", port)
+    robot = FakeRobot("r0", port)
+    try:
+        monkeypatch.setattr(messages, "SUPPORTED_VERSIONS", frozenset({1, 2, 3}))  # both ends, one process
+        errors: list[str] = []
+        assert robot.join(PinholeCamera(300.0, 300.0, 303.5, 79.5, 608, 160), errors=errors) is None
+        assert errors and errors[0].startswith("unsupported_version: message: wire version 4")
+        monkeypatch.undo()
+        robot.odometry(0)
+        finished = robot.finish(0)
+        assert wait_until(lambda: robot.acks and robot.acks[-1] == finished)
+        thread.join(WAIT_S)
+    finally:
+        robot.close()
+    assert result["joins"] == {} and result["cameras"] == []

@@ -63,3 +63,56 @@ def test_a_store_of_a_newer_schema_is_refused_untouched(tmp_path):
     db = sqlite3.connect(path)
     assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0] == "7"
     db.close()
+
+
+def test_a_schema_2_store_is_migrated_to_3_and_stores_cameras(tmp_path):
+    """A store written before the cameras (schema 2: no cameras table) opens, keeps its rows and
+    gains the table; a camera saved then survives the next opening."""
+    from dslam.geometry import PinholeCamera
+
+    path = tmp_path / "v2.sqlite"
+    with ServerStore(path) as store:
+        store.add_odometry("r0", 0, 1, 0.0, np.eye(4), keyframe=True)
+        store.commit()
+    db = sqlite3.connect(path)  # make it what schema 2 wrote
+    db.execute("DROP TABLE cameras")
+    db.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    db.commit()
+    db.close()
+    camera = PinholeCamera(352.19, 305.9, 297.22, 78.52, 608, 160)
+    with ServerStore(path) as store:
+        assert store.migrated_from == 2
+        assert store.keyframe_frames() == {"r0": {0}} and store.cameras() == {}
+        store.save_camera("r0", camera, 0.54)
+        store.commit()
+    with ServerStore(path) as store:
+        assert store.migrated_from is None and store.cameras() == {"r0": (camera, 0.54)}
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0] == "3" == str(SCHEMA_VERSION)
+    db.close()
+
+
+def test_a_schema_1_store_is_migrated_through_2_to_3(tmp_path):
+    path = tmp_path / "v1.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript(SCHEMA_1)
+    db.close()
+    with ServerStore(path) as store:
+        assert store.migrated_from == 1 and store.cameras() == {}
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0] == "3"
+    assert {row[1] for row in db.execute("PRAGMA table_info(cameras)")} >= {"fx", "width", "baseline_m"}
+    db.close()
+
+
+def test_a_restored_map_server_has_the_stored_cameras(tmp_path):
+    from dslam.geometry import PinholeCamera
+    from dslam.server.store import restore_map_server
+
+    camera = PinholeCamera(352.19, 305.9, 297.22, 78.52, 608, 160)
+    with ServerStore(tmp_path / "s.sqlite") as store:
+        store.add_odometry("r0", 0, 1, 0.0, np.eye(4))
+        store.save_camera("r1", camera)
+        store.commit()
+        server = restore_map_server(store, lambda a, b: np.eye(4))
+    assert server.camera_of("r1") == camera and server.camera_of("r0") is None

@@ -357,20 +357,20 @@ class ServerNode:
             self.store = ServerStore(config.store_path, config.store_config)
             if self.store.empty:
                 self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
+                for robot, (robot_camera, _) in self.store.cameras().items():  # joins before any data
+                    self.map.set_camera(robot, robot_camera)
             else:
                 tick = time.perf_counter()
                 self.map = restore_map_server(self.store, estimate, config.server, depth=depth, camera=camera)
                 self.progress = {robot: _RobotProgress.from_row(row) for robot, row in self.store.progress().items()}
                 self.keyframes = self.store.keyframe_frames()
-                if self.lazy_depth is not None:
-                    for robot_camera in self.map.cameras.values():  # joined before the restart
-                        self.lazy_depth.prepare(robot_camera)
-                        break
                 self.restored = {"from": str(config.store_path), "inputs": self.store.counts(),
                                  "loops": len(self.map.loops), "restore_ms": 1e3 * (time.perf_counter() - tick)}
                 log.info("server: resumed from %s (%s)", config.store_path, self.restored)
         else:
             self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
+        if self.lazy_depth is not None and self.map.cameras:  # robots joined before a restart
+            self.lazy_depth.prepare(next(iter(self.map.cameras.values())))
         self._saved_loops: dict[int, tuple] = {record.number: self._loop_state(record) for record in self.map.loops}
         self._saved_version = self.map.version if self.restored is None else -1
         self._saved_anchor = self.map.anchor
