@@ -51,6 +51,7 @@ from dslam.comm.messages import (
     ImageFormat,
     ImageReply,
     ImageRequest,
+    Join,
     MapDelta,
     MapRequest,
     MapUpdate,
@@ -173,6 +174,10 @@ def bench_sizes() -> dict:
     messages["map_delta_100_poses"] = plan_delta(view, robot="r0", version=2, anchored=True, world_from_origin=origin,
                                                  frames=keyframes, world_from_cam=moved, time_s=123.4)
     messages["map_request"] = MapRequest(**common, held_version=2)
+    from dslam.geometry import PinholeCamera
+
+    kitti = PinholeCamera(718.856, 718.856, 607.1928, 185.2157, 1241, 376).scaled(608, 160)  # KITTI 00's left camera
+    messages["join"] = Join.of("r0", kitti, 0.537, time_s=123.4)
     table = {}
     for name, message in messages.items():
         encode_us, decode_us = _codec_us(message)

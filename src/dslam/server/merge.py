@@ -719,8 +719,9 @@ def merge_offline(
     first, then the code if the frame has one; each image request is answered at once with
     ``images(robot, frame)``. The first robot is the anchor unless ``config.anchor`` says
     otherwise. Ends, as the live server does, with one optimisation from the odometry and the
-    joining loops (``MapServer.optimise(fresh=True)``). Returns the server, holding the merged map
-    (``server.map``) and the loop records.
+    joining loops (``MapServer.optimise(fresh=True)``). ``depth``, ``camera`` (every robot's) and
+    ``cameras`` (per robot, overriding ``camera``) are the map server's (module docstring,
+    "Cameras"). Returns the server, holding the merged map (``server.map``) and the loop records.
     """
     if not robots:
         raise ValueError("merge_offline: no robots")
