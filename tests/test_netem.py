@@ -153,7 +153,9 @@ def test_run_completes_through_a_shaped_link_with_a_cut(tmp_path, namespaces, no
     out = tmp_path / "server"
     server = in_ns(SERVER_NS, ["server", "--listen", f"tcp/{SERVER_IP}:{PORT}", "--out", str(out), "--expect-robots", "2",
                                "--pose-model", str(node_assets["server_pose"]), "--anchor", "r0", "--timeout", "400",
-                               "--image-quality", "50"], tmp_path / "server.log", env)
+                               "--image-quality", "50",
+                               # random-weight server pose net: no depth refinement (test_node_support.server_args)
+                               "--no-depth"], tmp_path / "server.log", env)
     agents = [
         in_ns(ROBOT_NS, ["agent", "--robot", robot, "--sequence", str(node_assets["scene"] / f"robot_{robot[1:]}"),
                          "--connect", f"tcp/{SERVER_IP}:{PORT}", "--out", str(tmp_path / robot), "--backend", "torch",

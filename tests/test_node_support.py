@@ -81,8 +81,13 @@ def node_assets(tmp_path_factory) -> dict[str, Path]:
 
 
 def server_args(port: int, out: Path, assets: dict[str, Path], *extra: str) -> list[str]:
+    # --no-depth: the server's pose net here has random weights (its answers come from the scene's
+    # synthetic drive, make_pose_nets), so refining them by direct alignment on the rendered
+    # images is meaningless (it lands in local minima: a 1.6 m forward-backward gap); these tests
+    # are about faults and the link, the refinement is tested in test_server_cameras.py
     return dslam_command("server", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(out), "--expect-robots", "2",
-                         "--pose-model", str(assets["server_pose"]), "--anchor", "r0", "--timeout", "240", *extra)
+                         "--pose-model", str(assets["server_pose"]), "--anchor", "r0", "--timeout", "240",
+                         "--no-depth", *extra)
 
 
 def agent_args(robot: str, port: int, out: Path, assets: dict[str, Path], *extra: str) -> list[str]:
@@ -91,7 +96,10 @@ def agent_args(robot: str, port: int, out: Path, assets: dict[str, Path], *extra
                          "--connect", f"tcp/127.0.0.1:{port}", "--out", str(out), "--backend", "torch",
                          "--precision", "fp32", "--offline", "--pose-model", str(assets["drive_pose"]),
                          "--allow-random-weights", "--n", str(CODE_PERIOD), "--resend-after", "1.0",
-                         "--release-timeout", "180", *CODE_GATE_OFF, *extra)
+                         "--release-timeout", "180", *CODE_GATE_OFF,
+                         # random-weight place codes all lie within cosine 0.9999 of each other: int8
+                         # rounding reorders their neighbours (trained codes keep theirs, docs/comm.md)
+                         "--code", "float16", *extra)
 
 
 def start(args: list[str], log: Path) -> subprocess.Popen:
