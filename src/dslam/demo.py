@@ -68,7 +68,7 @@ class DemoConfig:
     ``allow_random_weights`` run with random networks when no trained weights ship (the
     numbers then only test the plumbing); ``fixed_n`` a fixed NetVLAD period for every agent
     (``None``: each chooses N online, eqs. 2-4); ``image_format`` / ``image_quality`` what the server
-    asks for (WebP 50: two images fit the issue's 15 KB per loop, see ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
+    asks for (WebP 20: 3.3 kB an image at 608x160, the loop checks' decisions and accuracy unchanged against uncompressed images on validation, ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
     """
 
     out_dir: Path
@@ -88,7 +88,7 @@ class DemoConfig:
     allow_random_weights: bool = False
     fixed_n: int | None = None
     image_format: str = "webp"
-    image_quality: int = 50
+    image_quality: int = 20
     timeout_s: float | None = None
     progress: bool = True
 

@@ -50,8 +50,9 @@ def register(subparsers) -> None:
                         help="fixed NetVLAD period N for every agent (default: each chooses N online, eqs. 2-4)")
     parser.add_argument("--image-format", choices=("jpeg", "webp"), default="webp",
                         help="image compression the server asks the robots for (default: webp)")
-    parser.add_argument("--image-quality", type=int, default=50,
-                        help="image quality 1-100 (default: 50; WebP 50 keeps a loop's two images under 15 KB)")
+    parser.add_argument("--image-quality", type=int, default=20,
+                        help="image quality 1-100 (default: 20; WebP 20 is 3.3 kB an image and verifies loops as uncompressed "
+                             "images do, benchmarks/bench_loop_images.py)")
     parser.add_argument("--timeout", type=float, default=None,
                         help="seconds the server and agents may take (default: 300 + 10 x frames / fps)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -41,8 +41,10 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--expect-robots", type=int, metavar="K",
                         help="finish when K robots have finished (default: run until Ctrl-C)")
     parser.add_argument("--pose-model", type=Path, help="pose-net file for the relative poses (default: the shipped weights)")
-    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="jpeg", help="image encoding asked of the robots (default jpeg)")
-    parser.add_argument("--image-quality", type=int, default=75, help="image quality asked of the robots, 1-100 (default 75)")
+    parser.add_argument("--image-format", choices=("jpeg", "webp"), default="webp", help="image encoding asked of the robots (default webp)")
+    parser.add_argument("--image-quality", type=int, default=20,
+                        help="image quality asked of the robots, 1-100 (default 20: WebP 20 verifies loops as uncompressed "
+                             "images do, benchmarks/bench_loop_images.py)")
     parser.add_argument("--timeout", type=float, help="give up after this many seconds and write what there is")
     parser.add_argument("--anchor", help="robot whose origin is the common frame (default: the first robot heard from)")
     parser.add_argument("--fresh", action="store_true",

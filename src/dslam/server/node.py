@@ -177,8 +177,8 @@ class ServerNodeConfig:
     out_dir: Path = Path("server_out")
     server: ServerConfig = ServerConfig()
     expect_robots: int | None = None
-    image_format: ImageFormat = ImageFormat.JPEG
-    image_quality: int = 75
+    image_format: ImageFormat = ImageFormat.WEBP
+    image_quality: int = 20
     request_timeout_s: float = 5.0
     map_updates: MapFeedConfig = MapFeedConfig()
     inbox_size: int = 100_000
