@@ -13,6 +13,7 @@ from dslam.comm.keys import KEYS, Channel, KeyMismatch, KeyScheme
 from dslam.comm.messages import (
     Ack,
     CodeEncoding,
+    CompactOdometryBatch,
     DecodeLimits,
     Heartbeat,
     ImageFormat,
@@ -38,6 +39,7 @@ __all__ = [
     "Ack",
     "Channel",
     "CodeEncoding",
+    "CompactOdometryBatch",
     "DecodeLimits",
     "Heartbeat",
     "ImageFormat",

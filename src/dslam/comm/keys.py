@@ -65,7 +65,7 @@ class Channel(enum.Enum):
 
 
 _CHANNEL_TYPES = {
-    Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH}),
+    Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH, MessageType.COMPACT_ODOMETRY_BATCH}),
     Channel.CODE: frozenset({MessageType.PLACE_CODE}),
     Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT, MessageType.MAP_REQUEST, MessageType.JOIN}),
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),

@@ -85,6 +85,8 @@ __all__ = [
     "BadMagic",
     "ChecksumMismatch",
     "CodeEncoding",
+    "CompactOdometryBatch",
+    "CompactOdometryCodes",
     "DecodeLimits",
     "Header",
     "Heartbeat",
@@ -117,9 +119,9 @@ __all__ = [
 
 MAGIC = b"DS"
 #: The newest wire version (the one :class:`Join` introduced).
-WIRE_VERSION = 4
+WIRE_VERSION = 5
 #: Versions this decoder reads.
-SUPPORTED_VERSIONS = frozenset({1, 2, 3, 4})
+SUPPORTED_VERSIONS = frozenset({1, 2, 3, 4, 5})
 
 # magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
 _HEADER = struct.Struct("<2sBBBIIdII")
@@ -219,6 +221,7 @@ class MessageType(enum.IntEnum):
     MAP_DELTA = 9
     MAP_REQUEST = 10
     JOIN = 11
+    COMPACT_ODOMETRY_BATCH = 12
 
     @property
     def label(self) -> str:
@@ -607,6 +610,211 @@ def _check_offsets(where: str, offsets: np.ndarray) -> None:
         raise InvalidField(f"{where}: time offsets decrease")
     if offsets[-1] > MAX_BATCH_SPAN_S:
         raise InvalidField(f"{where}: {offsets[-1]} s beyond the batch span of {MAX_BATCH_SPAN_S:g} s")
+
+
+#: Fixed quantization steps of a :class:`CompactOdometryBatch` (wire version 5): int16 codes
+#: reach +-32767 steps, i.e. +-16.38 m per translation component and +-0.328 rad per rotation
+#: vector component in one frame; a motion beyond that travels exactly (float32).
+COMPACT_TRANSLATION_STEP_M = 5e-4
+COMPACT_ROTATION_STEP_RAD = 1e-5
+#: Time offsets travel as uint16 milliseconds, or as one uint16 frame period in 10 us units
+#: when every frame's time is within :data:`COMPACT_TIME_BOUND_S` of ``frame offset * period``.
+COMPACT_TIME_STEP_S = 1e-3
+COMPACT_PERIOD_STEP_S = 1e-5
+#: Largest error of a frame's time in a compact batch (half a millisecond).
+COMPACT_TIME_BOUND_S = 0.5e-3
+#: Largest time offset (s) a compact batch carries (uint16 milliseconds).
+COMPACT_MAX_SPAN_S = 65.535
+_INT16_MAX = 32767
+_COMPACT_STEPS = np.array([COMPACT_TRANSLATION_STEP_M] * 3 + [COMPACT_ROTATION_STEP_RAD] * 3)
+
+
+@dataclass(frozen=True)
+class CompactOdometryCodes:
+    """What a :class:`CompactOdometryBatch` carries, as it travels (the decoder builds the batch
+    from these; the sender's batch computes them from its motions and times).
+
+    Attributes:
+        quantized: (N, 6) int16, ``[t / COMPACT_TRANSLATION_STEP_M, rotvec / COMPACT_ROTATION_STEP_RAD]``
+            rounded to the nearest integer, within +-32767; rows of exact frames are 0.
+        exact: (N,) bool, frames whose motion did not fit int16 and travels as float32.
+        exact_vec6s: (E, 6) float32 ``[t, rotvec]`` of the exact frames, E = ``exact.sum()``.
+        time_ms: (N,) integers, the frames' time offsets in milliseconds (first 0, non-decreasing,
+            <= 65535), or None when the times are regular.
+        period_units: the frame period in units of :data:`COMPACT_PERIOD_STEP_S` (0..65535) when
+            the times are regular (frame i at ``(frames[i] - frames[0]) * period``), else None.
+    """
+
+    quantized: np.ndarray
+    exact: np.ndarray
+    exact_vec6s: np.ndarray
+    time_ms: np.ndarray | None
+    period_units: int | None
+
+
+def _compact_codes_of(motions: np.ndarray, frames: np.ndarray, offsets_s: np.ndarray) -> CompactOdometryCodes:
+    """The codes of (N, 4, 4) checked motions and (N,) float64 checked offsets (the encoder's rule)."""
+    vec6s = _vec6s_from_poses(motions)
+    rounded = np.rint(vec6s / _COMPACT_STEPS)
+    exact = np.abs(rounded).max(axis=1) > _INT16_MAX
+    quantized = np.where(exact[:, None], 0.0, rounded).astype(np.int16)
+    exact_vec6s = vec6s[exact].astype(np.float32)
+    span = int(frames[-1] - frames[0])
+    if frames.size >= 3 and span > 0:  # one period (2 bytes) instead of N - 1 offsets
+        period = int(np.rint(offsets_s[-1] / span / COMPACT_PERIOD_STEP_S))
+        regular = (frames - frames[0]) * period * COMPACT_PERIOD_STEP_S
+        if period <= 65535 and np.abs(regular - offsets_s).max() <= COMPACT_TIME_BOUND_S:
+            return CompactOdometryCodes(quantized, exact, exact_vec6s, None, period)
+    return CompactOdometryCodes(quantized, exact, exact_vec6s, np.rint(offsets_s / COMPACT_TIME_STEP_S).astype(np.int64),
+                                None)
+
+
+def _check_compact_codes(codes: object, frames: np.ndarray) -> CompactOdometryCodes:
+    """``codes`` checked against the batch's frames (shapes, ranges); arrays made read-only."""
+    where = "CompactOdometryBatch"
+    if not isinstance(codes, CompactOdometryCodes):
+        raise InvalidField(f"{where}.codes: expected CompactOdometryCodes, got {type(codes).__name__}")
+    n = frames.size
+    quantized = np.asarray(codes.quantized)
+    if quantized.shape != (n, 6) or not np.issubdtype(quantized.dtype, np.integer):
+        raise InvalidField(f"{where}.quantized: expected ({n}, 6) integers, got {quantized.shape} {quantized.dtype}")
+    if np.abs(quantized.astype(np.int64)).max() > _INT16_MAX:
+        raise InvalidField(f"{where}.quantized: values beyond +-{_INT16_MAX} (int16; -32768 is refused)")
+    exact = np.asarray(codes.exact)
+    if exact.shape != (n,) or exact.dtype != bool:
+        raise InvalidField(f"{where}.exact: expected ({n},) bool, got {exact.shape} {exact.dtype}")
+    if np.any(quantized[exact] != 0):
+        raise InvalidField(f"{where}.quantized: rows of exact frames must be 0")
+    count = int(exact.sum())
+    exact_vec6s = np.asarray(codes.exact_vec6s)
+    if exact_vec6s.shape != (count, 6) or exact_vec6s.dtype != np.float32:
+        raise InvalidField(f"{where}.exact_vec6s: expected ({count}, 6) float32 for {count} exact frames, got "
+                           f"{exact_vec6s.shape} {exact_vec6s.dtype}")
+    exact_frames = frames[exact]
+    _check_vec6s(f"{where}.exact_vec6s", exact_vec6s, lambda i: f"{where}.exact_vec6s[{i}] (frame {int(exact_frames[i])})")
+    if (codes.time_ms is None) == (codes.period_units is None):
+        raise InvalidField(f"{where}.time: exactly one of time_ms and period_units is given")
+    time_ms = None
+    if codes.time_ms is not None:
+        time_ms = np.asarray(codes.time_ms)
+        if time_ms.shape != (n,) or not np.issubdtype(time_ms.dtype, np.integer):
+            raise InvalidField(f"{where}.time_ms: expected ({n},) integers, got {time_ms.shape} {time_ms.dtype}")
+        time_ms = time_ms.astype(np.int64)
+        if time_ms[0] != 0 or np.any(np.diff(time_ms) < 0) or time_ms.max() > 65535:
+            raise InvalidField(f"{where}.time_ms: offsets must start at 0, not decrease and stay within 65535 ms")
+        time_ms.setflags(write=False)
+    period = None
+    if codes.period_units is not None:
+        period = _check_uint(f"{where}.period_units", codes.period_units, maximum=65535)
+        if (frames[-1] - frames[0]) * period * COMPACT_PERIOD_STEP_S > COMPACT_MAX_SPAN_S + 1e-9:
+            raise InvalidField(f"{where}.period_units: {period} x {int(frames[-1] - frames[0])} frames beyond "
+                               f"{COMPACT_MAX_SPAN_S} s")
+    quantized = quantized.astype(np.int16)
+    exact = exact.copy()
+    exact_vec6s = exact_vec6s.copy()
+    for array in (quantized, exact, exact_vec6s):
+        array.setflags(write=False)
+    return CompactOdometryCodes(quantized, exact, exact_vec6s, time_ms, period)
+
+
+def _compact_motions(codes: CompactOdometryCodes) -> np.ndarray:
+    """(N, 4, 4) motions the codes stand for (int16 rows times the steps; exact rows as float32)."""
+    vec6s = codes.quantized.astype(np.float64) * _COMPACT_STEPS
+    vec6s[codes.exact] = codes.exact_vec6s.astype(np.float64)
+    return _poses_from_vec6s(vec6s)
+
+
+def _compact_offsets(codes: CompactOdometryCodes, frames: np.ndarray) -> np.ndarray:
+    """(N,) float64 time offsets the codes stand for."""
+    if codes.time_ms is not None:
+        return codes.time_ms.astype(np.float64) * COMPACT_TIME_STEP_S
+    return (frames - frames[0]).astype(np.float64) * codes.period_units * COMPACT_PERIOD_STEP_S
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class CompactOdometryBatch(OdometryBatch):
+    """An :class:`OdometryBatch` whose motions travel as int16 steps (type 12, wire version 5).
+
+    Built from motions and times like an :class:`OdometryBatch`; construction quantizes them, and
+    the batch then holds what the receiver reconstructs (``cam_prev_from_cam``, ``time_offsets_s``
+    and :attr:`codes` are the same after :func:`decode`, bit for bit). A receiver treats it as
+    any :class:`OdometryBatch` (it is one): frame by frame, each motion mapping into ``frame - 1``.
+
+    Error bound, per frame (what :attr:`cam_prev_from_cam` holds against the motion given): the
+    translation within ``sqrt(3) / 2 * COMPACT_TRANSLATION_STEP_M`` = 0.433 mm, the rotation
+    within ``sqrt(3) / 2 * COMPACT_ROTATION_STEP_RAD`` = 8.7e-6 rad (angle of the rotation
+    between them; the rotation-vector map is 1-Lipschitz into SO(3)), when every component fits
+    int16 (+-16.38 m, +-0.328 rad); a motion that does not fit travels as float32 (as in
+    :class:`OdometryBatch`). Times within :data:`COMPACT_TIME_BOUND_S` (0.5 ms) of those given.
+
+    Attributes (besides :class:`OdometryBatch`'s):
+        codes: what travels (:class:`CompactOdometryCodes`). Leave it None to build a batch from
+            motions and times; the decoder gives it, and then it defines the motions and times
+            (``cam_prev_from_cam`` and ``time_offsets_s`` are replaced by what the codes stand for).
+
+    Payload: ``N`` (uint16), ``flags`` (uint8: bit 0 the frames are consecutive, no frame deltas;
+    bit 1 regular times, one period; bit 2 some frames are exact, exact bits follow; other bits 0),
+    ceil(N / 8) bytes of keyframe bits, [ceil(N / 8) bytes of exact bits], (N - E) x 6 int16,
+    E x 6 float32, [(N - 1) uint16 frame deltas], then one uint16 period (units of 10 us) or
+    (N - 1) uint16 time offsets (ms): with consecutive frames, regular times and nothing exact,
+    36 + 12 N + ceil(N / 8) bytes in all for ``r0`` (N = 10: 158, N = 5: 97; N = 1: 47).
+    """
+
+    TYPE = MessageType.COMPACT_ODOMETRY_BATCH
+
+    codes: CompactOdometryCodes | None = None
+
+    def __post_init__(self) -> None:
+        given = None if self.time_offsets_s is None else np.array(self.time_offsets_s)
+        if self.codes is not None:  # the decoder: the codes define the motions and times
+            frames = np.asarray(self.frames)
+            if frames.ndim == 1 and frames.size and np.issubdtype(frames.dtype, np.integer):
+                codes = _check_compact_codes(self.codes, frames.astype(np.int64))
+                _set(self, "cam_prev_from_cam", _compact_motions(codes))
+                _set(self, "time_offsets_s", _compact_offsets(codes, frames.astype(np.int64)))
+                given = self.time_offsets_s
+        super().__post_init__()  # frames, motions, offsets, keyframes checked
+        frames = self.frames
+        if self.codes is None:
+            offsets = np.zeros(frames.size) if given is None else given.astype(np.float64)
+            if offsets[-1] > COMPACT_MAX_SPAN_S:
+                raise InvalidField(f"CompactOdometryBatch.time_offsets_s: {offsets[-1]} s beyond the "
+                                   f"{COMPACT_MAX_SPAN_S} s a compact batch spans")
+            codes = _check_compact_codes(_compact_codes_of(self.cam_prev_from_cam, frames, offsets), frames)
+        else:
+            codes = _check_compact_codes(self.codes, frames)
+        motions = _compact_motions(codes)
+        motions.setflags(write=False)
+        offsets = _compact_offsets(codes, frames)
+        offsets.setflags(write=False)
+        _set(self, "codes", codes)
+        _set(self, "cam_prev_from_cam", motions)
+        _set(self, "time_offsets_s", offsets)
+
+    @classmethod
+    def of(cls, robot: str, seq: int, frames, times_s, cam_prev_from_cam, keyframes=None) -> "CompactOdometryBatch":
+        """The compact batch of ``frames`` taken at ``times_s`` (absolute seconds; the first is the
+        header's ``time_s``), quantized as the class docstring says."""
+        return super().of(robot, seq, frames, times_s, cam_prev_from_cam, keyframes=keyframes)
+
+    def _payload(self) -> bytes:
+        n = self.frames.size
+        codes = self.codes
+        deltas = np.diff(self.frames)
+        consecutive = bool(np.all(deltas == 1))
+        flags = (1 if consecutive else 0) | (2 if codes.period_units is not None else 0) | (4 if codes.exact.any() else 0)
+        parts = [struct.pack("<HB", n, flags), np.packbits(self.keyframes, bitorder="little").tobytes()]
+        if flags & 4:
+            parts.append(np.packbits(codes.exact, bitorder="little").tobytes())
+        parts.append(codes.quantized[~codes.exact].astype("<i2").tobytes())
+        parts.append(codes.exact_vec6s.astype("<f4").tobytes())
+        if not consecutive:
+            parts.append(deltas.astype("<u2").tobytes())
+        if codes.period_units is not None:
+            parts.append(struct.pack("<H", codes.period_units))
+        else:
+            parts.append(codes.time_ms[1:].astype("<u2").tobytes())
+        return b"".join(parts)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -1133,7 +1341,7 @@ class Heartbeat(Message):
 
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
     cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch,
-                              MapDelta, MapRequest, Join)
+                              MapDelta, MapRequest, Join, CompactOdometryBatch)
 }
 
 #: The wire version each type travels under: the version that introduced it (module docstring).
@@ -1143,6 +1351,7 @@ TYPE_VERSIONS: dict[MessageType, int] = {
     MessageType.MAP_DELTA: 3,
     MessageType.MAP_REQUEST: 3,
     MessageType.JOIN: 4,
+    MessageType.COMPACT_ODOMETRY_BATCH: 5,
 }
 
 
@@ -1429,6 +1638,53 @@ def _decode_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: D
                          keyframes=keyframes)
 
 
+def _decode_compact_odometry_batch(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits
+                                   ) -> CompactOdometryBatch:
+    where = "CompactOdometryBatch"
+    count, flags = r.unpack("<HB", "frame count and flags")
+    if count == 0:
+        raise InvalidField(f"{where}: frame count 0 (at least one frame)")
+    if count > limits.max_batch_frames:
+        raise OversizedMessage(f"{where}: {count} frames beyond the limit of {limits.max_batch_frames}")
+    if flags & ~0x07:
+        raise InvalidField(f"{where}.flags: unknown flag bits {flags:#04x}")
+
+    def bits(what: str) -> np.ndarray:
+        unpacked = np.unpackbits(r.array("<u1", (count + 7) // 8, f"{what} bits"), bitorder="little")
+        if unpacked[count:].any():
+            raise InvalidField(f"{where}.{what}: bits set after the last of {count} frames")
+        return unpacked[:count].astype(bool)
+
+    keyframes = bits("keyframes")
+    exact = bits("exact") if flags & 4 else np.zeros(count, bool)
+    if flags & 4 and not exact.any():
+        raise InvalidField(f"{where}.exact: flag bit 2 set but no frame is exact")
+    n_exact = int(exact.sum())
+    rows = r.array("<i2", 6 * (count - n_exact), f"{count - n_exact} quantized motions").reshape(-1, 6)
+    exact_vec6s = r.array("<f4", 6 * n_exact, f"{n_exact} exact motions").reshape(-1, 6)
+    if flags & 1:
+        deltas = np.ones(count - 1, dtype=np.int64)
+    else:
+        deltas = r.array("<u2", count - 1, f"{count - 1} frame deltas").astype(np.int64)
+        if np.any(deltas == 0):
+            raise InvalidField(f"{where}.frames: frame delta 0 (frames must be strictly increasing)")
+    frames = h.frame + np.concatenate([[0], np.cumsum(deltas)])
+    if frames[-1] > _UINT32_MAX:
+        raise InvalidField(f"{where}.frames: last frame {int(frames[-1])} beyond {_UINT32_MAX}")
+    if flags & 2:
+        (period,) = r.unpack("<H", "period")
+        time_ms = None
+    else:
+        period = None
+        time_ms = np.concatenate([[0], r.array("<u2", count - 1, f"{count - 1} time offsets").astype(np.int64)])
+    quantized = np.zeros((count, 6), dtype=np.int16)
+    quantized[~exact] = rows
+    codes = _check_compact_codes(CompactOdometryCodes(quantized, exact, exact_vec6s.astype(np.float32), time_ms, period),
+                                 frames)
+    return CompactOdometryBatch(**common, frames=frames, cam_prev_from_cam=_compact_motions(codes),
+                                time_offsets_s=_compact_offsets(codes, frames), keyframes=keyframes, codes=codes)
+
+
 def _decode_map_delta(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> MapDelta:
     version, base_version, flags, translation_step, rotation_step = r.unpack("<IIBff", "versions, flags and steps")
     if flags & ~0x0F:
@@ -1489,6 +1745,7 @@ _DECODERS = {
     MessageType.ACK: _decode_ack,
     MessageType.HEARTBEAT: _decode_heartbeat,
     MessageType.ODOMETRY_BATCH: _decode_odometry_batch,
+    MessageType.COMPACT_ODOMETRY_BATCH: _decode_compact_odometry_batch,
     MessageType.MAP_DELTA: _decode_map_delta,
     MessageType.MAP_REQUEST: _decode_map_request,
     MessageType.JOIN: _decode_join,
