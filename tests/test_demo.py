@@ -17,7 +17,7 @@ from dslam.demo import DemoConfig, DemoProcessError, ProcessGroup, WeightsChoice
 
 METRIC_KEYS = ("ate_merged_m", "ate_single_m", "inter_robot_loops_verified", "inter_robot_loops_rejected", "bytes", "N",
                "false_loops_accepted", "bytes_per_loop", "table1", "time_s")
-MESSAGE_KINDS = ("odometry", "odometry_batch", "place_code", "image_request", "image_reply", "map_update", "ack", "heartbeat")
+MESSAGE_KINDS = ("odometry", "odometry_batch", "compact_odometry_batch", "place_code", "image_request", "image_reply", "map_update", "ack", "heartbeat")
 
 
 def _alive(pid: int) -> bool:
@@ -63,8 +63,9 @@ def test_demo_quick_runs_server_and_agents_and_leaves_nothing_behind(tmp_path, c
     assert metrics["loop_segments_total"] >= 1 and len(metrics["loop_segments"]["stretches"]) == metrics["loop_segments_total"]
     assert metrics["N"] == {"r0": 5, "r1": 5}
     assert set(MESSAGE_KINDS) <= set(metrics["bytes"])
-    # odometry travels in batches now (issue 18); single Odometry messages only with --odom-batch 1
-    assert metrics["bytes"]["odometry_batch"] > 0 and metrics["bytes"]["place_code"] > 0 and metrics["bytes"]["ack"] > 0
+    # odometry travels in compact (int16) batches now (issue 18); float32 batches only with --odometry float32,
+    # single Odometry messages only with --odom-batch 1
+    assert metrics["bytes"]["compact_odometry_batch"] > 0 and metrics["bytes"]["odometry_batch"] == 0 and metrics["bytes"]["place_code"] > 0 and metrics["bytes"]["ack"] > 0
     assert metrics["bytes"]["total"] == sum(v for k, v in metrics["bytes"].items() if k != "total")
     assert isinstance(metrics["inter_robot_loops_verified"], int) and isinstance(metrics["false_loops_accepted"], int)
     assert metrics["bytes_per_loop"]["cieslewski"]["n_kp"] == 2000

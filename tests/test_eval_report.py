@@ -162,7 +162,7 @@ def test_summarise_traffic_counts_what_was_sent_once():
     assert list(traffic.bytes_by_kind)[: len(MESSAGE_KINDS)] == list(MESSAGE_KINDS)
     assert traffic.bytes_by_kind == {"odometry": 224, "place_code": 290, "image_request": 33, "image_reply": 10_000,
                                      "map_update": 500, "ack": 70, "heartbeat": 0, "odometry_batch": 0,
-                                     "map_delta": 0, "map_request": 0}
+                                     "compact_odometry_batch": 0, "map_delta": 0, "map_request": 0}
     assert traffic.messages_by_kind["odometry"] == 4 and traffic.total_bytes == 11_117
     assert traffic.bytes_by_robot["r0"]["odometry"] == 224 and traffic.bytes_by_robot["r0"]["ack"] == 35
     assert traffic.bytes_by_robot["r1"] == {**dict.fromkeys(MESSAGE_KINDS, 0), "ack": 35, "map_update": 500,

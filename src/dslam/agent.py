@@ -4,9 +4,11 @@ An :class:`Agent` runs :class:`dslam.runtime.pipeline.Pipeline` over its camera 
 KITTI layout, paced at the camera rate) and sends what the paper's robots send:
 
 * its VO result of every frame (the relative pose ``cam_prev_from_cam``), several consecutive
-  frames to one :class:`~dslam.comm.OdometryBatch` (at most 10 frames or 0.5 s, 329 bytes for
-  10 frames against 560 as single :class:`~dslam.comm.Odometry`; :class:`~dslam.comm.policy.OdometryBatcher`)
-  on ``dslam/robot/<id>/odom``;
+  frames to one :class:`~dslam.comm.CompactOdometryBatch` (int16 motions, 0.5 mm / 1e-5 rad
+  steps with the rounding fed forward, :class:`~dslam.comm.policy.OdometryEncoder`; at most 10
+  frames or 0.5 s, 158 bytes for 10 frames against 329 as float32 :class:`~dslam.comm.OdometryBatch`
+  with ``odometry_encoding="float32"`` and 560 as single :class:`~dslam.comm.Odometry`;
+  :class:`~dslam.comm.policy.OdometryBatcher`) on ``dslam/robot/<id>/odom``;
 * the place codes the pipeline makes (every N frames), but only when the robot has moved on
   since the last code it sent: 2 m or 10 degrees by its own odometry
   (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D float16 by
@@ -77,7 +79,9 @@ from dslam.comm import (
     PlaceCode,
 )
 from dslam.comm.mapview import MapView
-from dslam.comm.policy import CodeGate, CodeGateConfig, OdometryBatcher, OdometryBatcherConfig, PendingBatch
+from dslam.comm.messages import COMPACT_MAX_SPAN_S
+from dslam.comm.policy import (CodeGate, CodeGateConfig, OdometryBatcher, OdometryBatcherConfig, OdometryEncoder,
+                               PendingBatch)
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
@@ -141,6 +145,7 @@ class AgentConfig:
     code_encoding: CodeEncoding = CodeEncoding.INT8
     code_gate: CodeGateConfig = CodeGateConfig()
     odometry_batch: OdometryBatcherConfig = OdometryBatcherConfig()
+    odometry_encoding: str = "int16"
     heartbeat_s: float = 1.0
     server_wait_s: float = 30.0
     resend_after_s: float = 3.0
@@ -247,6 +252,12 @@ class Agent:
         self.start_frame = 0
         self.code_gate = CodeGate(config.code_gate)
         self.batcher = OdometryBatcher(config.odometry_batch)
+        if config.odometry_encoding not in ("int16", "float32"):
+            raise ValueError(f"AgentConfig.odometry_encoding: expected 'int16' or 'float32', got {config.odometry_encoding!r}")
+        if config.odometry_encoding == "int16" and config.odometry_batch.max_span_s > COMPACT_MAX_SPAN_S:
+            raise ValueError(f"AgentConfig.odometry_batch.max_span_s: {config.odometry_batch.max_span_s} s beyond the "
+                             f"{COMPACT_MAX_SPAN_S} s of an int16 (compact) batch")
+        self.odometry_encoder = OdometryEncoder()
         self._batch_lock = threading.Lock()  # the pipeline's thread adds, the heartbeat thread flushes late batches
         self.sent_counts = {"odometry_frames": 0, "odometry_messages": 0, "codes": 0, "codes_skipped": 0}
         self.code_frames_sent: list[int] = []
@@ -280,6 +291,8 @@ class Agent:
         if self.config.odometry_batch.max_frames == 1 and len(batch) == 1:
             message: Message = Odometry(robot=robot, seq=self._next_seq(), time_s=batch.times_s[0], frame=batch.frames[0],
                                         cam_prev_from_cam=batch.cam_prev_from_cam[0])
+        elif self.config.odometry_encoding == "int16":
+            message = self.odometry_encoder.batch(robot, self._next_seq(), batch)
         else:
             message = OdometryBatch.of(robot, self._next_seq(), batch.frames, batch.times_s, np.stack(batch.cam_prev_from_cam),
                                        keyframes=batch.keyframes)

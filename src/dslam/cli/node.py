@@ -131,6 +131,10 @@ def register(subparsers) -> None:
                        help="... or turning DEG degrees (default 10)")
     agent.add_argument("--odom-batch", type=int, default=10, metavar="FRAMES",
                        help="odometry of up to FRAMES frames (and 0.5 s) per message (default 10; 1: one message a frame)")
+    agent.add_argument("--odometry", choices=("int16", "float32"), default="int16",
+                       help="motions of an odometry batch on the wire: int16 steps of 0.5 mm / 1e-5 rad with the rounding "
+                            "fed forward (default, wire version 5: 158 bytes for 10 frames), or float32 (329 bytes; for "
+                            "servers that read versions 1-4 only)")
     agent.add_argument("--allow-random-weights", action="store_true", help="run without trained weights (timing runs only)")
     agent.add_argument("--release-timeout", type=float, default=120.0,
                        help="seconds to wait for the server's release after the last frame (default 120)")
@@ -290,7 +294,7 @@ def run_agent(args: argparse.Namespace) -> int:
         allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
         code_encoding=CodeEncoding.INT8 if args.code == "int8" else CodeEncoding.FLOAT16,
         code_gate=CodeGateConfig(min_distance_m=args.code_distance, min_rotation_deg=args.code_rotation),
-        odometry_batch=OdometryBatcherConfig(max_frames=args.odom_batch),
+        odometry_batch=OdometryBatcherConfig(max_frames=args.odom_batch), odometry_encoding=args.odometry,
         release_timeout_s=args.release_timeout, out_dir=args.out,
         refine_above_deg=None if args.no_refine else args.refine_rotation,
         vo=args.vo,

@@ -81,6 +81,7 @@ __all__ = [
     "ROBOT_ID_PATTERN",
     "TYPE_VERSIONS",
     "WIRE_VERSION",
+    "compact_motions",
     "Ack",
     "BadMagic",
     "ChecksumMismatch",
@@ -729,6 +730,15 @@ def _compact_offsets(codes: CompactOdometryCodes, frames: np.ndarray) -> np.ndar
     if codes.time_ms is not None:
         return codes.time_ms.astype(np.float64) * COMPACT_TIME_STEP_S
     return (frames - frames[0]).astype(np.float64) * codes.period_units * COMPACT_PERIOD_STEP_S
+
+
+def compact_motions(cam_prev_from_cam: object) -> np.ndarray:
+    """(N, 4, 4) motions a :class:`CompactOdometryBatch` of these (N, 4, 4) rigid motions holds
+    (and its receiver reconstructs): the same rule, so that a sender can feed the rounding of one
+    frame back into the next (:class:`dslam.comm.policy.OdometryEncoder`)."""
+    motions = _check_poses("compact_motions.cam_prev_from_cam", cam_prev_from_cam)
+    n = len(motions)
+    return _compact_motions(_compact_codes_of(motions, np.arange(n), np.zeros(n))) if n else np.zeros((0, 4, 4))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

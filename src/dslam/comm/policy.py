@@ -10,6 +10,9 @@ tested without a transport (``tests/test_comm_policy.py``):
   :class:`~dslam.comm.OdometryBatch` of at most ``max_frames`` frames spanning at most
   ``max_span_s`` seconds of capture time (or waiting at most ``max_wait_s`` of the sender's
   clock), flushed at the end of the run.
+* :class:`OdometryEncoder`: turns those batches into :class:`~dslam.comm.CompactOdometryBatch`
+  (int16 motions), feeding each frame's rounding into the next frame's motion so that the
+  receiver's chained poses stay within one frame's rounding of the sender's (no random walk).
 * :class:`AckPacer`: the server's side: one cumulative acknowledgement per robot per
   ``min_interval_s`` or per ``max_messages`` newly acknowledged messages, whichever first.
 """
@@ -20,8 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dslam.comm.messages import COMPACT_MAX_SPAN_S, CompactOdometryBatch, compact_motions
+from dslam.geometry import se3_inverse
+
 __all__ = ["AckPacer", "AckPacerConfig", "CodeGate", "CodeGateConfig", "OdometryBatcher", "OdometryBatcherConfig",
-           "PendingBatch"]
+           "OdometryEncoder", "PendingBatch"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -216,6 +222,54 @@ class OdometryBatcher:
         self._frames, self._times, self._motions, self._keyframes = [], [], [], []
         return batch
 
+
+
+class OdometryEncoder:
+    """The sender's side of :class:`~dslam.comm.CompactOdometryBatch`, with error feedback.
+
+    Quantizing every motion on its own makes the receiver's chained pose a random walk of
+    rounding errors (and a bias for a constant motion, whose rounding is the same every frame).
+    Instead the encoder sends, for a frame that follows the last frame it encoded
+    (``frame == last + 1``), the motion from the *receiver's* pose of the previous frame to the
+    sender's pose of this one: ``target = residual @ cam_prev_from_cam`` with ``residual =
+    sent_prev^-1 @ target_prev`` (``receiver_prev^-1 @ sender_prev``, what the rounding left over),
+    so the receiver's pose of every frame is the sender's times one frame's rounding:
+
+    * pose of frame k (chained from the first frame the encoder chained, in that frame's
+      coordinates): within ``sqrt(3) / 2`` of a step of the sender's (0.433 mm, 8.7e-6 rad) at
+      every k, however long the run;
+    * each motion the receiver holds: within two frames' rounding of the sender's motion
+      (rotation 1.7e-5 rad; translation 0.87 mm + 8.7e-6 x its length).
+
+    A frame that does not follow the previous one (a gap, the first frame, a restarted agent's
+    new encoder) is sent as its own motion, and the feedback starts again from it. Frames must be
+    passed in order, each once (the agent numbers and sends its batches in frame order).
+    """
+
+    def __init__(self) -> None:
+        self._last_frame: int | None = None
+        self._residual = np.eye(4)  # receiver_prev^-1 @ sender_prev
+
+    def batch(self, robot: str, seq: int, pending: PendingBatch) -> CompactOdometryBatch:
+        """The compact batch of ``pending`` (its motions corrected by the feedback)."""
+        if pending.times_s[-1] - pending.times_s[0] > COMPACT_MAX_SPAN_S:
+            raise ValueError(f"OdometryEncoder: a batch spans {pending.times_s[-1] - pending.times_s[0]} s, beyond "
+                             f"the {COMPACT_MAX_SPAN_S} s of a compact batch (OdometryBatcherConfig.max_span_s)")
+        targets = []
+        for frame, motion in zip(pending.frames, pending.cam_prev_from_cam):
+            chained = self._last_frame is not None and int(frame) == self._last_frame + 1
+            target = self._residual @ np.asarray(motion, dtype=float) if chained else np.asarray(motion, dtype=float)
+            sent = compact_motions(target[None])[0]
+            residual = se3_inverse(sent) @ target
+            # keep the residual a rotation: products of slightly non-orthonormal VO motions would
+            # otherwise carry their error from frame to frame
+            u, _, vt = np.linalg.svd(residual[:3, :3])
+            residual[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+            self._residual = residual
+            self._last_frame = int(frame)
+            targets.append(target)
+        return CompactOdometryBatch.of(robot, seq, pending.frames, pending.times_s, np.stack(targets),
+                                       keyframes=pending.keyframes)
 
 # --------------------------------------------------------------------------------------------
 # acknowledgements (server side)

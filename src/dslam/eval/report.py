@@ -88,7 +88,7 @@ __all__ = [
 FALSE_LOOP_DISTANCE_M = 10.0
 
 #: The message types of :mod:`dslam.comm`, as traffic logs label them, in the order reports list them.
-MESSAGE_KINDS = ("odometry", "odometry_batch", "place_code", "image_request", "image_reply", "map_update", "map_delta",
+MESSAGE_KINDS = ("odometry", "odometry_batch", "compact_odometry_batch", "place_code", "image_request", "image_reply", "map_update", "map_delta",
                  "map_request", "ack", "heartbeat")
 
 #: Keypoints per frame assumed for Cieslewski et al.'s stereo DSLAM: ORB-SLAM2's setting for KITTI.
