@@ -8,7 +8,7 @@ Sections (all on one machine, Zenoh over 127.0.0.1 with scouting off):
    per message type, the inputs whose header passed (they reached that type's payload
    decoder) with their outcomes.
 2. **sizes**: encoded bytes of every message type as the system sends them (odometry with and
-   without the absolute pose, odometry batches of 1, 5 and 10 frames, a 128-D code in float16 and int8 with its reconstruction
+   without the absolute pose, odometry batches (float32 and compact int16) of 1, 5 and 10 frames, a 128-D code in float16 and int8 with its reconstruction
    error, image request, map update with 0 and 100 corrected poses, map deltas with 0, 1 and
    100 entries and a full one of 100, a map request, ack, heartbeat).
 3. **images**: a 608x160 frame as JPEG and WebP at quality 30/50/75/90, bytes and PSNR
@@ -58,6 +58,7 @@ from dslam.comm.messages import (
     MessageError,
     decode_header,
     Odometry,
+    CompactOdometryBatch,
     OdometryBatch,
     PlaceCode,
     decode,
@@ -146,6 +147,9 @@ def bench_sizes() -> dict:
     }
     for n_frames in (1, 5, 10):  # 10 frames: 0.5 s at 20 fps; 5 frames: 0.5 s at KITTI's 10 Hz
         messages[f"odometry_batch_{n_frames}_frames"] = OdometryBatch.of(
+            "r0", 1234, np.arange(10, 10 + n_frames), 123.4 + 0.05 * np.arange(n_frames),
+            np.array([_pose(10 + i) for i in range(n_frames)]), keyframes=np.arange(n_frames) % 3 == 0)
+        messages[f"compact_odometry_batch_{n_frames}_frames"] = CompactOdometryBatch.of(
             "r0", 1234, np.arange(10, 10 + n_frames), 123.4 + 0.05 * np.arange(n_frames),
             np.array([_pose(10 + i) for i in range(n_frames)]), keyframes=np.arange(n_frames) % 3 == 0)
     for n_poses in (0, 100):

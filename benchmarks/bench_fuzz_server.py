@@ -47,6 +47,7 @@ from dslam.comm import (
     MapRequest,
     MessageError,
     Odometry,
+    CompactOdometryBatch,
     OdometryBatch,
     PlaceCode,
     encode,
@@ -196,7 +197,8 @@ def semantic_input(rng: np.random.Generator) -> bytes:
         count = int(rng.integers(1, 12))
         first = min(frame, 2**32 - 1 - 3 * count)
         frames = first + np.cumsum(rng.integers(1, 4, count)) - 1
-        message = OdometryBatch.of(robot, seq, frames, np.sort(rng.uniform(0, 1e3, count)),
+        batch_type = CompactOdometryBatch if rng.random() < 0.5 else OdometryBatch  # int16 (the default) or float32
+        message = batch_type.of(robot, seq, frames, np.sort(rng.uniform(0, 60.0, count)),
                                    np.stack([se3_from_vec6(np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.1, 3)])
                                              for _ in range(count)]), keyframes=rng.random(count) < 0.4)
     return encode(message)

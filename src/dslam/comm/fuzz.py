@@ -48,6 +48,7 @@ from dslam.comm.messages import (
     TYPE_VERSIONS,
     MessageType,
     Odometry,
+    CompactOdometryBatch,
     OdometryBatch,
     PlaceCode,
     decode,
@@ -114,6 +115,13 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
         messages.append(OdometryBatch.of(robot, seq, frames, times,
                                          np.array([_random_pose(rng, 2.0) for _ in range(n_frames)]),
                                          keyframes=rng.random(n_frames) < 0.4))
+        # the compact batch: regular and irregular times, consecutive frames or gaps, some exact frames
+        motions = np.array([_random_pose(rng, 2.0) for _ in range(n_frames)])
+        motions[rng.random(n_frames) < 0.3, :3, 3] = 30.0  # beyond int16 at 0.5 mm: travels as float32
+        consecutive = frame + np.arange(n_frames)
+        messages.append(CompactOdometryBatch.of(robot, seq, consecutive if rng.random() < 0.5 else frames,
+                                                time_s + 0.1 * np.arange(n_frames) if rng.random() < 0.5 else times,
+                                                motions, keyframes=rng.random(n_frames) < 0.4))
     version = int(rng.integers(1, 2**31))
     for full, n_entries, gap in ((True, int(rng.integers(1, 8)), 40), (False, int(rng.integers(1, 6)), 40),
                                  (False, 0, 1), (False, 3, 100_000)):
