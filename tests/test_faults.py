@@ -18,6 +18,7 @@ random nets, not the fault handling. The differences are printed and recorded in
 """
 from __future__ import annotations
 
+import math
 import signal
 import time
 from pathlib import Path
@@ -77,6 +78,18 @@ def odometry_difference_m(out_a, out_b) -> float:
 
     return max(float(np.abs(read_kitti_poses(out_a / f"robot_{r}_odometry.txt").poses
                             - read_kitti_poses(out_b / f"robot_{r}_odometry.txt").poses).max()) for r in ("r0", "r1"))
+
+
+def int16_restart_bound_m(out, robot: str) -> float:
+    """How far a restarted robot's int16 odometry may be from an undisturbed run's on the server,
+    besides the VO's own difference: the rounding of both runs at a frame, the rounding left at the
+    resume frame, and that frame's rotation rounding over the robot's path (docs/comm.md)."""
+    from dslam.comm.messages import COMPACT_ROTATION_STEP_RAD, COMPACT_TRANSLATION_STEP_M
+    from dslam.data.trajectory import read_kitti_poses
+
+    positions = read_kitti_poses(out / f"robot_{robot}_odometry.txt").poses[:, :3, 3]
+    path_m = float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+    return math.sqrt(3) / 2 * (3 * COMPACT_TRANSLATION_STEP_M + COMPACT_ROTATION_STEP_RAD * path_m)
 
 
 def store_rebuilds_map_m(out) -> float:
@@ -151,8 +164,11 @@ def test_agent_killed_mid_run_resumes(tmp_path, node_assets, undisturbed):  # no
     # the restarted robot's keyframe VO starts from a keyframe frame but without its in-memory state
     # (the last motion, the constant-velocity start; the previous keyframe for the both-ways
     # alignment): the motions right after the restart agree within the alignment's convergence
-    # (16 micrometres measured), not to the last bit as the pose net alone did
-    assert odometry_difference_m(base_out, out) < 1e-3
+    # (16 micrometres measured), not to the last bit as the pose net alone did. With int16 odometry
+    # (the default) each run's server poses are within one frame's rounding of its robot's
+    # (TRANSLATION_BOUND_M), and the restarted agent's encoder starts without the rounding left at
+    # the resume frame, whose rotation (ROTATION_BOUND_RAD) then turns the rest of the run
+    assert odometry_difference_m(base_out, out) < 1e-3 + int16_restart_bound_m(base_out, "r0")
     assert result["internal_errors"] == []
 
 

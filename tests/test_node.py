@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dslam.comm import KEYS, Ack, Heartbeat, Join, MapDelta, MapRequest, Odometry, OdometryBatch, PlaceCode, encode
+from dslam.comm import (KEYS, Ack, CompactOdometryBatch, Heartbeat, Join, MapDelta, MapRequest, Odometry, OdometryBatch,
+                        PlaceCode, encode)
 from dslam.comm.mapview import MapDeltaConfig, MapView
 from dslam.comm.policy import AckPacerConfig, OdometryBatcherConfig
 from dslam.comm.messages import HEADER_BYTES
@@ -124,13 +125,14 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
         assert store.progress()["r0"].finished_seq == finished
 
 
-def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_and_paced(tmp_path):
+@pytest.mark.parametrize("batch_type", [OdometryBatch, CompactOdometryBatch])
+def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_and_paced(tmp_path, batch_type):
     port = free_tcp_port()
     node, thread, result = start_server(tmp_path / "server", port, acks=AckPacerConfig(min_interval_s=0.5, max_messages=20))
     robot = FakeRobot("r0", port)
 
     def batch(frames: list[int]) -> OdometryBatch:
-        message = OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+        message = batch_type.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
                                    np.stack([motion(f) for f in frames]))
         robot.transport.publish(message)
         return message
@@ -162,16 +164,17 @@ def test_odometry_batches_are_ingested_frame_by_frame_and_acks_are_cumulative_an
     assert np.allclose(trajectory[-1, 2, 3], sum(motion(f)[2, 3] for f in range(40)), atol=1.0)  # the motions went in
 
 
-def test_resume_prefers_a_code_frame_that_was_a_keyframe(tmp_path):
+@pytest.mark.parametrize("batch_type", [OdometryBatch, CompactOdometryBatch])
+def test_resume_prefers_a_code_frame_that_was_a_keyframe(tmp_path, batch_type):
     port = free_tcp_port()
     node, thread, _ = start_server(tmp_path / "server", port, expect=None)
     robot = FakeRobot("r0", port)
     codes = np.random.default_rng(1).normal(size=(20, 8)).astype(np.float32)
     try:
         frames = list(range(20))
-        robot.transport.publish(OdometryBatch.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
-                                                 np.stack([motion(f) for f in frames]),
-                                                 keyframes=[f % 3 == 0 for f in frames]))
+        robot.transport.publish(batch_type.of("r0", robot.next_seq(), frames, [f / 10 for f in frames],
+                                              np.stack([motion(f) for f in frames]),
+                                              keyframes=[f % 3 == 0 for f in frames]))
         for frame in range(0, 20, 5):
             robot.code(frame, codes[frame])
         last = robot.seq
