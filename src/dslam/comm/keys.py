@@ -3,8 +3,8 @@
 Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-z0-9_-]{1,32}``)::
 
     key                               message        direction           how
-    <root>/robot/<id>/odom            OdometryBatch  agent -> server     put, every few frames (or Odometry,
-                                                                         one frame each)
+    <root>/robot/<id>/odom            CompactOdometryBatch  a -> server  put, every few frames (or the float32
+                                                                         OdometryBatch, or Odometry, one frame each)
     <root>/robot/<id>/code            PlaceCode      agent -> server     put, when the robot has moved on
     <root>/robot/<id>/heartbeat       Heartbeat      agent -> server     put, periodic
                                       MapRequest     agent -> server     put, when its map view needs a full update

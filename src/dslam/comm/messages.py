@@ -1,6 +1,6 @@
 """The binary messages robots and the server exchange, and their strict codec.
 
-Wire format (versions 1 to 4, little-endian)
+Wire format (versions 1 to 5, little-endian)
 --------------------------------------------
 Every message is one fixed 29-byte header, the robot id, then a type-specific payload::
 
@@ -34,10 +34,11 @@ messages that carry a frame, and the sender's clock (UNIX seconds) for the other
 Versions: each type travels under exactly one version, the one that introduced it. Types 1-7
 (version 1) are byte for byte what version-1 peers send and read; :class:`OdometryBatch`
 (type 8) is version 2; :class:`MapDelta` and :class:`MapRequest` (types 9 and 10) are version
-3; :class:`Join` (type 11) is version 4. An older decoder refuses a newer type with "wire
-version 4 (this decoder reads [1, 2, 3])" instead of misreading it, while still reading
-everything else. This decoder reads versions 1 to 4 and refuses a type under a version other
-than its own (:class:`UnsupportedVersion`).
+3; :class:`Join` (type 11) is version 4; :class:`CompactOdometryBatch` (type 12, int16 motions)
+is version 5. An older decoder refuses a newer type with "wire version 5 (this decoder reads
+[1, 2, 3, 4])" instead of misreading it, while still reading everything else. This decoder
+reads versions 1 to 5 and refuses a type under a version other than its own
+(:class:`UnsupportedVersion`).
 
 The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
 bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
