@@ -777,13 +777,14 @@ class CompactOdometryBatch(OdometryBatch):
 
     def __post_init__(self) -> None:
         given = None if self.time_offsets_s is None else np.array(self.time_offsets_s)
+        motions = None
         if self.codes is not None:  # the decoder: the codes define the motions and times
             frames = np.asarray(self.frames)
             if frames.ndim == 1 and frames.size and np.issubdtype(frames.dtype, np.integer):
                 codes = _check_compact_codes(self.codes, frames.astype(np.int64))
-                _set(self, "cam_prev_from_cam", _compact_motions(codes))
+                motions = _compact_motions(codes)
+                _set(self, "cam_prev_from_cam", motions)
                 _set(self, "time_offsets_s", _compact_offsets(codes, frames.astype(np.int64)))
-                given = self.time_offsets_s
         super().__post_init__()  # frames, motions, offsets, keyframes checked
         frames = self.frames
         if self.codes is None:
@@ -794,7 +795,8 @@ class CompactOdometryBatch(OdometryBatch):
             codes = _check_compact_codes(_compact_codes_of(self.cam_prev_from_cam, frames, offsets), frames)
         else:
             codes = _check_compact_codes(self.codes, frames)
-        motions = _compact_motions(codes)
+        if motions is None:
+            motions = _compact_motions(codes)
         motions.setflags(write=False)
         offsets = _compact_offsets(codes, frames)
         offsets.setflags(write=False)
