@@ -3,8 +3,8 @@
 Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-z0-9_-]{1,32}``)::
 
     key                               message        direction           how
-    <root>/robot/<id>/odom            OdometryBatch  agent -> server     put, every few frames (or Odometry,
-                                                                         one frame each)
+    <root>/robot/<id>/odom            CompactOdometryBatch  a -> server  put, every few frames (or the float32
+                                                                         OdometryBatch, or Odometry, one frame each)
     <root>/robot/<id>/code            PlaceCode      agent -> server     put, when the robot has moved on
     <root>/robot/<id>/heartbeat       Heartbeat      agent -> server     put, periodic
                                       MapRequest     agent -> server     put, when its map view needs a full update
@@ -65,7 +65,7 @@ class Channel(enum.Enum):
 
 
 _CHANNEL_TYPES = {
-    Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH}),
+    Channel.ODOM: frozenset({MessageType.ODOMETRY, MessageType.ODOMETRY_BATCH, MessageType.COMPACT_ODOMETRY_BATCH}),
     Channel.CODE: frozenset({MessageType.PLACE_CODE}),
     Channel.HEARTBEAT: frozenset({MessageType.HEARTBEAT, MessageType.MAP_REQUEST, MessageType.JOIN}),
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),
