@@ -35,18 +35,11 @@ from dslam.comm.messages import (
 )
 from dslam.comm.policy import OdometryEncoder, PendingBatch
 from dslam.data.trajectory import read_kitti_poses
-from dslam.geometry import se3_from_vec6, se3_inverse
+from dslam.geometry import chain_motions, se3_from_vec6, se3_inverse
 
 DEFAULT_POSES = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_odometry_poses" / "00.txt"
 
 
-def chain(motions: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) poses of (N, 4, 4) motions (the first motion is ignored: frame 0 is the origin)."""
-    poses = np.empty_like(motions)
-    poses[0] = np.eye(4)
-    for i in range(1, len(motions)):
-        poses[i] = poses[i - 1] @ motions[i]
-    return poses
 
 
 def errors(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -65,21 +58,21 @@ def batches(motions: np.ndarray, per_batch: int, period_s: float) -> list[Pendin
 def received(messages: list[OdometryBatch]) -> np.ndarray:
     """The server's chained poses of the batches' frames, each batch decoded from its bytes."""
     motions = np.concatenate([decode(encode(m)).cam_prev_from_cam for m in messages])
-    return chain(motions)
+    return chain_motions(motions)
 
 
 def random_walk_rms(motions: np.ndarray, trials: int, seed: int) -> tuple[float, float]:
     """RMS over ``trials`` of the last frame's position (m) and rotation (rad) error when every
     motion gets independent uniform rounding errors of half a step per component."""
     rng = np.random.default_rng(seed)
-    truth = chain(motions)[-1]
+    truth = chain_motions(motions)[-1]
     steps = np.array([COMPACT_TRANSLATION_STEP_M] * 3 + [COMPACT_ROTATION_STEP_RAD] * 3)
     vec6s = np.concatenate([motions[:, :3, 3], Rotation.from_matrix(motions[:, :3, :3]).as_rotvec()], axis=1)
     position, rotation = [], []
     for _ in range(trials):
         noisy = vec6s + rng.uniform(-0.5, 0.5, vec6s.shape) * steps
         perturbed = np.array([se3_from_vec6(v) for v in noisy])
-        last = chain(perturbed)[-1]
+        last = chain_motions(perturbed)[-1]
         p, r = errors(last[None], truth[None])
         position.append(p[0])
         rotation.append(r[0])
@@ -92,7 +85,7 @@ def evaluate_robot(poses: np.ndarray, trials: int, seed: int) -> dict:
     # else chaining them drifts by itself (0.1 m over a robot's half of 00, with any encoding)
     poses[:, :3, :3] = Rotation.from_matrix(poses[:, :3, :3]).as_matrix()
     motions = np.concatenate([np.eye(4)[None], se3_inverse(poses[:-1]) @ poses[1:]])
-    own = chain(motions)
+    own = chain_motions(motions)
     pending = batches(motions, per_batch=10, period_s=0.05)
     encoder = OdometryEncoder()
     feedback = [encoder.batch("r0", i + 1, b) for i, b in enumerate(pending)]

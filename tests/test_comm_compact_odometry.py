@@ -36,7 +36,7 @@ from dslam.comm.messages import (
     encode,
 )
 from dslam.comm.policy import OdometryBatcher, OdometryBatcherConfig, OdometryEncoder
-from dslam.geometry import se3_from_vec6, se3_inverse
+from dslam.geometry import chain_motions, se3_from_vec6, se3_inverse
 from dslam.server.merge import MapServer
 
 #: The per-frame bounds the docstring states (largest distance of a point of the half-step cube).
@@ -270,12 +270,6 @@ def drive(n_frames: int, seed: int) -> np.ndarray:
     return motions
 
 
-def chain(motions: np.ndarray) -> np.ndarray:
-    poses = np.empty_like(motions)
-    poses[0] = np.eye(4)
-    for i in range(1, len(motions)):
-        poses[i] = poses[i - 1] @ motions[i]
-    return poses
 
 
 def server_trajectory(messages: list[OdometryBatch]) -> np.ndarray:
@@ -292,7 +286,7 @@ def test_the_servers_trajectory_stays_within_one_frames_rounding_of_the_robots()
     n = 5000
     motions = drive(n, seed=18)
     times = np.arange(n) * 0.1036 + np.random.default_rng(1).uniform(-1e-4, 1e-4, n)
-    robot = chain(motions)
+    robot = chain_motions(motions)
     batcher = OdometryBatcher(OdometryBatcherConfig(max_frames=10, max_span_s=0.5))
     encoder = OdometryEncoder()
     sent: list[OdometryBatch] = []

@@ -87,3 +87,15 @@ def test_camera_project_backproject_and_scale():
 @pytest.mark.parametrize("theta", [0.0, 1e-9, 0.3, 2.0])
 def test_rotation_angle(theta):
     assert np.isclose(rotation_angle(so3_exp([0.0, 0.0, theta])), theta, atol=1e-6)
+
+
+def test_chain_motions_composes_from_the_origin():
+    from dslam.geometry import chain_motions, se3_from_vec6
+
+    step = se3_from_vec6([0.0, 0.0, 1.0, 0.0, np.radians(10.0), 0.0])
+    motions = np.stack([se3_from_vec6([5.0, 0, 0, 0, 0, 0]), step, step, step])  # the first is ignored
+    poses = chain_motions(motions)
+    np.testing.assert_allclose(poses[0], np.eye(4))
+    np.testing.assert_allclose(poses[3], step @ step @ step, atol=1e-12)
+    with pytest.raises(ValueError, match="chain_motions"):
+        chain_motions(np.eye(4))

@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "PinholeCamera",
+    "chain_motions",
     "is_se3",
     "relative_se3",
     "rotation_angle",
@@ -56,6 +57,21 @@ def se3_inverse(a_from_b: np.ndarray) -> np.ndarray:
 def relative_se3(world_from_a: np.ndarray, world_from_b: np.ndarray) -> np.ndarray:
     """``a_from_b = inv(world_from_a) @ world_from_b``, so ``world_from_a @ a_from_b == world_from_b``."""
     return se3_inverse(world_from_a) @ np.asarray(world_from_b, dtype=float)
+
+
+def chain_motions(prev_from_cam: np.ndarray) -> np.ndarray:
+    """``(N, 4, 4)`` poses ``origin_from_cam`` of frames whose motions from the frame before are
+    ``prev_from_cam`` (N, 4, 4): frame 0 is the origin (its motion is ignored), frame i is
+    ``pose[i - 1] @ prev_from_cam[i]``."""
+    motions = np.asarray(prev_from_cam, dtype=float)
+    if motions.ndim != 3 or motions.shape[1:] != (4, 4):
+        raise ValueError(f"chain_motions: expected (N, 4, 4) motions, got {motions.shape}")
+    poses = np.empty_like(motions)
+    if len(motions):
+        poses[0] = np.eye(4)
+    for i in range(1, len(motions)):
+        poses[i] = poses[i - 1] @ motions[i]
+    return poses
 
 
 def is_se3(matrix: np.ndarray, atol: float = 1e-6) -> bool:
