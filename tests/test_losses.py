@@ -280,3 +280,38 @@ def test_gradients_reach_both_nets_and_a_few_steps_lower_the_loss(scene):
         last = step()
     print(f"total loss {first:.4f} -> {last:.4f}")
     assert last < 0.8 * first
+
+
+def test_sparse_depth_term_is_the_mean_log_error_over_sampled_pixels(scene):
+    from dslam.train import sparse_depth_loss
+
+    truth = torch.zeros(1, 1, HEIGHT, WIDTH)
+    truth[0, 0, ::4, ::3] = PLANE_DEPTH  # a sparse, lidar-like sample
+    exact = [torch.full((1, 1, HEIGHT >> s, WIDTH >> s), 1.0 / PLANE_DEPTH) for s in range(4)]
+    assert float(sparse_depth_loss(exact, truth)) == pytest.approx(0.0, abs=1e-6)
+    # Twice the depth everywhere: log 2 at every sampled pixel, whatever the scale.
+    doubled = [torch.full_like(inv, 0.5 / PLANE_DEPTH) for inv in exact]
+    assert float(sparse_depth_loss(doubled, truth)) == pytest.approx(np.log(2.0), rel=1e-5)
+    # Only the sampled pixels count: a wrong depth where there is no sample costs nothing.
+    wrong_elsewhere = exact[0].clone()
+    wrong_elsewhere[0, 0, 1::4, :] = 1.0 / 50.0
+    assert float(sparse_depth_loss([wrong_elsewhere], truth)) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="no pixel"):
+        sparse_depth_loss(exact, torch.zeros(1, 1, HEIGHT, WIDTH))
+    with pytest.raises(ValueError, match=r"\(B, 1, H, W\)"):
+        sparse_depth_loss(exact, truth[0])
+
+
+def test_the_depth_term_enters_the_total_only_with_a_weight(scene):
+    truth = torch.zeros(1, 1, HEIGHT, WIDTH)
+    truth[0, 0, ::2, ::2] = PLANE_DEPTH
+    inv_depths = [torch.full((1, 1, HEIGHT >> s, WIDTH >> s), 0.5 / PLANE_DEPTH) for s in range(4)]
+    poses = (scene["previous_from_target"], scene["next_from_target"])
+    plain = depth_vo_feat_loss(_views(scene), inv_depths, poses, LossWeights())
+    assert "depth_supervision" not in plain
+    weighted = depth_vo_feat_loss(_views(scene), inv_depths, poses, LossWeights(depth_supervision=2.0),
+                                  depth_truth=truth)
+    assert float(weighted["depth_supervision"]) == pytest.approx(np.log(2.0), rel=1e-5)
+    assert float(weighted["total"]) == pytest.approx(float(plain["total"]) + 2.0 * np.log(2.0), rel=1e-5)
+    with pytest.raises(ValueError, match="needs depth_truth"):
+        depth_vo_feat_loss(_views(scene), inv_depths, poses, LossWeights(depth_supervision=1.0))

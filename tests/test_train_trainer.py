@@ -227,3 +227,46 @@ def test_the_exported_depth_net_predicts_what_the_checkpoint_does(data, tmp_path
     export_depth_net(run / "final.pt", tmp_path / "d32.pt", {}, half=False)
     with torch.no_grad():
         assert torch.equal(load_depth_net(tmp_path / "d32.pt")(image).inv_depths[0], b)
+
+
+def test_the_sparse_depth_term_pulls_the_depth_net_to_the_true_depth(data, tmp_path):
+    from dslam.train.dataset import StereoTemporalDataset
+    from dslam.train.losses import LossWeights
+    from dslam.train.trainer import Trainer
+
+    config = small_config(data, stage=1, weights=LossWeights(depth_supervision=1.0), depth_supervision_density=0.5,
+                          learning_rate=1e-3, steps=1)
+    dataset = StereoTemporalDataset(config.data, size=config.load_size, with_depth=True)
+    assert dataset[0]["depth"].shape == (1, 32, 64)
+    trainer = Trainer(config)
+    batch = torch.utils.data.default_collate([dataset[i] for i in range(2)])
+    sample = trainer._depth_sample(batch, (32, 64))
+    valid = (batch["depth"] > 0) & (batch["depth"] <= config.depth_supervision_max_m)
+    kept = sample > 0
+    assert bool((~kept | valid).all()) and torch.equal(sample[kept], batch["depth"][kept])
+    assert 0.35 < kept.sum().item() / valid.sum().item() < 0.65  # about the density
+    first = [trainer.train_step(batch)["depth_supervision"] for _ in range(15)]
+    assert first[-1] < 0.7 * first[0]
+    # A stage-1 run with the weight trains from depth/ and logs the term; without depth/ it is refused.
+    result = train(config, tmp_path / "supervised", progress=False)
+    assert "depth_supervision" in read_log(result.run_dir)[0]
+    bare = tmp_path / "bare"
+    import shutil
+
+    shutil.copytree(data, bare)
+    shutil.rmtree(bare / "depth")
+    with pytest.raises(ValueError, match="depth/"):
+        train(replace(config, data=(str(bare),)), tmp_path / "refused", progress=False)
+
+
+def test_a_run_starts_from_a_shipped_depth_net_file(data, tmp_path):
+    from dslam.train.trainer import Trainer, export_depth_net
+
+    run = train(small_config(data, stage=1), tmp_path / "depth", progress=False).run_dir
+    export_depth_net(run / "final.pt", tmp_path / "shipped.pt", {}, half=False)
+    started = Trainer(small_config(data, stage=1, init_from=str(tmp_path / "shipped.pt"))).depth_net
+    reference = torch.load(run / "final.pt", weights_only=True)["depth_net"]
+    assert all(torch.equal(started.state_dict()[k], v) for k, v in reference.items())
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="neither"):
+        Trainer(small_config(data, stage=1, init_from=str(tmp_path / "other.pt")))

@@ -89,6 +89,12 @@ def register(subparsers) -> None:
     one.add_argument("--lambda-ir", type=float, default=1.0, help="weight of image reconstruction (default 1)")
     one.add_argument("--lambda-fr", type=float, default=0.1, help="weight of feature reconstruction, stage 3 (default 0.1)")
     one.add_argument("--lambda-ds", type=float, default=10.0, help="weight of depth smoothness (default 10)")
+    one.add_argument("--lambda-depth", type=float, default=0.0,
+                     help="weight of the sparse depth term (not in the paper; needs depth/ in the data; default 0)")
+    one.add_argument("--depth-density", type=float, default=0.1,
+                     help="fraction of the pixels with a true depth the sparse depth term sees each step (default 0.1)")
+    one.add_argument("--depth-max", type=float, default=80.0, metavar="M",
+                     help="farthest true depth the sparse depth term uses, metres (default 80, a lidar's range)")
     one.add_argument("--num-scales", type=int, default=4, choices=(1, 2, 3, 4), help="inverse-depth scales in the losses (default 4)")
     one.add_argument("--scale-mode", choices=("native", "full_resolution"), default="native",
                      help="photometric error per scale at its own resolution, or upsampled (default native)")
@@ -97,7 +103,7 @@ def register(subparsers) -> None:
     one.add_argument("--no-jitter", action="store_true", help="no photometric augmentation")
     one.add_argument("--seed", type=int, default=0, help="seed of initialisation, batch order and augmentation (default 0)")
     one.add_argument("--channels-last", action="store_true", help="channels-last memory format for the convolutions")
-    one.add_argument("--init-from", type=Path, metavar="CKPT", help="start from this checkpoint's weights (previous stage's final.pt)")
+    one.add_argument("--init-from", type=Path, metavar="CKPT", help="start from this checkpoint's weights (previous stage's final.pt, or a shipped depthnet.pt)")
     one.add_argument("--features-from", type=Path, metavar="CKPT",
                      help="stage 3: checkpoint whose depth encoder, frozen, gives the features (stage 1's final.pt)")
     one.add_argument("--feature-level", type=int, default=1, help="encoder level of the features (default 1, 1/4 resolution)")
@@ -221,7 +227,9 @@ def run_train_vo(args: argparse.Namespace) -> int:
         learning_rate=args.lr,
         learning_rate_final=args.lr_final,
         steps=1000 if args.steps is None else args.steps,
-        weights=LossWeights(args.lambda_ir, args.lambda_fr, args.lambda_ds),
+        weights=LossWeights(args.lambda_ir, args.lambda_fr, args.lambda_ds, args.lambda_depth),
+        depth_supervision_density=args.depth_density,
+        depth_supervision_max_m=args.depth_max,
         num_scales=args.num_scales,
         scale_mode=args.scale_mode,
         strides=tuple(args.strides),

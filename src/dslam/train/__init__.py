@@ -10,6 +10,7 @@ from dslam.train.losses import (
     image_reconstruction_loss,
     photometric_error,
     smoothness_loss,
+    sparse_depth_loss,
 )
 from dslam.train.warping import inverse_warp, resize_intrinsics, stereo_right_from_left
 
@@ -26,5 +27,6 @@ __all__ = [
     "photometric_error",
     "resize_intrinsics",
     "smoothness_loss",
+    "sparse_depth_loss",
     "stereo_right_from_left",
 ]

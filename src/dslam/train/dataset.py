@@ -120,6 +120,8 @@ class StereoTemporalDataset(Dataset):
         with_gt_poses: add the ground-truth relative poses (validation and diagnostics only:
             the self-supervised losses must never see them). Needs poses in every folder.
         camera: ``"auto"``, ``"color"`` or ``"gray"`` (see :meth:`KittiSequence.open`).
+        with_depth: add the left image's true depth (``depth/``, which the simulator writes), for
+            the sparse depth term. Needs ``depth/`` in every folder.
 
     Images are read from disk on every access (nothing is cached), so the dataset is cheap to
     build and to pickle into DataLoader workers.
@@ -134,6 +136,7 @@ class StereoTemporalDataset(Dataset):
         seed: int = 0,
         with_gt_poses: bool = False,
         camera: CameraKind = "auto",
+        with_depth: bool = False,
     ) -> None:
         if not folders:
             raise ValueError("StereoTemporalDataset: no sequence folders given")
@@ -145,9 +148,15 @@ class StereoTemporalDataset(Dataset):
         self.jitter = jitter
         self.seed = int(seed)
         self.with_gt_poses = with_gt_poses
+        self.with_depth = bool(with_depth)
         self.epoch = 0
+        if with_depth:
+            missing = [str(folder) for folder in folders if not Path(folder, "depth").is_dir()]
+            if missing:
+                raise ValueError(f"StereoTemporalDataset: with_depth needs a depth/ folder, missing in {', '.join(missing)}")
         self.sequences = tuple(
-            KittiSequence.open(folder, camera=camera, size=self.size, load_right=True) for folder in folders
+            KittiSequence.open(folder, camera=camera, size=self.size, load_right=True, load_depth=self.with_depth)
+            for folder in folders
         )
         if with_gt_poses:
             missing = [str(seq.path) for seq in self.sequences if seq.poses is None]
@@ -189,6 +198,8 @@ class StereoTemporalDataset(Dataset):
             ``"previous_from_target_gt"``, ``"next_from_target_gt"``: ``(4, 4)`` float32,
             ground-truth ``cam_{t-k}_from_cam_t`` and ``cam_{t+k}_from_cam_t`` of the *left*
             camera (only with ``with_gt_poses``; never for a loss).
+            ``"depth"``: ``(1, H, W)`` float32 true z-depth of the target in metres, 0 where unknown
+            (only with ``with_depth``; resized by nearest neighbour).
 
         The same jitter draw (seeded by ``seed``, the epoch and ``index``) is applied to all four
         images.
@@ -216,6 +227,8 @@ class StereoTemporalDataset(Dataset):
             "sequence": torch.tensor(where.sequence, dtype=torch.int64),
             "frame": torch.tensor(t, dtype=torch.int64),
         }
+        if self.with_depth:
+            sample["depth"] = torch.from_numpy(np.ascontiguousarray(frame.depth_m, dtype=np.float32))[None]
         if self.with_gt_poses:
             for key, source in (("previous_from_target_gt", t - k), ("next_from_target_gt", t + k)):
                 sample[key] = torch.from_numpy(_left_source_from_target(seq, source, t).astype(np.float32))

@@ -13,6 +13,10 @@
   extractor, at the feature resolution (intrinsics scaled), with an L1 error (as in the paper; the
   SSIM constants assume intensities in [0, 1], which features are not). Uses the finest inverse
   depth, area-resized to the feature resolution.
+* ``L_d`` (sparse depth supervision, not in the paper; weight ``depth_supervision``, 0 by
+  default): ``|log d - log d*|`` averaged over pixels that carry a true depth ``d*`` (a sparse,
+  lidar-like sample, as semi-supervised depth nets use KITTI's Velodyne: Kuznietsov, Stueckler,
+  Leibe, CVPR 2017), each scale's inverse depth upsampled to full resolution; averaged over scales.
 * ``L_ds`` (smoothness): edge-aware first-order smoothness of the inverse depth (in 1/m, as the
   paper writes it), weighted ``1 / 2**s`` at scale ``s`` and averaged over scales. Stereo fixes
   the scale, so the term needs no normalisation. Monodepth2 divides the inverse depth by its mean
@@ -47,6 +51,7 @@ __all__ = [
     "masked_mean",
     "photometric_error",
     "smoothness_loss",
+    "sparse_depth_loss",
 ]
 
 # Weight of the SSIM term against L1 in the photometric error: alpha * (1 - SSIM) / 2 +
@@ -74,11 +79,13 @@ class ScaleMode(Enum):
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The lambdas of eq. 1: image reconstruction, feature reconstruction, smoothness."""
+    """The lambdas of eq. 1: image reconstruction, feature reconstruction, smoothness; and the
+    weight of the sparse depth term (0: the paper's self-supervised loss)."""
 
     image_reconstruction: float = 1.0
     feature_reconstruction: float = 0.1
     smoothness: float = 10.0
+    depth_supervision: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -229,6 +236,7 @@ def depth_vo_feat_loss(
     weights: LossWeights = LossWeights(),
     feature_extractor: FeatureExtractor | None = None,
     scale_mode: ScaleMode = ScaleMode.NATIVE,
+    depth_truth: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """All terms of eq. 1 for one batch, each a scalar tensor, and their weighted sum.
 
@@ -242,11 +250,14 @@ def depth_vo_feat_loss(
             :class:`dslam.models.DepthEncoderFeatures`); run without gradient, as its weights are
             constants. None leaves out ``L_fr`` (first training stage).
         scale_mode: how the photometric error is taken per scale (:class:`ScaleMode`).
+        depth_truth: ``(B, 1, H, W)`` true depth in metres at the target's resolution, 0 where
+            none (the sparse sample); needed when ``weights.depth_supervision`` > 0.
 
     Returns:
         Keys ``image_reconstruction_stereo`` / ``_temporal`` (present when those sources are),
         ``image_reconstruction``, the same three for ``feature_reconstruction`` (when
-        ``feature_extractor`` is given), ``smoothness`` and ``total``.
+        ``feature_extractor`` is given), ``smoothness``, ``depth_supervision`` (with a positive
+        weight) and ``total``.
     """
     if len(temporal_source_from_target) != len(views.temporal):
         raise ValueError(
@@ -298,5 +309,33 @@ def depth_vo_feat_loss(
         total = total + weights.feature_reconstruction * terms["feature_reconstruction"]
 
     terms["smoothness"] = smoothness_loss(inv_depths, views.target)
-    terms["total"] = total + weights.smoothness * terms["smoothness"]
+    total = total + weights.smoothness * terms["smoothness"]
+    if weights.depth_supervision > 0:
+        if depth_truth is None:
+            raise ValueError("depth_vo_feat_loss: depth_supervision > 0 needs depth_truth")
+        terms["depth_supervision"] = sparse_depth_loss(inv_depths, depth_truth)
+        total = total + weights.depth_supervision * terms["depth_supervision"]
+    terms["total"] = total
     return terms
+
+
+def sparse_depth_loss(inv_depths: Sequence[torch.Tensor], depth_truth: torch.Tensor) -> torch.Tensor:
+    """``L_d``: mean ``|log(1 / inv_depth) - log(depth_truth)|`` over pixels with a true depth, averaged over scales.
+
+    ``depth_truth``: ``(B, 1, H, W)`` metres, 0 where there is no sample; each scale's inverse depth
+    is bilinearly upsampled to ``H x W``. A batch without a single sample is an error (the sample
+    density or the depth range left nothing).
+    """
+    if depth_truth.dim() != 4 or depth_truth.shape[1] != 1:
+        raise ValueError(f"sparse_depth_loss: depth_truth must be (B, 1, H, W), got {tuple(depth_truth.shape)}")
+    valid = depth_truth > 0
+    if not bool(valid.any()):
+        raise ValueError("sparse_depth_loss: no pixel of the batch has a true depth")
+    size = tuple(depth_truth.shape[-2:])
+    log_truth = torch.log(depth_truth[valid])
+    errors = []
+    for inv_depth in inv_depths:
+        upsampled = inv_depth if tuple(inv_depth.shape[-2:]) == size else F.interpolate(
+            inv_depth, size=size, mode="bilinear", align_corners=False)
+        errors.append((-torch.log(upsampled[valid]) - log_truth).abs().mean())
+    return torch.stack(errors).mean()

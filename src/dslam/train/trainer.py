@@ -128,6 +128,10 @@ class TrainConfig:
             order (its prediction is then inverted), drawn per pair from ``(seed, step)``: the
             net learns backward motion too, which the server meets when it compares two robots'
             frames in either order. 0 feeds every pair in time order.
+        depth_supervision_density, depth_supervision_max_m: with ``weights.depth_supervision`` > 0,
+            the sparse depth term sees this fraction of the pixels whose true depth lies in
+            ``(0, max]`` (a lidar-like sample, drawn afresh each step from ``(seed, step)``); the
+            data folders need ``depth/``. The paper's training has no such term (weight 0).
     """
 
     stage: int
@@ -157,12 +161,20 @@ class TrainConfig:
     validation_frames: int = 200
     pose_rotation_scale: float = 1.0
     reverse_pairs: float = 0.0
+    depth_supervision_density: float = 0.1
+    depth_supervision_max_m: float = 80.0
 
     def __post_init__(self) -> None:
         if not self.pose_rotation_scale > 0:
             raise ValueError(f"TrainConfig: pose_rotation_scale must be positive, got {self.pose_rotation_scale}")
         if not 0.0 <= self.reverse_pairs <= 1.0:
             raise ValueError(f"TrainConfig: reverse_pairs is a probability, got {self.reverse_pairs}")
+        if not 0.0 < self.depth_supervision_density <= 1.0:
+            raise ValueError(f"TrainConfig: depth_supervision_density is a fraction in (0, 1], got {self.depth_supervision_density}")
+        if not self.depth_supervision_max_m > 0:
+            raise ValueError(f"TrainConfig: depth_supervision_max_m must be positive, got {self.depth_supervision_max_m}")
+        if self.weights.depth_supervision < 0:
+            raise ValueError(f"TrainConfig: the depth supervision weight must be >= 0, got {self.weights.depth_supervision}")
         if self.stage not in tuple(Stage):
             raise ValueError(f"TrainConfig: stage must be 1, 2 or 3, got {self.stage}")
         if not self.data:
@@ -268,6 +280,24 @@ def _load_checkpoint(path: str | Path) -> dict:
     return content
 
 
+def _load_initial_weights(path: str | Path) -> dict:
+    """A training checkpoint, or a shipped net file (``depthnet.pt``: ``depth_net`` + ``depth_config``)
+    as the weights a run starts from (``init_from``); a net file's float16 weights are cast to float32."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle, zip and runtime errors for files that are not checkpoints
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+    if isinstance(content, dict) and content.get("format") == CHECKPOINT_FORMAT:
+        return content
+    if isinstance(content, dict) and isinstance(content.get("depth_net"), dict) and "format" not in content:
+        weights = {k: v.float() if v.is_floating_point() else v for k, v in content["depth_net"].items()}
+        return {"depth_net": weights, "depth_config": content.get("depth_config")}
+    raise ValueError(f"{path}: neither a dslam training checkpoint (format {CHECKPOINT_FORMAT}) nor a depth net file")
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     """The periodic checkpoint with the highest step in ``run_dir/checkpoints``, or ``None``."""
     found = sorted(Path(run_dir, "checkpoints").glob("step_*.pt"))
@@ -329,7 +359,7 @@ class Trainer:
             )
         self.feature_net: DepthEncoderFeatures | None = None
         if config.init_from and initialise:
-            self._load_weights(_load_checkpoint(config.init_from), config.init_from, load_pose=pose_net is None)
+            self._load_weights(_load_initial_weights(config.init_from), config.init_from, load_pose=pose_net is None)
         if stage is Stage.FEATURES:
             frozen = DepthNet(self.depth_net.config)
             if initialise:
@@ -391,6 +421,20 @@ class Trainer:
         draws = np.random.default_rng([self.config.seed, self.step, 0x5EED]).random(count)
         return torch.from_numpy(draws < self.config.reverse_pairs)
 
+    def _depth_sample(self, batch: dict[str, torch.Tensor], depth_hw: tuple[int, int]) -> torch.Tensor:
+        """``(B, 1, H, W)`` the sparse true depth of this step at ``depth_hw``: a draw of
+        ``depth_supervision_density`` of the pixels with depth in ``(0, depth_supervision_max_m]``, 0 elsewhere."""
+        if "depth" not in batch:
+            raise ValueError("Trainer: the depth supervision weight is positive but the batch has no depth "
+                             "(the dataset must be built with with_depth=True)")
+        depth = batch["depth"]
+        if tuple(depth.shape[-2:]) != depth_hw:
+            depth = F.interpolate(depth, size=depth_hw, mode="nearest")
+        generator = torch.Generator().manual_seed(int(np.random.SeedSequence([self.config.seed, self.step, 0xDE]).generate_state(1)[0]))
+        drawn = torch.rand(depth.shape, generator=generator) < self.config.depth_supervision_density
+        keep = drawn & (depth > 0) & (depth <= self.config.depth_supervision_max_m)
+        return torch.where(keep, depth, torch.zeros_like(depth))
+
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One Adam step on a collated batch of :class:`StereoTemporalDataset` samples.
 
@@ -440,7 +484,8 @@ class Trainer:
         )
         inv_depths = self.depth_net(target).inv_depths[: config.num_scales]
         terms = depth_vo_feat_loss(
-            views, inv_depths, poses, config.weights, self.feature_net, ScaleMode(config.scale_mode)
+            views, inv_depths, poses, config.weights, self.feature_net, ScaleMode(config.scale_mode),
+            depth_truth=self._depth_sample(batch, depth_hw) if config.weights.depth_supervision > 0 else None,
         )
         self.optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
@@ -632,7 +677,8 @@ def train(
     torch.set_num_threads(config.num_threads)
     try:
         dataset = StereoTemporalDataset(config.data, size=config.load_size, strides=config.strides,
-                                        jitter=config.jitter, seed=config.seed)
+                                        jitter=config.jitter, seed=config.seed,
+                                        with_depth=config.weights.depth_supervision > 0)
         trainer = Trainer(config, initialise=not (resume and previous is not None), pose_net=pose_net)
         if resume and previous is not None:
             trainer.load_state(_load_checkpoint(previous), str(previous))
@@ -687,6 +733,7 @@ _SHORT_NAMES = {
     "feature_reconstruction_temporal": "fr_t",
     "feature_reconstruction": "fr",
     "smoothness": "ds",
+    "depth_supervision": "d",
     "total": "L",
     "pose_translation_m": "t_m",
     "learning_rate": "lr",
