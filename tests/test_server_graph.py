@@ -153,3 +153,30 @@ def test_a_robot_whose_odometry_drifts_10_to_15_percent_still_merges(scene):
     # an SE(3) graph cannot absorb the scale drift: TLS switches most of the true loops off
     rigid = optimise_pose_graph(drifting, true_loops, GraphConfig(similarity=False), keyframes=keyframes)
     assert rigid.loop_inlier.sum() < 0.5 * len(true_loops)
+
+
+def test_a_metric_scale_prior_makes_the_map_independent_of_the_anchor(scene):
+    """With the anchor's scale fixed (the default), a Sim(3) map takes its metric scale from the
+    anchor's first keyframe, so which robot anchors changes the map beyond a rigid motion when the
+    robots' scales differ; with ``metric_scale_sigma_log`` every robot's mean scale is pulled to 1
+    alike and the anchor only fixes the rigid gauge."""
+    truth, odometry, true_loops, _, keyframes = scene
+    drifting = dict(odometry)
+    steps = np.linalg.inv(odometry["R1"][:-1]) @ odometry["R1"][1:]
+    steps[:, :3, 3] *= 0.9  # robot 1's VO 10 % short
+    poses = [np.eye(4)]
+    for step in steps:
+        poses.append(poses[-1] @ step)
+    drifting["R1"] = np.stack(poses)
+
+    def merged(config: GraphConfig, anchor: str) -> float:
+        result = optimise_pose_graph(drifting, true_loops, config, keyframes=keyframes, anchor=anchor)
+        assert result.loop_inlier.all()
+        return _merged_ate(result, truth)
+
+    fixed = GraphConfig()
+    assert abs(merged(fixed, "R0") - merged(fixed, "R1")) > 0.5  # metres: the anchor's scale decides
+    metric = GraphConfig(metric_scale_sigma_log=0.1)
+    assert merged(metric, "R0") == pytest.approx(merged(metric, "R1"), abs=0.02)
+    with pytest.raises(ValueError, match="sigma"):
+        GraphConfig(metric_scale_sigma_log=0.0)

@@ -455,9 +455,12 @@ def _wait_ready(server: ManagedProcess, agents: Sequence[ManagedProcess], deadli
         time.sleep(0.1)
 
 
-def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out: Path, timeout_s: float) -> list[str]:
+def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out: Path, timeout_s: float,
+                 anchor: str) -> list[str]:
+    # The anchor is named, not "the first robot heard from": the common frame (and with it the merged
+    # map's metric scale, which a Sim(3) graph takes from the anchor) must not depend on start-up timing.
     args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
-            "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}",
+            "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}", "--anchor", anchor,
             "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
@@ -494,7 +497,8 @@ def _start_all(group: ProcessGroup, config: DemoConfig, weights: WeightsChoice, 
 
     for attempt in range(attempts):
         endpoint = loopback_endpoint(free_tcp_port())
-        server = group.start("server", _server_args(config, weights, endpoint, out, timeout_s), out / "logs" / "server.log")
+        server = group.start("server", _server_args(config, weights, endpoint, out, timeout_s, robots[0]),
+                             out / "logs" / "server.log")
         agents = [group.start(f"agent {robot}", _agent_args(config, weights, robot, Path(folder), endpoint, out, timeout_s),
                               out / "logs" / f"agent_{robot}.log") for robot, folder in zip(robots, folders)]
         try:

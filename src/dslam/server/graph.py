@@ -32,7 +32,17 @@ The graph
 * **Loops**: a ``BetweenFactorPose3`` ``a_from_b`` with ``loop_sigma_translation_m`` = 0.5 m and
   ``loop_sigma_rotation_deg`` = 2 deg (the pose CNN across two passes is far less accurate than
   frame to frame).
-* **Gauge**: a tight prior (1e-6) on the anchor's first pose at the identity.
+* **Gauge**: a tight prior (1e-6) on the anchor's first pose at the identity. In Sim(3) that
+  fixes the map's metric scale to the anchor's at its first keyframe, so *which* robot anchors
+  changes the merged map by a global scale when the robots' VO scales differ (measured on the
+  KITTI 00 split, world 7, the same loops: SE(3)-aligned ATE 7.65 m with r0 as anchor, 5.77 m
+  with r1; Sim(3)-aligned 4.37 m both). Servers and the demo therefore name the anchor rather
+  than take the first robot heard from. ``metric_scale_sigma_log`` (off by default) instead
+  frees the anchor's scale and pulls every robot's *mean* log scale to 0 (the VO is metric), as
+  one prior of ``sigma * sqrt(n)`` on each of its n nodes: the map no longer depends on the
+  anchor (7.65 / 5.77 m -> 6.90 m both at 0.1), but a robot with a good scale is pulled towards
+  a bad one's, and on the validation route (KITTI 06, world 1306, one robot) the SLAM ATE went
+  3.40 -> 3.63 m, so it stays an option.
 * **Joining**: a robot enters the common frame with its first verified loop to a robot already
   in it (breadth-first over the loops, in the order given); its initial estimate comes from that
   loop. Before that it is *not in the graph*: its odometry alone says nothing about where it is in
@@ -74,6 +84,9 @@ __all__ = ["GraphConfig", "LoopConstraint", "PoseGraphResult", "optimise_pose_gr
 class GraphConfig:
     """Noise models and robust-estimation settings of :func:`optimise_pose_graph` (module docstring).
 
+    ``metric_scale_sigma_log``: Sim(3) only; ``None`` (default) fixes the scale at the anchor's
+    first keyframe, a value pulls each robot's mean log scale to 0 with that sigma instead (see
+    the module docstring's gauge).
     ``gnc_when_needed``: solve by Levenberg-Marquardt first and run GNC only when some loop's
     cost there exceeds the TLS threshold (else all weights are 1 and GNC would return the same
     solution); False always runs GNC.
@@ -92,6 +105,7 @@ class GraphConfig:
     similarity: bool = True
     odometry_sigma_log_scale: float = 0.002
     loop_sigma_log_scale: float = 0.05
+    metric_scale_sigma_log: float | None = None
 
     def __post_init__(self) -> None:
         if self.robust not in ("gnc", "none"):
@@ -107,6 +121,7 @@ class GraphConfig:
             self.join_prior_sigma_rad,
             self.odometry_sigma_log_scale,
             self.loop_sigma_log_scale,
+            1.0 if self.metric_scale_sigma_log is None else self.metric_scale_sigma_log,
         )
         if min(sigmas) <= 0:
             raise ValueError(f"GraphConfig: every sigma must be positive, got {sigmas}")
@@ -326,13 +341,22 @@ def optimise_pose_graph(
         for frame in frames:
             values.insert(key(robot, frame), group.value(initial_pose(robot, frame)))
         first = frames[0]
-        if robot == anchor:  # the common frame is the anchor's origin (at the robot's own scale)
-            prior_noise, prior_pose = group.noise(1e-6, 1e-6, 1e-6), poses[robot][first]
+        if robot == anchor:  # the common frame is the anchor's origin (at the robot's own scale, or the mean metric one)
+            scale_gauge = 1e-6 if config.metric_scale_sigma_log is None else config.join_prior_sigma_rad
+            prior_noise, prior_pose = group.noise(1e-6, 1e-6, scale_gauge), poses[robot][first]
         else:
             prior_noise = group.noise(config.join_prior_sigma_rad, config.join_prior_sigma_m, config.join_prior_sigma_rad)
             prior_pose = initial_pose(robot, first)
         known_inliers.append(graph.size())
         graph.add(group.prior(key(robot, first), prior_pose, prior_noise))
+        if config.similarity and config.metric_scale_sigma_log is not None:
+            # The robots' VO is metric: the robot's mean log scale is 0 up to metric_scale_sigma_log, as
+            # one prior of sigma * sqrt(n) on each of its n nodes (no pull on their poses).
+            node_scale = group.noise(config.join_prior_sigma_rad, config.join_prior_sigma_m,
+                                     config.metric_scale_sigma_log * np.sqrt(len(frames)))
+            for frame in frames:
+                known_inliers.append(graph.size())
+                graph.add(group.prior(key(robot, frame), initial_pose(robot, frame), node_scale))
         for start, stop in zip(frames[:-1], frames[1:]):
             steps = np.sqrt(stop - start)
             measured = se3_inverse(poses[robot][start]) @ poses[robot][stop]
