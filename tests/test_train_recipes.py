@@ -101,6 +101,22 @@ def test_parts_after_stage_three_continue_it_on_their_extra_data(tmp_path):
                stages=(*sim_s2.stages, replace(sim_s2.stages[2], extra_train=sim_s2.train[:1])))
 
 
+def test_a_depth_only_part_after_stage_four_trains_with_the_sparse_depth_term(tmp_path):
+    recipe = get_recipe("sim-s4")
+    fourth = get_recipe("sim-s3").stage_config(4, tmp_path / "data", tmp_path / "run")
+    assert recipe.stage_config(4, tmp_path / "data", tmp_path / "run") == fourth  # sim-s3's parts unchanged
+    fifth = recipe.stage_config(5, tmp_path / "data", tmp_path / "run")
+    assert fifth.stage == 1 and fifth.init_from == str(tmp_path / "run" / "stage4" / "final.pt")
+    assert fifth.features_from is None and fifth.weights.depth_supervision == 1.0 and fifth.data == fourth.data
+    # The grid both parts add is rendered once.
+    names = [s.name for s in recipe.sequences]
+    assert len(names) == len(set(names)) == len(get_recipe("sim-s3").sequences)
+    sim_s3 = get_recipe("sim-s3")
+    with pytest.raises(ValueError, match="only stage-1 or stage-3"):
+        Recipe(name="bad", description="", train=sim_s3.train, validation=(),
+               stages=(*sim_s3.stages, replace(sim_s3.stages[1])))
+
+
 @pytest.mark.slow
 def test_render_training_data_skips_finished_sequences(tmp_path):
     recipe = Recipe(

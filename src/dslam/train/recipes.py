@@ -154,7 +154,8 @@ class Recipe:
 
     ``train``: sequences the losses see. ``validation``: held-out sequences (other routes and
     worlds) for the periodic validation. ``stages``: stage 1, 2, 3 in order, then optionally
-    further stage-3 parts (run folders ``stage4``, ``stage5``, ...). ``size``:
+    further parts (run folders ``stage4``, ``stage5``, ...), each a stage-3 continuation or a
+    stage-1 part that trains the depth net alone. ``size``:
     ``(width, height)`` of the rendering. ``seed``: training seed of every stage.
     """
 
@@ -167,19 +168,29 @@ class Recipe:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        names = [s.name for s in self.sequences]
-        duplicates = sorted({n for n in names if names.count(n) > 1})
+        # One name, one sequence: several stages may share an extra sequence, but a name may not
+        # stand for two different renderings.
+        by_name: dict[str, SimSequence] = {}
+        duplicates = set()
+        for part in (self.train, *(stage.extra_train for stage in self.stages), self.validation):
+            for sequence in part:
+                if by_name.setdefault(sequence.name, sequence) != sequence or (
+                        part in (self.train, self.validation) and part.count(sequence) > 1):
+                    duplicates.add(sequence.name)
+        names = [s.name for s in self.train + self.validation]
+        duplicates |= {n for n in names if names.count(n) > 1}
+        duplicates |= {s.name for part in self.stages for s in part.extra_train if s in self.train + self.validation}
         if duplicates:
-            raise ValueError(f"recipe {self.name}: sequence names used twice: {duplicates}")
+            raise ValueError(f"recipe {self.name}: sequence names used twice: {sorted(duplicates)}")
         kinds = [s.stage for s in self.stages]
-        expected = list(range(1, min(len(kinds), 3) + 1)) + [3] * max(len(kinds) - 3, 0)
-        if kinds != expected:
-            raise ValueError(f"recipe {self.name}: stages must be 1, 2, 3 in order, then only stage-3 parts; got {kinds}")
+        if kinds[:3] != [1, 2, 3][:len(kinds)] or not all(k in (1, 3) for k in kinds[3:]):
+            raise ValueError(f"recipe {self.name}: stages must be 1, 2, 3 in order, then only stage-1 or stage-3 "
+                             f"parts; got {kinds}")
 
     @property
     def sequences(self) -> tuple[SimSequence, ...]:
-        """Every sequence to render: ``train``, each stage's ``extra_train``, then ``validation``."""
-        extra = tuple(s for part in self.stages for s in part.extra_train)
+        """Every sequence to render, once: ``train``, each stage's ``extra_train``, then ``validation``."""
+        extra = tuple(dict.fromkeys(s for part in self.stages for s in part.extra_train))
         return self.train + extra + self.validation
 
     def stage_config(
@@ -262,6 +273,14 @@ SIM_S2_STAGES = (
                 checkpoint_every=250, validate_every=1000, pose_rotation_scale=0.01, reverse_pairs=0.5),
 )
 
+#: sim-s3's four parts: sim-s2's and a 4,000-step continuation of stage 3 (shared with sim-s4).
+SIM_S3_STAGES = (
+    *SIM_S2_STAGES,
+    StageRecipe(stage=3, steps=4000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
+                learning_rate_final=1e-5, checkpoint_every=250, validate_every=1000, validation_frames=300,
+                pose_rotation_scale=0.01, reverse_pairs=0.5, extra_train=_grid(1102, 3, 600, 1102)),
+)
+
 RECIPES: dict[str, Recipe] = {
     "sim-v1": Recipe(
         name="sim-v1",
@@ -328,11 +347,23 @@ RECIPES: dict[str, Recipe] = {
         ),
         train=SIM_S1_TRAIN,
         validation=_grid(1201, 1, 300, 1201),
+        stages=SIM_S3_STAGES,
+    ),
+    "sim-s4": Recipe(
+        name="sim-s4",
+        description=(
+            "sim-s3 and a fifth part for the depth net alone (the pose net stays sim-s3's): stage 1's stereo "
+            "reconstruction and smoothness plus the sparse depth term at weight 1 (10 % of the pixels with a "
+            "true depth within 80 m, a lidar-like sample: not the paper's self-supervised training), 4,000 "
+            "steps from stage 4's depth net, learning rate 1e-4 to 1e-5 on a half cosine, on sim-s3's data."
+        ),
+        train=SIM_S1_TRAIN,
+        validation=_grid(1201, 1, 300, 1201),
         stages=(
-            *SIM_S2_STAGES,
-            StageRecipe(stage=3, steps=4000, depth_size=(416, 128), strides=(1, 2, 4, 8), learning_rate=1e-4,
-                        learning_rate_final=1e-5, checkpoint_every=250, validate_every=1000, validation_frames=300,
-                        pose_rotation_scale=0.01, reverse_pairs=0.5, extra_train=_grid(1102, 3, 600, 1102)),
+            *SIM_S3_STAGES,
+            StageRecipe(stage=1, steps=4000, depth_size=(416, 128), learning_rate=1e-4, learning_rate_final=1e-5,
+                        checkpoint_every=500, validate_every=1000, validation_frames=300,
+                        weights=LossWeights(depth_supervision=1.0), extra_train=_grid(1102, 3, 600, 1102)),
         ),
     ),
     "smoke": Recipe(
