@@ -89,9 +89,42 @@ def test_the_pipeline_describes_every_nth_processed_frame():
 def test_the_robots_gate_keeps_codes_two_metres_or_ten_degrees_apart():
     step = se3_from_vec6(np.array([0.0, 0.0, 0.9, 0.0, 0.0, 0.0]))  # 0.9 m straight ahead a frame
     straight = np.stack([np.linalg.matrix_power(step, k) for k in range(10)])
-    assert gated_code_frames(straight, list(range(10))) == ([0, 3, 6, 9], 6)
-    assert gated_code_frames(straight, [0, 2, 4, 6, 8]) == ([0, 4, 8], 2)
+    gate = CodeGateConfig(2.0, 10.0)
+    assert gated_code_frames(straight, list(range(10)), gate) == ([0, 3, 6, 9], 6)
+    assert gated_code_frames(straight, [0, 2, 4, 6, 8], gate) == ([0, 4, 8], 2)
     turn = se3_from_vec6(np.array([0.0, 0.0, 0.0, 0.0, np.radians(4.0), 0.0]))  # turning on the spot
     spinning = np.stack([np.linalg.matrix_power(turn, k) for k in range(8)])
-    assert gated_code_frames(spinning, list(range(8)))[0] == [0, 3, 6]
+    assert gated_code_frames(spinning, list(range(8)), gate)[0] == [0, 3, 6]
     assert gated_code_frames(straight, list(range(10)), CodeGateConfig(0.0, 0.0))[0] == list(range(10))
+
+
+def test_slam_and_agent_default_to_the_robots_gate():
+    from dslam.cli import build_parser
+
+    gate = CodeGateConfig()
+    for command in (["slam", "--sequence", "s", "--out", "o"], ["agent", "--robot", "r0", "--sequence", "s"]):
+        args = build_parser().parse_args(command)
+        assert (args.code_distance, args.code_rotation) == (gate.min_distance_m, gate.min_rotation_deg), command
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="no shipped pose-net weights")
+def test_code_distance_and_rotation_choose_the_gate(loop_drive, tmp_path, capsys):
+    every = ["--max-frames", "12", "--code-period", "1", "--json"]
+    assert main(["slam", "--sequence", str(loop_drive), "--out", str(tmp_path / "all"), *every,
+                 "--code-distance", "0", "--code-rotation", "0"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["codes_made"] == report["codes"] == 12 and report["codes_skipped"] == 0
+    assert report["code_gate"] == {"min_distance_m": 0.0, "min_rotation_deg": 0.0}
+
+    out = tmp_path / "far"
+    assert main(["slam", "--sequence", str(loop_drive), "--out", str(out), *every,
+                 "--code-distance", "3.5", "--code-rotation", "90"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    vo = read_kitti_poses(out / "vo.txt").poses
+    sent, skipped = gated_code_frames(vo, list(range(12)), CodeGateConfig(3.5, 90.0))
+    assert 1 < report["codes"] == len(sent) < 12 and report["codes_skipped"] == skipped
+    assert json.loads((out / "slam.json").read_text())["code_gate"] == {"min_distance_m": 3.5, "min_rotation_deg": 90.0}
+
+    assert main(["slam", "--sequence", str(loop_drive), "--out", str(tmp_path / "bad"), *every,
+                 "--code-distance", "-1"]) == 2
+    assert "CodeGateConfig.min_distance_m" in capsys.readouterr().err

@@ -8,8 +8,9 @@ together, offline, for a user with one camera:
    tracking with the depth net's depth; unreadable frames are bridged.
 2. **Place codes** where a robot would send them: the pipeline makes a code every
    ``code_period`` frames (the robots' largest NetVLAD period, which they run at on a loaded
-   machine), and the robots' :class:`~dslam.comm.policy.CodeGate` keeps those taken at least 2 m
-   or 10 degrees (by the VO) from the last code kept. Only those frames are described, with the
+   machine), and the robots' :class:`~dslam.comm.policy.CodeGate` keeps those taken at least
+   ``min_distance_m`` or ``min_rotation_deg`` (by the VO; ``dslam slam --code-distance /
+   --code-rotation``, default the robots') from the last code kept. Only those frames are described, with the
    shipped NetVLAD through the robots' int8 encoder (:func:`dslam.runtime.models.load_place_describer`).
 3. **Loops and the map**: :func:`dslam.server.merge.merge_offline` replays odometry and codes
    through the :class:`~dslam.server.merge.MapServer` with intra-robot loops, which asks for the
@@ -23,7 +24,7 @@ and, with ground truth, its true distance), ``slam.json`` (the figures below) an
 (top-down: ground truth, raw VO and SLAM, each SE(3)-aligned; with ground truth only).
 
 ``slam.json``: ``frames``, ``path_length_m`` (VO; ``path_length_true_m`` with ground truth),
-``keyframes``, ``bridged``, ``codes`` / ``codes_skipped`` (by the gate), ``candidates``,
+``keyframes``, ``bridged``, ``codes`` / ``codes_skipped`` (by the gate, ``code_gate``), ``candidates``,
 ``loops_verified``, ``loops_rejected`` (verification or GNC) and ``rejection_reasons``, the
 server's ``summary``; with ground truth (``poses.txt``): ``ate_raw_m`` and ``ate_slam_m`` (SE(3)
 alignment, :func:`dslam.eval.trajectory.ate`), ``kitti_raw`` / ``kitti_slam`` (t_err %, r_err
@@ -232,6 +233,8 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
         "keyframes": int(result.keyframe.sum()),
         "bridged": [{"frame": frame, "reason": reason} for frame, reason in result.bridged],
         "code_period": config.code_period,
+        "code_gate": {"min_distance_m": config.code_gate.min_distance_m,
+                      "min_rotation_deg": config.code_gate.min_rotation_deg},
         "codes_made": len(made),
         "codes": len(sent),
         "codes_skipped": skipped,

@@ -28,7 +28,10 @@ import json
 import threading
 from pathlib import Path
 
+from dslam.comm.policy import CodeGateConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+
+_GATE = CodeGateConfig()  # the robots' defaults (--code-distance, --code-rotation)
 
 
 def _endpoint_list(values: list[str] | None) -> tuple[str, ...]:
@@ -99,7 +102,7 @@ def register(subparsers) -> None:
     agent = subparsers.add_parser("agent", help="run one robot (VO + place codes over Zenoh)",
                                   description="Run one robot: the per-robot pipeline over a KITTI-layout sequence, "
                                               "publishing its odometry in batches of a few frames and a place code whenever it has moved on "
-                                              "(2 m or 10 degrees by default), "
+                                              f"({_GATE.min_distance_m:g} m or {_GATE.min_rotation_deg:g} degrees by default), "
                                               "serving images when the server asks.")
     agent.add_argument("--robot", required=True, help="robot id ([a-z0-9_-], at most 32 characters)")
     agent.add_argument("--sequence", required=True, type=Path, help="the robot's camera: a KITTI-layout sequence folder")
@@ -126,11 +129,11 @@ def register(subparsers) -> None:
     agent.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
     agent.add_argument("--code", choices=("float16", "int8"), default="int8",
                        help="place-code encoding on the wire (default int8, 166 bytes; float16 290 bytes)")
-    agent.add_argument("--code-distance", type=float, default=2.0, metavar="M",
-                       help="send a place code only after moving M metres since the last code sent (default 2; "
-                            "0 with --code-rotation 0: every code)")
-    agent.add_argument("--code-rotation", type=float, default=10.0, metavar="DEG",
-                       help="... or turning DEG degrees (default 10)")
+    agent.add_argument("--code-distance", type=float, default=_GATE.min_distance_m, metavar="M",
+                       help="send a place code only after moving M metres since the last code sent "
+                            f"(default {_GATE.min_distance_m:g}; 0 with --code-rotation 0: every code)")
+    agent.add_argument("--code-rotation", type=float, default=_GATE.min_rotation_deg, metavar="DEG",
+                       help=f"... or turning DEG degrees (default {_GATE.min_rotation_deg:g})")
     agent.add_argument("--odom-batch", type=int, default=10, metavar="FRAMES",
                        help="odometry of up to FRAMES frames (and 0.5 s) per message (default 10; 1: one message a frame)")
     agent.add_argument("--odometry", choices=("int16", "float32"), default="int16",

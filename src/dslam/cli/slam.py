@@ -13,7 +13,10 @@ import json
 import sys
 from pathlib import Path
 
+from dslam.comm.policy import CodeGateConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+
+_GATE = CodeGateConfig()  # the robots' defaults
 
 DESCRIPTION = (
     "SLAM for one camera: the robots' keyframe VO over a KITTI-layout sequence, NetVLAD place codes where "
@@ -41,7 +44,12 @@ def register(subparsers) -> None:
                         help="its encoder through ONNX Runtime, as the robots run it (default int8)")
     parser.add_argument("--code-period", type=int, default=None,
                         help="the pipeline's NetVLAD period N in frames (default 6, the robots' largest); "
-                             "the robots' gate then keeps codes 2 m or 10 degrees apart")
+                             "the robots' gate then keeps the codes it would send (--code-distance, --code-rotation)")
+    parser.add_argument("--code-distance", type=float, default=_GATE.min_distance_m, metavar="M",
+                        help="send a place code only after moving M metres since the last code sent "
+                             f"(default {_GATE.min_distance_m:g}, as dslam agent; 0 with --code-rotation 0: every code)")
+    parser.add_argument("--code-rotation", type=float, default=_GATE.min_rotation_deg, metavar="DEG",
+                        help=f"... or turning DEG degrees (default {_GATE.min_rotation_deg:g})")
     parser.add_argument("--verify-model", type=Path, help="the server's pose net for loops (.pt; default the shipped posenet.pt)")
     parser.add_argument("--no-depth", action="store_true",
                         help="verify loops with the pose net's answers alone (default: each refined by direct alignment "
@@ -69,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         refine_above_deg=None if args.no_refine else DEFAULT_REFINE_ABOVE_DEG, camera=args.camera,
         place_model=args.place_model, place_precision=args.place_precision,
         code_period=DEFAULT_CODE_PERIOD if args.code_period is None else args.code_period,
+        code_gate=CodeGateConfig(min_distance_m=args.code_distance, min_rotation_deg=args.code_rotation),
         verify_model=args.verify_model, verify_depth=not args.no_depth, server=replace(base, candidates=candidates),
         max_frames=args.max_frames, threads=args.threads,
     )
