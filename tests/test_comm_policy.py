@@ -15,6 +15,9 @@ from dslam.comm.policy import (
 )
 from dslam.geometry import se3_from_vec6
 
+#: The gate's logic is tested at 2 m / 10 degrees (the default before issue 18's validation).
+GATE_2M = CodeGateConfig(min_distance_m=2.0, min_rotation_deg=10.0)
+
 
 def drive(step_m: float, turn_rad: float, frames: int) -> list[np.ndarray]:
     """world_from_cam of a robot moving step_m forward and turning turn_rad (about y) every frame."""
@@ -38,36 +41,43 @@ def sent_frames(gate: CodeGate, poses: list[np.ndarray], code_every: int, code_f
 
 def test_gate_sends_a_code_every_two_metres_of_travel():
     poses = drive(0.55, 0.0, 41)  # 22 m, a code made every frame
-    assert sent_frames(CodeGate(), poses, 1) == list(range(0, 41, 4))  # 0.5 m a frame: every 4th frame = 2.2 m
+    assert sent_frames(CodeGate(GATE_2M), poses, 1) == list(range(0, 41, 4))  # 0.5 m a frame: every 4th frame = 2.2 m
+
+
+def test_gate_default_is_the_validated_four_metres_or_ten_degrees():
+    # chosen on the validation routes (docs/comm.md, "Code gate chosen on validation")
+    assert CodeGateConfig() == CodeGateConfig(min_distance_m=4.0, min_rotation_deg=10.0)
+    poses = drive(0.55, 0.0, 41)
+    assert sent_frames(CodeGate(), poses, 1) == list(range(0, 41, 8))  # every 8th frame = 4.4 m
 
 
 def test_gate_counts_rotation_on_the_spot():
     poses = drive(0.0, np.radians(2.6), 20)  # turning on the spot, 2.6 degrees a frame
-    gate = CodeGate()
+    gate = CodeGate(GATE_2M)
     assert sent_frames(gate, poses, 1) == [0, 4, 8, 12, 16]  # 10.4 degrees
     assert gate.sent == 5 and gate.skipped == 15
 
 
 def test_gate_stationary_robot_sends_one_code():
     poses = [np.eye(4)] * 30
-    assert sent_frames(CodeGate(), poses, 3) == [0]
+    assert sent_frames(CodeGate(GATE_2M), poses, 3) == [0]
 
 
 def test_gate_measures_from_the_last_code_sent_not_the_last_code_made():
     poses = drive(0.3, 0.0, 30)
     # codes every 3 frames (0.9 m): the third code after a sent one is the first 2 m (2.7 m) away
-    assert sent_frames(CodeGate(), poses, 3) == [0, 9, 18, 27]
+    assert sent_frames(CodeGate(GATE_2M), poses, 3) == [0, 9, 18, 27]
 
 
 def test_gate_zero_thresholds_send_every_code_and_decisions_do_not_depend_on_arrival_order():
     poses = drive(0.3, 0.01, 30)
     assert sent_frames(CodeGate(CodeGateConfig(0.0, 0.0)), poses, 5) == [0, 5, 10, 15, 20, 25]
     # a code arriving before the pose of its frame waits for it: same decisions as when it comes after
-    assert sent_frames(CodeGate(), poses, 1, code_first=True) == sent_frames(CodeGate(), poses, 1)
+    assert sent_frames(CodeGate(GATE_2M), poses, 1, code_first=True) == sent_frames(CodeGate(GATE_2M), poses, 1)
 
 
 def test_gate_flush_decides_codes_whose_pose_never_came():
-    gate = CodeGate()
+    gate = CodeGate(GATE_2M)
     gate.on_pose(0, np.eye(4))
     assert [f for f, _ in gate.on_code(0, np.ones(2))] == [0]
     assert gate.on_code(7, np.ones(2)) == []  # frame 7's pose not known yet

@@ -400,8 +400,8 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
         for robot, report in reports.items():
             assert report["released"] and report["unacknowledged"] == 0 and report["acked_seq"] == report["last_seq"]
             assert store.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
-            # the code gate (2 m / 10 degrees since the last code sent) picks among the scheduled codes;
-            # every code it sent is on the server
+            # the code gate (its default, CodeGateConfig: 4 m / 10 degrees since the last code sent) picks
+            # among the scheduled codes; every code it sent is on the server
             sent = agents[robot].code_frames_sent
             assert sent[0] == 0 and set(sent) <= scheduled and len(sent) >= 2
             assert store.code_frames(robot).tolist() == sorted(sent)

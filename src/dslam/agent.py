@@ -10,7 +10,7 @@ KITTI layout, paced at the camera rate) and sends what the paper's robots send:
   with ``odometry_encoding="float32"`` and 560 as single :class:`~dslam.comm.Odometry`;
   :class:`~dslam.comm.policy.OdometryBatcher`) on ``dslam/robot/<id>/odom``;
 * the place codes the pipeline makes (every N frames), but only when the robot has moved on
-  since the last code it sent: 2 m or 10 degrees by its own odometry
+  since the last code it sent: 4 m or 10 degrees by its own odometry
   (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D float16 by
   default, 290 bytes; int8, 166 bytes, on request) on ``dslam/robot/<id>/code``;
 * a :class:`~dslam.comm.Heartbeat` every ``heartbeat_s`` (the last sequence number sent);
@@ -113,7 +113,7 @@ class AgentConfig:
     ``code_encoding``: int8 (default, 166 bytes a 128-D code, reconstructed to cosine 0.99999 of
     the float code; recall measured unchanged, ``docs/comm.md``, "Data efficiency") or float16
     (290 bytes). ``code_gate``: when a code is
-    sent (default: 2 m or 10 degrees since the last code sent, :class:`~dslam.comm.policy.CodeGateConfig`;
+    sent (default: 4 m or 10 degrees since the last code sent, :class:`~dslam.comm.policy.CodeGateConfig`;
     ``CodeGateConfig(0, 0)`` sends every code the pipeline makes). ``odometry_batch``: how
     odometry is batched (default 10 frames or 0.5 s; ``max_frames=1`` sends one
     :class:`~dslam.comm.Odometry` per frame, the protocol before). ``server_wait_s``: how long to wait for the server

@@ -4,8 +4,8 @@ Nothing here touches the network or a clock of its own (times are passed in), so
 tested without a transport (``tests/test_comm_policy.py``):
 
 * :class:`CodeGate`: a place code goes out only when the robot has moved on since the last code
-  it *sent*: at least ``min_distance_m`` metres away from it, or turned at least
-  ``min_rotation_deg`` degrees, by its own odometry.
+  it *sent*: at least ``min_distance_m`` metres (4) away from it, or turned at least
+  ``min_rotation_deg`` degrees (10), by its own odometry.
 * :class:`OdometryBatcher`: consecutive frames' odometry gathered into one
   :class:`~dslam.comm.OdometryBatch` of at most ``max_frames`` frames spanning at most
   ``max_span_s`` seconds of capture time (or waiting at most ``max_wait_s`` of the sender's
@@ -38,20 +38,28 @@ __all__ = ["AckPacer", "AckPacerConfig", "CodeGate", "CodeGateConfig", "Odometry
 class CodeGateConfig:
     """When a robot sends a place code (see :class:`CodeGate`).
 
-    ``min_distance_m`` (default 2 m) and ``min_rotation_deg`` (default 10 degrees): a code is
+    ``min_distance_m`` (default 4 m) and ``min_rotation_deg`` (default 10 degrees): a code is
     sent when the robot is at least that far from, or turned at least that much relative to,
-    the pose of the last code it sent. Why 2 m: the place-recognition radius is 6 m (a revisit
+    the pose of the last code it sent. Why 4 m: the place-recognition radius is 6 m (a revisit
     counts when two codes are taken within 6 m of each other), so with a code at least every
-    2 m of travel (plus the pipeline's spacing, a few frames) every stretch of a revisit has a
-    code of each pass within about 1-2 m of each other, far inside the radius; a larger D
-    saves bytes but starts to leave revisits that pass a place only briefly (a crossing) with no
-    pair of codes close enough. Why 10 degrees: a robot turning on the spot sees new places
-    without moving (the place CNN's field of view is about 80 degrees wide at 608x160, so 10
-    degrees keeps most of each view shared with the previous code's). ``0`` and ``0`` send every
-    code the pipeline makes (the behaviour before this gate).
+    4 m of travel (plus the pipeline's spacing, a few frames) each stretch of a revisit still has
+    codes of both passes within about 2 m along the road of each other, inside the radius. It was
+    chosen on validation routes only (``dslam slam --code-distance D``, KITTI 06 in world 1306 and
+    KITTI 05 in world 1305, pipeline periods N = 6, 2 and 1; ``docs/comm.md``, "Code gate chosen on
+    validation"): against 2 m, 4 m closed the same revisit stretches (1 of 1 on 06, the same 3 of 4
+    on 05: the fourth, a 12-frame crossing, has no candidate at 2 m either), with 4-8 verified
+    loops in each case and no false loop, and sent 181 / 251 / 283 codes on 06 instead of 184 / 458
+    / 484 and 393 / 483 / 518 on 05 instead of 439 / 810 / 916 (N = 6 / 2 / 1). A larger D saves
+    more but leaves revisits that pass a place only briefly (a crossing: the server wants two
+    consistent neighbouring matches) with too few codes of each pass. Why 10 degrees: a robot
+    turning on the spot sees new places without moving (the place CNN's field of view is about
+    80 degrees wide at 608x160, so 10 degrees keeps most of each view shared with the previous
+    code's); 15 degrees at 4 m lost nothing on the validation routes either but saved only 2-4 %
+    of the codes. ``0`` and ``0`` send every code the pipeline makes (the behaviour before this
+    gate).
     """
 
-    min_distance_m: float = 2.0
+    min_distance_m: float = 4.0
     min_rotation_deg: float = 10.0
 
     def __post_init__(self) -> None:
