@@ -11,8 +11,8 @@ KITTI layout, paced at the camera rate) and sends what the paper's robots send:
   :class:`~dslam.comm.policy.OdometryBatcher`) on ``dslam/robot/<id>/odom``;
 * the place codes the pipeline makes (every N frames), but only when the robot has moved on
   since the last code it sent: 4 m or 10 degrees by its own odometry
-  (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D float16 by
-  default, 290 bytes; int8, 166 bytes, on request) on ``dslam/robot/<id>/code``;
+  (:class:`~dslam.comm.policy.CodeGate`), as :class:`~dslam.comm.PlaceCode` (128-D int8 by
+  default, 166 bytes; float16, 290 bytes, on request) on ``dslam/robot/<id>/code``;
 * a :class:`~dslam.comm.Heartbeat` every ``heartbeat_s`` (the last sequence number sent);
 * on request only: the left image of a frame at 608x160 (JPEG or WebP, as the request asks),
   answered by a queryable on ``dslam/robot/<id>/image``.
