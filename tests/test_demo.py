@@ -205,3 +205,19 @@ def test_the_default_scenes_are_valid_grid_routes(quick):
     routes = grid_routes(config.robots, config.n_frames, overlap=config.overlap, seed=config.seed)
     assert [len(route) for route in routes] == [config.n_frames] * 2
     assert all(fraction >= config.overlap - 0.02 for fraction in path_overlap_fractions(routes))
+
+
+def test_the_demo_names_the_anchor_and_passes_the_code_gate(tmp_path):
+    """The server's anchor is the first robot, not the first heard from (the Sim(3) map's scale
+    follows the anchor, docs/server.md), and ``--code-distance`` / ``--code-rotation`` reach the agents."""
+    from dslam.comm.policy import CodeGateConfig
+    from dslam.demo import DemoConfig, WeightsChoice, _agent_args, _server_args
+
+    weights = WeightsChoice(None, ())
+    server = _server_args(DemoConfig(out_dir=tmp_path), weights, "tcp/127.0.0.1:7447", tmp_path, 60.0, "r0")
+    assert server[server.index("--anchor") + 1] == "r0"
+    plain = _agent_args(DemoConfig(out_dir=tmp_path), weights, "r1", tmp_path, "tcp/127.0.0.1:7447", tmp_path, 60.0)
+    assert "--code-distance" not in plain  # the agents' own default
+    gated = _agent_args(DemoConfig(out_dir=tmp_path, code_gate=CodeGateConfig(2.0, 15.0)), weights, "r1", tmp_path,
+                        "tcp/127.0.0.1:7447", tmp_path, 60.0)
+    assert gated[gated.index("--code-distance") + 1] == "2" and gated[gated.index("--code-rotation") + 1] == "15"

@@ -36,6 +36,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from dslam.comm.policy import CodeGateConfig
+
 __all__ = [
     "DemoConfig",
     "DemoProcessError",
@@ -67,7 +69,8 @@ class DemoConfig:
     fast as possible); ``backend`` / ``precision`` how the agents run their CNNs;
     ``allow_random_weights`` run with random networks when no trained weights ship (the
     numbers then only test the plumbing); ``fixed_n`` a fixed NetVLAD period for every agent
-    (``None``: each chooses N online, eqs. 2-4); ``image_format`` / ``image_quality`` what the server
+    (``None``: each chooses N online, eqs. 2-4); ``code_gate`` the agents' code gate (``None``: their
+    default, :class:`~dslam.comm.policy.CodeGateConfig`); ``image_format`` / ``image_quality`` what the server
     asks for (WebP 20: 3.3 kB an image at 608x160, the loop checks' decisions and accuracy unchanged against uncompressed images on validation, ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
     """
 
@@ -87,6 +90,7 @@ class DemoConfig:
     precision: str = "int8"
     allow_random_weights: bool = False
     fixed_n: int | None = None
+    code_gate: CodeGateConfig | None = None
     image_format: str = "webp"
     image_quality: int = 20
     timeout_s: float | None = None
@@ -477,6 +481,9 @@ def _agent_args(config: DemoConfig, weights: WeightsChoice, robot: str, folder: 
         args.append("--offline")
     if config.fixed_n is not None:
         args += ["--n", str(config.fixed_n)]
+    if config.code_gate is not None:
+        args += ["--code-distance", f"{config.code_gate.min_distance_m:g}",
+                 "--code-rotation", f"{config.code_gate.min_rotation_deg:g}"]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
     if weights.random:

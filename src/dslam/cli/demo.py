@@ -48,6 +48,10 @@ def register(subparsers) -> None:
                         help="run with random networks when no trained weights ship (tests plumbing and timing only)")
     parser.add_argument("--n", type=int, dest="fixed_n", default=None,
                         help="fixed NetVLAD period N for every agent (default: each chooses N online, eqs. 2-4)")
+    parser.add_argument("--code-distance", type=float, default=None, metavar="M",
+                        help="the agents' code gate: send a code after this many metres (default: dslam agent's)")
+    parser.add_argument("--code-rotation", type=float, default=None, metavar="DEG",
+                        help="the agents' code gate: or after this many degrees (default: dslam agent's)")
     parser.add_argument("--image-format", choices=("jpeg", "webp"), default="webp",
                         help="image compression the server asks the robots for (default: webp)")
     parser.add_argument("--image-quality", type=int, default=20,
@@ -68,12 +72,20 @@ def _run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--route: no such poses file: {args.route}")
     if args.backend == "torch" and args.precision != "fp32":
         raise ValueError("--backend torch runs fp32 only: add --precision fp32")
+    code_gate = None
+    if args.code_distance is not None or args.code_rotation is not None:
+        from dslam.comm.policy import CodeGateConfig
+
+        default = CodeGateConfig()
+        code_gate = CodeGateConfig(
+            min_distance_m=default.min_distance_m if args.code_distance is None else args.code_distance,
+            min_rotation_deg=default.min_rotation_deg if args.code_rotation is None else args.code_rotation)
     config = DemoConfig(
         out_dir=args.out, quick=args.quick, robots=args.robots, frames_per_robot=args.frames_per_robot,
         overlap=args.overlap, route=args.route, frames=args.frames, size=args.size, seed=args.seed,
         threads=args.threads, fps=args.fps, realtime=not args.offline, backend=args.backend,
         precision=args.precision, allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
-        image_format=args.image_format,
+        code_gate=code_gate, image_format=args.image_format,
         image_quality=args.image_quality, timeout_s=args.timeout, progress=not args.no_progress,
     )
     try:
