@@ -117,6 +117,35 @@ def test_depth_net_loads_at_another_size_and_refiner_gives_metres(tmp_path):
         load_depth_net(path, size=(100, 64))
 
 
+def test_the_depth_scale_of_a_model_card_multiplies_every_depth(tmp_path):
+    """A depth net's metric calibration travels in its card (``depth_scale``); the shipped card has
+    one (measured on the validation routes, ``docs/vo.md``) and a model without a card gets 1."""
+    import json
+
+    from dslam.sim import kitti_camera
+    from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, depth_scale_of
+
+    path = tiny_depth_file(tmp_path / "depth.pt")
+    camera = kitti_camera(128, 64)
+    image = np.random.default_rng(4).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    assert depth_scale_of(path) == 1.0  # no card
+    plain = DirectRefiner.load(camera, path, size=(128, 64)).depth(image)
+    path.with_suffix(".json").write_text(json.dumps({"depth_scale": 1.25}))
+    assert depth_scale_of(path) == 1.25
+    scaled = DirectRefiner.load(camera, path, size=(128, 64))
+    assert scaled.depth_scale == 1.25
+    np.testing.assert_allclose(scaled.depth(image), 1.25 * plain, rtol=1e-6)
+    # an explicit value wins over the card
+    assert DirectRefiner.load(camera, path, size=(128, 64), depth_scale=1.0).depth_scale == 1.0
+    shipped = json.loads(SHIPPED_DEPTH_WEIGHTS.with_suffix(".json").read_text())["depth_scale"]
+    assert depth_scale_of(None) == shipped and 1.0 < shipped < 1.1
+    path.with_suffix(".json").write_text(json.dumps({"depth_scale": -2}))
+    with pytest.raises(ValueError, match="positive"):
+        depth_scale_of(path)
+    with pytest.raises(ValueError, match="positive"):
+        DirectRefiner(load_depth_net(path), camera, depth_scale=0.0)
+
+
 class _RecordingRefiner:
     """Stands in for a DirectRefiner: records the pairs it sees and turns every answer by a fixed yaw."""
 
