@@ -118,8 +118,8 @@ def test_depth_net_loads_at_another_size_and_refiner_gives_metres(tmp_path):
 
 
 def test_the_depth_scale_of_a_model_card_multiplies_every_depth(tmp_path):
-    """A depth net's metric calibration travels in its card (``depth_scale``); the shipped card has
-    one (measured on the validation routes, ``docs/vo.md``) and a model without a card gets 1."""
+    """A depth net's metric calibration travels in its card (``depth_scale``); a model without a
+    card, or a card without the key, gets 1."""
     import json
 
     from dslam.sim import kitti_camera
@@ -137,8 +137,9 @@ def test_the_depth_scale_of_a_model_card_multiplies_every_depth(tmp_path):
     np.testing.assert_allclose(scaled.depth(image), 1.25 * plain, rtol=1e-6)
     # an explicit value wins over the card
     assert DirectRefiner.load(camera, path, size=(128, 64), depth_scale=1.0).depth_scale == 1.0
-    shipped = json.loads(SHIPPED_DEPTH_WEIGHTS.with_suffix(".json").read_text())["depth_scale"]
-    assert depth_scale_of(None) == shipped and 1.0 < shipped < 1.1
+    # the shipped net is not calibrated: its VO's scale bias depends on the scene (docs/vo.md)
+    assert "depth_scale" not in json.loads(SHIPPED_DEPTH_WEIGHTS.with_suffix(".json").read_text())
+    assert depth_scale_of(None) == 1.0
     path.with_suffix(".json").write_text(json.dumps({"depth_scale": -2}))
     with pytest.raises(ValueError, match="positive"):
         depth_scale_of(path)

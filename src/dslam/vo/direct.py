@@ -563,9 +563,10 @@ def depth_scale_of(depth_model: str | Path | None = None) -> float:
     """The metric calibration of a depth net: the ``depth_scale`` of its card (the model file with
     ``.json``; for ``None`` or the shipped int8 file, the shipped ``depthnet.json``), 1 without one.
 
-    The shipped net's was measured on the validation routes: the keyframe VO's path came out 2.0 %
-    and 2.9 % short on KITTI 06 (world 1306) and KITTI 05 (world 1305), in every 100 m window
-    (``docs/vo.md``, "Metric scale calibration")."""
+    The shipped card has none: the keyframe VO's scale bias with the shipped net depends on the
+    scene (2.0-2.9 % short on the KITTI-route validation worlds, unbiased on the street grids, 11 %
+    long on real KITTI frames), so no one factor is right (``docs/vo.md``, "Metric scale
+    calibration"). A deployment that measures its own can put it in its net's card."""
     if depth_model is None or Path(depth_model).resolve() == SHIPPED_DEPTH_INT8.resolve():
         card = SHIPPED_DEPTH_WEIGHTS.with_suffix(".json")
     else:
