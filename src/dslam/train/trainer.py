@@ -267,14 +267,18 @@ def batch_indices(step: int, num_samples: int, batch_size: int, seed: int) -> tu
     return epoch, order[slot * batch_size : (slot + 1) * batch_size]
 
 
-def _load_checkpoint(path: str | Path) -> dict:
+def _read_torch_file(path: str | Path) -> object:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        content = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle, zip and runtime errors for files that are not checkpoints
         raise ValueError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+
+
+def _load_checkpoint(path: str | Path) -> dict:
+    content = _read_torch_file(path)
     if not isinstance(content, dict) or content.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a dslam training checkpoint (format {CHECKPOINT_FORMAT})")
     return content
@@ -283,13 +287,7 @@ def _load_checkpoint(path: str | Path) -> dict:
 def _load_initial_weights(path: str | Path) -> dict:
     """A training checkpoint, or a shipped net file (``depthnet.pt``: ``depth_net`` + ``depth_config``)
     as the weights a run starts from (``init_from``); a net file's float16 weights are cast to float32."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        content = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # pickle, zip and runtime errors for files that are not checkpoints
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+    content = _read_torch_file(path)
     if isinstance(content, dict) and content.get("format") == CHECKPOINT_FORMAT:
         return content
     if isinstance(content, dict) and isinstance(content.get("depth_net"), dict) and "format" not in content:
