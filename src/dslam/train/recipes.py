@@ -168,18 +168,10 @@ class Recipe:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        # One name, one sequence: several stages may share an extra sequence, but a name may not
-        # stand for two different renderings.
-        by_name: dict[str, SimSequence] = {}
-        duplicates = set()
-        for part in (self.train, *(stage.extra_train for stage in self.stages), self.validation):
-            for sequence in part:
-                if by_name.setdefault(sequence.name, sequence) != sequence or (
-                        part in (self.train, self.validation) and part.count(sequence) > 1):
-                    duplicates.add(sequence.name)
-        names = [s.name for s in self.train + self.validation]
-        duplicates |= {n for n in names if names.count(n) > 1}
-        duplicates |= {s.name for part in self.stages for s in part.extra_train if s in self.train + self.validation}
+        # One name, one sequence: several stages may share an extra sequence (``sequences`` lists it
+        # once), but a name may not stand for two renderings, nor appear twice in train or validation.
+        names = [s.name for s in self.sequences]
+        duplicates = {n for n in names if names.count(n) > 1}
         if duplicates:
             raise ValueError(f"recipe {self.name}: sequence names used twice: {sorted(duplicates)}")
         kinds = [s.stage for s in self.stages]
