@@ -23,8 +23,11 @@ drifting odometry, place codes, images answered by a second Zenoh session) are f
 server twice: once alone (the reference) and once with the fuzz inputs injected half-way
 through. The fuzz inputs speak about other robots (``r0``..``r99``) or are not valid at all, so
 the legitimate robots' trajectories, their loops and the merged map must come out identical
-(poses to 1e-9); so must a server restored from the fuzzed run's store (poses to 1e-6: it
-optimises once from the stored poses instead of once per loop).
+(poses to 1e-9); so must a server restored from the fuzzed run's store, against the reference
+after the optimisation that ends a run (poses to 1e-6: the restored server optimises once from
+the stored poses over every frame; the stored map is the last one sent, and a run's last frames
+come after its last loop, so the reference as it stood before that final optimisation differs
+from any restored map by the drift of those frames: 0.18 m in this scene).
 """
 from __future__ import annotations
 
@@ -253,7 +256,9 @@ def fuzz_run(node: ServerNode, port: int, messages: list, half: int, inputs: int
         feed(node, messages[:half])
         fuzz = fuzz_server(node, inputs, seed)
         feed(node, messages[half:])
-    return legit_state(node.map), fuzz, list(node.internal_errors), {**node.summary(), "refused": len(node.handler_errors)}
+    state = legit_state(node.map)
+    summary = {**node.summary(), "refused": len(node.handler_errors)}
+    return state, fuzz, list(node.internal_errors), summary
 
 
 def run(inputs: int, seed: int) -> dict:
@@ -267,6 +272,8 @@ def run(inputs: int, seed: int) -> dict:
         with serve_images(port):
             feed(reference_node, messages)
         reference = legit_state(reference_node.map)
+        reference_node.map.optimise()  # what the server does when the run ends
+        reference_final = legit_state(reference_node.map)
         reference_node.transport.close()
         reference_node.store.close()
 
@@ -292,7 +299,7 @@ def run(inputs: int, seed: int) -> dict:
         "legit_messages": len(messages),
         "legit_loops_verified": sum(status == "verified" for _, status, _ in reference["loops"]),
         "corruption": {"fuzzed_vs_reference": state_difference(reference, fuzzed),
-                       "restored_vs_reference": state_difference(reference, restored)},
+                       "restored_vs_final_reference": state_difference(reference_final, restored)},
     }
 
 
@@ -306,7 +313,7 @@ def main() -> int:
     ok = (result["codec"]["crashes"] == 0 and result["server"]["crashes"] == 0
           and all(d["loops_equal"] and d["trajectories_max_abs"] <= 1e-9 for d in result["corruption"].values())
           and result["corruption"]["fuzzed_vs_reference"]["merged_max_abs"] <= 1e-9
-          and result["corruption"]["restored_vs_reference"]["merged_max_abs"] <= 1e-6)
+          and result["corruption"]["restored_vs_final_reference"]["merged_max_abs"] <= 1e-6)
     result["ok"] = ok
     print(json.dumps(result, indent=None if args.json else 1, default=str))
     return 0 if ok else 1
