@@ -16,6 +16,7 @@ from dslam.data.kitti import (
     write_image,
     write_times,
 )
+from dslam.data.view import NETWORK_PIXEL_ASPECT
 
 # --------------------------------------------------------------------------------------------
 # calib.txt
@@ -369,7 +370,11 @@ def test_simulator_layout_colour_depth_and_origin(tmp_path):
     assert small.left.shape == (12, 32, 3) and small.depth_m.shape == (12, 32)
     # Nearest resize keeps original depth values (no blending across edges).
     assert np.isin(small.depth_m, read_depth_png(seq_dir / "depth" / "000002.png")).all()
-    assert half.camera.fx == pytest.approx(25.0)
+    # 64x24 square pixels are wider than the networks' shape at 32x12 (fx'/fy' = 1.151 wanted):
+    # dslam.data.view crops 56 of the 64 columns around cx = 31.5, then halves the width.
+    assert half.view.crop == (4, 0, 56, 24)
+    assert half.camera.fx == pytest.approx(50.0 * 32 / 56) and half.camera.fy == pytest.approx(25.0)
+    assert half.camera.fx / half.camera.fy == pytest.approx(NETWORK_PIXEL_ASPECT, rel=0.02)
 
     with pytest.raises(FileNotFoundError, match="image_0"):
         KittiSequence.open(seq_dir, camera="gray")

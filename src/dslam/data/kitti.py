@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from dslam.data.images import (
@@ -35,6 +34,7 @@ from dslam.data.images import (
     write_image,
 )
 from dslam.data.trajectory import read_kitti_poses
+from dslam.data.view import ImageView, network_view
 from dslam.geometry import PinholeCamera
 
 __all__ = [
@@ -284,16 +284,6 @@ def _choose_camera(seq: Path, camera: str, calib_path: Path, calib: dict[str, np
     raise FileNotFoundError(f"{seq}: no {wanted} folder of left images")
 
 
-def _resize(image: np.ndarray, size: tuple[int, int], interpolation: int | None = None) -> np.ndarray:
-    width, height = size
-    if image.shape[1] == width and image.shape[0] == height:
-        return image
-    if interpolation is None:
-        shrinking = width <= image.shape[1] and height <= image.shape[0]
-        interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    return cv2.resize(image, (width, height), interpolation=interpolation)
-
-
 @dataclass(frozen=True, eq=False)
 class KittiSequence:
     """A stereo sequence in the KITTI odometry layout, read frame by frame.
@@ -329,6 +319,13 @@ class KittiSequence:
         Left intrinsics at the size of the files (``camera`` when ``size`` is None).
     left_files, right_files, depth_files : tuple of Path
         The PNG of each frame (``right_files`` / ``depth_files`` are None when not loaded).
+    view : ImageView or None
+        The crop and resize from ``native_camera`` to ``camera`` (:func:`dslam.data.view.network_view`),
+        ``None`` at the native size.
+    layout : str
+        The folder's layout (``"kitti"`` here; see :mod:`dslam.data.sequence` for the others).
+    notes : tuple of str
+        What the reader did that a user should know (frames dropped, ground truth interpolated).
     """
 
     path: Path
@@ -345,6 +342,9 @@ class KittiSequence:
     left_files: tuple[Path, ...]
     right_files: tuple[Path, ...] | None
     depth_files: tuple[Path, ...] | None
+    view: ImageView | None = None
+    layout: str = "kitti"
+    notes: tuple[str, ...] = ()
 
     @classmethod
     def open(
@@ -361,7 +361,8 @@ class KittiSequence:
         or a folder with its own ``poses.txt``; poses are optional. ``camera="auto"`` takes the
         colour pair when ``image_2`` exists, else the gray pair. ``size=(width, height)`` resizes
         every image (area interpolation when shrinking) and depth map (nearest) and scales the
-        intrinsics to match; :data:`NETWORK_INPUT_SIZE` is the networks' size. Without
+        intrinsics to match, through :func:`dslam.data.view.network_view` (a camera of another
+        shape than KITTI's is first cropped to it); :data:`NETWORK_INPUT_SIZE` is the networks' size. Without
         ``times.txt`` the frames are taken to be 10 Hz, with a warning.
 
         Raises ``FileNotFoundError`` for a missing folder, calibration or image folder, and
@@ -430,11 +431,12 @@ class KittiSequence:
         native = PinholeCamera.from_K(calib[left_key][:, :3], width=first.shape[1], height=first.shape[0])
         cam0_from_left = np.eye(4)
         cam0_from_left[:3, 3] = camera_centre_from_projection(calib[left_key])
+        view = None if size is None else network_view(native, size)
         return cls(
             path=seq,
             name=seq.resolve().name if seq.name in ("", ".") else seq.name,
             camera_kind=kind,
-            camera=native if size is None else native.scaled(*size),
+            camera=native if view is None else view.camera,
             native_camera=native,
             baseline_m=baseline_from_projections(calib[left_key], calib[right_key]),
             cam0_from_left=cam0_from_left,
@@ -445,6 +447,7 @@ class KittiSequence:
             left_files=tuple(left_files),
             right_files=None if right_files is None else tuple(right_files),
             depth_files=None if depth_files is None else tuple(depth_files),
+            view=view,
         )
 
     def __len__(self) -> int:
@@ -454,7 +457,8 @@ class KittiSequence:
         for index in range(len(self)):
             yield self.frame(index)
 
-    def _image(self, path: Path) -> np.ndarray:
+    def _image(self, path: Path, side: str = "left") -> np.ndarray:
+        """The ``side`` (``"left"`` / ``"right"``) image file as the sequence delivers it."""
         image = read_image(path)
         native = self.native_camera
         if image.shape[:2] != (native.height, native.width):
@@ -462,7 +466,11 @@ class KittiSequence:
                 f"{path}: image is {image.shape[1]}x{image.shape[0]}, the sequence's first is "
                 f"{native.width}x{native.height}"
             )
-        return image if self.size is None else _resize(image, self.size)
+        return image if self.view is None else self.view.apply(image)
+
+    def _depth(self, path: Path) -> np.ndarray:
+        depth = read_depth_png(path)
+        return depth if self.view is None else self.view.apply_depth(depth)
 
     def frame(self, index: int) -> Frame:
         """Frame ``index`` (negative counts from the end), read from disk; see :class:`Frame`."""
@@ -471,15 +479,13 @@ class KittiSequence:
             raise IndexError(f"frame {index} out of range for {self.name} ({count} frames)")
         index = int(index) % count
         depth = None
-        if self.depth_files is not None:
-            depth = read_depth_png(self.depth_files[index])
-            if self.size is not None:
-                depth = _resize(depth, self.size, cv2.INTER_NEAREST)
+        if self.depth_files is not None and self.depth_files[index] is not None:
+            depth = self._depth(self.depth_files[index])
         return Frame(
             index=index,
             timestamp_s=float(self.timestamps_s[index]),
             left=self._image(self.left_files[index]),
-            right=None if self.right_files is None else self._image(self.right_files[index]),
+            right=None if self.right_files is None else self._image(self.right_files[index], "right"),
             depth_m=depth,
             camera=self.camera,
             world_from_cam=None if self.poses is None else self.poses[index],
