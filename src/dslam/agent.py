@@ -233,10 +233,11 @@ class Agent:
     """One robot: pipeline + transport. :meth:`run` blocks until the run is over."""
 
     def __init__(self, config: AgentConfig) -> None:
-        from dslam.data.kitti import NETWORK_INPUT_SIZE, KittiSequence
+        from dslam.data.kitti import NETWORK_INPUT_SIZE
+        from dslam.data.sequence import open_sequence
 
         self.config = config
-        self.sequence = KittiSequence.open(config.sequence, load_right=False, size=NETWORK_INPUT_SIZE)
+        self.sequence = open_sequence(config.sequence, load_right=False, size=NETWORK_INPUT_SIZE)
         self._seq = 0
         self._seq_lock = threading.Lock()
         self.outbox = _Outbox()
@@ -422,9 +423,10 @@ class Agent:
                                  f"{config.server_wait_s:.0f} s (is 'dslam server' running at {config.transport.connect}?)")
             resume = self.resume_point(transport)
             self.join(transport, timeout_s=min(5.0, max(1.0, config.server_wait_s)))
-            full = SequenceSource.open(config.sequence, frames=config.frames)
             width, height = stages.description.get("size", NETWORK_SIZE)
-            camera = full.sequence.native_camera.scaled(width, height)
+            # frames come cropped and resized to the networks' input (dslam.data.view), camera to match
+            full = SequenceSource.open(config.sequence, frames=config.frames, size=(width, height))
+            camera = full.sequence.camera
             with _BUILD_LOCK:  # the depth net's ONNX export (torch.onnx) is not thread-safe either
                 stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model)
             self.start_frame = min(resume.frame, len(full) - 1)

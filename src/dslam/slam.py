@@ -204,10 +204,10 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
         f"({times['codes_s']:.0f} s)")
 
     start = time.perf_counter()
-    from dslam.data.kitti import KittiSequence
+    from dslam.data.sequence import open_sequence
 
     verify_size = (verify_net.config.width, verify_net.config.height)
-    images = KittiSequence.open(sequence_dir, camera=config.camera, size=verify_size, load_right=False)
+    images = open_sequence(sequence_dir, camera=config.camera, size=verify_size, load_right=False)
     # the VO's depth net (at its own size) refines and checks each loop, as in dslam merge
     depth = vo.depth.depth if config.verify_depth else None
     server_config = replace(config.server, code_dim=codes.shape[1], anchor=ROBOT)

@@ -1,8 +1,12 @@
 """`dslam eval`: trajectory and place-recognition figures from files.
 
-``dslam eval odometry --gt GT.txt --est EST.txt [--align none|origin|se3|sim3]``
+``dslam eval odometry --gt GT.txt|SEQ --est EST.txt [--align none|origin|se3|sim3]``
     KITTI t_err / r_err (the official devkit metric), ATE and RPE (evo). Files are KITTI (12 numbers
-    a line, or 13 with a leading frame index) or TUM. ``--align`` (default ``se3``, the usual choice
+    a line, or 13 with a leading frame index) or TUM. ``--gt`` may also be a sequence folder of any
+    layout (:func:`dslam.data.sequence.open_sequence`; e.g. EuRoC, whose ground truth the reader
+    interpolates to the image times): its poses, one per frame, with the frames' times; an estimate
+    of ``dslam vo run`` (one row per frame, possibly fewer with ``--max-frames``) pairs row by row,
+    a TUM one by time. ``--align`` (default ``se3``, the usual choice
     for ATE) is applied to the estimate before every metric. A rigid alignment (none, origin,
     se3) does not change the KITTI metric, which is then computed on the estimate as given,
     exactly as the devkit does; ``sim3`` also corrects the scale, and the KITTI metric is then
@@ -45,7 +49,11 @@ def register(subparsers) -> None:
         help="KITTI t_err/r_err, ATE and RPE of an estimated trajectory",
         description=ODOMETRY_DESCRIPTION,
     )
-    odo.add_argument("--gt", required=True, type=Path, help="ground-truth trajectory (KITTI or TUM)")
+    odo.add_argument("--gt", required=True, type=Path,
+                     help="ground-truth trajectory (KITTI or TUM), or a sequence folder whose poses are the ground truth "
+                          "(any layout: KITTI, EuRoC, KITTI raw with oxts)")
+    odo.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                     help="layout of a --gt sequence folder (default auto: detected)")
     odo.add_argument("--est", required=True, type=Path, help="estimated trajectory (KITTI, KITTI with index, or TUM)")
     odo.add_argument(
         "--align",
@@ -211,13 +219,31 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
         print(f"  {name:<{width}}  {value}")
 
 
+def _sequence_ground_truth(folder: Path, layout: str):
+    """``(Trajectory of the sequence's poses with its frame times, notes)`` of a sequence folder."""
+    from dslam.data.sequence import open_sequence
+    from dslam.data.trajectory import Trajectory
+
+    sequence = open_sequence(folder, layout=layout, load_right=False)
+    if sequence.poses is None:
+        raise ValueError(f"{folder}: this {sequence.layout} sequence has no ground-truth poses")
+    notes = {"sequence": str(folder), "layout": sequence.layout, "frames": len(sequence), "notes": list(sequence.notes)}
+    return Trajectory(sequence.poses, timestamps=sequence.timestamps_s), notes
+
+
 def run_odometry(args: argparse.Namespace) -> int:
-    from dslam.data.trajectory import read_trajectory, write_kitti_poses, write_tum
+    from dslam.data.trajectory import Trajectory, read_trajectory, write_kitti_poses, write_tum
     from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error
     from dslam.eval.trajectory import Alignment, align_poses, ate, match_trajectories, rpe
 
-    gt = read_trajectory(args.gt)
     est = read_trajectory(args.est)
+    ground_truth_notes = None
+    if args.gt.is_dir():
+        gt, ground_truth_notes = _sequence_ground_truth(args.gt, args.layout)
+        if est.frame_indices is None and est.timestamps is None and len(est) < len(gt):
+            gt = Trajectory(gt.poses[: len(est)], gt.timestamps[: len(est)])  # a run with --max-frames
+    else:
+        gt = read_trajectory(args.gt)
     matched = match_trajectories(gt, est, max_time_diff_s=args.max_time_diff)
     alignment = Alignment(args.align)
     aligned = align_poses(matched.gt_poses, matched.est_poses, alignment)
@@ -249,6 +275,8 @@ def run_odometry(args: argparse.Namespace) -> int:
         "ate": ate_result.to_dict(),
         "rpe": rpe_result.to_dict(),
     }
+    if ground_truth_notes is not None:
+        report["ground_truth"] = ground_truth_notes
     if kitti_note:
         report["kitti_note"] = kitti_note
     if matched.method != "rows":
@@ -292,6 +320,8 @@ def run_odometry(args: argparse.Namespace) -> int:
         ),
         ("RPE rot rmse", f"{rpe_result.rot_deg.rmse:.4f} deg"),
     ]
+    for note in (ground_truth_notes or {}).get("notes", []):
+        print(f"ground truth: {note}")
     _print_table(
         f"{args.est} vs {args.gt}: {report['poses']} poses paired by {matched.method}, "
         f"alignment {alignment.value} (scale {aligned.scale:.4f})",

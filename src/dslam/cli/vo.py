@@ -1,4 +1,7 @@
-"""`dslam vo run`: visual odometry over a KITTI-layout sequence, written as a KITTI poses file.
+"""`dslam vo run`: visual odometry over a sequence folder, written as a KITTI poses file.
+
+The folder may be of any layout :func:`dslam.data.sequence.open_sequence` reads (KITTI odometry /
+``dslam sim`` output, EuRoC / ASL, KITTI raw), detected from its files or named by ``--layout``.
 
 ``dslam vo run --sequence DIR --out EST.txt [--method cnn|classical] [--model PATH]``
     ``cnn`` (default): the Depth-VO-Feat pose net, monocular (left images only, resized to the
@@ -20,9 +23,10 @@ from pathlib import Path
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
 RUN_DESCRIPTION = (
-    "Run visual odometry over a KITTI-layout sequence and write the trajectory (camera-0 poses, KITTI "
-    "format, first pose the identity). --method cnn (default) runs the pose CNN on the left images only; "
-    "--method classical runs the ORB baseline, which uses the stereo pair for its scale."
+    "Run visual odometry over a sequence folder (KITTI odometry layout, EuRoC / ASL or KITTI raw, detected "
+    "or named by --layout) and write the trajectory (camera-0 poses, KITTI format, first pose the identity). "
+    "--method cnn (default) runs the pose CNN on the left images only; --method classical runs the ORB "
+    "baseline, which uses the stereo pair for its scale."
 )
 
 
@@ -30,7 +34,11 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser("vo", help="visual odometry over a sequence (pose CNN or the classical baseline)")
     sub = parser.add_subparsers(dest="vo_command", required=True, metavar="WHAT")
     run = sub.add_parser("run", help="run VO over a sequence, write a KITTI trajectory", description=RUN_DESCRIPTION)
-    run.add_argument("--sequence", required=True, type=Path, help="KITTI-layout sequence folder (calib.txt, image_2 or image_0, ...)")
+    run.add_argument("--sequence", required=True, type=Path,
+                     help="sequence folder: KITTI layout (calib.txt, image_2 or image_0, ...), EuRoC / ASL (mav0/) "
+                          "or a KITTI raw drive (DATE/DATE_drive_XXXX_sync)")
+    run.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                     help="layout of --sequence (default auto: detected from its files)")
     run.add_argument("--out", required=True, type=Path, help="trajectory file to write (KITTI format, 12 numbers a line)")
     run.add_argument(
         "--method",
@@ -70,7 +78,7 @@ def register(subparsers) -> None:
 def run_vo(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from dslam.data.kitti import KittiSequence
+    from dslam.data.sequence import open_sequence
     from dslam.data.trajectory import write_kitti_poses
 
     if args.max_frames is not None and args.max_frames < 2:
@@ -98,12 +106,12 @@ def run_vo(args: argparse.Namespace) -> int:
             if args.both_orders:
                 raise ValueError("--both-orders applies to --vo posenet only")
             run = run_robot_vo(args.sequence, pose, camera=args.camera, refine_above_deg=refine,
-                               depth_model=args.depth_model, max_frames=args.max_frames)
+                               depth_model=args.depth_model, max_frames=args.max_frames, layout=args.layout)
             sequence, keyframe, depth_net = run.sequence, run.result, run.depth
             poses, times_ms = keyframe.world_from_cam, keyframe.time_ms[1:]
             timing = f"keyframe VO per frame: pose net ({timing}), keyframe depth, alignment"
         else:
-            sequence = open_for_pose(args.sequence, pose, camera=args.camera)
+            sequence = open_for_pose(args.sequence, pose, camera=args.camera, layout=args.layout)
             if pose.net is not None:
                 result = run_cnn_vo(sequence, pose.net, max_frames=args.max_frames, both_orders=args.both_orders,
                                     refine_above_deg=refine)
@@ -119,7 +127,7 @@ def run_vo(args: argparse.Namespace) -> int:
                              "--depth-model apply to --method cnn only")
         from dslam.vo.classical import run_classical_vo
 
-        sequence = KittiSequence.open(args.sequence, camera=args.camera, load_right=True)
+        sequence = open_sequence(args.sequence, layout=args.layout, camera=args.camera, load_right=True)
         result = run_classical_vo(sequence, max_frames=args.max_frames)
         poses, times_ms, model = result.world_from_cam, result.step_time_ms, None
         timing = "classical step per frame (stereo features included)"
@@ -130,6 +138,8 @@ def run_vo(args: argparse.Namespace) -> int:
 
     report = {
         "sequence": str(args.sequence),
+        "layout": sequence.layout,
+        "notes": list(sequence.notes),
         "method": args.method,
         "vo": args.vo if args.method == "cnn" else None,
         "model": model,
@@ -154,7 +164,10 @@ def run_vo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report))
         return 0
-    print(f"{args.method} VO over {report['frames']} frames of {args.sequence} at {report['image_size'][0]}x{report['image_size'][1]}")
+    print(f"{args.method} VO over {report['frames']} frames of {args.sequence} ({sequence.layout} layout) at "
+          f"{report['image_size'][0]}x{report['image_size'][1]}")
+    for note in sequence.notes:
+        print(f"  {note}")
     if report["time_ms_median"] is not None:
         print(f"  {timing}: median {report['time_ms_median']:.2f} ms, p95 {report['time_ms_p95']:.2f} ms")
     if keyframe is not None:
@@ -168,5 +181,6 @@ def run_vo(args: argparse.Namespace) -> int:
         print(f"  {report['refined_pairs']} pairs turning more than {refine:g} deg refined by de-rotation")
     print(f"  wrote {written}")
     if sequence.poses is not None:
-        print(f"  score it: dslam eval odometry --gt {sequence.path / 'poses.txt'} --est {written}")
+        truth = sequence.path / "poses.txt" if (sequence.path / "poses.txt").is_file() else args.sequence
+        print(f"  score it: dslam eval odometry --gt {truth} --est {written}")
     return 0

@@ -66,11 +66,11 @@ def describe_sequence(
     described ``batch`` at a time. Returns ``codes`` (M, code_dim) float32 and
     ``frame_indices`` (M,) int64.
     """
-    from dslam.data.kitti import KittiSequence
+    from dslam.data.sequence import open_sequence
 
     if every < 1 or batch < 1:
         raise ValueError(f"every and batch must be >= 1, got every={every}, batch={batch}")
-    sequence = KittiSequence.open(sequence_dir, camera=camera, size=recognizer.input_size, load_right=False)
+    sequence = open_sequence(sequence_dir, camera=camera, size=recognizer.input_size, load_right=False)
     if frames is None:
         frame_indices = np.arange(0, len(sequence), every, dtype=np.int64)
     else:

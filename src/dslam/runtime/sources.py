@@ -3,8 +3,8 @@
 A :class:`FrameSource` has ``len(source)`` frames and ``read(i)`` -> ``(H, W, 3) uint8`` RGB;
 the camera thread reads frame ``i`` and hands it over at its due time (or at once, offline).
 :class:`ArraySource` holds frames in memory (tests, benchmarks), :class:`SequenceSource` reads
-the left images of a KITTI-layout sequence from disk at their native size (resizing is the host
-VO stage's job, as on the robot). A source may carry ``cam0_from_left`` (4, 4), which the
+the left images of a sequence folder from disk (any layout; at the networks' size when opened
+with one, else at their native size and resizing is the host VO stage's job). A source may carry ``cam0_from_left`` (4, 4), which the
 pipeline uses to report camera-0 poses.
 """
 from __future__ import annotations
@@ -43,21 +43,24 @@ class ArraySource:
 
 @dataclass(frozen=True, eq=False)
 class SequenceSource:
-    """Left images of a KITTI-layout sequence, read from disk at their native size.
+    """Left images of a sequence folder of any layout (:func:`dslam.data.sequence.open_sequence`).
 
     ``frames`` frames are delivered (default: the sequence's length); with more frames than the
-    sequence has, it is played again from the start (``loops`` says how often it wraps). Resizing
-    to the networks' size is the host VO stage's job, as on the robot.
+    sequence has, it is played again from the start (``loops`` says how often it wraps). Opened
+    with ``size`` (the networks' input), frames come cropped and resized to it
+    (:func:`dslam.data.view.network_view`; ``sequence.camera`` is their camera); without, at
+    their native size and resizing is the host VO stage's job.
     """
 
-    sequence: Any  # dslam.data.kitti.KittiSequence
+    sequence: Any  # dslam.data.kitti.KittiSequence or a subclass
     frames: int
 
     @classmethod
-    def open(cls, path: str | Path, frames: int | None = None, camera: str = "auto") -> "SequenceSource":
-        from dslam.data.kitti import KittiSequence
+    def open(cls, path: str | Path, frames: int | None = None, camera: str = "auto",
+             size: tuple[int, int] | None = None, layout: str = "auto") -> "SequenceSource":
+        from dslam.data.sequence import open_sequence
 
-        sequence = KittiSequence.open(path, camera=camera, load_right=False)
+        sequence = open_sequence(path, layout=layout, camera=camera, size=size, load_right=False)
         count = len(sequence) if frames is None else int(frames)
         if count < 1:
             raise ValueError(f"{path}: frames must be >= 1, got {frames}")

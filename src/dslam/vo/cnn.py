@@ -116,10 +116,13 @@ def load_pose_net(path: str | Path | None = None) -> PoseNet:
     return net.eval()
 
 
-def open_sequence_for(pose_net: PoseNet, path: str | Path, camera: str = "auto") -> KittiSequence:
-    """Open a sequence folder with its left images resized to ``pose_net``'s input size."""
+def open_sequence_for(pose_net: PoseNet, path: str | Path, camera: str = "auto", layout: str = "auto") -> KittiSequence:
+    """Open a sequence folder of any layout (:func:`dslam.data.sequence.open_sequence`) with its
+    left images at ``pose_net``'s input size."""
+    from dslam.data.sequence import open_sequence
+
     config = pose_net.config
-    return KittiSequence.open(path, camera=camera, size=(config.width, config.height), load_right=False)
+    return open_sequence(path, layout=layout, camera=camera, size=(config.width, config.height), load_right=False)
 
 
 def pose_between(pose_net: PoseNet, image_a: np.ndarray, image_b: np.ndarray) -> np.ndarray:

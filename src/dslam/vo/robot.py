@@ -73,12 +73,12 @@ def load_pose_estimator(model: str | Path | None = None, precision: str | None =
                          runner=runner)
 
 
-def open_for_pose(sequence_dir: str | Path, pose: PoseEstimator, camera: str = "auto"):
-    """The sequence's left images at the pose net's input size (a
-    :class:`~dslam.data.kitti.KittiSequence`; its errors name the missing or malformed file)."""
-    from dslam.data.kitti import KittiSequence
+def open_for_pose(sequence_dir: str | Path, pose: PoseEstimator, camera: str = "auto", layout: str = "auto"):
+    """The sequence's left images at the pose net's input size, from a folder of any layout
+    (:func:`dslam.data.sequence.open_sequence`; its errors name the missing or malformed file)."""
+    from dslam.data.sequence import open_sequence
 
-    return KittiSequence.open(sequence_dir, camera=camera, size=pose.input_size, load_right=False)
+    return open_sequence(sequence_dir, layout=layout, camera=camera, size=pose.input_size, load_right=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,8 +102,10 @@ def run_robot_vo(
     depth_model: str | Path | None = None,
     max_frames: int | None = None,
     on_frame: Callable | None = None,
+    layout: str = "auto",
 ) -> RobotVORun:
-    """The robots' keyframe VO over a KITTI-layout sequence folder (see the module docstring).
+    """The robots' keyframe VO over a sequence folder of any layout (see the module docstring;
+    ``layout``: :func:`dslam.data.sequence.open_sequence`'s, detected by default).
 
     ``pose``: :func:`load_pose_estimator`'s answer; ``refine_above_deg``: de-rotate pairs turning
     more than this (None: never); ``depth_model``: the keyframes' depth net (default: the shipped
@@ -114,7 +116,7 @@ def run_robot_vo(
     from dslam.vo.direct import DirectRefiner
     from dslam.vo.keyframe import KeyframeTracker, run_keyframe_vo
 
-    sequence = open_for_pose(sequence_dir, pose, camera)
+    sequence = open_for_pose(sequence_dir, pose, camera, layout)
     depth = DirectRefiner.load(sequence.camera, depth_model)
     tracker = KeyframeTracker(sequence.camera, depth.depth)
     estimate = pose.estimate if refine_above_deg is None else refining(pose.estimate, sequence.camera, refine_above_deg)
