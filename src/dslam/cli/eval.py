@@ -17,6 +17,11 @@
     float; row k is frame ``D.frames.npy[k]`` when that file exists beside it, else frame k.
     Ground truth: poses within ``--radius`` metres, or the pair list given by ``--pairs``.
 
+``dslam eval depth --sequence DIR [--depth-model NET] [--no-garg-crop] [--max-depth 80]``
+    The depth net against a sequence's ground-truth depth (KITTI raw's projected lidar, the
+    simulator's depth maps): Eigen et al.'s abs_rel, sq_rel, RMSE, RMSE log and delta < 1.25^k,
+    at the net's own metric scale and median-scaled per frame (:mod:`dslam.eval.depth`).
+
 ``dslam eval relative-pose --sequence DIR [--model POSENET] [--distances 1 2 ... 8]``
     The pose CNN on frame pairs a chosen distance apart (both orders), errors against the ground
     truth per displacement (see :mod:`dslam.eval.relative_pose`): the wide baselines the server meets.
@@ -86,6 +91,22 @@ def register(subparsers) -> None:
     place.set_defaults(func=run_place)
 
     _register_relative(sub)
+    depth = sub.add_parser("depth", help="depth-net errors against ground-truth depth (Eigen et al.'s metrics)",
+                           description="Eigen et al.'s depth metrics of the depth net on the frames of a sequence with "
+                                       "ground-truth depth, at the net's native metric scale and median-scaled per frame; "
+                                       "see dslam.eval.depth for the protocol.")
+    depth.add_argument("--sequence", required=True, type=Path,
+                       help="sequence with depth: a KITTI raw drive (proj_depth/), or a KITTI-layout folder with depth/")
+    depth.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                       help="layout of --sequence (default auto: detected)")
+    depth.add_argument("--depth-model", type=Path, help="depth net (.pt or int8 .onnx; default: the shipped depthnet.pt)")
+    depth.add_argument("--min-depth", type=float, default=1e-3, help="metres; ground truth at or below is ignored")
+    depth.add_argument("--max-depth", type=float, default=80.0, help="metres; ground truth beyond is ignored (default 80)")
+    depth.add_argument("--no-garg-crop", action="store_true",
+                       help="score every pixel with a ground truth, not only Garg et al.'s box (the KITTI standard)")
+    depth.add_argument("--max-frames", type=int, help="the first N frames only")
+    depth.add_argument("--json", action="store_true", help="print one JSON object")
+    depth.set_defaults(func=run_depth)
     loops = sub.add_parser("loops", help="loop metrics of a demo run: revisit stretches closed, candidate "
                                          "precision / recall, pooled raw-VO ATE (dslam.eval.loops)")
     loops.add_argument("--run", required=True, type=Path, help="a dslam demo output folder (scene/, agents/, server/)")
@@ -209,6 +230,35 @@ def run_relative_pose(args: argparse.Namespace) -> int:
             print(f"  {b.low_m:6.2f}-{b.high_m:<6.2f}  {b.pairs:5d} {b.median_translation_error_m:8.3f} "
                   f"{100 * b.median_relative_translation_error:8.1f} {100 * b.p90_relative_translation_error:6.1f} "
                   f"{b.median_rotation_error_deg:9.2f} {b.p90_rotation_error_deg:7.2f}")
+    return 0
+
+
+def run_depth(args: argparse.Namespace) -> int:
+    from dslam.data.kitti import NETWORK_INPUT_SIZE
+    from dslam.data.sequence import open_sequence
+    from dslam.data.view import network_view
+    from dslam.eval.depth import evaluate_depth
+    from dslam.vo.direct import DirectRefiner
+
+    sequence = open_sequence(args.sequence, layout=args.layout, load_right=False, load_depth=True)
+    refiner = DirectRefiner.load(network_view(sequence.native_camera, NETWORK_INPUT_SIZE).camera, args.depth_model)
+    result = evaluate_depth(sequence, refiner.depth, NETWORK_INPUT_SIZE, min_depth_m=args.min_depth,
+                            max_depth_m=args.max_depth, garg_crop=not args.no_garg_crop, max_frames=args.max_frames)
+    report = {"sequence": str(args.sequence), "layout": sequence.layout, "depth_model": str(args.depth_model or "shipped"),
+              "depth_size": list(refiner.depth_size), **result.to_dict()}
+    if args.json:
+        print(json.dumps(report, allow_nan=False))
+        return 0
+    print(f"{args.sequence}: depth net ({report['depth_model']}, {refiner.depth_size[0]}x{refiner.depth_size[1]}) on "
+          f"{result.native.frames} frames, {result.native.pixels} ground-truth pixels in ({args.min_depth:g}, "
+          f"{args.max_depth:g}] m{', Garg crop' if result.garg_crop else ''}; mean over frames")
+    print(f"  {'':15s} {'abs_rel':>8s} {'sq_rel':>8s} {'rmse m':>8s} {'rmse log':>9s} {'d<1.25':>7s} {'d<1.25^2':>9s} "
+          f"{'d<1.25^3':>9s}")
+    for name, metrics in (("native scale", result.native), ("median-scaled", result.median_scaled)):
+        print(f"  {name:15s} {metrics.abs_rel:8.3f} {metrics.sq_rel:8.3f} {metrics.rmse_m:8.3f} {metrics.rmse_log:9.3f} "
+              f"{metrics.delta1:7.3f} {metrics.delta2:9.3f} {metrics.delta3:9.3f}")
+    print(f"  per-frame scale median(truth) / median(net): median {report['scale_ratio_median']:.3f} "
+          f"(mean {report['scale_ratio_mean']:.3f} +- {report['scale_ratio_std']:.3f})")
     return 0
 
 
