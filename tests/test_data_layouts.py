@@ -1,6 +1,7 @@
 """Sequence layouts besides KITTI odometry: EuRoC / ASL, KITTI raw, and the layout detection."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -267,3 +268,35 @@ def test_real_kitti_raw_drive_reads_with_oxts_poses_and_lidar(shared_data):
     steps = np.diff(seq.poses[:, :3, 3], axis=0)
     assert np.all((steps[:, 2] > 0.8) & (steps[:, 2] < 1.05))
     assert (seq.frame(0).depth_m > 0).mean() > 0.02
+
+
+def test_vo_run_and_eval_odometry_on_an_asl_folder(tmp_path, capsys):
+    from dslam.cli import main as dslam
+
+    root = _write_euroc(tmp_path / "asl", frames=6, gt_until_frame=4.5)
+    out = tmp_path / "vo.txt"
+    assert dslam(["vo", "run", "--sequence", str(root), "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["layout"] == "euroc" and report["frames"] == 5 and report["image_size"] == [608, 160]
+    assert any("dropped" in note for note in report["notes"])
+    # (the synthetic drive is a straight line: origin alignment, se3 / sim3 would be degenerate)
+    assert dslam(["eval", "odometry", "--gt", str(root), "--est", str(out), "--align", "origin", "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out)
+    assert scored["poses"] == 5 and scored["pairing"] == "rows" and scored["alignment"] == "origin"
+    assert scored["ground_truth"]["layout"] == "euroc" and scored["ate_m"] >= 0.0
+    # an estimate of the first frames only (vo run --max-frames) pairs with the first poses
+    truncated = tmp_path / "vo3.txt"
+    truncated.write_text("".join(out.read_text().splitlines(keepends=True)[:3]))
+    assert dslam(["eval", "odometry", "--gt", str(root), "--est", str(truncated), "--align", "origin", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["poses"] == 3
+
+
+def test_vo_run_refuses_an_unknown_folder_in_one_line(tmp_path, capsys):
+    from dslam.cli import main as dslam
+
+    (tmp_path / "holiday").mkdir()
+    assert dslam(["vo", "run", "--sequence", str(tmp_path / "holiday"), "--out", str(tmp_path / "x.txt")]) == 2
+    assert "not a sequence folder of a known layout" in capsys.readouterr().err
+    assert dslam(["vo", "run", "--sequence", str(tmp_path / "holiday"), "--layout", "euroc",
+                  "--out", str(tmp_path / "x.txt")]) == 2
+    assert "no mav0/cam0/data.csv" in capsys.readouterr().err
