@@ -6,6 +6,8 @@
     stages are skipped. ``--steps`` sets every stage's step count (smoke runs).
 ``dslam train vo --data DIR [DIR ...] --stage 1|2|3 --run-dir DIR [options]``
     One stage on given sequence folders, every option of :class:`dslam.train.trainer.TrainConfig`.
+    Both forms take ``--device cpu|cuda|cuda:N`` (default cpu) and ``--amp`` (mixed precision,
+    CUDA only); CUDA asked for where torch sees no GPU is refused before anything is written.
 ``dslam train place --data DIR [DIR ...] --run-dir DIR [options]``
     NetVLAD training (:mod:`dslam.train.place`): positives and negatives from positions, triplet
     loss with hard negatives; writes ``RUN_DIR/netvlad.pt`` with PCA whitening and its card.
@@ -71,6 +73,10 @@ def register(subparsers) -> None:
     vo.add_argument("--no-progress", action="store_true", help="no progress bar")
     vo.add_argument("--threads", type=int, default=2,
                     help="torch threads (default 2; use 1 when other jobs share the cores, see docs/training.md)")
+    vo.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N",
+                    help="where the nets and batches live (default cpu; cuda needs a CUDA build of torch and a GPU)")
+    vo.add_argument("--amp", action="store_true",
+                    help="mixed precision on CUDA (torch.autocast float16 + GradScaler); refused on the CPU")
 
     recipe = vo.add_argument_group("with --recipe")
     recipe.add_argument("--data-root", type=Path, help="where the recipe's data is rendered (default RUN_DIR/data)")
@@ -198,13 +204,18 @@ def run_train_vo(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be at least 1, got {args.steps}")
     progress = not args.no_progress
+    from dslam.train.trainer import resolve_device
+
+    resolve_device(args.device)  # a clear error before any rendering when CUDA is asked for and absent
+    if args.amp and args.device == "cpu":
+        raise ValueError("--amp runs on CUDA only (torch.autocast float16 with a GradScaler); add --device cuda")
     if args.recipe:
         from dslam.train.recipes import get_recipe, train_recipe
 
         stages = tuple(sorted(set(args.stage))) if args.stage else None
         done = train_recipe(get_recipe(args.recipe), args.run_dir, args.data_root, steps=args.steps,
                             resume=args.resume, stages=stages, progress=progress, command=sys.argv,
-                            num_threads=args.threads)
+                            num_threads=args.threads, device=args.device, amp=args.amp)
         for folder in done:
             print(f"finished: {folder}")
         return 0
@@ -245,6 +256,8 @@ def run_train_vo(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
         validation_frames=args.validation_frames,
+        device=args.device,
+        amp=args.amp,
     )
     result = train(config, args.run_dir, resume=args.resume, command=sys.argv, progress=progress)
     print(f"stage {config.stage}: {result.step} steps in {result.run_dir}; final checkpoint {result.final_checkpoint}")

@@ -449,7 +449,8 @@ def _stage_finished(stage_dir: Path, config: TrainConfig) -> bool:
     stored = stage_dir / "config.json"
     if not (stage_dir / "final.pt").is_file() or not stored.is_file():
         return False
-    return replace(TrainConfig.from_dict(json.loads(stored.read_text())), num_threads=config.num_threads) == config
+    stored_config = TrainConfig.from_dict(json.loads(stored.read_text()))
+    return replace(stored_config, num_threads=config.num_threads, device=config.device, amp=config.amp) == config
 
 
 def train_recipe(
@@ -462,13 +463,16 @@ def train_recipe(
     progress: bool = True,
     command: list[str] | None = None,
     num_threads: int = 2,
+    device: str = "cpu",
+    amp: bool = False,
 ) -> list[Path]:
     """Render the recipe's data if missing, then train its stages in ``run_root/stage1``, ``stage2``, ...
 
     ``data_root`` defaults to ``run_root/data``. A stage whose ``final.pt`` matches its config is
     skipped; ``resume`` continues an interrupted stage from its latest checkpoint. ``steps``
     overrides every stage's step count (smoke runs); ``stages`` limits the run to some stages
-    (their predecessors must be finished); ``num_threads``: torch threads. Returns the stage
+    (their predecessors must be finished); ``num_threads``: torch threads; ``device`` / ``amp``:
+    where and in what precision the stages train (:class:`TrainConfig`). Returns the stage
     folders that hold a finished run.
     """
     from dslam.train.trainer import train
@@ -480,6 +484,7 @@ def train_recipe(
     done = []
     for stage in wanted:
         config = recipe.stage_config(stage, data_root, run_root, steps=steps, num_threads=num_threads)
+        config = replace(config, device=device, amp=amp)
         stage_dir = run_root / f"stage{stage}"
         for needed in (config.init_from, config.features_from):
             if needed and not Path(needed).is_file():

@@ -29,6 +29,13 @@ Run folder (one place for everything a run is)::
     RUN/final.pt            the checkpoint at the last step
     RUN/posenet.pt, posenet.json      the pose net alone and its card (stages 2 and 3)
 
+Devices: ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:N"``; :func:`resolve_device`) holds the
+nets, the optimiser state and every batch (moved there as it is drawn); ``amp`` runs the forward
+passes and losses under ``torch.autocast("cuda", float16)`` with a ``GradScaler`` (CUDA only;
+asked for on the CPU it is an error, as is ``cuda`` where torch sees no GPU). Checkpoints load
+on any device (their tensors are mapped to the CPU first); validation runs on CPU copies of the
+nets. Both may change on resume; a run is bit-for-bit reproducible on one device only.
+
 Determinism: the batch of step ``s`` and its augmentation are functions of ``(seed, s)`` only
 (:func:`batch_indices`), the nets are initialised after :func:`make_deterministic`, and a
 checkpoint stores the optimiser and every RNG state, so a resumed run computes what an
@@ -36,6 +43,7 @@ uninterrupted one would (bit for bit on one machine with the same thread count).
 """
 from __future__ import annotations
 
+import copy
 import datetime
 import json
 import math
@@ -114,6 +122,8 @@ class TrainConfig:
         seed: seeds initialisation, batch order and augmentation.
         num_threads: torch intra-op threads.
         channels_last: run the convolutions in channels-last memory format.
+        device: where the nets and batches live: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+        amp: mixed precision (``torch.autocast`` float16 + ``GradScaler``), CUDA only.
         init_from: checkpoint whose weights start this run (the previous stage's ``final.pt``);
             nets it lacks (the pose net after stage 1) start from the seed.
         features_from: stage 3 only: checkpoint whose depth encoder, frozen, gives the features.
@@ -163,8 +173,15 @@ class TrainConfig:
     reverse_pairs: float = 0.0
     depth_supervision_density: float = 0.1
     depth_supervision_max_m: float = 80.0
+    device: str = "cpu"
+    amp: bool = False
 
     def __post_init__(self) -> None:
+        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
+            raise ValueError(f"TrainConfig: device must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        if self.amp and self.device == "cpu":
+            raise ValueError("TrainConfig: amp (torch.autocast float16 with a GradScaler) runs on CUDA only; "
+                             "train with device 'cuda', or without amp on the CPU")
         if not self.pose_rotation_scale > 0:
             raise ValueError(f"TrainConfig: pose_rotation_scale must be positive, got {self.pose_rotation_scale}")
         if not 0.0 <= self.reverse_pairs <= 1.0:
@@ -243,6 +260,24 @@ class TrainConfig:
     def load_size(self) -> tuple[int, int]:
         """``(width, height)`` the dataset reads images at."""
         return self.pose_size if self.stage_kind.uses_pose else self.depth_size
+
+
+def resolve_device(name: str) -> torch.device:
+    """``torch.device`` of ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; a clear ``ValueError`` when CUDA is
+    asked for and torch sees no GPU (a CPU-only build, as ``constraints.txt`` installs, or no driver)."""
+    if name == "cpu":
+        return torch.device("cpu")
+    if name != "cuda" and not name.startswith("cuda:"):
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {name!r}")
+    if not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ValueError(f"--device {name}: torch {torch.__version__} ({build}) sees no CUDA GPU; install a CUDA build "
+                         "of torch on a machine with an NVIDIA driver (see the README, 'Training on real KITTI'), "
+                         "or train with --device cpu")
+    device = torch.device(name)
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) are visible")
+    return device
 
 
 def make_deterministic(seed: int) -> None:
@@ -363,11 +398,15 @@ class Trainer:
             if initialise:
                 frozen.load_state_dict(_load_checkpoint(config.features_from)["depth_net"])
             self.feature_net = DepthEncoderFeatures(frozen, level=config.feature_level)
-        if config.channels_last:
-            for net in self._nets():
+        self.device = resolve_device(config.device)
+        for net in self._nets():
+            net.to(self.device)
+            if config.channels_last:
                 net.to(memory_format=torch.channels_last)
         parameters = [p for net in (self.depth_net, self.pose_net) if net is not None for p in net.parameters()]
         self.optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
+        # float16 gradients are scaled up before backward and checked for overflow (CUDA only)
+        self.scaler = torch.amp.GradScaler("cuda") if config.amp else None
         self.step = 0
 
     def _nets(self) -> list[torch.nn.Module]:
@@ -398,6 +437,7 @@ class Trainer:
             "pose_config": None if self.pose_net is None else json.loads(json.dumps(asdict(self.pose_net.config))),
             "feature_net": None if self.feature_net is None else self.feature_net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "grad_scaler": None if self.scaler is None else self.scaler.state_dict(),
             "rng": rng_state(),
         }
 
@@ -409,6 +449,8 @@ class Trainer:
                 raise ValueError(f"{source}: a stage-3 checkpoint must hold the frozen feature encoder")
             self.feature_net.load_state_dict(checkpoint["feature_net"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
+        if self.scaler is not None and checkpoint.get("grad_scaler"):
+            self.scaler.load_state_dict(checkpoint["grad_scaler"])
         self.step = int(checkpoint["step"])
         set_rng_state(checkpoint["rng"])
 
@@ -417,7 +459,7 @@ class Trainer:
         if self.config.reverse_pairs <= 0.0:
             return None
         draws = np.random.default_rng([self.config.seed, self.step, 0x5EED]).random(count)
-        return torch.from_numpy(draws < self.config.reverse_pairs)
+        return torch.from_numpy(draws < self.config.reverse_pairs).to(self.device)
 
     def _depth_sample(self, batch: dict[str, torch.Tensor], depth_hw: tuple[int, int]) -> torch.Tensor:
         """``(B, 1, H, W)`` the sparse true depth of this step at ``depth_hw``: a draw of
@@ -429,7 +471,8 @@ class Trainer:
         if tuple(depth.shape[-2:]) != depth_hw:
             depth = F.interpolate(depth, size=depth_hw, mode="nearest")
         generator = torch.Generator().manual_seed(int(np.random.SeedSequence([self.config.seed, self.step, 0xDE]).generate_state(1)[0]))
-        drawn = torch.rand(depth.shape, generator=generator) < self.config.depth_supervision_density
+        # drawn on the CPU whatever the device, so that every device sees the same sample
+        drawn = (torch.rand(depth.shape, generator=generator) < self.config.depth_supervision_density).to(depth.device)
         keep = drawn & (depth > 0) & (depth <= self.config.depth_supervision_max_m)
         return torch.where(keep, depth, torch.zeros_like(depth))
 
@@ -444,6 +487,29 @@ class Trainer:
         for net in (self.depth_net, self.pose_net):
             if net is not None:
                 net.train()
+        batch = {key: value.to(self.device, non_blocking=True) if isinstance(value, torch.Tensor) else value
+                 for key, value in batch.items()}
+        with torch.autocast("cuda", dtype=torch.float16, enabled=config.amp):
+            terms, diagnostics = self._losses(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        learning_rate = config.learning_rate_at(self.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate
+        if self.scaler is None:
+            terms["total"].backward()
+            self.optimizer.step()
+        else:
+            self.scaler.scale(terms["total"]).backward()
+            self.scaler.step(self.optimizer)  # skipped when a gradient overflowed
+            self.scaler.update()
+            diagnostics["amp_scale"] = float(self.scaler.get_scale())
+        self.step += 1
+        diagnostics["learning_rate"] = learning_rate
+        return {key: float(value.detach()) for key, value in terms.items()} | diagnostics
+
+    def _losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+        """The loss terms of a batch already on the device, and the diagnostics."""
+        config = self.config
         memory = torch.channels_last if config.channels_last else torch.contiguous_format
         load_hw = tuple(batch["target"].shape[-2:])
         depth_hw = (config.depth_size[1], config.depth_size[0])
@@ -451,7 +517,7 @@ class Trainer:
         stereo = _resize_images(batch["stereo"], depth_hw).contiguous(memory_format=memory)
         K = batch["K"] if load_hw == depth_hw else resize_intrinsics(batch["K"], load_hw, depth_hw)  # noqa: N806
         batch_size = target.shape[0]
-        right_from_left = torch.eye(4).repeat(batch_size, 1, 1)
+        right_from_left = torch.eye(4, device=target.device).repeat(batch_size, 1, 1)
         right_from_left[:, 0, 3] = -batch["baseline_m"]
 
         temporal: tuple[torch.Tensor, ...] = ()
@@ -485,15 +551,7 @@ class Trainer:
             views, inv_depths, poses, config.weights, self.feature_net, ScaleMode(config.scale_mode),
             depth_truth=self._depth_sample(batch, depth_hw) if config.weights.depth_supervision > 0 else None,
         )
-        self.optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        learning_rate = config.learning_rate_at(self.step)
-        for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate
-        self.optimizer.step()
-        self.step += 1
-        diagnostics["learning_rate"] = learning_rate
-        return {key: float(value.detach()) for key, value in terms.items()} | diagnostics
+        return terms, diagnostics
 
 
 def validate_odometry(pose_net: PoseNet, folder: str | Path, max_frames: int) -> dict:
@@ -571,13 +629,21 @@ def validate_depth(depth_net: DepthNet, folder: str | Path, max_frames: int, sam
     return {"depth_frames": len(frames), "abs_rel": float(rel.mean()), "rmse_m": float(np.sqrt(sq.mean()))}
 
 
+def _on_cpu(net: torch.nn.Module | None) -> torch.nn.Module | None:
+    """``net`` itself on the CPU, else a CPU copy (validation reads images as CPU tensors)."""
+    if net is None or next(net.parameters()).device.type == "cpu":
+        return net
+    return copy.deepcopy(net).to("cpu")
+
+
 def _validate(trainer: Trainer, config: TrainConfig) -> list[dict]:
     reports = []
+    pose_net, depth_net = _on_cpu(trainer.pose_net), _on_cpu(trainer.depth_net)
     for folder in config.validation:
         report: dict = {"sequence": str(folder)}
-        if trainer.pose_net is not None:
-            report |= validate_odometry(trainer.pose_net, folder, config.validation_frames)
-        depth = validate_depth(trainer.depth_net, folder, config.validation_frames)
+        if pose_net is not None:
+            report |= validate_odometry(pose_net, folder, config.validation_frames)
+        depth = validate_depth(depth_net, folder, config.validation_frames)
         if depth is not None:
             report |= depth
         reports.append(report)
@@ -630,12 +696,12 @@ def _check_resumable(run_dir: Path, config: TrainConfig) -> None:
     if not stored_path.is_file():
         return
     stored = TrainConfig.from_dict(json.loads(stored_path.read_text()))
-    if replace(stored, steps=config.steps, num_threads=config.num_threads) != config:
-        free = ("steps", "num_threads")
+    if replace(stored, steps=config.steps, num_threads=config.num_threads, device=config.device, amp=config.amp) != config:
+        free = ("steps", "num_threads", "device", "amp")
         changed = sorted(k for k, v in stored.to_dict().items() if k not in free and config.to_dict()[k] != v)
         raise ValueError(
             f"{stored_path}: this run folder was started with another configuration (differs in {changed}); "
-            "only the steps and the thread count may change on resume: use a new run folder"
+            "only the steps, the thread count, the device and amp may change on resume: use a new run folder"
         )
 
 
