@@ -38,7 +38,8 @@ def register(subparsers) -> None:
 
     info = sub.add_parser("info", help="what a sequence folder holds, as the readers see it")
     info.add_argument("--sequence", required=True, type=Path, help="sequence folder (KITTI, EuRoC / ASL, KITTI raw)")
-    info.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto")
+    info.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                      help="layout of --sequence (default auto: detected from its files)")
     info.add_argument("--json", action="store_true", help="print one JSON object")
     info.set_defaults(func=run_info)
 

@@ -286,14 +286,14 @@ def run_odometry(args: argparse.Namespace) -> int:
     from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error
     from dslam.eval.trajectory import Alignment, align_poses, ate, match_trajectories, rpe
 
-    est = read_trajectory(args.est)
     ground_truth_notes = None
     if args.gt.is_dir():
         gt, ground_truth_notes = _sequence_ground_truth(args.gt, args.layout)
-        if est.frame_indices is None and est.timestamps is None and len(est) < len(gt):
-            gt = Trajectory(gt.poses[: len(est)], gt.timestamps[: len(est)])  # a run with --max-frames
     else:
         gt = read_trajectory(args.gt)
+    est = read_trajectory(args.est)
+    if ground_truth_notes is not None and est.frame_indices is None and est.timestamps is None and len(est) < len(gt):
+        gt = Trajectory(gt.poses[: len(est)], gt.timestamps[: len(est)])  # a run with --max-frames
     matched = match_trajectories(gt, est, max_time_diff_s=args.max_time_diff)
     alignment = Alignment(args.align)
     aligned = align_poses(matched.gt_poses, matched.est_poses, alignment)
