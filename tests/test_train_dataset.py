@@ -14,6 +14,7 @@ import torch
 
 from dslam.data.kitti import write_calib, write_depth_png, write_image, write_times
 from dslam.data.trajectory import write_kitti_poses
+from dslam.data.view import NETWORK_PIXEL_ASPECT, network_view
 from dslam.geometry import PinholeCamera, se3, se3_inverse
 from dslam.train.dataset import ColourJitter, JitterDraw, StereoTemporalDataset, apply_jitter
 
@@ -79,9 +80,13 @@ def test_keys_shapes_and_ranges(sequence_dir):
 
 
 def test_intrinsics_are_scaled_to_the_training_size(sequence_dir):
+    # images reach training as they reach the nets at run time (dslam.data.view): cropped to the
+    # networks' pixel shape (fx/fy = 1.151; this camera's is 1.1), then resized
     for size in ((128, 64), (64, 32), (96, 32)):
         sample = StereoTemporalDataset([sequence_dir], size=size)[0]
-        assert np.allclose(sample["K"].double().numpy(), NATIVE.scaled(*size).K, atol=1e-5)
+        K = sample["K"].double().numpy()  # noqa: N806
+        assert np.allclose(K, network_view(NATIVE, size).camera.K, atol=1e-5)
+        assert K[0, 0] / K[1, 1] == pytest.approx(NETWORK_PIXEL_ASPECT, rel=0.02)
         assert sample["target"].shape == (3, size[1], size[0])
 
 
