@@ -129,6 +129,10 @@ def test_bag_errors_name_the_bag_and_topic(drive, tmp_path):
         import_bag(bag, "/imu", right_topic, tmp_path / "b")
     with pytest.raises(BagImportError, match="no topic /nowhere"):
         import_bag(bag, left_topic, right_topic, tmp_path / "c", left_info_topic="/nowhere")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x.txt").write_text("x")
+    with pytest.raises(BagImportError, match="full: exists and is not empty"):
+        import_bag(bag, left_topic, right_topic, tmp_path / "full")
     (tmp_path / "junk.bag").write_bytes(b"not a bag at all")
     with pytest.raises(BagImportError, match="junk.bag: not a readable ROS 1 or ROS 2 bag"):
         import_bag(tmp_path / "junk.bag", left_topic, right_topic, tmp_path / "d")

@@ -165,7 +165,7 @@ def import_bag(bag: str | Path, left_topic: str, right_topic: str, out: str | Pa
     if not bag.exists():
         raise FileNotFoundError(f"bag not found: {bag}")
     if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: exists and is not empty (the import writes a new folder)")
+        raise BagImportError(f"{out}: exists and is not empty (the import writes a new folder)")
     left_info_topic = left_info_topic or info_topic_for(left_topic)
     right_info_topic = right_info_topic or info_topic_for(right_topic)
     try:
