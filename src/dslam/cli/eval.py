@@ -1,8 +1,12 @@
 """`dslam eval`: trajectory and place-recognition figures from files.
 
-``dslam eval odometry --gt GT.txt --est EST.txt [--align none|origin|se3|sim3]``
+``dslam eval odometry --gt GT.txt|SEQ --est EST.txt [--align none|origin|se3|sim3]``
     KITTI t_err / r_err (the official devkit metric), ATE and RPE (evo). Files are KITTI (12 numbers
-    a line, or 13 with a leading frame index) or TUM. ``--align`` (default ``se3``, the usual choice
+    a line, or 13 with a leading frame index) or TUM. ``--gt`` may also be a sequence folder of any
+    layout (:func:`dslam.data.sequence.open_sequence`; e.g. EuRoC, whose ground truth the reader
+    interpolates to the image times): its poses, one per frame, with the frames' times; an estimate
+    of ``dslam vo run`` (one row per frame, possibly fewer with ``--max-frames``) pairs row by row,
+    a TUM one by time. ``--align`` (default ``se3``, the usual choice
     for ATE) is applied to the estimate before every metric. A rigid alignment (none, origin,
     se3) does not change the KITTI metric, which is then computed on the estimate as given,
     exactly as the devkit does; ``sim3`` also corrects the scale, and the KITTI metric is then
@@ -12,6 +16,11 @@
     Loop-closure PR figures (see :mod:`dslam.eval.place` for the protocol). ``D.npy`` is (M, D)
     float; row k is frame ``D.frames.npy[k]`` when that file exists beside it, else frame k.
     Ground truth: poses within ``--radius`` metres, or the pair list given by ``--pairs``.
+
+``dslam eval depth --sequence DIR [--depth-model NET] [--no-garg-crop] [--max-depth 80]``
+    The depth net against a sequence's ground-truth depth (KITTI raw's projected lidar, the
+    simulator's depth maps): Eigen et al.'s abs_rel, sq_rel, RMSE, RMSE log and delta < 1.25^k,
+    at the net's own metric scale and median-scaled per frame (:mod:`dslam.eval.depth`).
 
 ``dslam eval relative-pose --sequence DIR [--model POSENET] [--distances 1 2 ... 8]``
     The pose CNN on frame pairs a chosen distance apart (both orders), errors against the ground
@@ -45,7 +54,11 @@ def register(subparsers) -> None:
         help="KITTI t_err/r_err, ATE and RPE of an estimated trajectory",
         description=ODOMETRY_DESCRIPTION,
     )
-    odo.add_argument("--gt", required=True, type=Path, help="ground-truth trajectory (KITTI or TUM)")
+    odo.add_argument("--gt", required=True, type=Path,
+                     help="ground-truth trajectory (KITTI or TUM), or a sequence folder whose poses are the ground truth "
+                          "(any layout: KITTI, EuRoC, KITTI raw with oxts)")
+    odo.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                     help="layout of a --gt sequence folder (default auto: detected)")
     odo.add_argument("--est", required=True, type=Path, help="estimated trajectory (KITTI, KITTI with index, or TUM)")
     odo.add_argument(
         "--align",
@@ -78,6 +91,22 @@ def register(subparsers) -> None:
     place.set_defaults(func=run_place)
 
     _register_relative(sub)
+    depth = sub.add_parser("depth", help="depth-net errors against ground-truth depth (Eigen et al.'s metrics)",
+                           description="Eigen et al.'s depth metrics of the depth net on the frames of a sequence with "
+                                       "ground-truth depth, at the net's native metric scale and median-scaled per frame; "
+                                       "see dslam.eval.depth for the protocol.")
+    depth.add_argument("--sequence", required=True, type=Path,
+                       help="sequence with depth: a KITTI raw drive (proj_depth/), or a KITTI-layout folder with depth/")
+    depth.add_argument("--layout", choices=("auto", "kitti", "euroc", "kitti-raw"), default="auto",
+                       help="layout of --sequence (default auto: detected)")
+    depth.add_argument("--depth-model", type=Path, help="depth net (.pt or int8 .onnx; default: the shipped depthnet.pt)")
+    depth.add_argument("--min-depth", type=float, default=1e-3, help="metres; ground truth at or below is ignored")
+    depth.add_argument("--max-depth", type=float, default=80.0, help="metres; ground truth beyond is ignored (default 80)")
+    depth.add_argument("--no-garg-crop", action="store_true",
+                       help="score every pixel with a ground truth, not only Garg et al.'s box (the KITTI standard)")
+    depth.add_argument("--max-frames", type=int, help="the first N frames only")
+    depth.add_argument("--json", action="store_true", help="print one JSON object")
+    depth.set_defaults(func=run_depth)
     loops = sub.add_parser("loops", help="loop metrics of a demo run: revisit stretches closed, candidate "
                                          "precision / recall, pooled raw-VO ATE (dslam.eval.loops)")
     loops.add_argument("--run", required=True, type=Path, help="a dslam demo output folder (scene/, agents/, server/)")
@@ -204,6 +233,35 @@ def run_relative_pose(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_depth(args: argparse.Namespace) -> int:
+    from dslam.data.kitti import NETWORK_INPUT_SIZE
+    from dslam.data.sequence import open_sequence
+    from dslam.data.view import network_view
+    from dslam.eval.depth import evaluate_depth
+    from dslam.vo.direct import DirectRefiner
+
+    sequence = open_sequence(args.sequence, layout=args.layout, load_right=False, load_depth=True)
+    refiner = DirectRefiner.load(network_view(sequence.native_camera, NETWORK_INPUT_SIZE).camera, args.depth_model)
+    result = evaluate_depth(sequence, refiner.depth, NETWORK_INPUT_SIZE, min_depth_m=args.min_depth,
+                            max_depth_m=args.max_depth, garg_crop=not args.no_garg_crop, max_frames=args.max_frames)
+    report = {"sequence": str(args.sequence), "layout": sequence.layout, "depth_model": str(args.depth_model or "shipped"),
+              "depth_size": list(refiner.depth_size), **result.to_dict()}
+    if args.json:
+        print(json.dumps(report, allow_nan=False))
+        return 0
+    print(f"{args.sequence}: depth net ({report['depth_model']}, {refiner.depth_size[0]}x{refiner.depth_size[1]}) on "
+          f"{result.native.frames} frames, {result.native.pixels} ground-truth pixels in ({args.min_depth:g}, "
+          f"{args.max_depth:g}] m{', Garg crop' if result.garg_crop else ''}; mean over frames")
+    print(f"  {'':15s} {'abs_rel':>8s} {'sq_rel':>8s} {'rmse m':>8s} {'rmse log':>9s} {'d<1.25':>7s} {'d<1.25^2':>9s} "
+          f"{'d<1.25^3':>9s}")
+    for name, metrics in (("native scale", result.native), ("median-scaled", result.median_scaled)):
+        print(f"  {name:15s} {metrics.abs_rel:8.3f} {metrics.sq_rel:8.3f} {metrics.rmse_m:8.3f} {metrics.rmse_log:9.3f} "
+              f"{metrics.delta1:7.3f} {metrics.delta2:9.3f} {metrics.delta3:9.3f}")
+    print(f"  per-frame scale median(truth) / median(net): median {report['scale_ratio_median']:.3f} "
+          f"(mean {report['scale_ratio_mean']:.3f} +- {report['scale_ratio_std']:.3f})")
+    return 0
+
+
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
     print(title)
     width = max(len(name) for name, _ in rows)
@@ -211,13 +269,31 @@ def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
         print(f"  {name:<{width}}  {value}")
 
 
+def _sequence_ground_truth(folder: Path, layout: str):
+    """``(Trajectory of the sequence's poses with its frame times, notes)`` of a sequence folder."""
+    from dslam.data.sequence import open_sequence
+    from dslam.data.trajectory import Trajectory
+
+    sequence = open_sequence(folder, layout=layout, load_right=False)
+    if sequence.poses is None:
+        raise ValueError(f"{folder}: this {sequence.layout} sequence has no ground-truth poses")
+    notes = {"sequence": str(folder), "layout": sequence.layout, "frames": len(sequence), "notes": list(sequence.notes)}
+    return Trajectory(sequence.poses, timestamps=sequence.timestamps_s), notes
+
+
 def run_odometry(args: argparse.Namespace) -> int:
-    from dslam.data.trajectory import read_trajectory, write_kitti_poses, write_tum
+    from dslam.data.trajectory import Trajectory, read_trajectory, write_kitti_poses, write_tum
     from dslam.eval.odometry import NoSegmentsError, kitti_odometry_error
     from dslam.eval.trajectory import Alignment, align_poses, ate, match_trajectories, rpe
 
-    gt = read_trajectory(args.gt)
+    ground_truth_notes = None
+    if args.gt.is_dir():
+        gt, ground_truth_notes = _sequence_ground_truth(args.gt, args.layout)
+    else:
+        gt = read_trajectory(args.gt)
     est = read_trajectory(args.est)
+    if ground_truth_notes is not None and est.frame_indices is None and est.timestamps is None and len(est) < len(gt):
+        gt = Trajectory(gt.poses[: len(est)], gt.timestamps[: len(est)])  # a run with --max-frames
     matched = match_trajectories(gt, est, max_time_diff_s=args.max_time_diff)
     alignment = Alignment(args.align)
     aligned = align_poses(matched.gt_poses, matched.est_poses, alignment)
@@ -249,6 +325,8 @@ def run_odometry(args: argparse.Namespace) -> int:
         "ate": ate_result.to_dict(),
         "rpe": rpe_result.to_dict(),
     }
+    if ground_truth_notes is not None:
+        report["ground_truth"] = ground_truth_notes
     if kitti_note:
         report["kitti_note"] = kitti_note
     if matched.method != "rows":
@@ -292,6 +370,8 @@ def run_odometry(args: argparse.Namespace) -> int:
         ),
         ("RPE rot rmse", f"{rpe_result.rot_deg.rmse:.4f} deg"),
     ]
+    for note in (ground_truth_notes or {}).get("notes", []):
+        print(f"ground truth: {note}")
     _print_table(
         f"{args.est} vs {args.gt}: {report['poses']} poses paired by {matched.method}, "
         f"alignment {alignment.value} (scale {aligned.scale:.4f})",
