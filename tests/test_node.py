@@ -120,6 +120,13 @@ def test_duplicates_dropped_acks_and_release(tmp_path):
     out = tmp_path / "server"
     for name in ("robot_r0_odometry.txt", "summary.json", "loops.json", "traffic.json", "common_from_origin.json"):
         assert (out / name).is_file(), name
+    # the TUM twin of the KITTI file: the same poses, with the frame times the robot sent
+    from dslam.data.trajectory import read_kitti_poses, read_tum
+
+    tum = read_tum(out / "robot_r0_odometry.tum")
+    np.testing.assert_allclose(tum.timestamps, np.arange(6) / 10)
+    np.testing.assert_allclose(tum.poses, read_kitti_poses(out / "robot_r0_odometry.txt").poses, atol=1e-8)
+    assert np.linalg.norm(tum.poses[-1, :3, 3]) > 2.4  # five steps of 0.5 m, slightly turning
     with ServerStore(out / "server.sqlite") as store:
         assert store.odometry_frames("r0").tolist() == list(range(6))
         assert store.progress()["r0"].finished_seq == finished

@@ -608,6 +608,10 @@ class MapServer:
         """(N, 4, 4) ``origin_from_cam`` of ``robot``: its odometry as received (contiguous frames)."""
         return np.stack(self._robots[robot].origin_from_cam)
 
+    def timestamps(self, robot: RobotId) -> np.ndarray:
+        """(N,) the ``time_s`` of every frame of :meth:`trajectory` (seconds, as the robot sent them)."""
+        return np.asarray(self._robots[robot].times_s, dtype=float)
+
     def common_trajectory(self, robot: RobotId) -> np.ndarray | None:
         """(N, 4, 4) ``common_from_cam`` of every frame received from ``robot``, or None when it
         is not in the common frame. Frames after the last optimisation are chained onto its last

@@ -747,9 +747,11 @@ class ServerNode:
 
     def write_outputs(self) -> dict:
         """Write ``robot_<id>_odometry.txt`` (as received), ``robot_<id>_merged.txt`` (common frame,
-        robots that joined), ``common_from_origin.json``, ``loops.json``, ``traffic.json`` and
-        ``summary.json`` into ``out_dir``; returns the summary."""
-        from dslam.data.trajectory import write_kitti_poses
+        robots that joined), the same two in TUM format with the robot's frame times
+        (``robot_<id>_odometry.tum``, ``robot_<id>_merged.tum``: ``t tx ty tz qx qy qz qw``, for
+        evo), ``common_from_origin.json``, ``loops.json``, ``traffic.json`` and ``summary.json``
+        into ``out_dir``; returns the summary."""
+        from dslam.data.trajectory import write_kitti_poses, write_tum
 
         out = Path(self.config.out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -758,11 +760,13 @@ class ServerNode:
             for robot in self.map.robots:
                 if self.map.frames_received(robot) == 0:  # codes but no odometry yet
                     continue
-                raw = self.map.trajectory(robot)
+                raw, times_s = self.map.trajectory(robot), self.map.timestamps(robot)
                 write_kitti_poses(out / f"robot_{robot}_odometry.txt", raw)
+                write_tum(out / f"robot_{robot}_odometry.tum", raw, times_s)
                 merged = self.map.common_trajectory(robot)
                 if merged is not None:
                     write_kitti_poses(out / f"robot_{robot}_merged.txt", merged)
+                    write_tum(out / f"robot_{robot}_merged.tum", merged, times_s)
                     transforms[robot] = self.map.map.common_from_robot_origin[robot].tolist()
             anchor = self.map.anchor
             loops = [record.to_dict() for record in self.map.loops]
