@@ -72,6 +72,10 @@ class DemoConfig:
     (``None``: each chooses N online, eqs. 2-4); ``code_gate`` the agents' code gate (``None``: their
     default, :class:`~dslam.comm.policy.CodeGateConfig`); ``image_format`` / ``image_quality`` what the server
     asks for (WebP 20: 3.3 kB an image at 608x160, the loop checks' decisions and accuracy unchanged against uncompressed images on validation, ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
+
+    Live view: ``rerun`` a ``.rrd`` file the server records the map to, ``rerun_serve`` a port on
+    127.0.0.1 where it serves the map to Rerun viewers (``dslam server --rerun`` / ``--rerun-serve``,
+    ``docs/live.md``); the robots log nothing.
     """
 
     out_dir: Path
@@ -95,6 +99,8 @@ class DemoConfig:
     image_quality: int = 20
     timeout_s: float | None = None
     progress: bool = True
+    rerun: Path | None = None
+    rerun_serve: int | None = None
 
     def __post_init__(self) -> None:
         if self.robots < 1:
@@ -109,6 +115,8 @@ class DemoConfig:
             raise ValueError("the torch backend runs fp32 only: use --precision fp32 (int8 runs on onnxruntime)")
         if self.fixed_n is not None and self.fixed_n < 1:
             raise ValueError(f"DemoConfig.fixed_n must be at least 1, got {self.fixed_n}")
+        if self.rerun is not None and Path(self.rerun).suffix != ".rrd":
+            raise ValueError(f"DemoConfig.rerun: a Rerun recording ends in .rrd, got {self.rerun}")
         if self.image_format not in ("jpeg", "webp") or not 1 <= self.image_quality <= 100:
             raise ValueError(f"DemoConfig: image format {self.image_format!r} quality {self.image_quality} "
                              "(expected jpeg or webp, quality 1..100)")
@@ -468,6 +476,10 @@ def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out:
             "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
+    if config.rerun is not None:
+        args += ["--rerun", str(config.rerun)]
+    if config.rerun_serve is not None:
+        args += ["--rerun-serve", str(config.rerun_serve)]
     return args
 
 

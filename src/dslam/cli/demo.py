@@ -60,6 +60,11 @@ def register(subparsers) -> None:
     parser.add_argument("--timeout", type=float, default=None,
                         help="seconds the server and agents may take (default: 300 + 10 x frames / fps)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--rerun", nargs="?", type=Path, const=True, default=None, metavar="FILE.rrd",
+                        help="the server records the map live to a Rerun file (default OUT/live.rrd; open it with "
+                             "'rerun OUT/live.rrd'; docs/live.md)")
+    parser.add_argument("--rerun-serve", type=int, nargs="?", const=9876, metavar="PORT",
+                        help="the server also serves the live map to Rerun viewers on 127.0.0.1:PORT (default 9876)")
     parser.set_defaults(func=_run)
 
 
@@ -87,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         precision=args.precision, allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
         code_gate=code_gate, image_format=args.image_format,
         image_quality=args.image_quality, timeout_s=args.timeout, progress=not args.no_progress,
+        rerun=(args.out / "live.rrd") if args.rerun is True else args.rerun, rerun_serve=args.rerun_serve,
     )
     try:
         metrics = run_demo(config)
@@ -94,6 +100,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"dslam demo: failed: {err}", file=sys.stderr)
         return 1
     print(f"demo written to {args.out}/report.html ({metrics['time_s']['total']:.0f} s)")
+    if config.rerun is not None:
+        print(f"  Rerun recording of the server: {config.rerun} (open it with: rerun {config.rerun})")
     if metrics["weights"]["random_weights"]:
         print(f"  RANDOM weights for {', '.join(metrics['weights']['random_weights'])}: the numbers test the plumbing only")
     merged = "n/a (no robot joined)" if metrics["ate_merged_m"] is None else f"{metrics['ate_merged_m']:.2f} m"

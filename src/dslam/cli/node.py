@@ -80,6 +80,14 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--map-tolerance", type=float, nargs=2, default=(0.05, 0.1), metavar=("M", "DEG"),
                         help="a keyframe the robot holds is sent again when it moved more than M metres or turned more "
                              "than DEG degrees (default 0.05 0.1)")
+    parser.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                        help="record the map live to this Rerun file (trajectories, keyframes, loops, images, traffic; "
+                             "open it with 'rerun FILE.rrd'; docs/live.md)")
+    parser.add_argument("--rerun-serve", type=int, nargs="?", const=9876, metavar="PORT",
+                        help="serve the live map to Rerun viewers on 127.0.0.1:PORT only (default port 9876; view with "
+                             "'rerun rerun+http://127.0.0.1:PORT/proxy')")
+    parser.add_argument("--rerun-interval", type=float, default=1.0, metavar="S",
+                        help="with --rerun / --rerun-serve: log the map at most every S seconds (default 1)")
 
 
 def register(subparsers) -> None:
@@ -207,9 +215,13 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
     from dslam.server.mapfeed import MapFeedConfig
     from dslam.server.merge import ServerConfig
     from dslam.server.node import STORE_FILE, ServerNode, ServerNodeConfig, pose_cnn_estimator
+    from dslam.server.rerun_log import RerunConfig
 
     if not 1 <= args.image_quality <= 100:
         raise ValueError(f"--image-quality must be in 1..100, got {args.image_quality}")
+    rerun = None
+    if args.rerun is not None or args.rerun_serve is not None:
+        rerun = RerunConfig(path=args.rerun, serve_port=args.rerun_serve, interval_s=args.rerun_interval)
     if args.fresh:
         for suffix in ("", "-wal", "-shm"):
             (out / (STORE_FILE + suffix)).unlink(missing_ok=True)
@@ -222,7 +234,8 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
                                                   max_messages=20 if args.ack_interval > 0 else 1),
                               map_updates=MapFeedConfig(deltas=args.map_updates == "delta", min_interval_s=args.map_interval,
                                                         delta=MapDeltaConfig(tolerance_m=args.map_tolerance[0],
-                                                                             tolerance_deg=args.map_tolerance[1])))
+                                                                             tolerance_deg=args.map_tolerance[1])),
+                              rerun=rerun)
     depth_loader = None
     if not args.no_depth:
         from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, DirectRefiner
@@ -258,6 +271,11 @@ def run_server(args: argparse.Namespace) -> int:
     transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect),
                                 extra=_auth_settings(args.credentials, "server", endpoints=_endpoint_list(args.listen)))
     node = _server_node(args, transport, args.out)
+    if node.rerun is not None:
+        where = [f"recording to {args.rerun} (open it with: rerun {args.rerun})"] if args.rerun else []
+        if node.rerun.uri:
+            where.append(f"serving on {node.rerun.uri} (view with: rerun {node.rerun.uri})")
+        print(f"dslam server: Rerun live view: {'; '.join(where)}", flush=True)
     print(f"dslam server: listening on {', '.join(transport.listen)}; outputs in {args.out}", flush=True)
     try:
         summary = node.run(timeout_s=args.timeout)

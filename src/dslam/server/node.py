@@ -139,6 +139,7 @@ from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
 from dslam.server.loops import LoopWorkerConfig, make_loop_runner
 from dslam.server.mapfeed import MapFeed, MapFeedConfig
 from dslam.server.merge import MapServer, ServerConfig
+from dslam.server.rerun_log import RerunConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
 __all__ = ["STORE_FILE", "LazyDepth", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
@@ -171,6 +172,8 @@ class ServerNodeConfig:
     tuned and trimmed in this process and the optimiser process (:mod:`dslam.server.heap`).
     ``acks``: how often each robot is acknowledged (:class:`~dslam.comm.policy.AckPacerConfig`,
     default at most every 0.5 s or every 20 messages; ``AckPacerConfig(0, 1)``: at every batch).
+    ``rerun``: log the map live to Rerun (:mod:`dslam.server.rerun_log`: a ``.rrd`` file and/or a
+    gRPC server on loopback; ``None``, the default: no Rerun, and ``rerun`` is never imported).
     """
 
     transport: TransportConfig = field(default_factory=lambda: TransportConfig.listening(7447))
@@ -191,6 +194,7 @@ class ServerNodeConfig:
     heap: HeapConfig = HeapConfig()
     latency_samples: int = 200_000
     acks: AckPacerConfig = AckPacerConfig()
+    rerun: RerunConfig | None = None
 
     @property
     def store_path(self) -> Path:
@@ -389,12 +393,20 @@ class ServerNode:
         self._started_s = time.time()
         self._queue: queue.Queue[tuple[Message, str, float] | _ResumeRequest] = queue.Queue(maxsize=config.inbox_size)
         self.inbox_dropped = 0
+        self.rerun = None
+        if config.rerun is not None:
+            from dslam.server.rerun_log import RerunMapLog
+
+            self.rerun = RerunMapLog(config.rerun)
+            log.info("server: logging to Rerun (%s)", ", ".join(str(v) for v in (config.rerun.path, self.rerun.uri) if v))
         self.transport = Transport(config.transport)
         try:
             self._loops = make_loop_runner(self.map, self._lock, self._fetch_image, self._publish_updates, config.loops,
                                            heap=config.heap)
         except BaseException:
             self.transport.close()
+            if self.rerun is not None:
+                self.rerun.close()
             raise
         for channel in (Channel.ODOM, Channel.CODE, Channel.HEARTBEAT):
             self.transport.subscribe(KEYS.all_robots(channel), self._enqueue)
@@ -443,6 +455,7 @@ class ServerNode:
                     for robot, progress in self.progress.items():  # acks held back by the pacer
                         self._acknowledge(robot, progress)
                 self._send_map_updates()
+                self._log_live()
                 self._trimmer.maybe_trim()
                 if self._all_done():
                     self._loops.drain(self.config.drain_timeout_s)
@@ -451,10 +464,13 @@ class ServerNode:
                     self._commit()
                     self._release_all()
                     break
+            self._log_live(force=True)  # the final map
             return self.write_outputs()
         finally:
             self._done.set()
             self._loops.close()
+            if self.rerun is not None:
+                self.rerun.close()
             self.transport.close()
             self._answer_waiting_resumes()
             if self.store is not None:
@@ -627,7 +643,24 @@ class ServerNode:
             self.image_requests["failed"] += 1
             return None
         self.image_requests["answered"] += 1
+        if self.rerun is not None:
+            try:
+                self.rerun.image(robot, frame, reply.image)
+            except Exception as err:  # noqa: BLE001 - the live view must never cost a loop
+                self.rerun.record_error(f"image {robot}/{frame}", err)
         return reply.image
+
+    def _log_live(self, force: bool = False) -> None:
+        """The map, traffic and counts to Rerun when due (the main thread): a snapshot under the
+        lock, the logging outside it (:mod:`dslam.server.rerun_log`). A failure is counted, never fatal."""
+        if self.rerun is None or not (force or self.rerun.due()):
+            return
+        try:
+            with self._lock:
+                snapshot = self.rerun.snapshot(self.map)
+            self.rerun.log(snapshot, self.transport.traffic)
+        except Exception as err:  # noqa: BLE001 - the live view must never stop the server
+            self.rerun.record_error("map update", err)
 
     def _publish_updates(self, updates) -> None:
         """An optimisation's map updates (any thread): to the feed, which sends them when due."""
@@ -737,6 +770,7 @@ class ServerNode:
             "restored": self.restored,
             "traffic": self.transport.traffic.totals(),
             "heap": self.heap_summary(),
+            "rerun": None if self.rerun is None else self.rerun.to_dict(),
         }
 
     def heap_summary(self) -> dict:
