@@ -94,52 +94,61 @@ def recorded(tmp_path_factory):
 
 
 def test_the_recording_holds_every_entity_with_one_row_per_update(recorded):
-    rows, server, stats = recorded["rows"], recorded["server"], recorded["stats"]
+    rows, stats = recorded["rows"], recorded["stats"]
     updates = FRAMES // UPDATE_EVERY + 1
     assert stats["updates"] == updates and stats["errors"] == []
-    expected = {f"/world/{name}/{part}" for name in NAMES for part in ("trajectory", "keyframes", "odometry")}
+    expected = {"/world/trajectories", "/world/keyframes", "/world/odometry", "/stats", "/traffic/rate",
+                "/traffic/total_kB", "/events"}
     expected |= {f"/world/loops/{group}" for group in ("accepted", "rejected", "candidates")}
-    expected |= {f"/images/{name}" for name in NAMES} | {"/events"}
-    expected |= {f"/stats/{name}" for name in ("codes", "candidates", "loops_verified", "loops_rejected", "map_version",
-                                                "robots_joined")}
-    expected |= {f"/traffic/{series}/{kind}" for series in ("rate", "total_kB") for kind in ("odometry", "place_code")}
+    expected |= {f"/images/{name}" for name in NAMES}
     assert expected <= set(rows), sorted(expected - set(rows))
-    for entity in ("/world/R0/trajectory", "/world/R1/keyframes", "/world/loops/accepted", "/stats/codes"):
+    for entity in ("/world/trajectories", "/world/keyframes"):
         assert len(rows[entity]) == updates, entity
-    # the rate needs a previous update; every row is on all three timelines
-    assert len(rows["/traffic/rate/odometry"]) == updates - 1
+    values = {entity: [row for row in rows[entity] if row.get("Scalars:scalars")] for entity in ("/traffic/total_kB", "/traffic/rate")}
+    assert len(values["/traffic/total_kB"]) == updates
+    assert len(values["/traffic/rate"]) == updates - 1  # a rate needs a previous update
+    # every row is on all three timelines, the last at the last frame
     assert all(row["frame"] is not None and row["wall_time"] is not None and row["camera_time"] is not None
-               for row in rows["/world/R0/trajectory"])
-    assert rows["/world/R0/trajectory"][-1]["frame"] == FRAMES - 1
+               for row in rows["/world/trajectories"])
+    assert rows["/world/trajectories"][-1]["frame"] == FRAMES - 1
+    # loops and counts are sent only when they change: never more often than the map
+    assert 1 <= len(rows["/world/loops/accepted"]) <= updates and 1 <= len(rows["/stats"]) <= updates
     # every image the server received is logged, each robot's under its own entity
     assert all(count > 0 for count in recorded["images"].values())
     assert {name: len(rows[f"/images/{name}"]) for name in NAMES} == recorded["images"]
     assert stats["images"] == sum(recorded["images"].values())
-    assert rows["/images/R0"][-1]["EncodedImage:media_type"] == ["image/jpeg"]
+    last = rows["/images/R0"][-1]  # the image as received: (16, 32) RGB pixels
+    assert len(last["Image:buffer"][0]) == 16 * 32 * 3
 
 
 def test_trajectories_are_the_servers_and_change_colour_when_the_robot_joins(recorded):
     rows, server = recorded["rows"], recorded["server"]
     joined_at = recorded["joined_at"]
     assert set(joined_at) == set(NAMES)
+    strips = rows["/world/trajectories"]
+    first, last = strips[0], strips[-1]
+    assert first["LineStrips3D:labels"] == last["LineStrips3D:labels"] == list(NAMES)
+    # before it joins a robot is drawn in a pale tint at its own origin, after it in its colour
+    assert first["LineStrips3D:colors"] == [rgba(robot_colour(index, pale=True)) for index in range(2)]
+    assert last["LineStrips3D:colors"] == [rgba(robot_colour(index)) for index in range(2)]
     for index, name in enumerate(NAMES):
-        strips = rows[f"/world/{name}/trajectory"]
-        first, last = strips[0], strips[-1]
-        # before it joins a robot is drawn in a pale tint at its own origin, after it in its colour
-        assert first["LineStrips3D:colors"] == [rgba(robot_colour(index, pale=True))]
-        assert last["LineStrips3D:colors"] == [rgba(robot_colour(index))]
-        points = np.asarray(last["LineStrips3D:strips"][0])
+        points = np.asarray(last["LineStrips3D:strips"][index])
         assert points.shape == (FRAMES, 3)  # under max_points: every frame
         np.testing.assert_allclose(points, server.common_trajectory(name)[:, :3, 3], atol=1e-3)
-        # the raw odometry in the common frame appears from the update at which the robot joined
-        odometry = rows[f"/world/{name}/odometry"]
-        assert len(odometry) == sum(row["frame"] >= joined_at[name] for row in strips)
+        np.testing.assert_allclose(np.asarray(first["LineStrips3D:strips"][index]),
+                                   server.trajectory(name)[:UPDATE_EVERY, :3, 3], atol=1e-3)
+    # the raw odometry in the common frame appears from the update at which the robots joined
+    odometry = rows["/world/odometry"]
+    assert len(odometry) == sum(row["frame"] >= min(joined_at.values()) for row in strips)
+    assert odometry[-1]["LineStrips3D:labels"] == [f"{name} odometry" for name in NAMES]
+    for index, name in enumerate(NAMES):
         raw = server.trajectory(name)[:, :3, 3]
         common_from_origin = server.map.common_from_robot_origin[name]
-        np.testing.assert_allclose(np.asarray(odometry[-1]["LineStrips3D:strips"][0]),
+        np.testing.assert_allclose(np.asarray(odometry[-1]["LineStrips3D:strips"][index]),
                                    raw @ common_from_origin[:3, :3].T + common_from_origin[:3, 3], atol=1e-3)
-        keyframes = np.asarray(rows[f"/world/{name}/keyframes"][-1]["Points3D:positions"])
-        assert len(keyframes) == len(server.code_frames(name)) == FRAMES // EVERY
+    keyframes = rows["/world/keyframes"][-1]
+    assert len(keyframes["Points3D:positions"]) == sum(len(server.code_frames(name)) for name in NAMES) == 2 * FRAMES // EVERY
+    assert keyframes["Points3D:colors"].count(rgba(robot_colour(1))) == FRAMES // EVERY
 
 
 def test_loops_are_drawn_by_status_and_announced(recorded):
@@ -159,13 +168,19 @@ def test_loops_are_drawn_by_status_and_announced(recorded):
         a = server.common_trajectory(c.robot_a)[c.frame_a, :3, 3]
         b = server.common_trajectory(c.robot_b)[c.frame_b, :3, 3]
         assert tuple(np.round(np.r_[a, b], 3)) in ends
-    assert rows["/stats/loops_verified"][-1]["Scalars:scalars"] == [float(verified)]
-    assert rows["/stats/robots_joined"][-1]["Scalars:scalars"] == [2.0]
+    counts = dict(zip(("codes", "candidates", "loops_verified", "loops_rejected", "map_version", "robots_joined"),
+                      rows["/stats"][-1]["Scalars:scalars"]))
+    assert counts == {"codes": 2.0 * FRAMES // EVERY, "candidates": float(len(server.loops)),
+                      "loops_verified": float(verified), "loops_rejected": 0.0, "map_version": float(server.version),
+                      "robots_joined": 2.0}
     texts = [text for row in rows["/events"] for text in row["TextLog:text"]]
     assert any(text.startswith("R1 joined the map") for text in texts)
     assert sum(": verified" in text for text in texts) == verified
-    # the traffic totals end at what was recorded: 2 x 600 odometry messages of 33 bytes
-    assert rows["/traffic/total_kB/odometry"][-1]["Scalars:scalars"] == [pytest.approx(2 * FRAMES * 33 / 1e3)]
+    # traffic per type: names in the order the types appeared, totals at what was recorded
+    names = [name for row in rows["/traffic/total_kB"] for name in (row.get("SeriesLines:names") or [])]
+    assert names[:2] == ["odometry", "place_code"]
+    odometry_kb, code_kb = [row for row in rows["/traffic/total_kB"] if row.get("Scalars:scalars")][-1]["Scalars:scalars"]
+    assert odometry_kb == pytest.approx(2 * FRAMES * 33 / 1e3) and code_kb == pytest.approx(2 * FRAMES // EVERY * 166 / 1e3)
 
 
 def test_config_errors_name_what_is_wrong(tmp_path):
@@ -229,12 +244,13 @@ def test_the_live_server_records_what_it_receives(tmp_path):
         robot.close()
     assert result["rerun"]["path"] == str(path) and result["rerun"]["updates"] >= 1 and result["rerun"]["errors"] == []
     rows = read_rows(path)
-    strips = rows["/world/r0/trajectory"]
+    strips = rows["/world/trajectories"]
     assert len(strips) == result["rerun"]["updates"]
     raw = read_kitti_poses(tmp_path / "server" / "robot_r0_odometry.txt").poses
+    assert strips[-1]["LineStrips3D:labels"] == ["r0"]
     np.testing.assert_allclose(np.asarray(strips[-1]["LineStrips3D:strips"][0]), raw[:, :3, 3], atol=1e-4)
     assert strips[-1]["frame"] == 29
-    assert len(rows["/world/r0/keyframes"][-1]["Points3D:positions"]) == 3
-    assert rows["/stats/codes"][-1]["Scalars:scalars"] == [3.0]
-    assert rows["/traffic/total_kB/odometry"][-1]["Scalars:scalars"][0] > 0
-    assert "/world/r0/odometry" not in rows  # never joined: no common frame to put its odometry in
+    assert len(rows["/world/keyframes"][-1]["Points3D:positions"]) == 3
+    assert rows["/stats"][-1]["Scalars:scalars"][0] == 3.0  # codes
+    assert max(rows["/traffic/total_kB"][-1]["Scalars:scalars"] or [0]) > 0
+    assert "/world/odometry" not in rows  # never joined: no common frame to put its odometry in

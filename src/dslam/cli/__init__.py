@@ -14,7 +14,7 @@ import sys
 from dslam import __version__
 
 #: Subcommand modules, in the order ``dslam --help`` lists them.
-COMMAND_MODULES = ("sim", "train", "vo", "place", "eval", "node", "merge", "slam", "quantize", "bench", "demo")
+COMMAND_MODULES = ("sim", "train", "vo", "place", "eval", "node", "merge", "slam", "quantize", "bench", "demo", "export")
 
 #: Errors that are the user's input, reported in one line without a traceback.
 USER_ERRORS: tuple[type[BaseException], ...] = (FileNotFoundError, NotADirectoryError, ValueError)

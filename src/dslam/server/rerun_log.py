@@ -2,38 +2,40 @@
 
 The server logs, the robots log nothing. What a viewer shows (entity paths):
 
-``world/<robot>/trajectory``
-    The robot's trajectory as the server holds it, one line strip in the robot's colour: in the
-    common frame (the anchor robot's origin) once the robot has joined, optimised with every map
-    version; before it joins, its raw odometry in its own origin frame, drawn in a pale tint of
-    its colour (it is not placed yet: its origin sits on the anchor's).
-``world/<robot>/odometry``
-    After the robot has joined: its raw odometry put into the common frame by the robot's latest
-    ``common_from_robot_origin``, a thin pale line, so the correction the loops made is visible.
-``world/<robot>/keyframes``
-    The frames with a place code (the pose graph's nodes), as points on the trajectory.
+``world/trajectories``
+    One line strip per robot, in the robot's colour and labelled with its id: its trajectory as
+    the server holds it, in the common frame (the anchor robot's origin) once the robot has
+    joined, optimised with every map version; before it joins, its raw odometry in its own
+    origin frame, thinner and in a pale tint of its colour (it is not placed yet: its origin
+    sits on the anchor's).
+``world/odometry``
+    For each robot that has joined: its raw odometry put into the common frame by the robot's
+    latest ``common_from_robot_origin``, a thin pale line, so the correction the loops made shows.
+``world/keyframes``
+    The frames with a place code (the pose graph's nodes), as points in the robots' colours.
 ``world/loops/accepted`` / ``world/loops/rejected`` / ``world/loops/candidates``
     Loops as two-point line strips between their frames' positions: verified (green), rejected by
-    verification or switched off by GNC (red), candidates still waiting for their images or their
-    verification (yellow). A loop is drawn when both frames are in one frame of reference (both
-    robots joined, or the same robot).
+    verification or switched off by GNC (red), place-match candidates still waiting for their
+    images or their verification (yellow). A loop is drawn when both frames are in one frame of
+    reference (both robots joined, or the same robot). Sent again when the map or a loop changed.
 ``images/<robot>``
-    The latest image the server received from the robot (a JPEG of it).
-``traffic/rate/<kind>`` / ``traffic/total_kB/<kind>``
-    The server's traffic per message type (:class:`~dslam.comm.traffic.TrafficLog`, both
-    directions): bytes per second since the previous update, and kilobytes so far.
-``stats/<name>``
-    Codes, candidates, verified and rejected loops, the map version, robots joined.
+    The latest image the server received from the robot (as received, or a JPEG of it).
+``traffic/rate`` / ``traffic/total_kB``
+    The server's traffic (:class:`~dslam.comm.traffic.TrafficLog`, both directions), one series
+    per message type: bytes per second since the previous update, and kilobytes so far.
+``stats``
+    One series each: codes, candidates, verified and rejected loops, map version, robots joined.
 ``events``
-    A text log: a robot joins the map, a loop is verified or rejected, an image arrives.
+    A text log: a robot joins the map, a loop is verified or rejected.
 
 Timelines: ``frame`` (the highest frame index the server has received from any robot: the run's
 progress), ``camera_time`` (the latest frame time the robots sent, seconds) and ``wall_time``
 (UNIX time of the update).
 
-Cost: the map is logged at most every ``RerunConfig.interval_s`` (1 s), each trajectory with at
-most ``max_points`` points (every k-th frame beyond that, the last one always), so the cost
-per second does not grow with the number of codes; an image is logged when it arrives (on the
+Cost: the map is logged at most every ``RerunConfig.interval_s`` (2 s), each trajectory with at
+most ``max_points`` points (every k-th frame beyond that, the last one always), in a handful
+of calls whatever the number of robots, so the cost per second does not grow with the number
+of codes; an image is logged when it arrives (on the
 loop worker's thread in the live server). :meth:`RerunMapLog.snapshot` copies what it needs out
 of the :class:`~dslam.server.merge.MapServer` (the caller holds the map server's lock for it),
 :meth:`RerunMapLog.log` sends it without that lock. ``benchmarks/bench_rerun_overhead.py``
@@ -69,6 +71,12 @@ _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140
 _ACCEPTED, _REJECTED, _CANDIDATE = (40, 200, 60), (230, 40, 40), (240, 200, 30)
 
 
+def _packed(colour: tuple[int, int, int]) -> int:
+    """``0xRRGGBBAA`` of an opaque RGB colour (Rerun converts an int ten times faster than a tuple)."""
+    r, g, b = colour
+    return (r << 24) | (g << 16) | (b << 8) | 0xFF
+
+
 def robot_colour(index: int, pale: bool = False) -> tuple[int, int, int]:
     """RGB of the ``index``-th robot; ``pale``: mixed half with white (a robot not placed yet)."""
     r, g, b = _PALETTE[index % len(_PALETTE)]
@@ -84,17 +92,21 @@ class RerunConfig:
     ``path``: write the recording to this ``.rrd`` file. ``serve_port``: host Rerun's gRPC server
     on ``127.0.0.1:serve_port`` (a viewer connects with ``rerun rerun+http://127.0.0.1:PORT/proxy``);
     at least one of the two. ``interval_s``: the map, the traffic and the counts are logged at
-    most this often (0: at every call). ``max_points``: points per trajectory line at most.
+    most this often (0: at every call; default 2 s, the pace of the map updates the robots get,
+    :class:`~dslam.server.mapfeed.MapFeedConfig`, and within the 5 % cost target,
+    ``benchmarks/bench_rerun_overhead.py``). ``max_points``: points per trajectory line at most.
     ``memory_limit``: what the gRPC server buffers for viewers that connect late (Rerun's format,
-    e.g. ``"512MiB"``). ``image_quality``: JPEG quality of the logged images.
+    e.g. ``"512MiB"``). ``image_quality``: JPEG quality of the logged images; ``None`` (the
+    default): the images as received, uncompressed (292 kB each at 608x160, but half the
+    logging time of a JPEG; a run asks for a few tens of images).
     """
 
     path: Path | None = None
     serve_port: int | None = None
-    interval_s: float = 1.0
+    interval_s: float = 2.0
     max_points: int = 2000
     memory_limit: str = "512MiB"
-    image_quality: int = 85
+    image_quality: int | None = None
     application_id: str = "dslam"
 
     def __post_init__(self) -> None:
@@ -110,7 +122,7 @@ class RerunConfig:
             raise ValueError(f"RerunConfig.interval_s: expected seconds >= 0, got {self.interval_s!r}")
         if self.max_points < 2:
             raise ValueError(f"RerunConfig.max_points: expected at least 2, got {self.max_points}")
-        if not 1 <= self.image_quality <= 100:
+        if self.image_quality is not None and not 1 <= self.image_quality <= 100:
             raise ValueError(f"RerunConfig.image_quality: expected 1..100, got {self.image_quality}")
 
 
@@ -187,8 +199,11 @@ class RerunMapLog:
         self._lock = threading.Lock()
         self._colours: dict[str, int] = {}
         self._last_due: float | None = None
-        self._last_traffic: tuple[float, dict[str, int]] | None = None
+        self._last_traffic: tuple[float, np.ndarray] | None = None
         self._statuses: dict[int, str] = {}
+        self._logged_loops: tuple | None = None
+        self._logged_counts: list[float] | None = None
+        self._kinds: list[str] = []
         self._joined: set[str] = set()
         self._frame = 0
         self._camera_time_s = 0.0
@@ -252,11 +267,11 @@ class RerunMapLog:
             raw = server.trajectory(robot)
             common = server.common_trajectory(robot)
             joined = common is not None
-            shown = (common if joined else raw)[:, :3, 3]
+            shown = (common if joined else raw)[:, :3, 3].astype(np.float32)
             odometry = None
             if joined:
                 common_from_origin = np.asarray(result.common_from_robot_origin[robot])
-                odometry = raw[:, :3, 3] @ common_from_origin[:3, :3].T + common_from_origin[:3, 3]
+                odometry = (raw[:, :3, 3] @ common_from_origin[:3, :3].T + common_from_origin[:3, 3]).astype(np.float32)
             keyframes = np.array([f for f in server.code_frames(robot) if f < count], dtype=np.int64)
             positions[robot] = (shown, joined)
             views.append(RobotView(
@@ -286,7 +301,8 @@ class RerunMapLog:
             "robots_joined": float(sum(view.joined for view in views)),
         }
         snapshot = MapSnapshot(frame, camera_time_s, server.version, server.anchor, tuple(views),
-                               {name: np.asarray(segments).reshape(-1, 2, 3) for name, segments in groups.items()},
+                               {name: np.asarray(segments, dtype=np.float32).reshape(-1, 2, 3)
+                                for name, segments in groups.items()},
                                statuses, summary_counts)
         with self._lock:
             self.stats.snapshot_ms += 1e3 * (time.perf_counter() - tick)
@@ -301,7 +317,11 @@ class RerunMapLog:
         self.recording.set_time("wall_time", timestamp=wall_s)
 
     def log(self, snapshot: MapSnapshot, traffic=None, wall_s: float | None = None) -> None:
-        """Send one snapshot (and the traffic of ``traffic``, a :class:`~dslam.comm.traffic.TrafficLog`)."""
+        """Send one snapshot (and the traffic of ``traffic``, a :class:`~dslam.comm.traffic.TrafficLog`).
+
+        The robots share one entity per kind of drawing (a strip or points per robot, each with its
+        colour and label): Rerun's cost is per call far more than per point. The loops and the
+        counts are sent only when they changed."""
         rr = self._rr
         tick = time.perf_counter()
         wall_s = time.time() if wall_s is None else wall_s
@@ -310,20 +330,32 @@ class RerunMapLog:
             self._frame, self._camera_time_s = snapshot.frame, snapshot.camera_time_s
             self._set_time(wall_s)
             events = self._events(snapshot)
-        for view in snapshot.robots:
-            base = f"world/{view.robot}"
-            rec.log(f"{base}/trajectory", rr.LineStrips3D([view.trajectory_xyz], colors=[robot_colour(view.index, not view.joined)],
-                                                          radii=[-2.0 if view.joined else -1.0], labels=[view.robot]))
-            if view.odometry_xyz is not None:
-                rec.log(f"{base}/odometry", rr.LineStrips3D([view.odometry_xyz], colors=[robot_colour(view.index, True)],
-                                                            radii=[-0.75]))
-            rec.log(f"{base}/keyframes", rr.Points3D(view.keyframes_xyz, colors=[robot_colour(view.index, not view.joined)],
-                                                     radii=[-3.0]))
-        for name, segments in snapshot.loops.items():
-            colour = {"accepted": _ACCEPTED, "rejected": _REJECTED, "candidates": _CANDIDATE}[name]
-            rec.log(f"world/loops/{name}", rr.LineStrips3D(segments, colors=[colour], radii=[-1.5]))
-        for name, value in snapshot.counts.items():
-            rec.log(f"stats/{name}", rr.Scalars(value))
+        views = snapshot.robots
+        if views:
+            colours = np.array([_packed(robot_colour(v.index, not v.joined)) for v in views], dtype=np.uint32)
+            rec.log("world/trajectories", rr.LineStrips3D([v.trajectory_xyz for v in views], colors=colours,
+                                                          radii=[-2.0 if v.joined else -1.0 for v in views],
+                                                          labels=[v.robot for v in views]))
+            counts = [len(v.keyframes_xyz) for v in views]
+            rec.log("world/keyframes", rr.Points3D(np.concatenate([v.keyframes_xyz for v in views]),
+                                                   colors=np.repeat(colours, counts), radii=-3.0))
+            placed = [v for v in views if v.odometry_xyz is not None]
+            if placed:
+                rec.log("world/odometry", rr.LineStrips3D(
+                    [v.odometry_xyz for v in placed], radii=-0.75, labels=[f"{v.robot} odometry" for v in placed],
+                    colors=np.array([_packed(robot_colour(v.index, True)) for v in placed], dtype=np.uint32)))
+        loops_key = (snapshot.version, tuple(v.joined for v in views), tuple(len(x) for x in snapshot.loops.values()))
+        if loops_key != self._logged_loops:
+            self._logged_loops = loops_key
+            for name, segments in snapshot.loops.items():
+                colour = {"accepted": _ACCEPTED, "rejected": _REJECTED, "candidates": _CANDIDATE}[name]
+                rec.log(f"world/loops/{name}", rr.LineStrips3D(segments, colors=_packed(colour), radii=-1.5))
+        values = list(snapshot.counts.values())
+        if values != self._logged_counts:
+            if self._logged_counts is None:
+                rec.log("stats", rr.SeriesLines(names=list(snapshot.counts)), static=True)
+            self._logged_counts = values
+            rec.log("stats", rr.Scalars(values))
         if traffic is not None:
             self._log_traffic(traffic, wall_s)
         for text, level in events:
@@ -348,19 +380,28 @@ class RerunMapLog:
         return events
 
     def _log_traffic(self, traffic, wall_s: float) -> None:
+        """Bytes per message type (both directions): ``traffic/total_kB`` and, from the second
+        update on, ``traffic/rate`` (bytes per second since the previous one); one series per
+        type, in the order the types first appeared (their names sent again when one is added)."""
         rr = self._rr
-        totals = traffic.totals()
         by_kind: dict[str, int] = {}
-        for direction in totals.values():
+        for direction in traffic.totals().values():
             for kind, entry in direction["by_kind"].items():
                 by_kind[kind] = by_kind.get(kind, 0) + int(entry["bytes"])
+        new = [kind for kind in sorted(by_kind) if kind not in self._kinds]
+        if new:
+            self._kinds.extend(new)
+            for series in ("traffic/total_kB", "traffic/rate"):
+                self.recording.log(series, rr.SeriesLines(names=list(self._kinds)))
+        if not self._kinds:
+            return
+        totals = np.array([by_kind.get(kind, 0) for kind in self._kinds], dtype=float)
+        self.recording.log("traffic/total_kB", rr.Scalars(totals / 1e3))
         previous = self._last_traffic
-        for kind, size in sorted(by_kind.items()):
-            self.recording.log(f"traffic/total_kB/{kind}", rr.Scalars(size / 1e3))
-            if previous is not None and wall_s > previous[0]:
-                rate = (size - previous[1].get(kind, 0)) / (wall_s - previous[0])
-                self.recording.log(f"traffic/rate/{kind}", rr.Scalars(rate))
-        self._last_traffic = (wall_s, by_kind)
+        if previous is not None and wall_s > previous[0]:
+            before = np.r_[previous[1], np.zeros(len(totals) - len(previous[1]))]
+            self.recording.log("traffic/rate", rr.Scalars((totals - before) / (wall_s - previous[0])))
+        self._last_traffic = (wall_s, totals)
 
     def image(self, robot: str, frame: int, image: np.ndarray, wall_s: float | None = None) -> None:
         """The latest image of ``robot`` the server received (``(H, W, 3) uint8``), logged at once
@@ -370,8 +411,10 @@ class RerunMapLog:
         with self._lock:
             self._index(robot)
             self._set_time(time.time() if wall_s is None else wall_s)
-        self.recording.log(f"images/{robot}", rr.Image(np.ascontiguousarray(image)).compress(self.config.image_quality))
-        self.recording.log("events", rr.TextLog(f"image {robot}/{frame} received", level="DEBUG"))
+        archetype = rr.Image(np.ascontiguousarray(image))
+        if self.config.image_quality is not None:
+            archetype = archetype.compress(self.config.image_quality)
+        self.recording.log(f"images/{robot}", archetype)
         with self._lock:
             self.stats.images += 1
             self.stats.image_ms += 1e3 * (time.perf_counter() - tick)
