@@ -880,7 +880,12 @@ def _table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
 
 def write_report_html(path: str | Path, metrics: Mapping, figures: Mapping[str, str], intro: str = "") -> Path:
     """Write ``report.html`` from ``metrics`` (:func:`run_metrics`, plus the demo's keys) and
-    ``figures`` (caption -> file name beside the report). ``intro``: HTML put after the title."""
+    ``figures`` (caption -> file name beside the report). ``intro``: HTML put after the title.
+
+    The page opens with what a reader wants at a glance, sized for a laptop screen (1366 px
+    wide): fig. 9 and fig. 10 side by side (the figures whose captions start with "Fig. 9" /
+    "Fig. 10"), under them the inter-robot loops table and Table I side by side; the details
+    (trajectories, traffic, bytes per loop, the other figures) follow."""
     m = metrics
     robots = m["robots"]
     robot_rows = [
@@ -933,17 +938,36 @@ def write_report_html(path: str | Path, metrics: Mapping, figures: Mapping[str, 
         t1_rows.append((html.escape(r), *(f"{_fmt(row[f'T{i}_ms'], 1)} / {_fmt(row[f'T{i}_p95_ms'], 1)}" for i in range(4)),
                         _fmt(row["N"]), f"{_fmt(row['late_frames'])} of {_fmt(row['frames'])}",
                         f"{_fmt(row['vo_latency_median_ms'], 1)} / {_fmt(row['vo_latency_p95_ms'], 1)}", _fmt(row["fps"], 0)))
-    images = "".join(
-        f'<figure><img src="{html.escape(name)}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}'
-        f"</figcaption></figure>" for caption, name in figures.items()
-    )
+    def figure(caption: str, name: str) -> str:
+        return (f'<figure><img src="{html.escape(name)}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}'
+                f"</figcaption></figure>")
+
+    glance_keys = [c for c in figures if c.lower().startswith(("fig. 9", "fig. 10"))]
+    glance_figures = "".join(figure(c, figures[c]) for c in glance_keys)
+    images = "".join(figure(c, name) for c, name in figures.items() if c not in glance_keys)
+    loops_summary = (f"<p>{loops['inter_robot_detected']} candidates, <b>{loops['inter_robot_verified']} verified</b>, "
+                     f"{loops['inter_robot_rejected']} rejected, <b>false accepted: {loops['false_loops_accepted']}</b>; "
+                     f"merged map ATE <b>{_fmt(m['ate_merged_m'])} m</b>.</p>")
     document = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>dslam multi-robot run</title>
-<style>body{{font-family:sans-serif;max-width:1150px;margin:2em auto;padding:0 1em}}
+<style>body{{font-family:sans-serif;max-width:1300px;margin:1em auto;padding:0 1em}}
 table{{border-collapse:collapse;margin:0.6em 0}}td,th{{border:1px solid #bbb;padding:3px 7px;text-align:right}}
-img{{max-width:100%}}figure{{margin:1.5em 0}}code{{background:#eee;padding:1px 4px}}.warn{{color:#a00}}</style></head>
+img{{max-width:100%}}figure{{margin:1.5em 0}}code{{background:#eee;padding:1px 4px}}.warn{{color:#a00}}
+h1{{margin:0.3em 0}}.glance{{display:grid;grid-template-columns:1fr 1fr;gap:0 1.5em;align-items:start}}
+.glance figure{{margin:0.3em 0}}.glance h2{{margin:0.2em 0;font-size:1.15em}}.glance p{{margin:0.3em 0}}
+.glance table{{font-size:0.85em}}.glance td,.glance th{{padding:2px 5px}}
+.scroll{{max-height:330px;overflow-y:auto}}</style></head>
 <body><h1>dslam: multi-robot run</h1>
 {intro}
+<div class="glance" id="glance">
+{glance_figures}
+<div id="glance-loops"><h2>Inter-robot loops</h2>{loops_summary}<div class="scroll">
+{_table(("#", "a", "b", "status", "true dist. [m]", "place", "t err [m]", "R err [deg]"), [(r[0], r[1], r[2], r[3], r[5], r[6], r[7], r[8]) for r in loop_rows])}
+</div></div>
+<div id="glance-table1"><h2>Pipeline (Table I)</h2><p>Median / p95 in ms per stage.</p>
+{_table(("", "T0 [ms]", "T1 [ms]", "T2 [ms]", "T3 [ms]", "N", "late frames", "VO latency [ms]", "fps"), t1_rows)}
+</div>
+</div>
 <h2>Trajectories</h2>
 {merged_text}
 {_table(("robot", "frames", "path [m]", "raw VO ATE [m]", "joined", "ATE in merged map [m]", "N", "images served"), robot_rows)}
@@ -965,7 +989,7 @@ loop {_fmt(payload['image_traffic_per_verified_loop_bytes'], 0)} bytes ({html.es
 <p>Median / p95 in ms per stage: {html.escape('; '.join(f'{k} {v}' for k, v in table['stages'].items()))}.
 N: the NetVLAD period at the end of the run; late frames: frames the camera handed over after their due time (the pipeline was behind).</p>
 {_table(("", "T0 [ms]", "T1 [ms]", "T2 [ms]", "T3 [ms]", "N", "late frames", "VO latency [ms]", "fps"), t1_rows)}
-<h2>Figures</h2>
+<h2>More figures</h2>
 {images}
 <p>All numbers are in <code>metrics.json</code>; each figure has its data in a JSON file of the same name.</p>
 </body></html>
