@@ -117,34 +117,68 @@ def test_depth_net_loads_at_another_size_and_refiner_gives_metres(tmp_path):
         load_depth_net(path, size=(100, 64))
 
 
-def test_the_depth_scale_of_a_model_card_multiplies_every_depth(tmp_path):
-    """A depth net's metric calibration travels in its card (``depth_scale``); a model without a
-    card, or a card without the key, gets 1."""
+def test_the_calibration_of_a_model_card_is_applied_to_every_depth(tmp_path):
+    """A depth net's metric calibration travels in its card (``depth_scale``, ``depth_calibration``);
+    a model without a card, or a card without the keys, gets none."""
     import json
 
     from dslam.sim import kitti_camera
-    from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, depth_scale_of
+    from dslam.vo.depth_calibration import DepthCalibration
+    from dslam.vo.direct import depth_calibration_of
 
     path = tiny_depth_file(tmp_path / "depth.pt")
     camera = kitti_camera(128, 64)
     image = np.random.default_rng(4).integers(0, 256, (64, 128, 3), dtype=np.uint8)
-    assert depth_scale_of(path) == 1.0  # no card
+    assert depth_calibration_of(path).identity  # no card
     plain = DirectRefiner.load(camera, path, size=(128, 64)).depth(image)
     path.with_suffix(".json").write_text(json.dumps({"depth_scale": 1.25}))
-    assert depth_scale_of(path) == 1.25
+    assert depth_calibration_of(path) == DepthCalibration(1.25)
     scaled = DirectRefiner.load(camera, path, size=(128, 64))
-    assert scaled.depth_scale == 1.25
     np.testing.assert_allclose(scaled.depth(image), 1.25 * plain, rtol=1e-6)
-    # an explicit value wins over the card
-    assert DirectRefiner.load(camera, path, size=(128, 64), depth_scale=1.0).depth_scale == 1.0
-    # the shipped net is not calibrated: its VO's scale bias depends on the scene (docs/vo.md)
-    assert "depth_scale" not in json.loads(SHIPPED_DEPTH_WEIGHTS.with_suffix(".json").read_text())
-    assert depth_scale_of(None) == 1.0
-    path.with_suffix(".json").write_text(json.dumps({"depth_scale": -2}))
-    with pytest.raises(ValueError, match="positive"):
-        depth_scale_of(path)
-    with pytest.raises(ValueError, match="positive"):
-        DirectRefiner(load_depth_net(path), camera, depth_scale=0.0)
+    # a curve: the correction at the prediction's own depth, constant beyond the knots
+    curve = {"knots_m": [float(plain.min()) * 0.5, float(np.median(plain)), float(plain.max()) * 2.0],
+             "log_correction": [0.1, 0.05, -0.1]}
+    path.with_suffix(".json").write_text(json.dumps({"depth_calibration": curve}))
+    curved = DirectRefiner.load(camera, path, size=(128, 64)).depth(image)
+    log_knots = np.log(curve["knots_m"])
+    expected = plain * np.exp(np.interp(np.log(plain), log_knots, curve["log_correction"]))
+    np.testing.assert_allclose(curved, expected, rtol=1e-5)
+    assert curved.flat[np.argmin(np.abs(plain - np.median(plain)))] == pytest.approx(
+        plain.flat[np.argmin(np.abs(plain - np.median(plain)))] * np.exp(0.05), rel=1e-3)
+    # an explicit calibration wins over the card
+    assert DirectRefiner.load(camera, path, size=(128, 64), calibration=DepthCalibration()).calibration.identity
+    for bad, words in (({"depth_scale": -2}, "positive"), ({"depth_calibration": {"knots_m": [1, 2]}}, "knots_m and"),
+                       ({"depth_calibration": {"knots_m": [2, 1], "log_correction": [0, 0]}}, "increasing"),
+                       ({"depth_calibration": {"knots_m": [1, 2], "log_correction": [0, -1]}}, "not monotone"),
+                       ([1, 2], "JSON object")):
+        path.with_suffix(".json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=words):
+            depth_calibration_of(path)
+    with pytest.raises(ValueError, match="DepthCalibration"):
+        DirectRefiner(load_depth_net(path), camera, calibration=1.0)
+
+
+def test_a_fitted_calibration_undoes_a_depth_dependent_bias():
+    """Predictions 10 % too far below 10 m and 20 % too near beyond 40 m (what a self-supervised
+    net does, smoothly in between): the fitted curve brings the median ratio to 1 at every distance,
+    and the mapping stays monotone."""
+    from dslam.vo.depth_calibration import fit_depth_calibration
+
+    rng = np.random.default_rng(0)
+    true = np.exp(rng.uniform(np.log(1.0), np.log(80.0), 400_000))
+    bias = np.interp(np.log(true), np.log([10.0, 40.0]), [np.log(1.1), np.log(0.8)])
+    predicted = true * np.exp(bias + rng.normal(0, 0.05, true.size))
+    calibration, table = fit_depth_calibration(predicted, true)
+    corrected = calibration(predicted.astype(np.float32))
+    for low, high in ((1, 5), (5, 10), (10, 20), (20, 40), (40, 80)):
+        inside = (true >= low) & (true < high)
+        assert np.median(corrected[inside] / true[inside]) == pytest.approx(1.0, abs=0.03), (low, high)
+        assert abs(np.median(predicted[inside] / true[inside]) - 1.0) > 0.03 or low == 10  # there was a bias to undo
+    grid = np.linspace(0.5, 120, 5000, dtype=np.float32)
+    assert np.all(np.diff(calibration(grid)) > 0)
+    assert [row["knot_m"] for row in table] == list(calibration.knots_m)
+    with pytest.raises(ValueError, match="no knot"):
+        fit_depth_calibration(predicted[:10], true[:10])
 
 
 class _RecordingRefiner:

@@ -25,6 +25,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from dslam.cli._args import image_size
 
 VO_DESCRIPTION = (
@@ -194,6 +196,21 @@ def register(subparsers) -> None:
     render.add_argument("--no-progress", action="store_true", help="no progress bar")
     render.set_defaults(func=run_render_data)
 
+    calib = sub.add_parser(
+        "depth-calibration", help="fit a depth net's correction curve over its predicted depth on sequences with true depth",
+        description="Fit the depth net's calibration curve (dslam.vo.depth_calibration: the median of true / predicted "
+                    "depth per knot of predicted depth) on sequences with true depth (dslam sim --depth; the training "
+                    "worlds, never a validation or test world) and write it into the model's card (MODEL.json) as "
+                    "depth_calibration, with the data, frames and command it was fitted with. Prints the table.")
+    calib.add_argument("--data", required=True, nargs="+", type=Path, help="sequence folders with depth/")
+    calib.add_argument("--model", type=Path, help="depth net .pt (default: the shipped one; its card is updated)")
+    calib.add_argument("--step", type=int, default=3, help="every STEP-th frame (default 3)")
+    calib.add_argument("--min-gradient", type=float, default=None,
+                       help="fit on the pixels with at least this grey gradient only (the direct alignment's 0.02: "
+                            "the pixels it tracks); default: every pixel with a true depth")
+    calib.add_argument("--dry-run", action="store_true", help="print the fit, write nothing")
+    calib.set_defaults(func=run_depth_calibration)
+
     listing = sub.add_parser("recipes", help="list the training recipes", description="List the named training recipes.")
     listing.set_defaults(func=run_list_recipes)
 
@@ -311,6 +328,46 @@ def run_train_place_pca(args: argparse.Namespace) -> int:
         print(f"  {score.dim:6d}-D {score.label:48s} AUC {score.auc:.3f}  recall@100%P {score.recall_at_100_precision:.3f}  "
               f"max F1 {score.max_f1:.3f}  recall@1 {score.recall_at_1:.3f}{mark}")
     print(f"wrote {result.model_file} ({result.chosen.label})")
+    return 0
+
+
+def run_depth_calibration(args: argparse.Namespace) -> int:
+    import json
+    import subprocess
+
+    from dslam.geometry import PinholeCamera
+    from dslam.vo.depth_calibration import DepthCalibration, calibration_pairs, fit_depth_calibration
+    from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, DirectRefiner
+
+    if args.step < 1:
+        raise ValueError(f"--step must be at least 1, got {args.step}")
+    model = args.model or SHIPPED_DEPTH_WEIGHTS
+    if model.suffix != ".pt":
+        raise ValueError(f"--model must be a depth net .pt file (its card is MODEL.json), got {model}")
+    card_path = model.with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    # the net's own answer, uncalibrated (the camera only sizes the refiner, depth() does not use it)
+    refiner = DirectRefiner.load(PinholeCamera(1.0, 1.0, 0.0, 0.0, 1, 1), model, calibration=DepthCalibration())
+    predicted, true = calibration_pairs(args.data, refiner.depth, step=args.step, min_gradient=args.min_gradient)
+    calibration, table = fit_depth_calibration(predicted, true)
+    corrected = calibration(predicted)
+    before = float(np.median(np.abs(predicted - true) / true))
+    after = float(np.median(np.abs(corrected - true) / true))
+    print(f"{len(predicted):,} pixels of {len(args.data)} sequences; median |error| / depth {before:.4f} -> {after:.4f}")
+    for row in table:
+        print(f"  {row['knot_m']:6.1f} m  {row['pixels']:>10,} px  x{np.exp(row['log_correction']):.4f}")
+    if args.dry_run:
+        return 0
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent)
+    card["depth_calibration"] = {
+        **calibration.to_card(),
+        "fitted_on": [str(p) for p in args.data], "step": args.step, "min_gradient": args.min_gradient,
+        "pixels": int(len(predicted)),
+        "median_abs_rel_before": round(before, 5), "median_abs_rel_after": round(after, 5),
+        "command": " ".join(["dslam", *sys.argv[1:]]), "commit": commit.stdout.strip() or None,
+    }
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    print(f"wrote depth_calibration into {card_path}")
     return 0
 
 

@@ -40,6 +40,7 @@ import numba
 import numpy as np
 
 from dslam.geometry import PinholeCamera, se3_inverse
+from dslam.vo.depth_calibration import DepthCalibration, calibration_of_card
 
 __all__ = [
     "DEFAULT_DEPTH_SIZE",
@@ -53,6 +54,7 @@ __all__ = [
     "Reference",
     "align",
     "align_to",
+    "depth_calibration_of",
     "depth_inference",
     "grey",
     "int8_depth_file",
@@ -559,27 +561,23 @@ def int8_depth_file(depth_model: str | Path | None = None, size: tuple[int, int]
     return path
 
 
-def depth_scale_of(depth_model: str | Path | None = None) -> float:
-    """The metric calibration of a depth net: the ``depth_scale`` of its card (the model file with
-    ``.json``; for ``None`` or the shipped int8 file, the shipped ``depthnet.json``), 1 without one.
-
-    The shipped card has none: the keyframe VO's scale bias with the shipped net depends on the
-    scene (2.0-2.9 % short on the KITTI-route validation worlds, unbiased on the street grids, 11 %
-    long on real KITTI frames), so no one factor is right (``docs/vo.md``, "Metric scale
-    calibration"). A deployment that measures its own can put it in its net's card."""
+def depth_calibration_of(depth_model: str | Path | None = None) -> DepthCalibration:
+    """The metric calibration of a depth net, from its card (the model file with ``.json``; for
+    ``None`` or the shipped int8 file, the shipped ``depthnet.json``): ``depth_scale`` and the
+    ``depth_calibration`` curve (:mod:`dslam.vo.depth_calibration`); none without a card."""
     if depth_model is None or Path(depth_model).resolve() == SHIPPED_DEPTH_INT8.resolve():
         card = SHIPPED_DEPTH_WEIGHTS.with_suffix(".json")
     else:
         card = Path(depth_model).with_suffix(".json")
     if not card.is_file():
-        return 1.0
+        return DepthCalibration()
     try:
-        value = json.loads(card.read_text()).get("depth_scale", 1.0)
-    except (OSError, ValueError, AttributeError) as err:
+        content = json.loads(card.read_text())
+        if not isinstance(content, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as err:
         raise ValueError(f"{card}: not a readable model card ({err})") from None
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{card}: depth_scale must be a positive number, got {value!r}")
-    return float(value)
+    return calibration_of_card(content, card)
 
 
 class DirectRefiner:
@@ -591,15 +589,16 @@ class DirectRefiner:
     :data:`DEPTH_BACKENDS`. ``depth_ms`` / ``align_ms``: the times of the last call's two parts
     (``depth_ms`` 0 when the call was given the depth). ``depth_net`` may also be the path of an
     ONNX depth file (``depthnet.int8.onnx``, :func:`depth_inference`); ``depth_net`` is then ``None``
-    and ``depth_file`` that path. ``depth_scale``: the net's metric calibration, a factor on every
-    depth it gives (:func:`depth_scale_of`; scaling the depth scales the aligned translation alike).
+    and ``depth_file`` that path. ``calibration``: the net's metric calibration, applied to every
+    depth it gives (:func:`depth_calibration_of`; scaling the depth scales the aligned translation alike).
     """
 
     def __init__(self, depth_net, camera: PinholeCamera, config: DirectConfig = DirectConfig(),
-                 backend: str = "onnxruntime", threads: int = 1, depth_scale: float = 1.0) -> None:
-        if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
-            raise ValueError(f"DirectRefiner: depth_scale must be a positive number, got {depth_scale!r}")
-        self.depth_scale = float(depth_scale)
+                 backend: str = "onnxruntime", threads: int = 1,
+                 calibration: DepthCalibration = DepthCalibration()) -> None:
+        if not isinstance(calibration, DepthCalibration):
+            raise ValueError(f"DirectRefiner: calibration must be a DepthCalibration, got {type(calibration).__name__}")
+        self.calibration = calibration
         self.depth_file = Path(depth_net) if isinstance(depth_net, (str, Path)) else None
         self.depth_net = None if self.depth_file is not None else depth_net.eval()
         self.camera = camera
@@ -615,11 +614,12 @@ class DirectRefiner:
         """A refiner with the depth net of ``depth_model`` (default: the shipped one) run at ``size``;
         ``precision``: ``"fp32"`` (the float net, exported in memory) or ``"int8"`` (:func:`int8_depth_file`:
         ``depth_model`` itself when an ``.onnx``, else the shipped int8 file, which must fit ``size``
-        and those weights); ``options``: the other constructor arguments (``depth_scale``
-        defaults to the model's calibration, :func:`depth_scale_of`)."""
+        and those weights); ``options``: the other constructor arguments (``calibration``
+        defaults to the model's, :func:`depth_calibration_of`)."""
         if precision not in DEPTH_PRECISIONS:
             raise ValueError(f"depth precision must be one of {DEPTH_PRECISIONS}, got {precision!r}")
-        options.setdefault("depth_scale", depth_scale_of(depth_model))
+        if "calibration" not in options:
+            options["calibration"] = depth_calibration_of(depth_model)
         if depth_model is not None and Path(depth_model).suffix == ".onnx":
             precision = "int8"  # an exported file runs as it is, whatever it holds
         if precision == "fp32":
@@ -644,7 +644,7 @@ class DirectRefiner:
         if (image.shape[1], image.shape[0]) != self.depth_size:
             image = cv2.resize(image, self.depth_size, interpolation=cv2.INTER_AREA)
         batch = np.ascontiguousarray(image.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
-        return (np.float32(self.depth_scale) / self._infer(batch)).astype(np.float32)
+        return self.calibration(np.float32(1.0) / self._infer(batch))
 
     def __call__(self, image_a: np.ndarray, image_b: np.ndarray, a_from_b: np.ndarray,
                  depth_a: np.ndarray | None = None, alternative: np.ndarray | None = None) -> DirectResult:
