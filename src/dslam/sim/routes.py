@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -221,7 +222,7 @@ _MIN_BLOCK_M = 30.0
 _MAX_BLOCK_M = 90.0
 _SPEED_RANGE_MPS = (7.5, 12.5)
 _TURN_RADIUS_M = 9.0
-_GROUP_MAX = 3  # robots sharing one corridor: it has three entries and three exits
+_GROUP_MAX = 3  # robots driving one corridor: it has three entries and three exits
 
 
 @dataclass(frozen=True)
@@ -253,21 +254,20 @@ class _Terrain:
         return gx, gz
 
 
-def _group_sizes(n_robots: int) -> list[int]:
-    """Split robots into corridor groups of 2 or 3 (a lone robot would share with nobody)."""
-    if n_robots <= 3:
+def _team_sizes(n_robots: int) -> list[int]:
+    """Robots driving each corridor of a chain of teams (a bridging robot is counted in two teams).
+
+    One team for up to three robots. More robots: ``ceil((n - 1) / 2)`` corridors of three robots
+    (the last one of two when ``n`` is even), consecutive teams sharing one bridging robot, so that
+    ``sum(sizes) - (len(sizes) - 1) == n``. A corridor takes at most three robots (its first node
+    has three entries, its last three exits) and at least two (a lone robot would share nothing).
+    """
+    if n_robots <= _GROUP_MAX:
         return [n_robots]
-    sizes = []
-    left = n_robots
-    while left > 0:
-        if left in (2, 3):
-            sizes.append(left)
-            break
-        if left == 4:
-            sizes += [2, 2]
-            break
-        sizes.append(3)
-        left -= 3
+    teams = n_robots // 2  # = ceil((n - 1) / 2)
+    sizes = [_GROUP_MAX] * teams
+    if n_robots % 2 == 0:
+        sizes[-1] = 2
     return sizes
 
 
@@ -400,16 +400,23 @@ def grid_routes(
 ) -> list[Route]:
     """Routes of ``n_robots`` robots on a procedural street grid; each shares ``overlap`` of its path.
 
-    Robots are put in groups of two or three; the robots of a group all drive one common
-    straight stretch of street (the *corridor*, in the same direction, at different points of
-    their drives), and otherwise streets no other robot uses. With constant speed the shared
+    Robots are put in teams of two or three; the robots of a team all drive one common
+    straight stretch of street (the team's *corridor*, in the same direction, at different points
+    of their drives), and otherwise streets no other robot uses. With constant speed the shared
     fraction of each robot's frames is ``corridor length / drive length = overlap``; the
-    measured fraction (:func:`path_overlap_fractions`) is a few per cent higher, from the turns
-    into and out of the corridor. Speeds are 7.5-12.5 m/s (10 Hz), turns are arcs of 9 m
-    radius, robots keep right (``road_half_width / 2`` right of the street's centre), the
-    ground has gentle hills. The block size is chosen so that the corridor is a whole number
-    of blocks. All routes share one world frame (y down), whose origin is robot 0's first
-    camera centre; the returned routes carry the grid's streets and ground samples.
+    measured fraction (:func:`path_overlap_fractions`) is within a few per cent, from the turns
+    into and out of the corridor. Up to three robots are one team. More robots are a chain of
+    ``n // 2`` teams in which consecutive teams share a *bridging* robot (robots 2, 4, 6, ...):
+    it drives its team's corridor, one block of its own, then the next team's corridor (which
+    starts there), so every robot is linked to robot 0 through shared streets; a bridging robot
+    shares about ``2 * overlap`` of its drive, and needs ``(2 + 1 / blocks) * overlap < 1`` for the
+    two corridors and the block between them to fit in its drive (overlap below 1/3 with one-block
+    corridors, 0.4 with two; ValueError otherwise). Up to three robots the layout is the one it
+    has always been (the training recipes render 3-robot grids). Speeds are 7.5-12.5 m/s (10 Hz),
+    turns are arcs of 9 m radius, robots keep right (``road_half_width / 2`` right of the street's
+    centre), the ground has gentle hills. The block size is chosen so that the corridor is a
+    whole number of blocks. All routes share one world frame (y down), whose origin is robot 0's
+    first camera centre; the returned routes carry the grid's streets and ground samples.
     """
     if n_robots < 1:
         raise ValueError(f"need at least one robot, got {n_robots}")
@@ -442,7 +449,14 @@ def grid_routes(
         block = float(rng.uniform(45.0, 75.0))
         n_blocks = 0
         length = speed * duration
-    groups = _group_sizes(n_robots) if sharing and overlap < 1.0 else [n_robots]
+    groups = _team_sizes(n_robots) if sharing and overlap < 1.0 else [n_robots]
+    if len(groups) > 1 and length - (2 * n_blocks + 1) * block <= 0.0:
+        raise ValueError(
+            f"{n_robots} robots drive in chained teams: a bridging robot drives two corridors of "
+            f"{n_blocks * block:.1f} m and the {block:.1f} m block between them, which leaves nothing of its "
+            f"{length:.1f} m drive to reach and leave them (overlap {overlap}); use a smaller overlap or at most "
+            f"{_GROUP_MAX} robots"
+        )
     edges_per_robot = int(np.ceil(length / (block - 4.0))) + 2
     size = int(np.ceil(np.sqrt(4.0 * n_robots * edges_per_robot + 16))) + 6
     radius = min(_TURN_RADIUS_M, block / 3.0)
@@ -562,16 +576,31 @@ def _rot90(node: tuple[int, int], quarters: int) -> tuple[int, int]:
     return (i, j)
 
 
+#: A bridging robot's tuple while its next team is planned: its robot number, its walk into its first
+#: corridor, the metres it starts before that corridor, that corridor, the next corridor (reserved,
+#: with its doors), and the robot's metres not on the two corridors or the block between them.
+_Bridge = tuple[int, list[tuple[int, int]], float, list[tuple[int, int]], list[tuple[int, int]], float]
+_TEAM_TRIES = 30  # tries of a later team's layout before the whole layout is started again
+
+
 def _plan_paths(
     rng: np.random.Generator, groups: list[int], size: int, n_blocks: int, block: float, length: float,
     overlap: float, edges_per_robot: int,
 ) -> list[tuple[list[tuple[int, int]], int, float]] | None:
-    """Per robot: grid nodes of its path, the index of the corridor's first node in it, and how many
-    metres before that node the drive starts (negative: after it). None when the layout failed."""
+    """Per robot: grid nodes of its path, the index of its (first) corridor's first node in it, and how
+    many metres before that node the drive starts (negative: after it). None when the layout failed.
+
+    ``groups``: robots per corridor (:func:`_team_sizes`). With several corridors the last robot of
+    each team but the last is a *bridging* robot: after its team's corridor it drives one block
+    (a street of its own) and then the next team's corridor, which starts there; it counts as a
+    member of both teams (an exit of the first corridor, an entry of the second). Robots are
+    numbered team by team, a bridging robot in the team it comes from. A later team that does not
+    fit is tried again (:data:`_TEAM_TRIES` times) on what the earlier teams left free.
+    """
     used: set[tuple[int, int]] = set()
-    plans: list[tuple[list[tuple[int, int]], int, float]] = []
-    for group in groups:
-        if overlap <= 0.0:
+    plans: list = []
+    if overlap <= 0.0:
+        for group in groups:
             for _ in range(group):
                 start = (int(rng.integers(2, size - 2)), int(rng.integers(2, size - 2)))
                 if start in used:
@@ -582,36 +611,141 @@ def _plan_paths(
                 nodes = [start] + walk
                 used.update(nodes)
                 plans.append((nodes, 0, -0.5 * block))
-            continue
-        direction = _DIRS[int(rng.integers(4))]
-        p = (int(rng.integers(2, size - 2)), int(rng.integers(2, size - 2)))
-        corridor = [(p[0] + k * direction[0], p[1] + k * direction[1]) for k in range(n_blocks + 1)]
-        if any(node in used or not (1 <= node[0] <= size - 2 and 1 <= node[1] <= size - 2) for node in corridor):
+        return plans
+    bridge: _Bridge | None = None
+    for k, group in enumerate(groups):
+        leaves = k + 1 < len(groups)
+        for _ in range(1 if bridge is None else _TEAM_TRIES):
+            team_used, team_plans = set(used), list(plans)
+            out = _plan_team(rng, group, bridge, leaves, team_used, team_plans, size, n_blocks, block, length, overlap,
+                             reach=len(groups) * (n_blocks + 1))
+            if out is not False:
+                break
+        else:
             return None
-        used.update(corridor)
-        if overlap >= 1.0:
-            for _ in range(group):
-                plans.append((corridor, 0, 0.0))
-            continue
-        back = (-direction[0], -direction[1])
-        entries = [d for d in _DIRS if d != direction]  # directions from P to the robot's previous node
-        exits = [d for d in _DIRS if d != back]
-        order_in = rng.permutation(len(entries))
-        order_out = rng.permutation(len(exits))
-        own = length - n_blocks * block
-        for g in range(group):
-            pre = own * float(rng.uniform(0.25, 0.75))
-            post = own - pre
-            # each rounded corner is (2 - pi / 2) * 9 m < 4 m shorter than its two straight legs
-            n_pre = int(np.ceil(pre / (block - 4.0))) + 1
-            n_post = int(np.ceil(post / (block - 4.0))) + 1
-            walk_in = _walk(rng, corridor[0], [entries[int(order_in[g])]], n_pre, used, size)
-            if walk_in is None:
-                return None
-            used.update(walk_in)
-            walk_out = _walk(rng, corridor[-1], [exits[int(order_out[g])]], n_post, used, size)
-            if walk_out is None:
-                return None
-            used.update(walk_out)
-            plans.append((walk_in[::-1] + corridor + walk_out, len(walk_in), pre))
+        used, plans, bridge = team_used, team_plans, out
     return plans
+
+
+def _plan_team(
+    rng: np.random.Generator, group: int, bridge: _Bridge | None, leaves: bool, used: set[tuple[int, int]],
+    plans: list, size: int, n_blocks: int, block: float, length: float, overlap: float, reach: int = 0,
+) -> _Bridge | None | Literal[False]:
+    """Lay out one team's corridor and its robots' paths (see :func:`_plan_paths`), adding to ``used``
+    and ``plans``. ``bridge``: the robot that arrives from the previous corridor; ``leaves``: the
+    team's last new robot drives on into a next corridor. Returns that robot's :data:`_Bridge`
+    (None when the team is the last), or False when the team does not fit. ``reach``: grid nodes of
+    all the chain's corridors (a first team's room to keep ahead).
+
+    In a chain of teams the nodes next to a corridor's ends (its *doors*: the first nodes of the
+    walks in and out) are reserved with the corridor, so that no other walk takes a member's entry
+    or exit; each walk frees its own door as it starts.
+    """
+
+    def inside(node: tuple[int, int]) -> bool:
+        return 1 <= node[0] <= size - 2 and 1 <= node[1] <= size - 2
+
+    def doors_of(line: list[tuple[int, int]], besides: tuple[tuple[int, int], ...] = ()) -> list[tuple[int, int]]:
+        """Neighbours of a corridor's two ends, less the corridor and ``besides``."""
+        near = [(end[0] + d[0], end[1] + d[1]) for end in (line[0], line[-1]) for d in _DIRS]
+        return [node for node in near if node not in line and node not in besides]
+
+    chained = leaves or bridge is not None
+    if bridge is None:
+        direction = _DIRS[int(rng.integers(4))]
+        if chained:
+            # the chain starts where all its corridors in one straight line ahead would be about
+            # centred on the grid, away from its sides: with one-block corridors that line is the
+            # only layout whose doors do not meet (see below)
+            centred = (size - 1 - reach) // 2 + 1 if sum(direction) > 0 else (size - 1 + reach) // 2 - 1
+            along = centred + int(rng.integers(-(size // 8), size // 8 + 1))
+            across = int(rng.integers(size // 4, size - size // 4))
+            p = (along, across) if direction[0] != 0 else (across, along)
+        else:
+            p = (int(rng.integers(2, size - 2)), int(rng.integers(2, size - 2)))
+        corridor = [(p[0] + i * direction[0], p[1] + i * direction[1]) for i in range(n_blocks + 1)]
+        if any(node in used or not inside(node) for node in corridor):
+            return False
+        used.update(corridor)
+        if chained:
+            doors = doors_of(corridor)
+            if any(node in used or not inside(node) for node in doors):
+                return False
+            used.update(doors)
+    else:
+        corridor = bridge[4]  # reserved by the previous team, with its doors
+        direction = (corridor[1][0] - corridor[0][0], corridor[1][1] - corridor[0][1])
+    if overlap >= 1.0:
+        for _ in range(group):
+            plans.append((corridor, 0, 0.0))
+        return None
+
+    def walk(end: tuple[int, int], step: tuple[int, int], n_edges: int) -> list[tuple[int, int]] | None:
+        if chained:
+            used.discard((end[0] + step[0], end[1] + step[1]))  # the walk's own door
+        return _walk(rng, end, [step], n_edges, used, size)
+
+    back = (-direction[0], -direction[1])
+    # directions from P to the robot's previous node (the bridging robot comes from the previous corridor)
+    arrival = None if bridge is None else (bridge[3][-1][0] - corridor[0][0], bridge[3][-1][1] - corridor[0][1])
+    entries = [d for d in _DIRS if d != direction and d != arrival]
+    exits = [d for d in _DIRS if d != back]
+    order_in = rng.permutation(len(entries))
+    onward: list[tuple[int, int]] = []
+    if not leaves:
+        order_out = rng.permutation(len(exits))
+        exit_order = [exits[int(i)] for i in order_out]  # the members' exits, in order
+    else:
+        # the last member's exit is one block to the next corridor's first node (a door of this
+        # corridor), from where the next corridor goes on in any direction but back (no U-turn);
+        # one of the layouts whose nodes and doors are free is drawn, and reserved before any walk
+        layouts = []
+        for step in exits:
+            first = (corridor[-1][0] + step[0], corridor[-1][1] + step[1])
+            for turn in (d for d in _DIRS if d != (-step[0], -step[1])):
+                line = [(first[0] + i * turn[0], first[1] + i * turn[1]) for i in range(n_blocks + 1)]
+                line_doors = doors_of(line, besides=(corridor[-1],))
+                if not any(node in used or not inside(node) for node in line[1:] + line_doors):
+                    layouts.append((step, line, line_doors))
+        if not layouts:
+            return False
+        step, onward, onward_doors = layouts[int(rng.integers(len(layouts)))]
+        used.update(onward + onward_doors)
+        others = [d for d in exits if d != step]
+        exit_order = [others[int(i)] for i in rng.permutation(len(others))]
+        exit_order.insert(group - 1, step)
+    slot = 0  # this corridor's exits, one per member in order
+    if bridge is not None:
+        robot, walk_in, pre, previous, _, own = bridge
+        # the lane is up to 7.4 m a right turn shorter than the grid path: two turns between the corridors
+        n_post = int(np.ceil((own - pre + 16.0) / (block - 4.0))) + 1
+        walk_out = walk(corridor[-1], exit_order[slot], n_post)
+        if walk_out is None:
+            return False
+        used.update(walk_out)
+        slot += 1
+        plans[robot] = (walk_in[::-1] + previous + corridor + walk_out, len(walk_in), pre)
+    new_robots = group if bridge is None else group - 1
+    for g in range(new_robots):
+        onward_bound = leaves and g == new_robots - 1
+        # metres of the drive off the corridors (and off the block between two corridors)
+        own = length - (2 * n_blocks + 1) * block if onward_bound else length - n_blocks * block
+        pre = own * float(rng.uniform(0.25, 0.75))
+        post = own - pre
+        # each rounded corner is (2 - pi / 2) * 9 m < 4 m shorter than its two straight legs
+        n_pre = int(np.ceil(pre / (block - 4.0))) + 1
+        n_post = int(np.ceil(post / (block - 4.0))) + 1
+        walk_in = walk(corridor[0], entries[int(order_in[g])], n_pre)
+        if walk_in is None:
+            return False
+        used.update(walk_in)
+        if onward_bound:
+            plans.append(None)  # completed by the next team
+            return (len(plans) - 1, walk_in, pre, corridor, onward, own)
+        walk_out = walk(corridor[-1], exit_order[slot], n_post)
+        if walk_out is None:
+            return False
+        used.update(walk_out)
+        slot += 1
+        plans.append((walk_in[::-1] + corridor + walk_out, len(walk_in), pre))
+    return None
