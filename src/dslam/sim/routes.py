@@ -473,7 +473,8 @@ def grid_routes(
     phase = rng.uniform(0, 2 * np.pi, size=(2, 2))
     terrain = _Terrain(amplitude, wavelength, phase, 0.0)
 
-    # turn the grid by a multiple of 90 degrees so that robot 0 starts heading along +z
+    # turn the grid by a multiple of 90 degrees so that robot 0's first *planned* street runs along +z
+    # (its drive may start on another street: docs/sim.md)
     nodes0, p0, _ = plans[0]
     step0 = np.subtract(nodes0[1], nodes0[0])
     quarter = {(0, 1): 0, (1, 0): 1, (0, -1): 2, (-1, 0): 3}[(int(step0[0]), int(step0[1]))]
