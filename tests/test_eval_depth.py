@@ -99,6 +99,12 @@ def test_cli_scores_the_shipped_net(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["native"]["frames"] == 2 and report["median_scaled"]["pixels"] > 0
     assert 0.0 <= report["median_scaled"]["delta1"] <= 1.0 and report["garg_crop"] is False
+    assert report["calibration"] == "curve of 11 knots"  # the shipped card's (docs/vo.md)
+    assert dslam(["eval", "depth", "--sequence", str(tmp_path / "seq"), "--json", "--no-garg-crop", "--no-calibration"]) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert raw["calibration"] == "none" and raw["native"]["abs_rel"] != report["native"]["abs_rel"]
+    # median scaling divides a constant factor out, not a curve: both change, the pixels do not
+    assert raw["native"]["pixels"] == report["native"]["pixels"]
 
 
 def test_real_kitti_raw_lidar(shared_data, capsys):

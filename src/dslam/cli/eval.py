@@ -105,6 +105,8 @@ def register(subparsers) -> None:
     depth.add_argument("--no-garg-crop", action="store_true",
                        help="score every pixel with a ground truth, not only Garg et al.'s box (the KITTI standard)")
     depth.add_argument("--max-frames", type=int, help="the first N frames only")
+    depth.add_argument("--no-calibration", action="store_true",
+                       help="the net's raw depth, without its card's calibration (depth_scale, depth_calibration curve)")
     depth.add_argument("--json", action="store_true", help="print one JSON object")
     depth.set_defaults(func=run_depth)
     loops = sub.add_parser("loops", help="loop metrics of a demo run: revisit stretches closed, candidate "
@@ -238,18 +240,27 @@ def run_depth(args: argparse.Namespace) -> int:
     from dslam.data.sequence import open_sequence
     from dslam.data.view import network_view
     from dslam.eval.depth import evaluate_depth
+    from dslam.vo.depth_calibration import DepthCalibration
     from dslam.vo.direct import DirectRefiner
 
     sequence = open_sequence(args.sequence, layout=args.layout, load_right=False, load_depth=True)
-    refiner = DirectRefiner.load(network_view(sequence.native_camera, NETWORK_INPUT_SIZE).camera, args.depth_model)
+    options = {"calibration": DepthCalibration()} if args.no_calibration else {}
+    refiner = DirectRefiner.load(network_view(sequence.native_camera, NETWORK_INPUT_SIZE).camera, args.depth_model,
+                                 **options)
+    calibration = refiner.calibration
+    calibrated = ("none" if calibration.identity else
+                  ", ".join(part for part in (f"x{calibration.scale:g}" if calibration.scale != 1.0 else "",
+                                              f"curve of {len(calibration.knots_m)} knots" if calibration.knots_m else "")
+                            if part))
     result = evaluate_depth(sequence, refiner.depth, NETWORK_INPUT_SIZE, min_depth_m=args.min_depth,
                             max_depth_m=args.max_depth, garg_crop=not args.no_garg_crop, max_frames=args.max_frames)
     report = {"sequence": str(args.sequence), "layout": sequence.layout, "depth_model": str(args.depth_model or "shipped"),
-              "depth_size": list(refiner.depth_size), **result.to_dict()}
+              "depth_size": list(refiner.depth_size), "calibration": calibrated, **result.to_dict()}
     if args.json:
         print(json.dumps(report, allow_nan=False))
         return 0
-    print(f"{args.sequence}: depth net ({report['depth_model']}, {refiner.depth_size[0]}x{refiner.depth_size[1]}) on "
+    print(f"{args.sequence}: depth net ({report['depth_model']}, {refiner.depth_size[0]}x{refiner.depth_size[1]}, "
+          f"calibration: {calibrated}) on "
           f"{result.native.frames} frames, {result.native.pixels} ground-truth pixels in ({args.min_depth:g}, "
           f"{args.max_depth:g}] m{', Garg crop' if result.garg_crop else ''}; mean over frames")
     print(f"  {'':15s} {'abs_rel':>8s} {'sq_rel':>8s} {'rmse m':>8s} {'rmse log':>9s} {'d<1.25':>7s} {'d<1.25^2':>9s} "
