@@ -33,6 +33,23 @@ def test_totals_per_direction_kind_and_robot():
     assert log.span_s == (100.2, 103.0)
 
 
+def test_bytes_by_kind_are_the_totals_summed_over_directions(tmp_path):
+    log = filled_log()
+    assert log.bytes_by_kind() == {"odometry": 168, "place_code": 290, "map_update": 400, "malformed": 7}
+    back = TrafficLog.load(log.save(tmp_path / "traffic.json"))
+    both = TrafficLog.merged([log, back])
+    both.record("received", "odometry", "r0", 5, time_s=104.0)
+    for each in (back, both):
+        totals = each.totals()
+        expected = {}
+        for direction in totals.values():
+            for kind, entry in direction["by_kind"].items():
+                expected[kind] = expected.get(kind, 0) + entry["bytes"]
+        assert each.bytes_by_kind() == expected
+    assert both.bytes_by_kind()["odometry"] == 2 * 168 + 5
+    assert TrafficLog().bytes_by_kind() == {}
+
+
 def test_series_per_second_with_empty_bins():
     starts, rows = filled_log().series("sent", by="kind")
     np.testing.assert_array_equal(starts, [100.0, 101.0, 102.0, 103.0])

@@ -238,3 +238,25 @@ def test_a_neighbouring_candidate_reuses_a_cached_image():
     assert hits >= 1 and stats["images_from_memory"] == hits
     assert sum(asked_with.values()) == len(asked_with) == len(asked_without)  # the same images, each fetched once
     assert with_cache.held_images() == set() and len(with_cache.cached_images()) == 3 * 8
+
+
+def test_reads_from_a_frame_on_are_the_tails_of_the_full_reads(scene):
+    """``trajectory``/``timestamps``/``code_frames`` with ``start`` (what the live view copies at
+    each update) and ``common_trajectory``, which stacks only the frames after the last
+    optimisation, against the full reads."""
+    truth, robots = scene
+    server = merge_offline(robots, token, TrueEstimator(truth))
+    for name in NAMES:
+        np.testing.assert_array_equal(server.trajectory(name, start=250), server.trajectory(name)[250:])
+        np.testing.assert_array_equal(server.timestamps(name, start=250), server.timestamps(name)[250:])
+        assert server.code_frames(name, start=7) == server.code_frames(name)[7:]
+        assert server.trajectory(name, start=server.frames_received(name)).shape == (0, 4, 4)
+    done = server.frames_received("R1")
+    step = se3_from_vec6([0.5, 0, 1.0, 0, 0.02, 0])
+    for frame in range(done, done + 12):  # odometry after the last optimisation: chained onto its last pose
+        server.on_odometry("R1", frame, step, frame / 10)
+    raw, corrected = server.trajectory("R1"), server.map.common_from_cam["R1"]
+    assert len(corrected) == done and server.frames_received("R1") == done + 12
+    chained = corrected[-1] @ np.linalg.inv(raw[done - 1]) @ raw[done:]
+    np.testing.assert_allclose(server.common_trajectory("R1"), np.concatenate([corrected, chained]), atol=1e-9)
+    np.testing.assert_array_equal(server.common_trajectory("R0"), server.map.common_from_cam["R0"])

@@ -58,6 +58,8 @@ class TrafficLog:
         self._lock = threading.Lock()
         # (direction, kind, robot, bin index) -> [bytes, messages]
         self._bins: dict[tuple[str, str, str, int], list[int]] = {}
+        # kind -> bytes, both directions, every bin: what a live view asks for often (kept as bins are added)
+        self._kind_bytes: dict[str, int] = {}
         self._first_s: float | None = None
         self._last_s: float | None = None
 
@@ -73,6 +75,7 @@ class TrafficLog:
             entry = self._bins.setdefault(key, [0, 0])
             entry[0] += int(size_bytes)
             entry[1] += 1
+            self._kind_bytes[kind] = self._kind_bytes.get(kind, 0) + int(size_bytes)
             self._first_s = now if self._first_s is None else min(self._first_s, now)
             self._last_s = now if self._last_s is None else max(self._last_s, now)
 
@@ -94,6 +97,13 @@ class TrafficLog:
                 size += n_bytes
                 count += n_messages
         return TrafficTotals(size, count)
+
+    def bytes_by_kind(self) -> dict[str, int]:
+        """Bytes per message type so far, both directions together (``kind -> bytes``, in the order
+        the types were first counted); the sums of :meth:`totals`' ``by_kind`` without walking the
+        bins (a live view asks for it every few seconds, whatever the length of the run)."""
+        with self._lock:
+            return dict(self._kind_bytes)
 
     def totals(self) -> dict[str, dict]:
         """``{direction: {"bytes", "messages", "by_kind": {kind: {...}}, "by_robot": {robot: {...}}}}``."""
@@ -150,6 +160,7 @@ class TrafficLog:
                 entry = self._bins.setdefault(key, [0, 0])
                 entry[0] += n_bytes
                 entry[1] += n_messages
+                self._kind_bytes[key[1]] = self._kind_bytes.get(key[1], 0) + n_bytes
             if span is not None:
                 self._first_s = span[0] if self._first_s is None else min(self._first_s, span[0])
                 self._last_s = span[1] if self._last_s is None else max(self._last_s, span[1])
@@ -186,6 +197,7 @@ class TrafficLog:
             entry = log._bins.setdefault(key, [0, 0])
             entry[0] += int(row["bytes"])
             entry[1] += int(row["messages"])
+            log._kind_bytes[key[1]] = log._kind_bytes.get(key[1], 0) + int(row["bytes"])
         if data.get("span_s"):
             log._first_s, log._last_s = (float(v) for v in data["span_s"])
         return log

@@ -604,13 +604,17 @@ class MapServer:
             for robot in result.joined
         ]
 
-    def trajectory(self, robot: RobotId) -> np.ndarray:
-        """(N, 4, 4) ``origin_from_cam`` of ``robot``: its odometry as received (contiguous frames)."""
-        return np.stack(self._robots[robot].origin_from_cam)
+    def trajectory(self, robot: RobotId, start: int = 0) -> np.ndarray:
+        """(N, 4, 4) ``origin_from_cam`` of ``robot``: its odometry as received (contiguous frames);
+        ``start``: from that frame on only (N - start rows; the frames received never change, so a
+        caller that keeps the earlier rows copies only the new ones)."""
+        poses = self._robots[robot].origin_from_cam[start:]
+        return np.stack(poses) if poses else np.zeros((0, 4, 4))
 
-    def timestamps(self, robot: RobotId) -> np.ndarray:
-        """(N,) the ``time_s`` of every frame of :meth:`trajectory` (seconds, as the robot sent them)."""
-        return np.asarray(self._robots[robot].times_s, dtype=float)
+    def timestamps(self, robot: RobotId, start: int = 0) -> np.ndarray:
+        """(N,) the ``time_s`` of every frame of :meth:`trajectory` (seconds, as the robot sent
+        them); ``start``: from that frame on."""
+        return np.asarray(self._robots[robot].times_s[start:], dtype=float)
 
     def common_trajectory(self, robot: RobotId) -> np.ndarray | None:
         """(N, 4, 4) ``common_from_cam`` of every frame received from ``robot``, or None when it
@@ -618,13 +622,14 @@ class MapServer:
         corrected pose with the robot's odometry."""
         if self.map is None or robot not in self.map.joined:
             return None
-        raw = self.trajectory(robot)
+        count = self.frames_received(robot)
         corrected = self.map.common_from_cam[robot]
         done = len(corrected)
-        if done >= len(raw):
-            return corrected[: len(raw)]
-        correction = corrected[-1] @ se3_inverse(raw[done - 1])
-        return np.concatenate([corrected, correction @ raw[done:]])
+        if done >= count:
+            return corrected[:count]
+        tail = self.trajectory(robot, start=done - 1)  # only the frames after the optimisation are stacked
+        correction = corrected[-1] @ se3_inverse(tail[0])
+        return np.concatenate([corrected, correction @ tail[1:]])
 
     @property
     def robots(self) -> tuple[RobotId, ...]:
@@ -646,10 +651,11 @@ class MapServer:
         state = self._robots.get(robot)
         return 0 if state is None else len(state.origin_from_cam)
 
-    def code_frames(self, robot: RobotId) -> list[int]:
-        """The frames of ``robot`` with a place code, in arrival order."""
+    def code_frames(self, robot: RobotId, start: int = 0) -> list[int]:
+        """The frames of ``robot`` with a place code, in arrival order; ``start``: from the
+        ``start``-th code on (codes are only ever appended)."""
         state = self._robots.get(robot)
-        return [] if state is None else list(state.code_frames)
+        return [] if state is None else state.code_frames[start:]
 
     @property
     def anchor(self) -> RobotId | None:
