@@ -86,9 +86,10 @@ def _add_server_options(parser: argparse.ArgumentParser, listen_required: bool) 
     parser.add_argument("--rerun-serve", type=int, nargs="?", const=9876, metavar="PORT",
                         help="serve the live map to Rerun viewers on 127.0.0.1:PORT only (default port 9876; view with "
                              "'rerun rerun+http://127.0.0.1:PORT/proxy')")
-    parser.add_argument("--rerun-interval", type=float, default=2.0, metavar="S",
-                        help="with --rerun / --rerun-serve: log the map, traffic and counts at most every S seconds "
-                             "(default 2; images as they arrive)")
+    parser.add_argument("--rerun-interval", type=float, default=5.0, metavar="S",
+                        help="with --rerun / --rerun-serve: log the map, traffic, counts and the latest images at most "
+                             "every S seconds (default 5; 2 refreshes the view more often for about twice the cost, "
+                             "docs/live.md)")
 
 
 def register(subparsers) -> None:

@@ -645,7 +645,8 @@ class ServerNode:
         self.image_requests["answered"] += 1
         if self.rerun is not None:
             try:
-                self.rerun.image(robot, frame, reply.image)
+                jpeg = reply.compressed if reply.image_format is ImageFormat.JPEG and reply.compressed else None
+                self.rerun.image(robot, frame, reply.image, jpeg=jpeg)  # a JPEG as received, else one made here
             except Exception as err:  # noqa: BLE001 - the live view must never cost a loop
                 self.rerun.record_error(f"image {robot}/{frame}", err)
         return reply.image
