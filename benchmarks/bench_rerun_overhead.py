@@ -22,20 +22,30 @@ an optimisation when a verified loop made one due and at most once per second of
 Zenoh, decoding, acknowledgements and the map feed (more server time per code, so a smaller
 ratio).
 
-With Rerun, a :class:`~dslam.server.rerun_log.RerunMapLog` writes a ``.rrd`` file: every image
-when it arrives, and the map, traffic and counts every ``--interval`` seconds of camera time (its
-``interval_s``, default 2 s, on the stream's clock: what it would log live), plus the final map.
+With Rerun, a :class:`~dslam.server.rerun_log.RerunMapLog` writes a ``.rrd`` file: the map,
+traffic, counts and the latest images every ``--interval`` seconds of camera time (its
+``interval_s``, default RerunConfig's, on the stream's clock: what it would log live), plus the
+final map. ``--baseline FILE`` runs another version of the logger module as a third kind (e.g.
+the one of an earlier commit, at ``--baseline-interval``), so that before and after are measured
+side by side on the same machine in the same minutes.
 
-Both runs are repeated ``--repeats`` times, interleaved; the medians are printed. Times are the
-process's CPU time (Rerun's encoder and file writer threads included) and wall time, per place
-code (everything the server did, divided by the codes), and their ratio; the target is an
-overhead of at most 5 % of the server's time per code. Also printed: the time of ``on_code``
-alone (the index and the candidate logic, the ingestion thread's share) and the logger's own
-figures (snapshot, logging, images).
+Every kind runs ``--repeats`` times (default 7), one run of each per repeat, in a rotating order.
+Times are the process's CPU time (Rerun's encoder and file writer threads included) and wall
+time, per place code (everything the server did, divided by the codes): medians, and the
+overhead as the median of each repeat's ratio to the run without Rerun of the same repeat (the
+machine's load drifts between repeats more than within one) and as the ratio of the fastest
+runs. Because the difference of two totals is noisy on a shared machine, the logger's cost is
+also counted directly: the main thread's CPU time in its calls plus the CPU time of the other
+threads beyond the runs without Rerun (Rerun's batcher and file writer), as a share of the
+server's CPU time without Rerun. The target is an overhead of at most 5 % of the server's time
+per code. Also printed: the time of ``on_code`` alone (the index and the candidate logic, the
+ingestion thread's share) and the logger's own figures (snapshot, logging, images).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_rerun_overhead.py           # table
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_rerun_overhead.py --verify truth   # no networks
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_rerun_overhead.py --json
+    git show REV:src/dslam/server/rerun_log.py > /tmp/old.py   # before / after, side by side
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_rerun_overhead.py --baseline /tmp/old.py --baseline-interval 2
 """
 from __future__ import annotations
 
@@ -107,9 +117,28 @@ def _untoken(image: np.ndarray) -> tuple[str, int]:
     return ROBOTS[int(image[0, 0, 0])], int(image[0, 0, 1]) * 256 + int(image[0, 0, 2])
 
 
-def run_once(stream: dict, estimate, folder: Path, rerun: bool, depth=None, camera=None, interval_s: float = 2.0) -> dict:
+def load_logger(path: Path | None):
+    """The ``RerunMapLog`` and ``RerunConfig`` of the module at ``path`` (another version of
+    ``dslam/server/rerun_log.py``), or of the installed package when ``path`` is None."""
+    if path is None:
+        from dslam.server import rerun_log as module
+    else:
+        import importlib.util
+        import sys
+
+        name = f"rerun_log_{abs(hash(str(path)))}"
+        if name not in sys.modules:
+            spec = importlib.util.spec_from_file_location(name, path)
+            sys.modules[name] = importlib.util.module_from_spec(spec)  # dataclasses look their module up
+            spec.loader.exec_module(sys.modules[name])
+        module = sys.modules[name]
+    return module.RerunMapLog, module.RerunConfig
+
+
+def run_once(stream: dict, estimate, folder: Path, rerun: bool, depth=None, camera=None, interval_s: float = 5.0,
+             logger: Path | None = None) -> dict:
     """One pass over the stream (store and recording in ``folder``); returns times, counts and
-    (with ``rerun``) the logger's figures."""
+    (with ``rerun``) the logger's figures (``logger``: the module file of another version of it)."""
     from dslam.server.store import ServerStore
 
     rerun_path = folder / "live.rrd" if rerun else None
@@ -120,8 +149,7 @@ def run_once(stream: dict, estimate, folder: Path, rerun: bool, depth=None, came
     live = None
     clock = [0.0]
     if rerun_path is not None:
-        from dslam.server.rerun_log import RerunConfig, RerunMapLog
-
+        RerunMapLog, RerunConfig = load_logger(logger)
         live = RerunMapLog(RerunConfig(path=rerun_path, interval_s=interval_s), clock=lambda: clock[0])
     server = MapServer(estimate, depth=depth, camera=camera)
     traffic = TrafficLog()
@@ -129,7 +157,8 @@ def run_once(stream: dict, estimate, folder: Path, rerun: bool, depth=None, came
     codes = 0
     due = False
     last_optimised = -np.inf
-    cpu, wall = time.process_time(), time.perf_counter()
+    logger_s = 0.0  # the main thread's CPU time in the logger's calls (measured the same way for any version)
+    cpu, wall, main = time.process_time(), time.perf_counter(), time.thread_time()
     for frame in range(stream["frames"]):
         now = frame / FPS
         clock[0] = now
@@ -158,25 +187,35 @@ def run_once(stream: dict, estimate, folder: Path, rerun: bool, depth=None, came
                     image = _image(stream["base"], request.robot, request.frame)
                     traffic.record("received", "image_reply", request.robot, 3300, time_s=now)
                     if live is not None:
+                        tick = time.thread_time()
                         live.image(request.robot, request.frame, image, wall_s=now)
+                        logger_s += time.thread_time() - tick
                 for job in server.add_image(request.robot, request.frame, image):
                     due |= server.record_verification(job.number, server.verify(job))
         if due and now - last_optimised >= OPTIMISE_INTERVAL_S:
             server.optimise()
             due, last_optimised = False, now
-        if live is not None and live.due():
-            live.log(live.snapshot(server), traffic, wall_s=now)
+        if live is not None:
+            tick = time.thread_time()
+            if live.due():
+                live.log(live.snapshot(server), traffic, wall_s=now)
+            logger_s += time.thread_time() - tick
     server.optimise(fresh=True)
     store.close()
     if live is not None:
+        tick = time.thread_time()
         live.log(live.snapshot(server), traffic, wall_s=stream["frames"] / FPS)
         live.close()  # the file is complete: flushing is part of the cost
+        logger_s += time.thread_time() - tick
+    main = time.thread_time() - main
     out = {"cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall, "codes": codes,
+           "other_threads_cpu_s": time.process_time() - cpu - main,
            "on_code_s": on_code_s, "loops_verified": server.summary()["loops_by_status"]["verified"],
            "candidates": len(server.loops), "rejection_reasons": server.summary()["rejection_reasons"],
            "optimisations": server.version}
     if live is not None:
         out["rerun"] = live.to_dict()
+        out["logger_cpu_s"] = logger_s
         out["rrd_bytes"] = rerun_path.stat().st_size
     return out
 
@@ -185,15 +224,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=600, help="frames per robot (default 600: 60 s of camera time)")
     parser.add_argument("--code-every", type=int, default=4, help="a place code every N frames (default 4)")
-    parser.add_argument("--repeats", type=int, default=3, help="runs of each kind, interleaved (default 3)")
+    parser.add_argument("--repeats", type=int, default=7, help="runs of each kind, interleaved (default 7)")
     parser.add_argument("--verify", choices=("depth", "posenet", "truth"), default="depth",
                         help="how candidates are verified: depth (default, as dslam server), posenet (--no-depth), "
                              "truth (no network)")
-    parser.add_argument("--interval", type=float, default=2.0, metavar="S",
-                        help="the live view's interval_s, seconds of camera time (default 2, RerunConfig's)")
+    parser.add_argument("--interval", type=float, default=None, metavar="S",
+                        help="the live view's interval_s, seconds of camera time (default: RerunConfig's)")
     parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--baseline", type=Path, metavar="FILE",
+                        help="also run another version of the logger, interleaved with the two others, e.g. "
+                             "git show REV:src/dslam/server/rerun_log.py > old.py; --baseline old.py")
+    parser.add_argument("--baseline-interval", type=float, metavar="S",
+                        help="the baseline's interval_s (default: --interval), e.g. its own default")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
+    if args.interval is None:
+        from dslam.server.rerun_log import RerunConfig
+
+        args.interval = RerunConfig.__dataclass_fields__["interval_s"].default
 
     stream = make_stream(args.frames, args.code_every, args.seed)
     net = depth = camera = None
@@ -213,12 +261,21 @@ def main() -> None:
         depth = DirectRefiner.load(camera).depth
     estimate = Estimator(stream["truth"], net)
     runs: dict[str, list[dict]] = {"without": [], "with": []}
+    baseline_interval = args.interval if args.baseline_interval is None else args.baseline_interval
+    if args.baseline is not None:
+        runs["baseline"] = []
     with tempfile.TemporaryDirectory() as name:
         folder = Path(name)
         run_once(stream, estimate, folder, True, depth, camera)  # imports, faiss, GTSAM, torch warm
-        for _ in range(args.repeats):
-            runs["without"].append(run_once(stream, estimate, folder, False, depth, camera))
-            runs["with"].append(run_once(stream, estimate, folder, True, depth, camera, args.interval))
+        if args.baseline is not None:
+            run_once(stream, estimate, folder, True, depth, camera, logger=args.baseline)
+        kinds = list(runs)
+        for repeat in range(args.repeats):
+            # one run of each kind per repeat, in an order that rotates (no kind always runs first)
+            for kind in kinds[repeat % len(kinds):] + kinds[: repeat % len(kinds)]:
+                interval = baseline_interval if kind == "baseline" else args.interval
+                runs[kind].append(run_once(stream, estimate, folder, kind != "without", depth, camera, interval,
+                                           logger=args.baseline if kind == "baseline" else None))
 
     def median(kind: str, key: str) -> float:
         return statistics.median(run[key] for run in runs[kind])
@@ -226,41 +283,76 @@ def main() -> None:
     codes = runs["without"][0]["codes"]
     result = {
         "frames_per_robot": args.frames, "codes": codes, "verify": args.verify, "repeats": args.repeats,
+        "interval_s": args.interval, "baseline": None if args.baseline is None else str(args.baseline),
+        "baseline_interval_s": None if args.baseline is None else baseline_interval,
         "loops_verified": runs["without"][0]["loops_verified"], "optimisations": runs["without"][0]["optimisations"],
         "candidates": runs["without"][0]["candidates"],
-        "rerun_updates": runs["with"][0]["rerun"]["updates"], "rerun_images": runs["with"][0]["rerun"]["images"],
-        "rrd_bytes": runs["with"][0]["rrd_bytes"],
     }
+    loggers = [kind for kind in ("baseline", "with") if kind in runs]
     for clock in ("cpu", "wall"):
-        without, with_rerun = median("without", f"{clock}_s"), median("with", f"{clock}_s")
+        without = median("without", f"{clock}_s")
         result[f"{clock}_ms_per_code_without"] = 1e3 * without / codes
-        result[f"{clock}_ms_per_code_with"] = 1e3 * with_rerun / codes
-        result[f"{clock}_ratio"] = with_rerun / without
-        result[f"{clock}_overhead_pct"] = 100 * (with_rerun / without - 1)
+        for kind in loggers:
+            prefix = "" if kind == "with" else "baseline_"
+            timed = median(kind, f"{clock}_s")
+            result[f"{prefix}{clock}_ms_per_code_with"] = 1e3 * timed / codes
+            # the ratio of each repeat's run to the run without Rerun of the same repeat, then the
+            # median: the machine's load drifts between repeats far more than within one
+            paired = [a[f"{clock}_s"] / b[f"{clock}_s"] for a, b in zip(runs[kind], runs["without"])]
+            result[f"{prefix}{clock}_ratio"] = statistics.median(paired)
+            result[f"{prefix}{clock}_overhead_pct"] = 100 * (statistics.median(paired) - 1)
+            result[f"{prefix}{clock}_overhead_pct_of_minima"] = 100 * (
+                min(run[f"{clock}_s"] for run in runs[kind]) / min(run[f"{clock}_s"] for run in runs["without"]) - 1)
     result["on_code_ms_per_code"] = 1e3 * median("without", "on_code_s") / codes
-    rerun = [run["rerun"] for run in runs["with"]]
-    for key in ("snapshot_ms_total", "log_ms_total", "image_ms_total"):
-        result[f"rerun_{key[:-9]}_ms_per_code"] = statistics.median(r[key] for r in rerun) / codes
-    result["rerun_own_ms_per_update"] = statistics.median(
-        (r["snapshot_ms_total"] + r["log_ms_total"]) / r["updates"] for r in rerun)
+    for kind in loggers:
+        prefix = "" if kind == "with" else "baseline_"
+        rerun = [run["rerun"] for run in runs[kind]]
+        result[f"{prefix}rerun_updates"], result[f"{prefix}rerun_images"] = rerun[0]["updates"], rerun[0]["images"]
+        result[f"{prefix}rrd_bytes"] = runs[kind][0]["rrd_bytes"]
+        for key in ("snapshot_ms_total", "log_ms_total", "image_ms_total"):
+            result[f"{prefix}rerun_{key[:-9]}_ms_per_code"] = statistics.median(r[key] for r in rerun) / codes
+        # what the logger's calls cost the calling thread, plus the CPU of Rerun's own threads (the
+        # other threads' CPU beyond the runs without): less noisy than the difference of totals
+        own = median(kind, "logger_cpu_s")
+        result[f"{prefix}rerun_calls_ms_per_code"] = 1e3 * own / codes
+        threads = median(kind, "other_threads_cpu_s") - median("without", "other_threads_cpu_s")
+        result[f"{prefix}rerun_accounted_ms_per_code"] = 1e3 * (own + threads) / codes
+        result[f"{prefix}rerun_threads_ms_per_code"] = 1e3 * threads / codes
+        result[f"{prefix}rerun_accounted_pct"] = 100 * (own + threads) / median("without", "cpu_s")
+        result[f"{prefix}rerun_own_ms_per_update"] = statistics.median(
+            (r["snapshot_ms_total"] + r["log_ms_total"]) / r["updates"] for r in rerun)
     if args.json:
         print(json.dumps(result, indent=1))
         return
     print(f"Rerun overhead on the server: 2 robots x {args.frames} frames, {codes} place codes, "
           f"{result['candidates']} candidates, {result['loops_verified']} loops verified, {result['optimisations']} "
-          f"optimisations, verification: {args.verify}; medians of {args.repeats} runs each")
-    print(f"{'':28s}{'without':>10s}{'with Rerun':>12s}{'ratio':>8s}")
+          f"optimisations, verification: {args.verify}, a map update every {args.interval:g} s; "
+          f"medians of {args.repeats} runs each, interleaved")
+    heads = {"baseline": f"baseline ({args.baseline.name}, {baseline_interval:g} s)" if args.baseline else "",
+             "with": f"with Rerun ({args.interval:g} s)"}
+    print(f"{'':22s}{'without':>10s}" + "".join(f"{heads[kind]:>36s}" for kind in loggers))
     for clock in ("cpu", "wall"):
-        print(f"{clock + ' ms per code':28s}{result[f'{clock}_ms_per_code_without']:10.3f}"
-              f"{result[f'{clock}_ms_per_code_with']:12.3f}{result[f'{clock}_ratio']:8.3f}"
-              f"   ({result[f'{clock}_overhead_pct']:+.1f} %)")
+        cells = []
+        for kind in loggers:
+            prefix = "" if kind == "with" else "baseline_"
+            cells.append(f"{result[f'{prefix}{clock}_ms_per_code_with']:8.3f} ({result[f'{prefix}{clock}_overhead_pct']:+5.1f} %, "
+                         f"min {result[f'{prefix}{clock}_overhead_pct_of_minima']:+5.1f} %)")
+        print(f"{clock + ' ms per code':22s}{result[f'{clock}_ms_per_code_without']:10.3f}" + "".join(f"{c:>36s}" for c in cells))
+    print("(ms: medians; overhead: median of the repeats' paired ratios; min: ratio of the fastest runs)")
     print(f"on_code alone (index + candidates): {result['on_code_ms_per_code']:.3f} ms per code")
-    print(f"logger's own time per code: snapshot {result['rerun_snapshot_ms_per_code']:.3f} ms, log "
-          f"{result['rerun_log_ms_per_code']:.3f} ms, images {result['rerun_image_ms_per_code']:.3f} ms; "
-          f"{result['rerun_updates']} map updates ({result['rerun_own_ms_per_update']:.2f} ms each), "
-          f"{result['rerun_images']} images, {result['rrd_bytes'] / 1e6:.2f} MB .rrd")
+    for kind in loggers:
+        prefix = "" if kind == "with" else "baseline_"
+        print(f"{heads[kind]}: {result[f'{prefix}rerun_updates']} map updates, {result[f'{prefix}rerun_images']} images, "
+              f"{result[f'{prefix}rrd_bytes'] / 1e6:.2f} MB .rrd\n"
+              f"    CPU per code: the logger's calls {result[f'{prefix}rerun_calls_ms_per_code']:.3f} ms + Rerun's threads "
+              f"{result[f'{prefix}rerun_threads_ms_per_code']:.3f} ms = {result[f'{prefix}rerun_accounted_ms_per_code']:.3f} ms "
+              f"= {result[f'{prefix}rerun_accounted_pct']:.1f} % of the server's without Rerun\n"
+              f"    (its own count per code: snapshot {result[f'{prefix}rerun_snapshot_ms_per_code']:.3f} ms, log "
+              f"{result[f'{prefix}rerun_log_ms_per_code']:.3f} ms, images {result[f'{prefix}rerun_image_ms_per_code']:.3f} ms; "
+              f"{result[f'{prefix}rerun_own_ms_per_update']:.2f} ms per update)")
     print(f"target: overhead <= 5 % of the server's time per code: "
-          f"{'met' if result['cpu_overhead_pct'] <= 5 else 'MISSED'} (CPU)")
+          f"{'met' if result['cpu_overhead_pct'] <= 5 else 'MISSED'} (CPU, paired ratios), "
+          f"{'met' if result['rerun_accounted_pct'] <= 5 else 'MISSED'} (the logger's and Rerun's CPU counted)")
 
 
 if __name__ == "__main__":
