@@ -83,6 +83,15 @@ def read_rows(path: Path) -> dict[str, list[dict]]:
     return rows
 
 
+def static_rows(path: Path) -> dict[str, list[dict]]:
+    """Entity path -> its static rows (what holds at every time; the last one wins)."""
+    rows: dict[str, list[dict]] = {}
+    for chunk in RrdReader(path).stream().collect().stream():
+        if chunk.is_static:
+            rows.setdefault(chunk.entity_path, []).extend(chunk.to_record_batch().to_pylist())
+    return rows
+
+
 def latest(rows: list[dict], column: str, upto: int | None = None):
     """What the viewer shows of ``column`` after row ``upto`` (default: the last row): its value
     in the latest row at or before it that holds one (None: never sent)."""
@@ -145,6 +154,8 @@ def recorded(tmp_path_factory):
             step = np.eye(4) if frame == 0 else se3_inverse(odometry[name][frame - 1]) @ odometry[name][frame]
             server.on_odometry(name, frame, step, frame / 10)
             traffic.record("received", "odometry", name, 33, time_s=1000.0 + frame / 10)
+            if frame == 300 and name == "R1":
+                traffic.record("received", "malformed", "?", 7, time_s=1000.0 + frame / 10)
             if frame % EVERY == 0:
                 traffic.record("received", "place_code", name, 166, time_s=1000.0 + frame / 10)
                 asked.extend((request.robot, request.frame)
@@ -275,6 +286,10 @@ def test_loops_are_drawn_by_status_at_every_update_and_announced(recorded):
     assert max(counts["candidates"] for counts in drawn) > 0  # candidates did wait for their images
     assert drawn[-1] == {"accepted": verified, "rejected": 1, "candidates": 0}
     final = {group: rows[f"/world/loops/{group}"][-1]["LineStrips3D:strips"] for group in GROUPS}
+    for group in ("accepted", "rejected"):  # each line's two ends are drawn as dots as well
+        last = rows[f"/world/loops/{group}"][-1]
+        np.testing.assert_allclose(np.asarray(last["Points3D:positions"]).reshape(-1, 3),
+                                   np.asarray(last["LineStrips3D:strips"]).reshape(-1, 3))
     # each line joins its loop's two frames in the common frame
     for group in ("accepted", "rejected"):
         ends = {tuple(np.round(np.asarray(strip).ravel(), 3)) for strip in final[group]}
@@ -295,10 +310,41 @@ def test_loops_are_drawn_by_status_at_every_update_and_announced(recorded):
     assert sum(": verified" in text for text in texts) == verified
     assert sum(": rejected" in text for text in texts) == 1
     # traffic per type: names in the order the types appeared, totals at what was recorded
-    names = [name for row in rows["/traffic/total_kB"] for name in (row.get("SeriesLines:names") or [])]
-    assert names[:2] == ["odometry", "place_code"]
-    odometry_kb, code_kb = [row for row in rows["/traffic/total_kB"] if row.get("Scalars:scalars")][-1]["Scalars:scalars"]
-    assert odometry_kb == pytest.approx(2 * FRAMES * 33 / 1e3) and code_kb == pytest.approx(2 * FRAMES // EVERY * 166 / 1e3)
+    # traffic per type: every message type from the start (one count of values), then any other
+    # kind when it first came; the names are static, so the legend is whole at any time
+    from dslam.comm.messages import MessageType
+
+    kinds = [kind.label for kind in MessageType]
+    names = static_rows(recorded["path"])["/traffic/total_kB"][-1]["SeriesLines:names"]
+    assert names == kinds + ["malformed"] and kinds[:2] == ["odometry", "place_code"]
+    totals = [row["Scalars:scalars"] for row in rows["/traffic/total_kB"] if row.get("Scalars:scalars")]
+    assert {len(values) for values in totals} == {len(kinds), len(kinds) + 1}
+    assert [len(values) for values in totals] == sorted(len(values) for values in totals)
+    last = dict(zip(names, totals[-1]))
+    assert last["odometry"] == pytest.approx(2 * FRAMES * 33 / 1e3)
+    assert last["place_code"] == pytest.approx(2 * FRAMES // EVERY * 166 / 1e3)
+    assert last["malformed"] == pytest.approx(7 / 1e3) and sum(last.values()) == pytest.approx(
+        last["odometry"] + last["place_code"] + last["malformed"])
+
+
+def test_the_recording_carries_a_layout_with_the_map_large_and_the_images_stacked(recorded):
+    reader = RrdReader(recorded["path"])
+    (layout,) = reader.blueprints()
+    rows = [row for chunk in reader.stream(store=layout).collect().stream() for row in chunk.to_record_batch().to_pylist()]
+    views = {row["ViewBlueprint:space_origin"][0]: (row["ViewBlueprint:class_identifier"][0], row["ViewBlueprint:display_name"][0])
+             for row in rows if row.get("ViewBlueprint:space_origin")}
+    assert views["world"] == ("3D", "map (common frame)") and views["images"][0] == "2D"
+    assert {"stats", "traffic/rate", "traffic/total_kB", "events"} <= set(views)
+    shares = [row["ContainerBlueprint:col_shares"] for row in rows if row.get("ContainerBlueprint:col_shares")]
+    assert shares == [[3.0, 2.0]]  # the map takes three fifths of the width
+    assert [row["TimePanelBlueprint:timeline"] for row in rows if row.get("TimePanelBlueprint:timeline")] == [["frame"]]
+    # each robot's images sit one image height (and a gap) under the previous robot's
+    offsets = {}
+    for chunk in reader.stream().collect().stream():
+        if chunk.is_static and chunk.entity_path.startswith("/images/"):
+            for row in chunk.to_record_batch().to_pylist():
+                offsets[chunk.entity_path] = row["Transform3D:translation"][0]
+    assert sorted(offsets.values()) == [[0.0, 0.0, 0.0], [0.0, pytest.approx(1.05 * 16), 0.0]]
 
 
 def test_an_update_in_which_nothing_changed_sends_only_the_traffic(recorded, tmp_path):

@@ -320,7 +320,12 @@ class RerunMapLog:
         self._statuses: dict[int, str] = {}
         self._logged_loops: tuple | None = None
         self._logged_counts: list[float] | None = None
-        self._kinds: list[str] = []
+        from dslam.comm.messages import MessageType
+
+        # every message type from the start, so that the traffic series keep one count of values
+        # (a kind outside them, e.g. "malformed", is added when it first comes)
+        self._kinds: list[str] = [kind.label for kind in MessageType]
+        self._kinds_sent = 0
         self._joined: set[str] = set()
         self._frame = 0
         self._wall_s = time.time()
@@ -340,6 +345,33 @@ class RerunMapLog:
         self.recording.set_sinks(*sinks)
         # KITTI camera axes: x right, y down, z forward; the ground is the x-z plane
         self.recording.log("world", rr.ViewCoordinates.RDF, static=True)
+        self._image_rows: dict[str, float] = {}  # robot -> where its images sit in the images view
+        self._image_heights: dict[str, float] = {}  # robot -> the rows its images take there
+        self._send_layout()
+
+    def _send_layout(self) -> None:
+        """The viewer's default layout (once; a viewer keeps any layout its user made): the map
+        large, the latest images (one under the other), the counts, the traffic and the events
+        beside it; the time panel on the ``frame`` timeline, following the newest data."""
+        import rerun.blueprint as rrb
+
+        layout = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="map (common frame)"),
+                rrb.Vertical(
+                    rrb.Spatial2DView(origin="images", name="latest images"),
+                    rrb.TimeSeriesView(origin="stats", name="counts"),
+                    rrb.TimeSeriesView(origin="traffic/rate", name="traffic, bytes/s"),
+                    rrb.TimeSeriesView(origin="traffic/total_kB", name="traffic, kB so far"),
+                    rrb.TextLogView(origin="events", name="events"),
+                    row_shares=[3, 2, 2, 2, 2],
+                ),
+                column_shares=[3, 2],
+            ),
+            rrb.TimePanel(timeline="frame", play_state="following"),
+            collapse_panels=True,
+        )
+        self.recording.send_blueprint(layout, make_active=False, make_default=True)
 
     # -- when ------------------------------------------------------------------------------
 
@@ -456,15 +488,18 @@ class RerunMapLog:
         if placed and self._changed("world/odometry", frames):
             self._strips("world/odometry", [v.odometry_xyz for v in placed], tuple(v.robot for v in placed), lambda: dict(
                 colors=np.array([_packed(robot_colour(v.index, True)) for v in placed], dtype=np.uint32),
-                radii=-0.75, labels=[f"{v.robot} odometry" for v in placed]))
+                radii=-0.75, labels=[f"{v.robot} odometry" for v in placed], show_labels=False))
         for name, segments in snapshot.loops.items():
             # a group is sent when its loops or where they are drawn changed; never while it is empty
             # and was never drawn (no entity for what has not happened yet)
             entity = f"world/loops/{name}"
             key = (snapshot.version, style, snapshot.loop_numbers.get(name, (len(segments),)))
             if (len(segments) or entity in self._logged_keys) and self._changed(entity, key):
-                colour = {"accepted": _ACCEPTED, "rejected": _REJECTED, "candidates": _CANDIDATE}[name]
-                rec.log(entity, rr.LineStrips3D(segments, colors=_packed(colour), radii=-1.5))
+                colour = _packed({"accepted": _ACCEPTED, "rejected": _REJECTED, "candidates": _CANDIDATE}[name])
+                # the two frames' positions as dots too: a loop between frames that the map put
+                # on one spot (as it should) is a dot, not an invisible line
+                rec.log(entity, rr.LineStrips3D(segments, colors=colour, radii=-1.5),
+                        rr.Points3D(segments.reshape(-1, 3), colors=colour, radii=-4.0))
         values = tuple(snapshot.counts.values())
         if self._changed("stats", values):
             if "stats/names" not in self._logged_keys:
@@ -517,16 +552,15 @@ class RerunMapLog:
     def _log_traffic(self, traffic, wall_s: float) -> None:
         """Bytes per message type (both directions): ``traffic/total_kB`` and, from the second
         update on, ``traffic/rate`` (bytes per second since the previous one); one series per
-        type, in the order the types first appeared (their names sent again when one is added)."""
+        type: every :class:`~dslam.comm.messages.MessageType` in its order, then any other kind
+        in the order it first came (the names are static, sent again when one is added)."""
         rr = self._rr
         by_kind = traffic.bytes_by_kind()  # kept by the log as it counts: no walk over its bins
-        new = [kind for kind in sorted(by_kind) if kind not in self._kinds]
-        if new:
-            self._kinds.extend(new)
+        self._kinds.extend(kind for kind in sorted(by_kind) if kind not in self._kinds)
+        if len(self._kinds) != self._kinds_sent:
+            self._kinds_sent = len(self._kinds)
             for series in ("traffic/total_kB", "traffic/rate"):
-                self.recording.log(series, rr.SeriesLines(names=list(self._kinds)))
-        if not self._kinds:
-            return
+                self.recording.log(series, rr.SeriesLines(names=list(self._kinds)), static=True)
         totals = np.array([by_kind.get(kind, 0) for kind in self._kinds], dtype=float)
         self.recording.log("traffic/total_kB", rr.Scalars(totals / 1e3))
         previous = self._last_traffic
@@ -565,6 +599,10 @@ class RerunMapLog:
         import cv2
 
         for robot, (_frame, pixels, jpeg) in images.items():
+            if robot not in self._image_rows:  # each robot's images one row further down (static, once)
+                self._image_rows[robot] = top = sum(self._image_heights.values()) if self._image_heights else 0.0
+                self._image_heights[robot] = 1.05 * pixels.shape[0]
+                self.recording.log(f"images/{robot}", rr.Transform3D(translation=[0.0, top, 0.0]), static=True)
             if jpeg is None:
                 bgr = pixels if pixels.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_RGB2BGR)
                 ok, buffer = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(self.config.image_quality)])
