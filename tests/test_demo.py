@@ -221,3 +221,23 @@ def test_the_demo_names_the_anchor_and_passes_the_code_gate(tmp_path):
     gated = _agent_args(DemoConfig(out_dir=tmp_path, code_gate=CodeGateConfig(2.0, 15.0)), weights, "r1", tmp_path,
                         "tcp/127.0.0.1:7447", tmp_path, 60.0)
     assert gated[gated.index("--code-distance") + 1] == "2" and gated[gated.index("--code-rotation") + 1] == "15"
+
+
+def test_the_demo_passes_the_live_view_to_its_server(tmp_path):
+    """``--rerun`` / ``--rerun-serve`` / ``--rerun-interval`` reach ``dslam server`` (the interval
+    only with a live view, the server's default otherwise), and the server's parser takes them."""
+    from dslam.cli import build_parser
+    from dslam.demo import DemoConfig, WeightsChoice, _server_args
+
+    weights = WeightsChoice(None, ())
+
+    def server_args(**kwargs) -> list[str]:
+        return _server_args(DemoConfig(out_dir=tmp_path, **kwargs), weights, "tcp/127.0.0.1:7447", tmp_path, 60.0, "r0")
+
+    assert not any(arg.startswith("--rerun") for arg in server_args(rerun_interval=2.0))
+    args = server_args(rerun=tmp_path / "live.rrd", rerun_interval=2.0)
+    assert args[args.index("--rerun") + 1] == str(tmp_path / "live.rrd") and args[args.index("--rerun-interval") + 1] == "2"
+    assert "--rerun-interval" not in server_args(rerun=tmp_path / "live.rrd")
+    parsed = build_parser().parse_args(args[args.index("server"):])
+    assert parsed.rerun == tmp_path / "live.rrd" and parsed.rerun_interval == 2.0
+    assert build_parser().parse_args(["server", "--listen", "tcp/127.0.0.1:7447", "--out", str(tmp_path)]).rerun_interval == 5.0

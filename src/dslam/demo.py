@@ -74,8 +74,9 @@ class DemoConfig:
     asks for (WebP 20: 3.3 kB an image at 608x160, the loop checks' decisions and accuracy unchanged against uncompressed images on validation, ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
 
     Live view: ``rerun`` a ``.rrd`` file the server records the map to, ``rerun_serve`` a port on
-    127.0.0.1 where it serves the map to Rerun viewers (``dslam server --rerun`` / ``--rerun-serve``,
-    ``docs/live.md``); the robots log nothing.
+    127.0.0.1 where it serves the map to Rerun viewers, ``rerun_interval`` how often (seconds;
+    ``None``: the server's default) (``dslam server --rerun`` / ``--rerun-serve`` /
+    ``--rerun-interval``, ``docs/live.md``); the robots log nothing.
     """
 
     out_dir: Path
@@ -101,6 +102,7 @@ class DemoConfig:
     progress: bool = True
     rerun: Path | None = None
     rerun_serve: int | None = None
+    rerun_interval: float | None = None
 
     def __post_init__(self) -> None:
         if self.robots < 1:
@@ -480,6 +482,8 @@ def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out:
         args += ["--rerun", str(config.rerun)]
     if config.rerun_serve is not None:
         args += ["--rerun-serve", str(config.rerun_serve)]
+    if config.rerun_interval is not None and (config.rerun is not None or config.rerun_serve is not None):
+        args += ["--rerun-interval", f"{config.rerun_interval:g}"]
     return args
 
 

@@ -65,6 +65,9 @@ def register(subparsers) -> None:
                              "'rerun OUT/live.rrd'; docs/live.md)")
     parser.add_argument("--rerun-serve", type=int, nargs="?", const=9876, metavar="PORT",
                         help="the server also serves the live map to Rerun viewers on 127.0.0.1:PORT (default 9876)")
+    parser.add_argument("--rerun-interval", type=float, default=None, metavar="S",
+                        help="with --rerun / --rerun-serve: the server's live view every S seconds (default: the "
+                             "server's, 5; 2 suits a short demo such as --quick)")
     parser.set_defaults(func=_run)
 
 
@@ -93,6 +96,7 @@ def _run(args: argparse.Namespace) -> int:
         code_gate=code_gate, image_format=args.image_format,
         image_quality=args.image_quality, timeout_s=args.timeout, progress=not args.no_progress,
         rerun=(args.out / "live.rrd") if args.rerun is True else args.rerun, rerun_serve=args.rerun_serve,
+        rerun_interval=args.rerun_interval,
     )
     try:
         metrics = run_demo(config)
