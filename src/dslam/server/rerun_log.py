@@ -318,8 +318,6 @@ class RerunMapLog:
         self._last_due: float | None = None
         self._last_traffic: tuple[float, np.ndarray] | None = None
         self._statuses: dict[int, str] = {}
-        self._logged_loops: tuple | None = None
-        self._logged_counts: list[float] | None = None
         from dslam.comm.messages import MessageType
 
         # every message type from the start, so that the traffic series keep one count of values
@@ -345,8 +343,7 @@ class RerunMapLog:
         self.recording.set_sinks(*sinks)
         # KITTI camera axes: x right, y down, z forward; the ground is the x-z plane
         self.recording.log("world", rr.ViewCoordinates.RDF, static=True)
-        self._image_rows: dict[str, float] = {}  # robot -> where its images sit in the images view
-        self._image_heights: dict[str, float] = {}  # robot -> the rows its images take there
+        self._image_heights: dict[str, float] = {}  # robot -> the rows its images take in the images view
         self._send_layout()
 
     def _send_layout(self) -> None:
@@ -599,8 +596,8 @@ class RerunMapLog:
         import cv2
 
         for robot, (_frame, pixels, jpeg) in images.items():
-            if robot not in self._image_rows:  # each robot's images one row further down (static, once)
-                self._image_rows[robot] = top = sum(self._image_heights.values()) if self._image_heights else 0.0
+            if robot not in self._image_heights:  # each robot's images under the previous robot's (static, once)
+                top = float(sum(self._image_heights.values()))
                 self._image_heights[robot] = 1.05 * pixels.shape[0]
                 self.recording.log(f"images/{robot}", rr.Transform3D(translation=[0.0, top, 0.0]), static=True)
             if jpeg is None:
