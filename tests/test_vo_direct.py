@@ -296,3 +296,56 @@ def test_cli_relative_pose_direct(tmp_path, capsys):
     assert report["direct"] is True and 0 <= report["direct_kept_pairs"] <= report["pairs"]
     assert main(args + ["--depth-model", str(depth)]) == 2
     assert "--direct only" in capsys.readouterr().err
+
+
+def test_cli_fits_the_curve_into_the_card_and_the_refiner_applies_it(tmp_path, capsys):
+    """`dslam train depth-calibration`: a net that answers one depth everywhere, on a scene whose true
+    depth is 1.25 times that at every pixel, gets a correction of x1.25 (at every knot: the others take
+    the nearest fitted value); the card keeps what it had and what the curve was fitted on, --dry-run
+    writes nothing, a folder without depth/ is refused by name."""
+    import json
+
+    from dslam.cli import main as dslam
+    from dslam.data.images import write_depth_png, write_image
+    from dslam.data.kitti import write_calib, write_times
+    from dslam.sim import kitti_camera
+    from dslam.vo.direct import depth_calibration_of
+
+    net = tiny_depth_file(tmp_path / "depth.pt")
+    camera = kitti_camera(128, 64)
+    probe = DirectRefiner.load(camera, net).depth(np.zeros((64, 128, 3), np.uint8))  # at the VO's size, as the CLI
+    predicted = float(np.median(probe))
+    K = camera.K
+    seq = tmp_path / "seq"
+    write_calib(seq / "calib.txt", {"P0": K @ np.hstack([np.eye(3), np.zeros((3, 1))]),
+                                    "P1": K @ np.hstack([np.eye(3), [[-0.5], [0.0], [0.0]]]),
+                                    "P2": K @ np.hstack([np.eye(3), np.zeros((3, 1))]),
+                                    "P3": K @ np.hstack([np.eye(3), [[-0.5], [0.0], [0.0]]])})
+    write_times(seq / "times.txt", 0.1 * np.arange(4))
+    rng = np.random.default_rng(1)
+    for i in range(4):
+        for side in ("image_2", "image_3"):
+            write_image(seq / side / f"{i:06d}.png", rng.integers(0, 256, (64, 128, 3), dtype=np.uint8))
+        write_depth_png(seq / "depth" / f"{i:06d}.png", np.full((64, 128), 1.25 * predicted, np.float32))
+    card = net.with_suffix(".json")
+    card.write_text(json.dumps({"note": "kept"}))
+
+    assert dslam(["train", "depth-calibration", "--data", str(seq), "--model", str(net), "--step", "1", "--dry-run"]) == 0
+    assert "depth_calibration" not in json.loads(card.read_text())
+    assert dslam(["train", "depth-calibration", "--data", str(seq), "--model", str(net), "--step", "1"]) == 0
+    written = json.loads(card.read_text())
+    assert written["note"] == "kept" and written["depth_calibration"]["fitted_on"] == [str(seq)]
+    assert written["depth_calibration"]["pixels"] == 4 * 416 * 128  # the net runs at the VO's size, 416x128
+    calibrated = DirectRefiner.load(camera, net)
+    assert calibrated.calibration == depth_calibration_of(net) and not calibrated.calibration.identity
+    assert np.exp(calibrated.calibration.log_correction) == pytest.approx(1.25, rel=0.02)
+    out = calibrated.depth(np.zeros((64, 128, 3), np.uint8))
+    assert np.median(out) == pytest.approx(1.25 * predicted, rel=0.02)
+    capsys.readouterr()
+    (tmp_path / "bare").mkdir()
+    for name in ("calib.txt", "times.txt"):
+        (tmp_path / "bare" / name).write_bytes((seq / name).read_bytes())
+    (tmp_path / "bare" / "image_2").symlink_to(seq / "image_2")
+    (tmp_path / "bare" / "image_3").symlink_to(seq / "image_3")
+    assert dslam(["train", "depth-calibration", "--data", str(tmp_path / "bare"), "--model", str(net)]) != 0
+    assert "bare" in capsys.readouterr().err
