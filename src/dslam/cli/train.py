@@ -333,9 +333,9 @@ def run_train_place_pca(args: argparse.Namespace) -> int:
 
 def run_depth_calibration(args: argparse.Namespace) -> int:
     import json
-    import subprocess
 
-    from dslam.geometry import PinholeCamera
+    from dslam.sim import kitti_camera
+    from dslam.train.runs import git_state
     from dslam.vo.depth_calibration import DepthCalibration, calibration_pairs, fit_depth_calibration
     from dslam.vo.direct import SHIPPED_DEPTH_WEIGHTS, DirectRefiner
 
@@ -346,8 +346,8 @@ def run_depth_calibration(args: argparse.Namespace) -> int:
         raise ValueError(f"--model must be a depth net .pt file (its card is MODEL.json), got {model}")
     card_path = model.with_suffix(".json")
     card = json.loads(card_path.read_text()) if card_path.is_file() else {}
-    # the net's own answer, uncalibrated (the camera only sizes the refiner, depth() does not use it)
-    refiner = DirectRefiner.load(PinholeCamera(1.0, 1.0, 0.0, 0.0, 1, 1), model, calibration=DepthCalibration())
+    # the net's own answer, uncalibrated (depth() does not use the camera: only the alignment does)
+    refiner = DirectRefiner.load(kitti_camera(608, 160), model, calibration=DepthCalibration())
     predicted, true = calibration_pairs(args.data, refiner.depth, step=args.step, min_gradient=args.min_gradient)
     calibration, table = fit_depth_calibration(predicted, true)
     corrected = calibration(predicted)
@@ -358,13 +358,12 @@ def run_depth_calibration(args: argparse.Namespace) -> int:
         print(f"  {row['knot_m']:6.1f} m  {row['pixels']:>10,} px  x{np.exp(row['log_correction']):.4f}")
     if args.dry_run:
         return 0
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent)
     card["depth_calibration"] = {
         **calibration.to_card(),
         "fitted_on": [str(p) for p in args.data], "step": args.step, "min_gradient": args.min_gradient,
         "pixels": int(len(predicted)),
         "median_abs_rel_before": round(before, 5), "median_abs_rel_after": round(after, 5),
-        "command": " ".join(["dslam", *sys.argv[1:]]), "commit": commit.stdout.strip() or None,
+        "command": " ".join(["dslam", *sys.argv[1:]]), **git_state(),
     }
     card_path.write_text(json.dumps(card, indent=2) + "\n")
     print(f"wrote depth_calibration into {card_path}")

@@ -21,6 +21,7 @@ fitting from scipy would add nothing at 10-14 knots.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,10 +77,30 @@ class DepthCalibration:
             return depth
         out = depth * np.float32(self.scale)
         if self.knots_m:
-            log_depth = np.log(np.maximum(depth, 1e-6))
-            correction = np.interp(log_depth, np.log(self.knots_m), self.log_correction).astype(np.float32)
-            out = np.where(depth > 0, out * np.exp(correction), out)
-        return out.astype(np.float32)
+            # the factor exp(c(log z)) from a table over log z (constant beyond the knots): one log and
+            # two gathers a pixel, cheaper than np.interp over the knots (keyframes are on the hot path)
+            low, step, factors = self._table
+            index = np.log(np.maximum(depth, np.float32(1e-6)))
+            index -= low
+            index *= np.float32(1.0 / step)
+            np.clip(index, 0, len(factors) - 2, out=index)
+            lower = index.astype(np.int32)
+            index -= lower  # the fraction between two samples
+            factor = factors[lower]
+            factor += index * (factors[lower + 1] - factor)
+            out = np.where(depth > 0, out * factor, out)
+        return out.astype(np.float32, copy=False)
+
+    @functools.cached_property
+    def _table(self) -> tuple[np.float32, float, np.ndarray]:
+        """``(log of the first knot, step in log depth, factors)``: the curve sampled every 1e-4 in
+        log depth between the first and last knot, interpolated linearly: within 1e-5 relative of the exact curve, float32
+        rounding of the log depth included (measured on the shipped curve)."""
+        log_knots = np.log(np.asarray(self.knots_m, dtype=float))
+        step = 1e-4
+        grid = np.arange(log_knots[0], log_knots[-1] + step, step)
+        factors = np.exp(np.interp(grid, log_knots, self.log_correction)).astype(np.float32)
+        return np.float32(log_knots[0]), step, factors
 
     def to_card(self) -> dict:
         return {"knots_m": list(self.knots_m), "log_correction": [round(float(v), 6) for v in self.log_correction]}
