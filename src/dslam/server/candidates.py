@@ -12,7 +12,9 @@ really drove through the same street see a *sequence* of similar places. For the
 (before *and* after ``i``: the ones after arrive later, so a candidate can be confirmed by codes
 that come after it) and counts those that match some code ``j'`` of robot ``b`` with a
 consistent frame offset, for one travel direction ``s`` (``+1``: same direction, ``-1``:
-opposite) for all of them::
+opposite) for all of them; the same count is made from robot ``b``'s side (its codes ``j'``
+around ``j``) and the larger kept, so that a match at the end of a trajectory, where one side
+has no codes after it, can still be confirmed::
 
     di = i' - i,   dj = s * (j' - j)
     consistent  <=>  dj has the sign of di (or |dj| <= tol)  and
@@ -198,28 +200,40 @@ class CandidateDetector:
 
     def support(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int) -> tuple[int, int]:
         """``(count, direction)``: the consistent neighbouring matches of ``(a, frame_a) ~ (b, frame_b)``
-        for the better of the two travel directions (+1 same, -1 opposite); see the module docstring."""
-        config = self.config
-        by_frame = self._matches.get(robot_a, {}).get(robot_b)
-        if not by_frame:
-            return 0, 1
-        tol = config.offset_tolerance_frames
-        ratio = config.max_speed_ratio
+        for the better of the two travel directions (+1 same, -1 opposite); see the module docstring.
+
+        The count is taken on both sides of the match, robot ``a``'s codes around ``frame_a`` and
+        robot ``b``'s around ``frame_b``, and the larger one kept: a match at the end of one
+        robot's trajectory (nothing after it: the last code a robot sent, or the very first
+        frames where one robot's route starts at another's end) is confirmed by the other
+        robot's codes around it."""
         best = (0, 1)
-        neighbours = self._neighbouring_frames(robot_a, frame_a)
         for direction in (1, -1):
-            count = 0
-            for other_a in neighbours:
-                di = other_a - frame_a
-                for other_b, _ in by_frame.get(other_a, ()):
-                    dj = direction * (other_b - frame_b)
-                    same_way = (dj > 0) == (di > 0) or abs(dj) <= tol
-                    if same_way and abs(di) / ratio - tol <= abs(dj) <= abs(di) * ratio + tol:
-                        count += 1
-                        break
+            count = max(
+                self._one_side(robot_a, frame_a, robot_b, frame_b, direction),
+                self._one_side(robot_b, frame_b, robot_a, frame_a, direction),
+            )
             if count > best[0]:
                 best = (count, direction)
         return best
+
+    def _one_side(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int, direction: int) -> int:
+        """Robot ``a``'s codes around ``frame_a`` that match a code of ``b`` at a consistent offset."""
+        by_frame = self._matches.get(robot_a, {}).get(robot_b)
+        if not by_frame:
+            return 0
+        tol = self.config.offset_tolerance_frames
+        ratio = self.config.max_speed_ratio
+        count = 0
+        for other_a in self._neighbouring_frames(robot_a, frame_a):
+            di = other_a - frame_a
+            for other_b, _ in by_frame.get(other_a, ()):
+                dj = direction * (other_b - frame_b)
+                same_way = (dj > 0) == (di > 0) or abs(dj) <= tol
+                if same_way and abs(di) / ratio - tol <= abs(dj) <= abs(di) * ratio + tol:
+                    count += 1
+                    break
+        return count
 
     def _check(
         self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int, distance: float, fresh: bool
