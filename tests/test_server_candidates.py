@@ -76,6 +76,47 @@ def test_opposite_direction_and_intra_robot_loops():
     assert _feed(off, {"R0": (frames, codes)}) == []
 
 
+def _street_codes(rng, metres, width_m=6.3):
+    """Codes along one straight street: unit vectors that vary smoothly with the position (a
+    Gaussian-weighted sum of random vectors one metre apart): the cosine distance between codes
+    ``d`` metres apart is about ``1 - exp(-d**2 / (4 * width_m**2))``, 0.2 at 6 m and 0.6 at 12 m
+    with the default width, so codes 6 m apart match under the default threshold 0.3 and 12 m
+    apart do not."""
+    anchors = rng.standard_normal((int(np.max(metres)) + 40, 128))
+    positions = np.arange(len(anchors)) - 20.0
+    weights = np.exp(-((metres[:, None] - positions[None]) ** 2) / (2 * width_m**2))
+    codes = weights @ anchors
+    return (codes / np.linalg.norm(codes, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_a_route_that_starts_where_another_ends_is_linked():
+    """Robot 1 starts where robot 0 stops (KITTI 00 split in two): the only shared place is robot 0's
+    last codes, which have no codes after them; robot 1's codes after its first ones confirm the
+    match. Frames are metres (1 m a frame), a code every 6 frames and on a robot's first two frames
+    (as the agents' code gate sends them)."""
+    rng = np.random.default_rng(3)
+    frames0 = np.concatenate([[0, 1], np.arange(6, 301, 6)])  # robot 0 drives 0..300 m
+    frames1 = np.concatenate([[0, 1], np.arange(6, 300, 6)])  # robot 1 from 300 m on
+    codes = _street_codes(rng, np.concatenate([frames0, frames1 + 300]).astype(float))
+    codes0, codes1 = codes[: len(frames0)], codes[len(frames0):]
+    detector = CandidateDetector(128)
+    out = []
+    for frame, code in zip(frames1, codes1):  # robot 1 starts at once,
+        out += detector.add_code("R1", int(frame), code)
+    for frame, code in zip(frames0, codes0):  # robot 0 reaches the place at the end
+        out += detector.add_code("R0", int(frame), code)
+    assert out, "the hand-over place gave no candidate"
+    for c in out:
+        frame_r0, frame_r1 = (c.frame_a, c.frame_b) if c.robot_a == "R0" else (c.frame_b, c.frame_a)
+        assert abs(frame_r0 - (frame_r1 + 300)) <= 10 and c.direction == 1, c
+    # Counted on robot 0's side alone the match lacks support (its codes before the place have
+    # nothing of robot 1 behind it to match); robot 1's codes after the place confirm it.
+    c = out[0]
+    sides = sorted([detector._one_side(c.robot_a, c.frame_a, c.robot_b, c.frame_b, 1),
+                    detector._one_side(c.robot_b, c.frame_b, c.robot_a, c.frame_a, 1)])
+    assert sides[0] < detector.config.min_support <= sides[1], sides
+
+
 def test_synthetic_codes_behave_like_place_codes():
     rng = np.random.default_rng(4)
     model = PlaceCodeModel.random(rng)
