@@ -150,6 +150,11 @@ def test_a_robot_whose_odometry_drifts_10_to_15_percent_still_merges(scene):
     assert result.loop_inlier.all(), result.loop_weights
     merged = _merged_ate(result, truth)
     assert raw > 10.0 and merged < 0.25 * raw, (raw, merged)
+    # the same loops refined with depth (the tighter noise model) stay inliers too
+    from dataclasses import replace
+    tight = optimise_pose_graph(drifting, [replace(loop, refined=True) for loop in true_loops], keyframes=keyframes)
+    assert tight.joined == ("R0", "R1") and tight.loop_inlier.all(), tight.loop_weights
+    assert _merged_ate(tight, truth) < 0.25 * raw
     # an SE(3) graph cannot absorb the scale drift: TLS switches most of the true loops off
     rigid = optimise_pose_graph(drifting, true_loops, GraphConfig(similarity=False), keyframes=keyframes)
     assert rigid.loop_inlier.sum() < 0.5 * len(true_loops)
@@ -180,3 +185,30 @@ def test_a_metric_scale_prior_makes_the_map_independent_of_the_anchor(scene):
     assert merged(metric, "R0") == pytest.approx(merged(metric, "R1"), abs=0.02)
     with pytest.raises(ValueError, match="sigma"):
         GraphConfig(metric_scale_sigma_log=0.0)
+
+
+def test_refined_loops_get_the_tighter_noise_model(scene):
+    """The same loops marked refined (direct alignment with depth) weigh more against the odometry:
+    the solution fits them more closely, and the sigmas in GraphConfig are what decides it."""
+    truth, odometry, true_loops, _, keyframes = scene
+    from dataclasses import replace
+
+    refined = [replace(loop, refined=True) for loop in true_loops]
+
+    def loop_misfit(result, loops):
+        worst = 0.0
+        for loop in loops:
+            fitted = relative_se3(result.common_from_cam[loop.robot_a][loop.frame_a], result.common_from_cam[loop.robot_b][loop.frame_b])
+            worst = max(worst, float(np.linalg.norm(fitted[:3, 3] - loop.a_from_b[:3, 3])))
+        return worst
+
+    plain = optimise_pose_graph(odometry, true_loops, keyframes=keyframes)
+    tight = optimise_pose_graph(odometry, refined, keyframes=keyframes)
+    assert loop_misfit(tight, refined) < 0.8 * loop_misfit(plain, true_loops)
+    # With the refined sigmas set equal to the plain ones, the flag changes nothing.
+    same = GraphConfig(refined_loop_sigma_translation_m=0.5, refined_loop_sigma_rotation_deg=2.0)
+    again = optimise_pose_graph(odometry, refined, same, keyframes=keyframes)
+    for name in truth:
+        np.testing.assert_allclose(again.common_from_cam[name], plain.common_from_cam[name], atol=1e-6)
+    with pytest.raises(ValueError, match="sigma"):
+        GraphConfig(refined_loop_sigma_translation_m=0.0)

@@ -29,8 +29,13 @@ The graph
   ``sigma * sqrt(k' - k)`` (a random walk of ``odometry_sigma_translation_m`` = 5 cm and
   ``odometry_sigma_rotation_deg`` = 0.2 deg per frame: a pessimistic bound on a monocular CNN VO
   at 10 Hz, 5 % of a 1 m step; too tight a model would make true loops look like outliers).
-* **Loops**: a ``BetweenFactorPose3`` ``a_from_b`` with ``loop_sigma_translation_m`` = 0.5 m and
-  ``loop_sigma_rotation_deg`` = 2 deg (the pose CNN across two passes is far less accurate than
+* **Loops**: a ``BetweenFactorPose3`` ``a_from_b`` with ``refined_loop_sigma_translation_m`` =
+  0.25 m and ``refined_loop_sigma_rotation_deg`` = 1 deg when the server refined the loop by direct
+  alignment with the depth net (``LoopConstraint.refined``; measured on the validation splits, KITTI
+  00 in world 1300 and 05 in world 1305: median error 5 cm / 0.05 deg, the largest 0.17 m / 0.15 deg;
+  chosen over 0.5 m / 2 deg and 0.15 m / 0.5 deg by the merged ATE there, docs/server.md), else
+  ``loop_sigma_translation_m`` = 0.5 m and ``loop_sigma_rotation_deg`` = 2 deg (the pose CNN's
+  answers alone: the net across two passes is far less accurate than
   frame to frame).
 * **Gauge**: a tight prior (1e-6) on the anchor's first pose at the identity. In Sim(3) that
   fixes the map's metric scale to the anchor's at its first keyframe, so *which* robot anchors
@@ -96,6 +101,8 @@ class GraphConfig:
     odometry_sigma_rotation_deg: float = 0.2
     loop_sigma_translation_m: float = 0.5
     loop_sigma_rotation_deg: float = 2.0
+    refined_loop_sigma_translation_m: float = 0.25
+    refined_loop_sigma_rotation_deg: float = 1.0
     robust: str = "gnc"
     gnc_inlier_probability: float = 0.99
     inlier_weight: float = 0.5
@@ -117,6 +124,8 @@ class GraphConfig:
             self.odometry_sigma_rotation_deg,
             self.loop_sigma_translation_m,
             self.loop_sigma_rotation_deg,
+            self.refined_loop_sigma_translation_m,
+            self.refined_loop_sigma_rotation_deg,
             self.join_prior_sigma_m,
             self.join_prior_sigma_rad,
             self.odometry_sigma_log_scale,
@@ -129,13 +138,15 @@ class GraphConfig:
 
 @dataclass(frozen=True, eq=False)
 class LoopConstraint:
-    """A verified loop: ``a_from_b`` (4, 4) between robot a's ``frame_a`` and robot b's ``frame_b``."""
+    """A verified loop: ``a_from_b`` (4, 4) between robot a's ``frame_a`` and robot b's ``frame_b``;
+    ``refined``: the pose was refined by direct alignment with depth (the tighter noise model)."""
 
     robot_a: RobotId
     frame_a: int
     robot_b: RobotId
     frame_b: int
     a_from_b: np.ndarray
+    refined: bool = False
 
     @property
     def inter_robot(self) -> bool:
@@ -366,12 +377,17 @@ def optimise_pose_graph(
                 group.noise(odometry_sigma_rot * steps, config.odometry_sigma_translation_m * steps,
                             config.odometry_sigma_log_scale * steps),
             ))
-    loop_noise = group.noise(np.radians(config.loop_sigma_rotation_deg), config.loop_sigma_translation_m,
-                             config.loop_sigma_log_scale)
+    loop_noise = {
+        False: group.noise(np.radians(config.loop_sigma_rotation_deg), config.loop_sigma_translation_m,
+                           config.loop_sigma_log_scale),
+        True: group.noise(np.radians(config.refined_loop_sigma_rotation_deg), config.refined_loop_sigma_translation_m,
+                          config.loop_sigma_log_scale),
+    }
     for number, loop in enumerate(loops):
         if in_graph[number]:
             loop_factor_of[number] = graph.size()
-            graph.add(group.between(key(loop.robot_a, loop.frame_a), key(loop.robot_b, loop.frame_b), loop.a_from_b, loop_noise))
+            graph.add(group.between(key(loop.robot_a, loop.frame_a), key(loop.robot_b, loop.frame_b), loop.a_from_b,
+                                    loop_noise[bool(loop.refined)]))
 
     error_initial = float(graph.error(values))
     weights = np.full(len(loops), np.nan)

@@ -437,7 +437,8 @@ class MapServer:
             return False
         record.status, record.reason = LoopStatus.VERIFIED, "verified, waiting for odometry"
         c = record.candidate
-        self._constraints.append((record.number, LoopConstraint(c.robot_a, c.frame_a, c.robot_b, c.frame_b, result.a_from_b)))
+        self._constraints.append((record.number, LoopConstraint(c.robot_a, c.frame_a, c.robot_b, c.frame_b, result.a_from_b,
+                                                                refined=bool(result.refined))))
         return True
 
     def abandon_verification(self, number: int, reason: str) -> None:
@@ -529,7 +530,7 @@ class MapServer:
         self._constraints = [
             (record.number, LoopConstraint(record.candidate.robot_a, record.candidate.frame_a,
                                            record.candidate.robot_b, record.candidate.frame_b,
-                                           record.verification.a_from_b))
+                                           record.verification.a_from_b, refined=bool(record.verification.refined)))
             for record in self.loops
             if record.verification is not None and record.verification.accepted
         ]
