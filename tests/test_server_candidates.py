@@ -35,7 +35,8 @@ def test_two_robots_on_one_street_give_one_candidate_per_place():
         assert {c.robot_a, c.robot_b} == {"R0", "R1"}
         frame_r0, frame_r1 = (c.frame_a, c.frame_b) if c.robot_a == "R0" else (c.frame_b, c.frame_a)
         assert abs(frame_r0 - (frame_r1 + 302)) <= 5, c  # the same place
-        assert c.direction == 1 and c.support >= detector.config.min_support
+        needed = min(detector.needed_support(c.robot_a, c.frame_a), detector.needed_support(c.robot_b, c.frame_b))
+        assert c.direction == 1 and c.support >= needed
     # One per place: candidates at least min_separation_frames apart.
     firsts = sorted(c.frame_a if c.robot_a == "R0" else c.frame_b for c in candidates)
     assert np.all(np.diff(firsts) >= detector.config.min_separation_frames)
@@ -136,3 +137,31 @@ def test_config_is_checked():
         CandidateConfig(max_distance=0.0)
     with pytest.raises(ValueError, match="max_speed_ratio"):
         CandidateConfig(max_speed_ratio=0.5)
+
+
+def test_a_robot_that_starts_in_a_mapped_place_joins_on_one_supporting_code():
+    """Near a robot's first code its window has nothing before the match: one consistent
+    neighbour is enough there; the same two codes in the middle of its drive are not. Robot 1
+    drives on from where robot 0's street ended, so each side sees one consistent neighbour."""
+    rng = np.random.default_rng(5)
+    mapped = np.arange(0, 301, 6)  # robot 0 maps a 300 m street
+    street = _street_codes(rng, np.concatenate([mapped, [300.0, 306.0]]).astype(float))
+    codes0, visit = street[: len(mapped)], street[len(mapped):]
+    elsewhere = _street_codes(np.random.default_rng(6), np.arange(0, 300, 6).astype(float) + 5000.0)
+
+    def run(frames_before: int):
+        detector = CandidateDetector(128)
+        for frame, code in zip(mapped, codes0):
+            detector.add_code("R0", int(frame), code)
+        out = []
+        for frame, code in zip(range(0, frames_before, 6), elsewhere):  # robot 1 drives elsewhere first
+            out += detector.add_code("R1", frame, code)
+        for offset, code in zip((0, 6), visit):  # then two codes at the end of robot 0's street
+            out += detector.add_code("R1", frames_before + offset, code)
+        return detector, out
+
+    at_start, out = run(0)
+    assert len(out) == 1 and {out[0].robot_a, out[0].robot_b} == {"R0", "R1"}
+    assert out[0].support == 1 and at_start.needed_support("R1", 0) == 1
+    later, out = run(300)
+    assert out == [] and later.needed_support("R1", 300) == later.config.min_support == 2

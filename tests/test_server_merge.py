@@ -233,10 +233,12 @@ def test_a_neighbouring_candidate_reuses_a_cached_image():
     with_cache, asked_with, stats = run(8)
     assert without.summary()["loops_by_status"] == with_cache.summary()["loops_by_status"]
     assert with_cache.summary()["loops_by_status"]["verified"] == len(with_cache.loops) >= 20
-    assert max(asked_without.values()) == 2 and max(asked_with.values()) == 1  # every image asked for once
     hits = with_cache.summary()["image_cache"]["hits"]
     assert hits >= 1 and stats["images_from_memory"] == hits
-    assert sum(asked_with.values()) == len(asked_with) == len(asked_without)  # the same images, each fetched once
+    # Each hit is one request saved, and no image is asked for more often than without the cache
+    # (an image asked for twice with it was evicted between two passes far apart in time).
+    assert sum(asked_with.values()) + hits == sum(asked_without.values())
+    assert set(asked_with) == set(asked_without) and all(asked_with[k] <= asked_without[k] for k in asked_with)
     assert with_cache.held_images() == set() and len(with_cache.cached_images()) == 3 * 8
 
 

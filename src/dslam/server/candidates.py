@@ -14,7 +14,9 @@ that come after it) and counts those that match some code ``j'`` of robot ``b`` 
 consistent frame offset, for one travel direction ``s`` (``+1``: same direction, ``-1``:
 opposite) for all of them; the same count is made from robot ``b``'s side (its codes ``j'``
 around ``j``) and the larger kept, so that a match at the end of a trajectory, where one side
-has no codes after it, can still be confirmed::
+has no codes after it, can still be confirmed. Within the support radius of a robot's *first*
+code its window has no codes before the match, so that side needs only half of ``min_support``
+(rounded up): a robot that starts in a place already mapped joins at once::
 
     di = i' - i,   dj = s * (j' - j)
     consistent  <=>  dj has the sign of di (or |dj| <= tol)  and
@@ -207,14 +209,29 @@ class CandidateDetector:
         robot's trajectory (nothing after it: the last code a robot sent, or the very first
         frames where one robot's route starts at another's end) is confirmed by the other
         robot's codes around it."""
-        best = (0, 1)
+        return self._supported(robot_a, frame_a, robot_b, frame_b)[1:]
+
+    def needed_support(self, robot: RobotId, frame: int) -> int:
+        """Support a match needs from ``robot``'s codes around ``frame``: ``min_support``, or half of
+        it (rounded up) within the support radius of the robot's first code, where its window has
+        no codes before the match (a robot that starts in a place already mapped, or where another
+        robot's route ended)."""
+        frames = self._code_frames[robot]
+        if frames and frame - frames[0] < self.config.support_radius_frames:
+            return -(-self.config.min_support // 2)
+        return self.config.min_support
+
+    def _supported(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int) -> tuple[bool, int, int]:
+        """``(enough, count, direction)``: ``enough`` when one side's count reaches what that side
+        needs (:meth:`needed_support`); the direction with enough support first, then the larger count."""
+        best = (False, 0, 1)
         for direction in (1, -1):
-            count = max(
-                self._one_side(robot_a, frame_a, robot_b, frame_b, direction),
-                self._one_side(robot_b, frame_b, robot_a, frame_a, direction),
-            )
-            if count > best[0]:
-                best = (count, direction)
+            count_a = self._one_side(robot_a, frame_a, robot_b, frame_b, direction)
+            count_b = self._one_side(robot_b, frame_b, robot_a, frame_a, direction)
+            enough = count_a >= self.needed_support(robot_a, frame_a) or count_b >= self.needed_support(robot_b, frame_b)
+            option = (enough, max(count_a, count_b), direction)
+            if option[:2] > best[:2]:
+                best = option
         return best
 
     def _one_side(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int, direction: int) -> int:
@@ -240,8 +257,8 @@ class CandidateDetector:
     ) -> LoopCandidate | None:
         """The candidate of one match if it is supported and not a duplicate; ``fresh``: a new match (counted in stats)."""
         config = self.config
-        support, direction = self.support(robot_a, frame_a, robot_b, frame_b)
-        if support < config.min_support:
+        enough, support, direction = self._supported(robot_a, frame_a, robot_b, frame_b)
+        if not enough:
             self.stats.unsupported += int(fresh)
             return None
         separation = config.min_separation_frames
