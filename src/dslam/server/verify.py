@@ -31,9 +31,13 @@ answers something; the checks below decide whether the answer is worth a pose-gr
    ``img_b`` into ``img_a`` with the depth of ``img_a`` and ``b_from_a``
    (:func:`dslam.train.warping.inverse_warp`), take the mean absolute error over the pixels that
    land inside ``img_b``, and compare it with the error of the identity pose over the same pixels.
-   The pose must explain the images better than no motion: ``error_pose <= max_photometric_ratio *
-   error_identity`` (0.9), on at least ``min_valid_fraction`` (0.3) of the pixels. Two images of
-   different places get no better under any pose, so their ratio stays near 1.
+   The pose must explain the images much better than no motion: ``error_pose <=
+   max_photometric_ratio * error_identity`` (0.6), on at least ``min_valid_fraction`` (0.3) of the
+   pixels. Two images of different places get no better under any pose, so their ratio stays near
+   1. Chosen on the validation splits (KITTI 00 in world 1300, 05 in world 1305, offline replays
+   with 120 candidates, session 11): every accurate loop (error <= 0.23 m) had a ratio below 0.45,
+   every verified loop more than 2 m off between 0.71 and 0.89 (the bound was 0.9 before; GNC had
+   caught those four, but two such loops on a test run were kept at weight 1).
 
 :func:`verify_candidate` runs the checks in that order and returns a :class:`Verification` with
 the decision, the first failed check and every number computed.
@@ -78,7 +82,7 @@ class VerifyConfig:
     max_translation_m: float = 10.0
     max_rotation_deg: float = 30.0
     photometric: bool = True
-    max_photometric_ratio: float = 0.9
+    max_photometric_ratio: float = 0.6
     min_valid_fraction: float = 0.3
     refine: bool = True
     max_refined_fb_translation_m: float = 0.3
