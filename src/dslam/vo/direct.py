@@ -201,35 +201,85 @@ def _residuals(points, values, b_from_a, grey_b, intrinsics):
     return residual, inside, moved, u, v
 
 
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def _exp_se3(delta: np.ndarray) -> np.ndarray:
-    """4x4 of the twist ``delta = [v, w]`` (translation part first)."""
-    rotation, _ = cv2.Rodrigues(delta[3:].reshape(3, 1))
+    """4x4 of the twist ``delta = [v, w]`` (translation part first): Rodrigues' formula for the
+    rotation, the translation to first order (exact enough for Gauss-Newton steps)."""
     out = np.eye(4)
-    out[:3, :3] = rotation
-    out[:3, 3] = delta[:3]  # first order in the translation: exact enough for Gauss-Newton steps
+    wx, wy, wz = delta[3], delta[4], delta[5]
+    theta = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if theta > 1e-15:
+        kx, ky, kz = wx / theta, wy / theta, wz / theta
+        c, s = math.cos(theta), math.sin(theta)
+        c1 = 1.0 - c
+        out[0, 0], out[0, 1], out[0, 2] = c + c1 * kx * kx, c1 * kx * ky - s * kz, c1 * kx * kz + s * ky
+        out[1, 0], out[1, 1], out[1, 2] = c1 * ky * kx + s * kz, c + c1 * ky * ky, c1 * ky * kz - s * kx
+        out[2, 0], out[2, 1], out[2, 2] = c1 * kz * kx - s * ky, c1 * kz * ky + s * kx, c + c1 * kz * kz
+    out[0, 3], out[1, 3], out[2, 3] = delta[0], delta[1], delta[2]
     return out
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _normal_equations(points, values, rotation, translation, fx, fy, cx, cy, grey_b, gx, gy, huber):
-    """Gauss-Newton normal equations of the Huber-weighted grey residuals at ``b_from_a = [R | t]``.
+def _solve(matrix: np.ndarray, rhs: np.ndarray):
+    """``(x, ok)``: the solution of ``matrix x = rhs`` (a small square system) by Gaussian
+    elimination with partial pivoting; ``ok`` False when a pivot is zero or not finite."""
+    n = rhs.shape[0]
+    a = matrix.copy()
+    x = rhs.copy()
+    for col in range(n):
+        pivot = col
+        for row in range(col + 1, n):
+            if abs(a[row, col]) > abs(a[pivot, col]):
+                pivot = row
+        if not (abs(a[pivot, col]) > 0.0 and math.isfinite(a[pivot, col])):
+            return x, False
+        if pivot != col:
+            for k in range(n):
+                a[col, k], a[pivot, k] = a[pivot, k], a[col, k]
+            x[col], x[pivot] = x[pivot], x[col]
+        for row in range(col + 1, n):
+            factor = a[row, col] / a[col, col]
+            for k in range(col, n):
+                a[row, k] -= factor * a[col, k]
+            x[row] -= factor * x[col]
+    for row in range(n - 1, -1, -1):
+        total = x[row]
+        for k in range(row + 1, n):
+            total -= a[row, k] * x[k]
+        x[row] = total / a[row, row]
+    return x, True
 
-    One pass over the points: warp, bilinear samples of ``I_b`` and its gradients, the Jacobian row
-    ``d r / d twist`` (translation first) and its weighted products. Returns ``(H 6x6, g 6, Huber cost,
-    points inside)``. A compiled loop (numba), because numpy spent most of its time in the
-    temporaries of a few thousand points per iteration.
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _normal_equations(points, values, b_from_a, fx, fy, cx, cy, planes_b, huber):
+    """Gauss-Newton normal equations of the Huber-weighted grey residuals at ``b_from_a`` (4x4).
+
+    ``planes_b``: ``(H, W, 3)`` float32, ``I_b`` and its two gradients per pixel (:func:`_planes`:
+    the three values a bilinear sample needs lie side by side in memory). One pass over the points:
+    warp, bilinear samples of ``I_b`` and its gradients, the Jacobian row ``d r / d twist``
+    (translation first) and its weighted products. Returns ``(H 6x6, g 6, Huber cost, points
+    inside)``. A compiled loop (numba), because numpy spent most of its time in the temporaries of
+    a few thousand points per iteration; the 27 sums are scalars (registers), each accumulated in
+    the same order as an array would be, so the result is the same to the last bit.
     """
-    height, width = grey_b.shape
-    hessian = np.zeros((6, 6))
-    gradient = np.zeros(6)
-    jac = np.zeros(6)
+    height, width = planes_b.shape[0], planes_b.shape[1]
+    r00, r01, r02, t0 = b_from_a[0, 0], b_from_a[0, 1], b_from_a[0, 2], b_from_a[0, 3]
+    r10, r11, r12, t1 = b_from_a[1, 0], b_from_a[1, 1], b_from_a[1, 2], b_from_a[1, 3]
+    r20, r21, r22, t2 = b_from_a[2, 0], b_from_a[2, 1], b_from_a[2, 2], b_from_a[2, 3]
+    h00 = h01 = h02 = h03 = h04 = h05 = 0.0
+    h11 = h12 = h13 = h14 = h15 = 0.0
+    h22 = h23 = h24 = h25 = 0.0
+    h33 = h34 = h35 = 0.0
+    h44 = h45 = 0.0
+    h55 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = 0.0
     cost = 0.0
     count = 0
     for k in range(points.shape[0]):
         px, py, pz = points[k, 0], points[k, 1], points[k, 2]
-        x = rotation[0, 0] * px + rotation[0, 1] * py + rotation[0, 2] * pz + translation[0]
-        y = rotation[1, 0] * px + rotation[1, 1] * py + rotation[1, 2] * pz + translation[1]
-        z = rotation[2, 0] * px + rotation[2, 1] * py + rotation[2, 2] * pz + translation[2]
+        x = r00 * px + r01 * py + r02 * pz + t0
+        y = r10 * px + r11 * py + r12 * pz + t1
+        z = r20 * px + r21 * py + r22 * pz + t2
         if z <= 1e-3:
             continue
         inv_z = 1.0 / z
@@ -240,31 +290,69 @@ def _normal_equations(points, values, rotation, translation, fx, fy, cx, cy, gre
         u0, v0 = int(u), int(v)
         au, av = u - u0, v - v0
         w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
-        sample = w00 * grey_b[v0, u0] + w01 * grey_b[v0, u0 + 1] + w10 * grey_b[v0 + 1, u0] + w11 * grey_b[v0 + 1, u0 + 1]
-        du = w00 * gx[v0, u0] + w01 * gx[v0, u0 + 1] + w10 * gx[v0 + 1, u0] + w11 * gx[v0 + 1, u0 + 1]
-        dv = w00 * gy[v0, u0] + w01 * gy[v0, u0 + 1] + w10 * gy[v0 + 1, u0] + w11 * gy[v0 + 1, u0 + 1]
+        p00, p01 = planes_b[v0, u0], planes_b[v0, u0 + 1]
+        p10, p11 = planes_b[v0 + 1, u0], planes_b[v0 + 1, u0 + 1]
+        sample = w00 * p00[0] + w01 * p01[0] + w10 * p10[0] + w11 * p11[0]
+        du = w00 * p00[1] + w01 * p01[1] + w10 * p10[1] + w11 * p11[1]
+        dv = w00 * p00[2] + w01 * p01[2] + w10 * p10[2] + w11 * p11[2]
         r = sample - values[k]
         a = abs(r)
         weight = 1.0 if a <= huber else huber / a
         cost += 0.5 * a * a if a <= huber else huber * (a - 0.5 * huber)
         count += 1
         # d(pixel)/d(point in b) times the image gradient; rotation columns: point x gradient
-        g0 = du * fx * inv_z
-        g1 = dv * fy * inv_z
-        g2 = -(du * fx * x + dv * fy * y) * inv_z * inv_z
-        jac[0], jac[1], jac[2] = g0, g1, g2
-        jac[3] = y * g2 - z * g1
-        jac[4] = z * g0 - x * g2
-        jac[5] = x * g1 - y * g0
-        for i in range(6):
-            wi = weight * jac[i]
-            gradient[i] += wi * r
-            for j in range(i, 6):
-                hessian[i, j] += wi * jac[j]
+        j0 = du * fx * inv_z
+        j1 = dv * fy * inv_z
+        j2 = -(du * fx * x + dv * fy * y) * inv_z * inv_z
+        j3 = y * j2 - z * j1
+        j4 = z * j0 - x * j2
+        j5 = x * j1 - y * j0
+        e0, e1, e2, e3, e4, e5 = weight * j0, weight * j1, weight * j2, weight * j3, weight * j4, weight * j5
+        b0 += e0 * r
+        h00 += e0 * j0
+        h01 += e0 * j1
+        h02 += e0 * j2
+        h03 += e0 * j3
+        h04 += e0 * j4
+        h05 += e0 * j5
+        b1 += e1 * r
+        h11 += e1 * j1
+        h12 += e1 * j2
+        h13 += e1 * j3
+        h14 += e1 * j4
+        h15 += e1 * j5
+        b2 += e2 * r
+        h22 += e2 * j2
+        h23 += e2 * j3
+        h24 += e2 * j4
+        h25 += e2 * j5
+        b3 += e3 * r
+        h33 += e3 * j3
+        h34 += e3 * j4
+        h35 += e3 * j5
+        b4 += e4 * r
+        h44 += e4 * j4
+        h45 += e4 * j5
+        b5 += e5 * r
+        h55 += e5 * j5
+    hessian = np.empty((6, 6))
+    hessian[0, 0], hessian[0, 1], hessian[0, 2], hessian[0, 3], hessian[0, 4], hessian[0, 5] = h00, h01, h02, h03, h04, h05
+    hessian[1, 1], hessian[1, 2], hessian[1, 3], hessian[1, 4], hessian[1, 5] = h11, h12, h13, h14, h15
+    hessian[2, 2], hessian[2, 3], hessian[2, 4], hessian[2, 5] = h22, h23, h24, h25
+    hessian[3, 3], hessian[3, 4], hessian[3, 5] = h33, h34, h35
+    hessian[4, 4], hessian[4, 5] = h44, h45
+    hessian[5, 5] = h55
     for i in range(6):
         for j in range(i):
             hessian[i, j] = hessian[j, i]
+    gradient = np.empty(6)
+    gradient[0], gradient[1], gradient[2], gradient[3], gradient[4], gradient[5] = b0, b1, b2, b3, b4, b5
     return hessian, gradient, cost, count
+
+
+def _planes(grey_b: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` float32: ``grey_b`` and its horizontal and vertical gradients (:func:`_gradients`)."""
+    return np.dstack((grey_b, *_gradients(grey_b)))
 
 
 def _gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,33 +360,43 @@ def _gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0)
 
 
-def _level(points, values, grey_b, gx, gy, intrinsics, b_from_a, config: DirectConfig):
-    fx, fy, cx, cy = (float(value) for value in intrinsics)
-
-    def equations(pose):
-        return _normal_equations(points, values, pose[:3, :3].copy(), pose[:3, 3].copy(), fx, fy, cx, cy,
-                                 grey_b, gx, gy, config.huber)
-
-    steps = 0
-    hessian, rhs, cost, inside = equations(b_from_a)
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _gauss_newton(points, values, b_from_a, fx, fy, cx, cy, planes_b, huber, iterations, tolerance):
+    """Gauss-Newton on one level from ``b_from_a``: each step solves the normal equations
+    (regularised by 1e-9), ``b_from_a <- exp(delta) b_from_a``, and is kept only when it lowers the
+    mean Huber cost; stops after ``iterations`` steps, at a step below ``tolerance`` or one that
+    does not lower the cost. Returns ``(b_from_a, steps tried)``. Compiled as a whole: the Python
+    loop around the compiled equations cost as much as the equations at the coarse levels."""
+    pose = b_from_a.copy()
+    hessian, rhs, cost, inside = _normal_equations(points, values, pose, fx, fy, cx, cy, planes_b, huber)
     cost /= max(inside, 1)
-    for _ in range(config.iterations):
+    steps = 0
+    for _ in range(iterations):
         if inside < 6:
             break
-        try:
-            delta = -np.linalg.solve(hessian + 1e-9 * np.eye(6), rhs)
-        except np.linalg.LinAlgError:
+        for i in range(6):
+            hessian[i, i] += 1e-9
+        step, ok = _solve(hessian, rhs)
+        if not ok:
             break
-        candidate = _exp_se3(delta) @ b_from_a
-        new_hessian, new_rhs, new_cost, new_inside = equations(candidate)
+        delta = -step
+        candidate = _exp_se3(delta) @ pose
+        new_hessian, new_rhs, new_cost, new_inside = _normal_equations(points, values, candidate, fx, fy, cx, cy,
+                                                                      planes_b, huber)
         new_cost /= max(new_inside, 1)
         steps += 1
         if not new_cost < cost:
             break
-        b_from_a, cost, hessian, rhs, inside = candidate, new_cost, new_hessian, new_rhs, new_inside
-        if np.linalg.norm(delta) < config.tolerance:
+        pose, cost, hessian, rhs, inside = candidate, new_cost, new_hessian, new_rhs, new_inside
+        if math.sqrt(np.sum(delta * delta)) < tolerance:
             break
-    return b_from_a, steps
+    return pose, steps
+
+
+def _level(points, values, planes_b, intrinsics, b_from_a, config: DirectConfig):
+    fx, fy, cx, cy = (float(value) for value in intrinsics)
+    return _gauss_newton(points, values, np.ascontiguousarray(b_from_a, dtype=np.float64), fx, fy, cx, cy,
+                         planes_b, config.huber, config.iterations, config.tolerance)
 
 
 def _mean_abs(points, values, grey_b, intrinsics, poses) -> tuple[list[float], int]:
@@ -364,7 +462,7 @@ def align_to(ref: Reference, image_b: np.ndarray, a_from_b: np.ndarray, config: 
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise ValueError(f"align: the {name}'s a_from_b must be a finite 4x4 pose, got shape {pose.shape}")
     grey_b = _pyramid(grey(image_b), config.levels)
-    levels = [(level, points, values, grey_b[level], *_gradients(grey_b[level]), intrinsics)
+    levels = [(level, points, values, grey_b[level], _planes(grey_b[level]), intrinsics)
               for level, points, values, intrinsics in ref.levels]
     result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
     if alternative is not None:
@@ -413,11 +511,11 @@ def _align_from(levels, a_from_b: np.ndarray, config: DirectConfig) -> DirectRes
     initial = se3_inverse(a_from_b)
     b_from_a, total_steps, per_level = initial.copy(), 0, []
     finest = None
-    for level, points, values, grey_b, gx, gy, intrinsics in levels:
+    for level, points, values, grey_b, planes_b, intrinsics in levels:
         if len(points) < 6:
             per_level.append((level, len(points), 0))
             continue
-        b_from_a, steps = _level(points, values, grey_b, gx, gy, intrinsics, b_from_a, config)
+        b_from_a, steps = _level(points, values, planes_b, intrinsics, b_from_a, config)
         total_steps += steps
         per_level.append((level, len(points), steps))
         finest = (points, values, grey_b, intrinsics)
