@@ -51,6 +51,7 @@ __all__ = [
     "DirectConfig",
     "DirectRefiner",
     "DirectResult",
+    "Pyramid",
     "Reference",
     "align",
     "align_to",
@@ -59,6 +60,7 @@ __all__ = [
     "grey",
     "int8_depth_file",
     "load_depth_net",
+    "pyramid",
     "reference",
 ]
 
@@ -153,17 +155,50 @@ def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class Pyramid:
+    """An image prepared once for the alignment (:func:`pyramid`), as a reference (:func:`reference`)
+    or as the image aligned (:func:`align_to`): per pyramid level (finest first), ``greys[level]``
+    ``(h, w)`` float32 grey in [0, 1] and ``planes[level]`` ``(h, w, 3)`` float32, the grey image and
+    its horizontal and vertical gradients (Sobel / 8) side by side. ``size``: ``(width, height)``
+    of the finest level."""
+
+    greys: tuple
+    planes: tuple
+
+    @property
+    def size(self) -> tuple[int, int]:
+        height, width = self.planes[0].shape[:2]
+        return width, height
+
+
+def pyramid(image: np.ndarray, config: "DirectConfig") -> Pyramid:
+    """``image`` (``(H, W, 3) uint8`` RGB or grey) as a :class:`Pyramid` of ``config.levels`` levels.
+    A tracked frame that becomes the keyframe is prepared once for both uses."""
+    greys = _pyramid(grey(image), config.levels)
+    return Pyramid(tuple(greys), tuple(_planes(level) for level in greys))
+
+
+def _prepared(image, config: "DirectConfig") -> Pyramid:
+    if isinstance(image, Pyramid):
+        if len(image.planes) < config.levels:
+            raise ValueError(f"align: the prepared image has {len(image.planes)} levels, the configuration {config.levels}")
+        return image
+    return pyramid(image, config)
+
+
 def _camera_at(camera: PinholeCamera, width: int, height: int) -> np.ndarray:
     sx, sy = width / camera.width, height / camera.height
     # pixel centres: u' + 0.5 = (u + 0.5) * s
     return np.array([camera.fx * sx, camera.fy * sy, (camera.cx + 0.5) * sx - 0.5, (camera.cy + 0.5) * sy - 0.5])
 
 
-def _select(grey_a: np.ndarray, depth_a: np.ndarray, intrinsics: np.ndarray,
+def _select(planes_a: np.ndarray, depth_a: np.ndarray, intrinsics: np.ndarray,
             config: DirectConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``(N, 3)`` points of ``a`` (camera frame) at its strongest-gradient pixels, and their grey values."""
-    gx, gy = _gradients(grey_a)
-    magnitude = np.hypot(gx, gy)
+    """``(N, 3)`` points of ``a`` (camera frame) at its strongest-gradient pixels, and their grey
+    values; ``planes_a``: one level of :class:`Pyramid`."""
+    grey_a = planes_a[:, :, 0]
+    magnitude = np.hypot(planes_a[:, :, 1], planes_a[:, :, 2])
     valid = (magnitude >= config.min_gradient) & (depth_a >= config.min_depth_m) & (depth_a <= config.max_depth_m)
     valid[:2], valid[-2:], valid[:, :2], valid[:, -2:] = False, False, False, False
     v, u = np.nonzero(valid)
@@ -427,22 +462,21 @@ class Reference:
 
 def reference(image_a: np.ndarray, depth_a: np.ndarray, camera: PinholeCamera,
               config: DirectConfig = DirectConfig()) -> Reference:
-    """``image_a`` (``(H, W, 3) uint8`` RGB or grey, at ``camera``'s size) and its depth
-    ``depth_a`` (``(h, w)`` metres, any size: resized to each level) as a :class:`Reference`."""
-    image_a = np.asarray(image_a)
-    if image_a.shape[:2] != (camera.height, camera.width):
-        raise ValueError(f"reference: the image is {image_a.shape[1]}x{image_a.shape[0]}, "
-                         f"the camera {camera.width}x{camera.height}")
+    """``image_a`` (``(H, W, 3) uint8`` RGB or grey, at ``camera``'s size, or its :class:`Pyramid`)
+    and its depth ``depth_a`` (``(h, w)`` metres, any size: resized to each level) as a :class:`Reference`."""
+    size = image_a.size if isinstance(image_a, Pyramid) else (np.shape(image_a)[1], np.shape(image_a)[0])
+    if tuple(size) != (camera.width, camera.height):
+        raise ValueError(f"reference: the image is {size[0]}x{size[1]}, the camera {camera.width}x{camera.height}")
     depth_a = np.asarray(depth_a, dtype=np.float32)
     if depth_a.ndim != 2:
         raise ValueError(f"reference: depth_a must be (H, W), got shape {depth_a.shape}")
-    grey_a = _pyramid(grey(image_a), config.levels)
+    planes_a = _prepared(image_a, config).planes
     levels = []
     for level in range(config.levels - 1, config.finest_level - 1, -1):
-        height, width = grey_a[level].shape
+        height, width = planes_a[level].shape[:2]
         depth = cv2.resize(depth_a, (width, height), interpolation=cv2.INTER_NEAREST)
         intrinsics = _camera_at(camera, width, height)
-        points, values = _select(grey_a[level], depth, intrinsics, config)
+        points, values = _select(planes_a[level], depth, intrinsics, config)
         levels.append((level, points, values, intrinsics))
     return Reference(tuple(levels), (camera.width, camera.height))
 
@@ -452,17 +486,18 @@ def align_to(ref: Reference, image_b: np.ndarray, a_from_b: np.ndarray, config: 
     """:func:`align` of ``image_b`` to a prepared frame ``a`` (``ref``, made with the same ``config``):
     refine ``a_from_b`` starting from it and, when given and different by more than 0.1 m or 1
     degree, from ``alternative``; of the refinements accepted, the one with the lower photometric
-    error is returned (``DirectResult.start`` says which)."""
-    image_b = np.asarray(image_b)
-    if (image_b.shape[1], image_b.shape[0]) != tuple(ref.size):
-        raise ValueError(f"align: image_b is {image_b.shape[1]}x{image_b.shape[0]}, the reference {ref.size[0]}x{ref.size[1]}")
+    error is returned (``DirectResult.start`` says which). ``image_b``: ``(H, W, 3) uint8`` RGB or
+    grey, or its :class:`Pyramid` (:func:`pyramid`, made with ``config``)."""
+    size = image_b.size if isinstance(image_b, Pyramid) else (np.shape(image_b)[1], np.shape(image_b)[0])
+    if tuple(size) != tuple(ref.size):
+        raise ValueError(f"align: image_b is {size[0]}x{size[1]}, the reference {ref.size[0]}x{ref.size[1]}")
     starts = [("pose net", a_from_b)] + ([] if alternative is None else [("alternative", alternative)])
     for name, pose in starts:
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise ValueError(f"align: the {name}'s a_from_b must be a finite 4x4 pose, got shape {pose.shape}")
-    grey_b = _pyramid(grey(image_b), config.levels)
-    levels = [(level, points, values, grey_b[level], _planes(grey_b[level]), intrinsics)
+    prepared = _prepared(image_b, config)
+    levels = [(level, points, values, prepared.greys[level], prepared.planes[level], intrinsics)
               for level, points, values, intrinsics in ref.levels]
     result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
     if alternative is not None:

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from dslam.geometry import PinholeCamera, se3_inverse
-from dslam.vo.direct import DirectConfig, DirectResult, Reference, align_to, reference
+from dslam.vo.direct import DirectConfig, DirectResult, Pyramid, Reference, align_to, pyramid, reference
 
 __all__ = [
     "FrameStatus",
@@ -183,7 +183,7 @@ class KeyframeTracker:
         """Forget everything: the next frame tracked is the origin."""
         self._frames = 0
         self._keyframe: Reference | None = None
-        self._keyframe_image: np.ndarray | None = None
+        self._keyframe_image: Pyramid | None = None  # the keyframe prepared as an image to align
         self._world_from_keyframe = np.eye(4)
         self._keyframe_frame = -1
         self._world_from_last = np.eye(4)  # the last frame's pose, used or bridged
@@ -199,11 +199,13 @@ class KeyframeTracker:
         """Frames seen so far (tracked or bridged)."""
         return self._frames
 
-    def _make_keyframe(self, image: np.ndarray, world_from_cam: np.ndarray) -> float:
+    def _make_keyframe(self, image: np.ndarray, world_from_cam: np.ndarray, prepared: Pyramid | None = None) -> float:
+        """``image`` the keyframe; ``prepared``: its :func:`~dslam.vo.direct.pyramid` when already made."""
         tick = time.perf_counter()
         depth = self.depth(image)
-        self._keyframe = reference(image, depth, self.camera, self.config.direct)
-        self._keyframe_image = image
+        prepared = pyramid(image, self.config.direct) if prepared is None else prepared
+        self._keyframe = reference(prepared, depth, self.camera, self.config.direct)
+        self._keyframe_image = prepared
         self._world_from_keyframe = world_from_cam.copy()
         self._keyframe_frame = self._frames
         self.keyframes.append(self._frames)
@@ -218,7 +220,7 @@ class KeyframeTracker:
             self._world_from_used = world_from_cam
         self._frames += 1
 
-    def _fused(self, previous_image: np.ndarray, world_from_previous: np.ndarray,
+    def _fused(self, previous_image: Pyramid, world_from_previous: np.ndarray,
                previous_from_new: np.ndarray) -> np.ndarray:
         """The new keyframe's pose from both alignments (:class:`KeyframeConfig` ``both_ways``)."""
         from dslam.geometry import se3_from_vec6, vec6_from_se3
@@ -267,7 +269,8 @@ class KeyframeTracker:
         guess = keyframe_from_used @ prev_from_cam
         constant_velocity = keyframe_from_last @ self._velocity
         tick = time.perf_counter()
-        result: DirectResult = align_to(self._keyframe, image, guess, self.config.direct, alternative=constant_velocity)
+        prepared = pyramid(image, self.config.direct)  # for the alignment and, if it becomes one, the keyframe
+        result: DirectResult = align_to(self._keyframe, prepared, guess, self.config.direct, alternative=constant_velocity)
         align_ms = (time.perf_counter() - tick) * 1e3
         config = self.config
         accepted, reason = result.accepted, result.reason
@@ -293,7 +296,7 @@ class KeyframeTracker:
         depth_ms = 0.0
         if new_keyframe:
             previous_image, world_from_previous = self._keyframe_image, self._world_from_keyframe
-            depth_ms = self._make_keyframe(image, world_from_cam)
+            depth_ms = self._make_keyframe(image, world_from_cam, prepared)
             if accepted and config.both_ways:
                 tick = time.perf_counter()
                 world_from_cam = self._fused(previous_image, world_from_previous, keyframe_from_cam)
