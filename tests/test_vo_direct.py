@@ -349,3 +349,175 @@ def test_cli_fits_the_curve_into_the_card_and_the_refiner_applies_it(tmp_path, c
     (tmp_path / "bare" / "image_3").symlink_to(seq / "image_3")
     assert dslam(["train", "depth-calibration", "--data", str(tmp_path / "bare"), "--model", str(net)]) != 0
     assert "bare" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# The compiled Gauss-Newton (session vocost) against plain numpy versions of the same mathematics
+
+
+def _numpy_normal_equations(points, values, b_from_a, intrinsics, grey_b, huber):
+    """The normal equations of the Huber-weighted grey residuals, written with numpy arrays: the
+    reference the compiled loop (``_normal_equations``) must reproduce."""
+    from dslam.vo.direct import _gradients
+
+    gx, gy = _gradients(grey_b)
+    fx, fy, cx, cy = intrinsics
+    moved = points @ b_from_a[:3, :3].T + b_from_a[:3, 3]
+    x, y, z = moved.T
+    u, v = fx * x / z + cx, fy * y / z + cy
+    height, width = grey_b.shape
+    inside = (z > 1e-3) & (u >= 1) & (u <= width - 2) & (v >= 1) & (v <= height - 2)
+    x, y, z, u, v, values = x[inside], y[inside], z[inside], u[inside], v[inside], values[inside]
+    u0, v0 = u.astype(int), v.astype(int)
+    au, av = u - u0, v - v0
+
+    def bilinear(image):
+        image = image.astype(np.float64)
+        return ((1 - au) * (1 - av) * image[v0, u0] + au * (1 - av) * image[v0, u0 + 1]
+                + (1 - au) * av * image[v0 + 1, u0] + au * av * image[v0 + 1, u0 + 1])
+
+    r = bilinear(grey_b) - values
+    du, dv = bilinear(gx), bilinear(gy)
+    a = np.abs(r)
+    weight = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-30))
+    cost = np.where(a <= huber, 0.5 * a * a, huber * (a - 0.5 * huber)).sum()
+    g0, g1 = du * fx / z, dv * fy / z
+    g2 = -(du * fx * x + dv * fy * y) / z**2
+    jac = np.stack([g0, g1, g2, y * g2 - z * g1, z * g0 - x * g2, x * g1 - y * g0], axis=1)
+    return (jac * weight[:, None]).T @ jac, (jac * (weight * r)[:, None]).sum(axis=0), cost, int(inside.sum())
+
+
+@pytest.fixture(scope="module")
+def level_problem(rendered_pair):
+    """The finest level of a rendered pair as the alignment sees it: points, values, planes, intrinsics, start."""
+    from dslam.vo.direct import pyramid, reference
+
+    image_a, image_b, depth, camera, truth = rendered_pair
+    config = DirectConfig()
+    ref = reference(image_a, depth, camera, config)
+    _, points, values, intrinsics = ref.levels[-1]
+    prepared = pyramid(image_b, config)
+    start = truth.copy()
+    start[:3, 3] += [0.05, -0.02, 0.15]
+    return points, values, prepared, intrinsics, se3_inverse(start), config
+
+
+def test_the_compiled_normal_equations_are_the_numpy_ones(level_problem):
+    from dslam.vo.direct import _normal_equations
+
+    points, values, prepared, intrinsics, b_from_a, config = level_problem
+    hessian, gradient, cost, count = _normal_equations(points, values, b_from_a, *map(float, intrinsics),
+                                                       prepared.planes[0], config.huber)
+    ref_h, ref_g, ref_cost, ref_count = _numpy_normal_equations(points, values, b_from_a, intrinsics,
+                                                                prepared.greys[0], config.huber)
+    assert count == ref_count > 1000
+    np.testing.assert_allclose(hessian, ref_h, rtol=1e-9, atol=1e-12 * np.abs(ref_h).max())
+    np.testing.assert_allclose(gradient, ref_g, rtol=1e-9, atol=1e-12 * np.abs(ref_g).max())
+    assert cost == pytest.approx(ref_cost, rel=1e-9)
+    np.testing.assert_array_equal(hessian, hessian.T)
+
+
+def test_the_compiled_solve_and_exponential_are_numpys_and_opencvs():
+    import cv2
+
+    from dslam.vo.direct import _exp_se3, _solve
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        jac = rng.normal(size=(50, 6))
+        matrix, rhs = jac.T @ jac + 1e-9 * np.eye(6), rng.normal(size=6)
+        x, ok = _solve(matrix, rhs)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(matrix, rhs), rtol=1e-9, atol=1e-12)
+        delta = rng.normal(size=6) * [0.5, 0.5, 0.5, 0.05, 0.05, 0.05]
+        rotation, _ = cv2.Rodrigues(delta[3:].reshape(3, 1))
+        np.testing.assert_allclose(_exp_se3(delta)[:3, :3], rotation, atol=1e-14)
+        np.testing.assert_array_equal(_exp_se3(delta)[:3, 3], delta[:3])
+    assert not _solve(np.zeros((6, 6)), np.ones(6))[1]
+    assert not _solve(np.full((6, 6), np.nan), np.ones(6))[1]
+    np.testing.assert_array_equal(_exp_se3(np.zeros(6)), np.eye(4))
+
+
+def test_the_compiled_gauss_newton_is_the_python_loop_it_replaced(level_problem):
+    """``_gauss_newton`` against the loop it replaced (numpy's solve, OpenCV's Rodrigues)."""
+    import cv2
+
+    from dslam.vo.direct import _gauss_newton, _normal_equations
+
+    points, values, prepared, intrinsics, b_from_a, config = level_problem
+    fx, fy, cx, cy = map(float, intrinsics)
+    planes = prepared.planes[0]
+
+    def equations(pose):
+        return _normal_equations(points, values, pose, fx, fy, cx, cy, planes, config.huber)
+
+    pose, steps = b_from_a.copy(), 0
+    hessian, rhs, cost, inside = equations(pose)
+    cost /= max(inside, 1)
+    for _ in range(config.iterations):
+        delta = -np.linalg.solve(hessian + 1e-9 * np.eye(6), rhs)
+        step = np.eye(4)
+        step[:3, :3] = cv2.Rodrigues(delta[3:].reshape(3, 1))[0]
+        step[:3, 3] = delta[:3]
+        candidate = step @ pose
+        new_hessian, new_rhs, new_cost, new_inside = equations(candidate)
+        new_cost /= max(new_inside, 1)
+        steps += 1
+        if not new_cost < cost:
+            break
+        pose, cost, hessian, rhs, inside = candidate, new_cost, new_hessian, new_rhs, new_inside
+        if np.linalg.norm(delta) < config.tolerance:
+            break
+    compiled, compiled_steps = _gauss_newton(points, values, b_from_a, fx, fy, cx, cy, planes, config.huber,
+                                             config.iterations, config.tolerance)
+    assert compiled_steps == steps >= 2
+    np.testing.assert_allclose(compiled, pose, atol=1e-10)
+    assert not np.allclose(compiled, b_from_a, atol=1e-3)  # it moved
+
+
+def test_a_prepared_image_aligns_exactly_as_the_image(rendered_pair):
+    from dslam.vo.direct import align_to, pyramid, reference
+
+    image_a, image_b, depth, camera, truth = rendered_pair
+    config = DirectConfig()
+    start = truth.copy()
+    start[2, 3] += 0.2
+    ref, ref_prepared = reference(image_a, depth, camera), reference(pyramid(image_a, config), depth, camera)
+    for (_, p1, v1, k1), (_, p2, v2, k2) in zip(ref.levels, ref_prepared.levels):
+        np.testing.assert_array_equal(p1, p2)
+        np.testing.assert_array_equal(v1, v2)
+    one, two = align_to(ref, image_b, start), align_to(ref, pyramid(image_b, config), start)
+    assert one.accepted
+    np.testing.assert_array_equal(one.a_from_b, two.a_from_b)
+    with pytest.raises(ValueError, match="levels"):
+        align_to(ref, pyramid(image_b, DirectConfig(levels=2)), start)
+
+
+def test_two_starts_that_meet_on_the_coarsest_level_are_refined_once(rendered_pair, monkeypatch):
+    import dslam.vo.direct as direct
+
+    image_a, image_b, depth, camera, truth = rendered_pair
+    ref = direct.reference(image_a, depth, camera)
+    start, alternative = truth.copy(), truth.copy()
+    start[2, 3] += 0.15
+    alternative[2, 3] -= 0.05  # 0.2 m apart: two starts; both end in the true minimum
+    runs = []
+    original = direct._align_from
+    monkeypatch.setattr(direct, "_align_from", lambda *args: runs.append(1) or original(*args))
+    merged = direct.align_to(ref, image_b, start, alternative=alternative)
+    assert len(runs) == 1 and merged.accepted and merged.start == "pose net"
+    both = direct.align_to(ref, image_b, start, DirectConfig(same_start_m=0.0), alternative=alternative)
+    assert len(runs) == 3 and both.accepted
+    moved, turned = _error(merged.a_from_b, both.a_from_b)
+    assert moved < 0.003 and turned < 0.01, (moved, turned)
+    # a pose-net start that fails its own checks still lets the alternative be refined: here the bound
+    # on the move from the start (0.1 m) rejects the pose net's refinement, not the alternative's
+    near = truth.copy()
+    near[2, 3] += 0.01
+    far = truth.copy()
+    far[2, 3] += 0.15
+    result = direct.align_to(ref, image_b, far, DirectConfig(max_change_m=0.1, same_start_m=1.0, same_start_deg=10.0),
+                             alternative=near)
+    assert result.accepted and result.start == "alternative", result.reason
+    with pytest.raises(ValueError, match="same_start_m"):
+        DirectConfig(same_start_m=-1.0)

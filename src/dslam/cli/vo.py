@@ -149,6 +149,11 @@ def run_vo(args: argparse.Namespace) -> int:
         "time_ms_p95": float(np.percentile(times_ms, 95)) if len(times_ms) else None,
         "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
         "timing": timing,
+        "time_ms_amortised_median": median(keyframe.amortised_time_ms[1:]) if keyframe is not None else None,
+        "time_ms_amortised_p95": (float(np.percentile(keyframe.amortised_time_ms[1:], 95))
+                                  if keyframe is not None and len(keyframe.amortised_time_ms) > 1 else None),
+        "time_ms_amortised_mean": (float(np.mean(keyframe.amortised_time_ms[1:]))
+                                   if keyframe is not None and len(keyframe.amortised_time_ms) > 1 else None),
         "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
         "refine_above_deg": refine,
         "refined_pairs": int(result.refined.sum()) if args.method == "cnn" and keyframe is None else None,
@@ -170,6 +175,9 @@ def run_vo(args: argparse.Namespace) -> int:
         print(f"  {note}")
     if report["time_ms_median"] is not None:
         print(f"  {timing}: median {report['time_ms_median']:.2f} ms, p95 {report['time_ms_p95']:.2f} ms")
+    if report["time_ms_amortised_median"] is not None:
+        print(f"  with the depth net spread over the frames: median {report['time_ms_amortised_median']:.2f} ms, "
+              f"p95 {report['time_ms_amortised_p95']:.2f} ms")
     if keyframe is not None:
         print(f"  {report['keyframes']} keyframes ({keyframe.keyframe_rate:.0%} of the frames), {report['tracked_frames']} "
               f"frames tracked; depth net {report['depth_ms_per_keyframe_median']:.1f} ms a keyframe "

@@ -88,6 +88,10 @@ class DirectConfig:
     gradients). ``min_depth_m`` / ``max_depth_m``: depths outside are not used.
     ``max_change_m`` / ``max_change_deg``: a refinement moving the initial pose by more is
     rejected. ``min_points``: fewer valid pixels at the finest level and the initial pose is kept.
+    ``same_start_m`` / ``same_start_deg``: when :func:`align_to` has two starts and their
+    coarsest-level refinements lie within this of each other, they have found the same minimum and
+    only the pose net's start is refined on the finer levels (the alternative's too if that
+    refinement is rejected); 0 refines both always.
     """
 
     levels: int = 3
@@ -102,6 +106,8 @@ class DirectConfig:
     max_change_deg: float = 5.0
     min_points: int = 200
     tolerance: float = 1e-6
+    same_start_m: float = 0.01
+    same_start_deg: float = 0.05
 
     def __post_init__(self) -> None:
         if self.levels < 1 or not 0 <= self.finest_level < self.levels:
@@ -110,6 +116,9 @@ class DirectConfig:
         for name in ("iterations", "max_points", "min_points"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DirectConfig: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("same_start_m", "same_start_deg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DirectConfig: {name} must be >= 0, got {getattr(self, name)}")
         for name in ("huber", "max_change_m", "max_change_deg", "min_depth_m", "tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DirectConfig: {name} must be > 0, got {getattr(self, name)}")
@@ -499,18 +508,28 @@ def align_to(ref: Reference, image_b: np.ndarray, a_from_b: np.ndarray, config: 
     prepared = _prepared(image_b, config)
     levels = [(level, points, values, prepared.greys[level], prepared.planes[level], intrinsics)
               for level, points, values, intrinsics in ref.levels]
-    result = _align_from(levels, np.asarray(a_from_b, dtype=float), config)
+    a_from_b = np.asarray(a_from_b, dtype=float)
+    two_starts, coarse, coarse_other, one_minimum = False, None, None, False
     if alternative is not None:
         alternative = np.asarray(alternative, dtype=float)
         moved_m, turned_deg = _difference(se3_inverse(a_from_b), se3_inverse(alternative))
-        if moved_m > 0.1 or turned_deg > 1.0:
-            other = _align_from(levels, alternative, config)
-            if other.accepted and (not result.accepted or other.error_final < result.error_final):
-                if not result.accepted:
-                    # the alternative's checks were against its own start: say so
-                    other = dataclasses.replace(other, reason=f"refined from the alternative start ({result.reason} "
-                                                              "from the pose net's)")
-                result = dataclasses.replace(other, start="alternative")
+        two_starts = moved_m > 0.1 or turned_deg > 1.0
+    if two_starts:
+        coarse, coarse_other = _coarsest(levels, a_from_b, config), _coarsest(levels, alternative, config)
+        if coarse is not None and coarse_other is not None:
+            apart_m, apart_deg = _difference(coarse[0], coarse_other[0])
+            one_minimum = apart_m <= config.same_start_m and apart_deg <= config.same_start_deg
+    result = _align_from(levels, a_from_b, config, coarse)
+    if two_starts and not (one_minimum and result.accepted):
+        # (two starts that met at the coarsest level end in the same minimum: the alternative's finer
+        # levels are skipped, unless the pose net's refinement failed a check against its own start)
+        other = _align_from(levels, alternative, config, coarse_other)
+        if other.accepted and (not result.accepted or other.error_final < result.error_final):
+            if not result.accepted:
+                # the alternative's checks were against its own start: say so
+                other = dataclasses.replace(other, reason=f"refined from the alternative start ({result.reason} "
+                                                          "from the pose net's)")
+            result = dataclasses.replace(other, start="alternative")
     return result
 
 
@@ -542,15 +561,28 @@ def _difference(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(change[:3, 3])), rotation_angle_deg(change)
 
 
-def _align_from(levels, a_from_b: np.ndarray, config: DirectConfig) -> DirectResult:
+def _coarsest(levels, a_from_b: np.ndarray, config: DirectConfig):
+    """``(b_from_a, steps)`` of the coarsest level's refinement from ``a_from_b``, or None when that
+    level has too few points to be refined (:func:`_align_from` then starts at the next)."""
+    _, points, values, _, planes_b, intrinsics = levels[0]
+    if len(points) < 6:
+        return None
+    return _level(points, values, planes_b, intrinsics, se3_inverse(a_from_b), config)
+
+
+def _align_from(levels, a_from_b: np.ndarray, config: DirectConfig, coarsest=None) -> DirectResult:
+    """Coarse to fine from ``a_from_b``; ``coarsest``: :func:`_coarsest` of the same start, already run."""
     initial = se3_inverse(a_from_b)
     b_from_a, total_steps, per_level = initial.copy(), 0, []
     finest = None
-    for level, points, values, grey_b, planes_b, intrinsics in levels:
+    for index, (level, points, values, grey_b, planes_b, intrinsics) in enumerate(levels):
         if len(points) < 6:
             per_level.append((level, len(points), 0))
             continue
-        b_from_a, steps = _level(points, values, planes_b, intrinsics, b_from_a, config)
+        if index == 0 and coarsest is not None:
+            b_from_a, steps = coarsest
+        else:
+            b_from_a, steps = _level(points, values, planes_b, intrinsics, b_from_a, config)
         total_steps += steps
         per_level.append((level, len(points), steps))
         finest = (points, values, grey_b, intrinsics)

@@ -332,6 +332,15 @@ class KeyframeVOResult:
         return self.pose_time_ms + self.depth_time_ms + self.align_time_ms
 
     @property
+    def amortised_time_ms(self) -> np.ndarray:
+        """(N,) the VO time per frame with the depth net's time spread evenly over the frames (pose
+        net and alignment of each frame, plus the depth net's total over N): the cost a robot pays
+        per frame when the keyframes' depth runs beside the tracking (the accelerator thread)."""
+        if not len(self.keyframe):
+            return np.zeros(0)
+        return self.pose_time_ms + self.align_time_ms + self.depth_time_ms.sum() / len(self.keyframe)
+
+    @property
     def keyframe_rate(self) -> float:
         """Keyframes per frame."""
         return float(np.mean(self.keyframe)) if len(self.keyframe) else 0.0
