@@ -383,7 +383,7 @@ def test_bench_pipeline_command(tmp_path, capsys, monkeypatch):
         assert key in result
     assert result["Tf_ms"] == 250.0 and result["frames"] == 8 and result["sequence_loops"] == 1
     assert result["paper"]["N"] == 8 and result["stages"]["random_weights"]
-    assert result["stages"]["refine_above_deg"] == 0.5  # timed as the agents run it
+    assert result["stages"]["refine_above_deg"] == 1.5  # timed as the agents run it (the keyframe VO's default)
     assert (tmp_path / "out" / "timeline_default_4fps.png").is_file()
     args = parser.parse_args(
         ["pipeline", "--sequence", str(sequence), "--frames", "4", "--fps", "4", "--backend", "torch",

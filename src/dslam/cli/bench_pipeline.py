@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG, POSENET_REFINE_ABOVE_DEG, default_refine_above_deg
 
 DESCRIPTION = (
     "Play a sequence (by default a short simulated street-grid drive at 608x160, rendered once under --out "
@@ -50,9 +50,10 @@ def register(bench_subparsers) -> None:
                         help="which windowed stage-time statistic the scheduler plans with (default p95)")
     parser.add_argument("--max-in-flight", type=int, default=4,
                         help="frames the pipeline may hold before the camera must wait and frames count as late (default 4)")
-    parser.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
+    parser.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                         help="the pose CNN's de-rotation refinement above DEG degrees, as the agents run it "
-                             f"(default {DEFAULT_REFINE_ABOVE_DEG:g})")
+                             f"(default {DEFAULT_REFINE_ABOVE_DEG:g} with --vo keyframe, {POSENET_REFINE_ABOVE_DEG:g} "
+                             "with --vo posenet)")
     parser.add_argument("--no-refine", action="store_true", help="no de-rotation refinement of the pose CNN's answers")
     parser.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                         help="the agents' VO: keyframe (default; the depth net on keyframes in the accelerator, the "
@@ -74,7 +75,9 @@ def _run(args: argparse.Namespace) -> int:
         render_frames=args.render_frames, backend=args.backend, precision=args.precision,
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
-        max_in_flight=args.max_in_flight, refine_above_deg=None if args.no_refine else args.refine_rotation,
+        max_in_flight=args.max_in_flight,
+        refine_above_deg=None if args.no_refine else (default_refine_above_deg(args.vo) if args.refine_rotation is None
+                                                      else args.refine_rotation),
         vo=args.vo,
     )
     with warnings.catch_warnings():

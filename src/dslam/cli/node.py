@@ -29,7 +29,7 @@ import threading
 from pathlib import Path
 
 from dslam.comm.policy import CodeGateConfig
-from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG, POSENET_REFINE_ABOVE_DEG, default_refine_above_deg
 
 _GATE = CodeGateConfig()  # the robots' defaults (--code-distance, --code-rotation)
 
@@ -129,9 +129,10 @@ def register(subparsers) -> None:
                        help="how the CNNs run (default onnxruntime; torch runs fp32 only)")
     agent.add_argument("--place-model", type=Path, help="NetVLAD model file (default: the shipped one)")
     agent.add_argument("--n", type=int, dest="fixed_n", help="fixed NetVLAD period N (default: chosen online, eqs. 2-4)")
-    agent.add_argument("--refine-rotation", type=float, default=DEFAULT_REFINE_ABOVE_DEG, metavar="DEG",
+    agent.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                        help="estimate a motion again on a de-rotated image when it turns more than DEG degrees "
-                            f"(default {DEFAULT_REFINE_ABOVE_DEG:g}, as dslam vo run)")
+                            f"(default {DEFAULT_REFINE_ABOVE_DEG:g} with --vo keyframe, {POSENET_REFINE_ABOVE_DEG:g} with --vo posenet, "
+                            "as dslam vo run)")
     agent.add_argument("--no-refine", action="store_true", help="no de-rotation refinement of the pose CNN's answers")
     agent.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                        help="keyframe: every frame tracked against a keyframe by direct alignment with the depth net's "
@@ -321,7 +322,8 @@ def run_agent(args: argparse.Namespace) -> int:
         code_gate=CodeGateConfig(min_distance_m=args.code_distance, min_rotation_deg=args.code_rotation),
         odometry_batch=OdometryBatcherConfig(max_frames=args.odom_batch), odometry_encoding=args.odometry,
         release_timeout_s=args.release_timeout, out_dir=args.out,
-        refine_above_deg=None if args.no_refine else args.refine_rotation,
+        refine_above_deg=None if args.no_refine else (default_refine_above_deg(args.vo) if args.refine_rotation is None
+                                                      else args.refine_rotation),
         vo=args.vo,
         depth_model=args.depth_model,
     )

@@ -20,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG, POSENET_REFINE_ABOVE_DEG, default_refine_above_deg
 
 RUN_DESCRIPTION = (
     "Run visual odometry over a sequence folder (KITTI odometry layout, EuRoC / ASL or KITTI raw, detected "
@@ -61,7 +61,8 @@ def register(subparsers) -> None:
                           "cancels a bias the net has in both orders)")
     run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
-                          f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g}, chosen on validation; see docs/training.md)")
+                          f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g} with --vo keyframe, {POSENET_REFINE_ABOVE_DEG:g} with "
+                          "--vo posenet, chosen on validation; see docs/vo.md and docs/training.md)")
     run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine by de-rotation")
     run.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                      help="--method cnn: keyframe (default, as the robots run it): every frame tracked against a keyframe "
@@ -97,7 +98,7 @@ def run_vo(args: argparse.Namespace) -> int:
         from dslam.vo.cnn import run_cnn_vo, run_runner_vo
         from dslam.vo.robot import load_pose_estimator, open_for_pose, run_robot_vo
 
-        refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
+        refine = None if args.no_refine else (default_refine_above_deg(args.vo) if args.refine_rotation is None
                                               else args.refine_rotation)
         torch.set_num_threads(args.threads)
         pose = load_pose_estimator(args.model, args.precision, threads=args.threads)
