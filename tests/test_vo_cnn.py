@@ -265,7 +265,8 @@ def test_cli_refinement_options(sequence_dir, tmp_path, capsys):
             "--vo", "posenet"]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
-    # MOTION_VEC turns about 1.7 degrees: above the default 0.5-degree threshold, every pair is refined
+    # MOTION_VEC turns about 1.7 degrees: above the pose net alone's default 0.5-degree threshold,
+    # every pair is refined
     assert report["refine_above_deg"] == 0.5 and report["refined_pairs"] == 5
     assert main(args + ["--no-refine"]) == 0
     report = json.loads(capsys.readouterr().out)

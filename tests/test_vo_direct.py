@@ -256,6 +256,10 @@ def test_cli_keyframe_options(sequence_dir, tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["vo"] == "keyframe" and report["keyframes"] >= 1 and report["bridged"] == []
     assert report["depth_ms_per_keyframe_median"] > 0 and report["frames"] == 5
+    assert 0 < report["time_ms_amortised_median"] <= report["time_ms_amortised_p95"]
+    assert report["time_ms_amortised_mean"] > 0
+    assert main(args[:-1] + ["--depth-model", str(depth)]) == 0  # de-rotation at the keyframe VO's threshold
+    assert json.loads(capsys.readouterr().out)["refine_above_deg"] == 1.5
     assert main(args + ["--vo", "posenet"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["vo"] == "posenet" and report["keyframes"] is None

@@ -105,6 +105,11 @@ def test_keyframe_tracking_removes_a_poor_nets_drift(drive):
     assert result.status[0] == FrameStatus.FIRST and result.status.count(FrameStatus.TRACKED) == len(sequence) - 1
     assert not result.bridged
     assert result.time_ms.shape == (len(sequence),)
+    # the depth net's time spread evenly over the frames: the same total, every frame its share
+    amortised = result.amortised_time_ms
+    assert amortised.sum() == pytest.approx(result.time_ms.sum())
+    np.testing.assert_allclose(amortised - result.pose_time_ms - result.align_time_ms,
+                               result.depth_time_ms.sum() / len(sequence))
 
 
 def test_a_net_metres_off_is_overruled_when_images_and_velocity_agree(drive):
@@ -204,3 +209,12 @@ def test_image_problem_names_black_saturated_and_textured_images():
     assert image_problem(np.full((64, 64), 250, np.uint8), 0.02).startswith("saturated")
     noise = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
     assert image_problem(noise, 0.02) is None
+
+
+def test_the_keyframe_vo_refines_fewer_turning_answers_than_the_pose_net_alone():
+    from dslam.vo import DEFAULT_REFINE_ABOVE_DEG, POSENET_REFINE_ABOVE_DEG, default_refine_above_deg
+
+    assert default_refine_above_deg() == default_refine_above_deg("keyframe") == DEFAULT_REFINE_ABOVE_DEG == 1.5
+    assert default_refine_above_deg("posenet") == POSENET_REFINE_ABOVE_DEG == 0.5
+    with pytest.raises(ValueError, match="vo"):
+        default_refine_above_deg("orb")
