@@ -21,7 +21,8 @@ differs from the pose net's answer, and the better-explaining refinement is kept
 the pairs where the pose net is wrong by more than the bound (on the validation route KITTI 06,
 in a slow stretch, the net's answers were 1-3 m off for a few pairs).
 
-Written by hand (about 200 lines of numpy, OpenCV and one numba loop): OpenCV 5's ``cv2.Odometry`` (RGB type)
+Written by hand (about 300 lines of numpy, OpenCV and compiled numba loops: the Gauss-Newton of a level runs as
+one compiled call): OpenCV 5's ``cv2.Odometry`` (RGB type)
 implements the same alignment but takes no initial pose, so it cannot start from the pose net's
 answer; kornia offers the warps, not the solver.
 """
