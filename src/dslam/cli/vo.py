@@ -20,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
+from dslam.vo import DEFAULT_REFINE_ABOVE_DEG, POSENET_REFINE_ABOVE_DEG, default_refine_above_deg
 
 RUN_DESCRIPTION = (
     "Run visual odometry over a sequence folder (KITTI odometry layout, EuRoC / ASL or KITTI raw, detected "
@@ -61,7 +61,8 @@ def register(subparsers) -> None:
                           "cancels a bias the net has in both orders)")
     run.add_argument("--refine-rotation", type=float, default=None, metavar="DEG",
                      help="--method cnn: estimate a pair again on a de-rotated second image when it turns more than "
-                          f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g}, chosen on validation; see docs/training.md)")
+                          f"DEG degrees (default {DEFAULT_REFINE_ABOVE_DEG:g} with --vo keyframe, {POSENET_REFINE_ABOVE_DEG:g} with "
+                          "--vo posenet, chosen on validation; see docs/vo.md and docs/training.md)")
     run.add_argument("--no-refine", action="store_true", help="--method cnn: never refine by de-rotation")
     run.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                      help="--method cnn: keyframe (default, as the robots run it): every frame tracked against a keyframe "
@@ -97,7 +98,7 @@ def run_vo(args: argparse.Namespace) -> int:
         from dslam.vo.cnn import run_cnn_vo, run_runner_vo
         from dslam.vo.robot import load_pose_estimator, open_for_pose, run_robot_vo
 
-        refine = None if args.no_refine else (DEFAULT_REFINE_ABOVE_DEG if args.refine_rotation is None
+        refine = None if args.no_refine else (default_refine_above_deg(args.vo) if args.refine_rotation is None
                                               else args.refine_rotation)
         torch.set_num_threads(args.threads)
         pose = load_pose_estimator(args.model, args.precision, threads=args.threads)
@@ -149,6 +150,11 @@ def run_vo(args: argparse.Namespace) -> int:
         "time_ms_p95": float(np.percentile(times_ms, 95)) if len(times_ms) else None,
         "time_ms_mean": float(np.mean(times_ms)) if len(times_ms) else None,
         "timing": timing,
+        "time_ms_amortised_median": median(keyframe.amortised_time_ms[1:]) if keyframe is not None else None,
+        "time_ms_amortised_p95": (float(np.percentile(keyframe.amortised_time_ms[1:], 95))
+                                  if keyframe is not None and len(keyframe.amortised_time_ms) > 1 else None),
+        "time_ms_amortised_mean": (float(np.mean(keyframe.amortised_time_ms[1:]))
+                                   if keyframe is not None and len(keyframe.amortised_time_ms) > 1 else None),
         "both_orders": bool(args.both_orders) if args.method == "cnn" else None,
         "refine_above_deg": refine,
         "refined_pairs": int(result.refined.sum()) if args.method == "cnn" and keyframe is None else None,
@@ -170,6 +176,9 @@ def run_vo(args: argparse.Namespace) -> int:
         print(f"  {note}")
     if report["time_ms_median"] is not None:
         print(f"  {timing}: median {report['time_ms_median']:.2f} ms, p95 {report['time_ms_p95']:.2f} ms")
+    if report["time_ms_amortised_median"] is not None:
+        print(f"  with the depth net spread over the frames: median {report['time_ms_amortised_median']:.2f} ms, "
+              f"p95 {report['time_ms_amortised_p95']:.2f} ms")
     if keyframe is not None:
         print(f"  {report['keyframes']} keyframes ({keyframe.keyframe_rate:.0%} of the frames), {report['tracked_frames']} "
               f"frames tracked; depth net {report['depth_ms_per_keyframe_median']:.1f} ms a keyframe "
