@@ -29,6 +29,8 @@ from dslam.comm.messages import (
     Odometry,
     OdometryBatch,
     PlaceCode,
+    ReplicaBatch,
+    TeamStatus,
     decode,
     encode,
 )
@@ -57,6 +59,8 @@ __all__ = [
     "Odometry",
     "OdometryBatch",
     "PlaceCode",
+    "ReplicaBatch",
+    "TeamStatus",
     "TrafficLog",
     "decode",
     "encode",

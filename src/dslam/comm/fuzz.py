@@ -41,6 +41,8 @@ from dslam.comm.messages import (
     ImageReply,
     ImageRequest,
     Join,
+    ReplicaBatch,
+    TeamStatus,
     MapDelta,
     MapRequest,
     MapUpdate,
@@ -141,6 +143,23 @@ def sample_messages(rng: np.random.Generator) -> list[bytes]:
         messages.append(Join(robot=robot, time_s=time_s, fx=float(rng.uniform(1.0, 5000.0)),
                              fy=float(rng.uniform(1.0, 5000.0)), cx=float(rng.uniform(-0.5, width - 0.5)),
                              cy=float(rng.uniform(-0.5, height - 0.5)), width=width, height=height, baseline_m=baseline_m))
+    messages.append(TeamStatus(**common, term=int(rng.integers(0, 2**32)), host=None, standby=None))
+    messages.append(TeamStatus(**common, term=int(rng.integers(1, 2**32)), host=robot, standby="r" + str(int(rng.integers(0, 100))),
+                               hosting=True, replica_stream=int(rng.integers(0, 2**32)),
+                               replica_index=int(rng.integers(0, 2**32)), replica_complete=bool(rng.integers(0, 2))))
+    other = "r" + str(int(rng.integers(0, 100)))
+    motion = _random_pose(rng, 2.0)
+    messages.append(ReplicaBatch(**{**common, "seq": max(1, seq)}, term=int(rng.integers(1, 2**32)),
+                                 stream=int(rng.integers(1, 2**32)), reset=True, snapshot_end=bool(rng.integers(0, 2)), ops=[
+        ["odometry", other, frame, seq, time_s, motion.ravel().tolist(), bool(rng.integers(0, 2))],
+        ["code", other, frame, seq, code.astype(float).tolist()],
+        ["loop", int(rng.integers(0, 1000)), robot, frame, other, frame + 3, float(rng.uniform(0, 1)), 2, -1, "verified",
+         "consistent", float(rng.uniform(0, 1)), '{"a_from_b": [[1, 0, 0, 0]]}'],
+        ["loop", 0, robot, frame, other, frame, 0.5, 0, 1, "pending", "waiting for images", None, None],
+        ["progress", other, seq, [seq + 2, seq + 5], None, 3],
+        ["camera", other, 400.0, 400.0, 300.0, 80.0, 608, 160, 0.54],
+        ["map", None, 0], ["map", robot, int(rng.integers(0, 1000))]]))
+    messages.append(ReplicaBatch(**{**common, "seq": max(1, seq)}, term=1, stream=1, ops=[]))
     for image_format in ImageFormat:
         for color in (False, True):
             image = _random_image(rng, int(rng.integers(8, 40)), int(rng.integers(8, 24)), color)

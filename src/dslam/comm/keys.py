@@ -17,6 +17,10 @@ Scheme (``<root>`` is ``dslam`` unless configured; ``<id>`` is a robot id, ``[a-
     <root>/map/<id>                   MapDelta       server -> agents    put, when the map changes (at most every
                                                                          few seconds; or MapUpdate, the full
                                                                          version-1 update)
+    <root>/robot/<id>/team            TeamStatus     robot -> team       put, periodic and on change (a team
+                                                                         without a server, dslam.team)
+    <root>/robot/<id>/replica         ReplicaBatch   host -> standby     put, after each commit of the map
+                                                                         host <id> (dslam.team)
 
 Every payload is one message of :mod:`dslam.comm.messages`, whose ``robot`` must equal the
 ``<id>`` of its key (:func:`KeyScheme.check`): a receiver rejects a message published under
@@ -57,6 +61,8 @@ class Channel(enum.Enum):
     IMAGE = "image"
     ACK = "ack"
     MAP = "map"
+    TEAM = "team"
+    REPLICA = "replica"
 
     @property
     def message_types(self) -> frozenset[MessageType]:
@@ -71,6 +77,8 @@ _CHANNEL_TYPES = {
     Channel.IMAGE: frozenset({MessageType.IMAGE_REQUEST, MessageType.IMAGE_REPLY}),
     Channel.ACK: frozenset({MessageType.ACK}),
     Channel.MAP: frozenset({MessageType.MAP_UPDATE, MessageType.MAP_DELTA}),
+    Channel.TEAM: frozenset({MessageType.TEAM_STATUS}),
+    Channel.REPLICA: frozenset({MessageType.REPLICA_BATCH}),
 }
 
 #: The channel each message type is published on.
@@ -126,6 +134,14 @@ class KeyScheme:
 
     def map(self, robot: str) -> str:
         return self.robot(robot, Channel.MAP)
+
+    def team(self, robot: str) -> str:
+        """The key of ``robot``'s :class:`~dslam.comm.TeamStatus` (``dslam/robot/<id>/team``)."""
+        return self.robot(robot, Channel.TEAM)
+
+    def replica(self, host: str) -> str:
+        """The key of map host ``host``'s replica stream (``dslam/robot/<host>/replica``)."""
+        return self.robot(host, Channel.REPLICA)
 
     def for_message(self, message: Message) -> str:
         """The key ``message`` travels on (by its type and ``robot``)."""

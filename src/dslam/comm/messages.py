@@ -35,10 +35,11 @@ Versions: each type travels under exactly one version, the one that introduced i
 (version 1) are byte for byte what version-1 peers send and read; :class:`OdometryBatch`
 (type 8) is version 2; :class:`MapDelta` and :class:`MapRequest` (types 9 and 10) are version
 3; :class:`Join` (type 11) is version 4; :class:`CompactOdometryBatch` (type 12, int16 motions)
-is version 5. An older decoder refuses a newer type with "wire version 5 (this decoder reads
-[1, 2, 3, 4])" instead of misreading it, while still reading everything else. This decoder
-reads versions 1 to 5 and refuses a type under a version other than its own
-(:class:`UnsupportedVersion`).
+is version 5; :class:`TeamStatus` and :class:`ReplicaBatch` (types 13 and 14, a team of robots
+without a dedicated server, :mod:`dslam.team`) are version 6. An older decoder refuses a newer
+type with "wire version 5 (this decoder reads [1, 2, 3, 4])" instead of misreading it, while
+still reading everything else. This decoder reads versions 1 to 6 and refuses a type under a
+version other than its own (:class:`UnsupportedVersion`).
 
 The checksum is CRC-32 (``zlib.crc32``): it catches accidental corruption (any burst up to 32
 bits, and all but 2**-32 of other errors), not forgery; authenticity is the transport's job.
@@ -60,6 +61,7 @@ from __future__ import annotations
 
 import enum
 import io
+import json
 import math
 import re
 import struct
@@ -110,6 +112,9 @@ __all__ = [
     "OdometryBatch",
     "OversizedMessage",
     "PlaceCode",
+    "REPLICA_OP_FIELDS",
+    "ReplicaBatch",
+    "TeamStatus",
     "TruncatedMessage",
     "UnknownMessageType",
     "UnsupportedVersion",
@@ -120,10 +125,10 @@ __all__ = [
 ]
 
 MAGIC = b"DS"
-#: The newest wire version (the one :class:`Join` introduced).
-WIRE_VERSION = 5
+#: The newest wire version (the one :class:`TeamStatus` and :class:`ReplicaBatch` introduced).
+WIRE_VERSION = 6
 #: Versions this decoder reads.
-SUPPORTED_VERSIONS = frozenset({1, 2, 3, 4, 5})
+SUPPORTED_VERSIONS = frozenset({1, 2, 3, 4, 5, 6})
 
 # magic, version, type, robot id length, seq, frame, time_s, payload length, crc32
 _HEADER = struct.Struct("<2sBBBIIdII")
@@ -224,6 +229,8 @@ class MessageType(enum.IntEnum):
     MAP_REQUEST = 10
     JOIN = 11
     COMPACT_ODOMETRY_BATCH = 12
+    TEAM_STATUS = 13
+    REPLICA_BATCH = 14
 
     @property
     def label(self) -> str:
@@ -1352,9 +1359,225 @@ class Heartbeat(Message):
         return struct.pack("<IB", self.last_seq, 1 if self.finished else 0)
 
 
+def _check_optional_robot(where: str, value: object) -> str | None:
+    return None if value is None else validate_robot_id(value, where)
+
+
+def _pack_robot(robot: str | None) -> bytes:
+    data = b"" if robot is None else robot.encode("ascii")
+    return struct.pack("<B", len(data)) + data
+
+
+def _read_robot(r: "_PayloadReader", where: str) -> str | None:
+    (length,) = r.unpack("<B", f"{where} length")
+    if length == 0:
+        return None
+    if length > 32:
+        raise InvalidField(f"{where}: length {length} outside 0..32")
+    raw = r.take(length, where)
+    try:
+        text = raw.decode("ascii")
+    except UnicodeDecodeError:
+        raise InvalidField(f"{where}: not ASCII") from None
+    return validate_robot_id(text, where)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TeamStatus(Message):
+    """A team robot's view of its team (wire version 6, :mod:`dslam.team`), put on
+    ``dslam/robot/<id>/team`` every few hundred milliseconds and at once when it changes.
+
+    Attributes:
+        term: the host term the robot follows (0: no host elected yet); a takeover starts term + 1.
+        host: the robot it takes for the map host in that term (None: none known).
+        standby: the robot the host streams its store to (as the sender knows it; None: none).
+        hosting: the sender runs the map host of ``term`` now.
+        replica_stream, replica_index: the replica the sender holds, when it is a standby: the
+            host's stream number and the highest batch index applied in order (0 and 0: none).
+        replica_complete: that replica holds the whole snapshot the stream started with.
+
+    Payload: ``term``, ``replica_stream``, ``replica_index`` (uint32 each), ``flags`` (uint8: bit 0
+    hosting, bit 1 replica complete, other bits 0), ``host`` and ``standby`` (uint8 length, 0 for
+    none, then the ASCII id): 15 bytes plus the two ids.
+    """
+
+    TYPE = MessageType.TEAM_STATUS
+
+    term: int = 0
+    host: str | None = None
+    standby: str | None = None
+    hosting: bool = False
+    replica_stream: int = 0
+    replica_index: int = 0
+    replica_complete: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("term", "replica_stream", "replica_index"):
+            _set(self, name, _check_uint(f"TeamStatus.{name}", getattr(self, name)))
+        _set(self, "host", _check_optional_robot("TeamStatus.host", self.host))
+        _set(self, "standby", _check_optional_robot("TeamStatus.standby", self.standby))
+        _set(self, "hosting", bool(self.hosting))
+        _set(self, "replica_complete", bool(self.replica_complete))
+        if self.hosting and self.host != self.robot:
+            raise InvalidField(f"TeamStatus: robot {self.robot!r} says it is hosting, but names {self.host!r} as the host")
+        if self.hosting and self.term == 0:
+            raise InvalidField("TeamStatus: hosting in term 0 (terms of a host start at 1)")
+
+    def _payload(self) -> bytes:
+        flags = (1 if self.hosting else 0) | (2 if self.replica_complete else 0)
+        return (struct.pack("<IIIB", self.term, self.replica_stream, self.replica_index, flags)
+                + _pack_robot(self.host) + _pack_robot(self.standby))
+
+
+def _op_robot(where: str, value: object) -> str:
+    return validate_robot_id(value, where)
+
+
+def _op_uint(where: str, value: object) -> int:
+    return _check_uint(where, value, 2**63 - 1)
+
+
+def _op_real(where: str, value: object) -> float:
+    return _check_real(where, value)
+
+
+def _op_optional(check: Callable[[str, object], object]) -> Callable[[str, object], object]:
+    return lambda where, value: None if value is None else check(where, value)
+
+
+def _op_text(where: str, value: object) -> str:
+    if not isinstance(value, str):
+        raise InvalidField(f"{where}: expected a string, got {type(value).__name__}")
+    if len(value) > 65536:
+        raise InvalidField(f"{where}: {len(value)} characters, more than 65536")
+    return value
+
+
+def _op_reals(length: int | None) -> Callable[[str, object], list[float]]:
+    def check(where: str, value: object) -> list[float]:
+        if not isinstance(value, list) or (length is not None and len(value) != length) or not value:
+            wanted = f"{length} numbers" if length is not None else "a non-empty list of numbers"
+            raise InvalidField(f"{where}: expected {wanted}")
+        return [_check_real(f"{where}[{i}]", v) for i, v in enumerate(value)]
+    return check
+
+
+def _op_uints(where: str, value: object) -> list[int]:
+    if not isinstance(value, list):
+        raise InvalidField(f"{where}: expected a list of integers")
+    return [_op_uint(f"{where}[{i}]", v) for i, v in enumerate(value)]
+
+
+def _op_direction(where: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value not in (-1, 0, 1):
+        raise InvalidField(f"{where}: expected -1, 0 or 1, got {value!r}")
+    return value
+
+
+def _op_flag(where: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise InvalidField(f"{where}: expected true or false, got {type(value).__name__}")
+    return value
+
+
+#: The operations a :class:`ReplicaBatch` carries, by kind: the names of their fields, in order
+#: (each op travels as ``[kind, field, ...]``). They are the writes of the map server's store
+#: (:mod:`dslam.server.store`), replayed in the same order on the standby's copy.
+REPLICA_OP_FIELDS: dict[str, tuple[str, ...]] = {
+    "odometry": ("robot", "frame", "seq", "time_s", "cam_prev_from_cam", "keyframe"),
+    "code": ("robot", "frame", "seq", "code"),
+    "loop": ("number", "robot_a", "frame_a", "robot_b", "frame_b", "distance", "support", "direction", "status",
+             "reason", "weight", "verification"),
+    "progress": ("robot", "contiguous_seq", "processed", "finished_seq", "duplicates"),
+    "camera": ("robot", "fx", "fy", "cx", "cy", "width", "height", "baseline_m"),
+    "map": ("anchor", "version"),
+}
+
+_REPLICA_OP_CHECKS: dict[str, tuple[Callable[[str, object], object], ...]] = {
+    "odometry": (_op_robot, _op_uint, _op_uint, _op_real, _op_reals(16), _op_flag),
+    "code": (_op_robot, _op_uint, _op_uint, _op_reals(None)),
+    "loop": (_op_uint, _op_robot, _op_uint, _op_robot, _op_uint, _op_real, _op_uint,
+             _op_direction,
+             _op_text, _op_text, _op_optional(_op_real), _op_optional(_op_text)),
+    "progress": (_op_robot, _op_uint, _op_uints, _op_optional(_op_uint), _op_uint),
+    "camera": (_op_robot, _op_real, _op_real, _op_real, _op_real, _op_uint, _op_uint, _op_real),
+    "map": (_op_optional(_op_robot), _op_uint),
+}
+
+
+def _check_replica_ops(ops: object) -> tuple[tuple, ...]:
+    """``ops`` as a tuple of ``(kind, field, ...)`` tuples, each field checked (:data:`REPLICA_OP_FIELDS`)."""
+    if not isinstance(ops, (list, tuple)):
+        raise InvalidField(f"ReplicaBatch.ops: expected a list of operations, got {type(ops).__name__}")
+    out = []
+    for i, op in enumerate(ops):
+        where = f"ReplicaBatch.ops[{i}]"
+        if not isinstance(op, (list, tuple)) or not op or not isinstance(op[0], str):
+            raise InvalidField(f"{where}: expected [kind, field, ...] with a kind string")
+        kind = op[0]
+        checks = _REPLICA_OP_CHECKS.get(kind)
+        if checks is None:
+            raise InvalidField(f"{where}: unknown kind {kind!r} (known: {sorted(REPLICA_OP_FIELDS)})")
+        names = REPLICA_OP_FIELDS[kind]
+        if len(op) != len(names) + 1:
+            raise InvalidField(f"{where}: a {kind} op has {len(names)} fields ({', '.join(names)}), got {len(op) - 1}")
+        out.append((kind, *(check(f"{where}.{name}", value) for check, name, value in zip(checks, names, op[1:]))))
+    return tuple(out)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ReplicaBatch(Message):
+    """What the map host committed to its store, streamed to its standby (wire version 6,
+    :mod:`dslam.team`), put on ``dslam/robot/<host>/replica``; ``robot`` is the host.
+
+    ``seq`` is the batch's index in its stream: the standby applies batches in order, index after
+    index, and confirms the last one applied in its :class:`TeamStatus`; the host sends again what
+    is not confirmed. A stream starts with ``reset`` (the standby drops the copy it had) and a
+    snapshot of the whole store, whose last batch has ``snapshot_end``; after it each batch is
+    one commit's writes.
+
+    Attributes:
+        term: the host's term. stream: the stream's number (a new one for each standby, increasing).
+        reset: the first batch of a stream. snapshot_end: the last batch of the starting snapshot.
+        ops: the store writes, ``(kind, field, ...)`` tuples (:data:`REPLICA_OP_FIELDS`), checked.
+
+    Payload: ``term``, ``stream`` (uint32), ``flags`` (uint8: bit 0 reset, bit 1 snapshot end),
+    ``length`` (uint32), then ``length`` bytes of UTF-8 JSON: the list of ops (numbers as JSON
+    numbers: float64 values survive exactly; no NaN or infinity).
+    """
+
+    TYPE = MessageType.REPLICA_BATCH
+
+    term: int
+    stream: int
+    reset: bool = False
+    snapshot_end: bool = False
+    ops: tuple = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _set(self, "term", _check_uint("ReplicaBatch.term", self.term, minimum=1))
+        _set(self, "stream", _check_uint("ReplicaBatch.stream", self.stream, minimum=1))
+        _set(self, "reset", bool(self.reset))
+        _set(self, "snapshot_end", bool(self.snapshot_end))
+        _set(self, "ops", _check_replica_ops(self.ops))
+        if self.seq == 0:
+            raise InvalidField("ReplicaBatch.seq: batch indices start at 1")
+
+    def body(self) -> bytes:
+        """The JSON of the ops (what the payload carries after its fixed fields)."""
+        return json.dumps([list(op) for op in self.ops], allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+    def _payload(self) -> bytes:
+        body = self.body()
+        flags = (1 if self.reset else 0) | (2 if self.snapshot_end else 0)
+        return struct.pack("<IIBI", self.term, self.stream, flags, len(body)) + body
+
+
 MESSAGE_CLASSES: dict[MessageType, type[Message]] = {
     cls.TYPE: cls for cls in (Odometry, PlaceCode, ImageRequest, ImageReply, MapUpdate, Ack, Heartbeat, OdometryBatch,
-                              MapDelta, MapRequest, Join, CompactOdometryBatch)
+                              MapDelta, MapRequest, Join, CompactOdometryBatch, TeamStatus, ReplicaBatch)
 }
 
 #: The wire version each type travels under: the version that introduced it (module docstring).
@@ -1365,6 +1588,8 @@ TYPE_VERSIONS: dict[MessageType, int] = {
     MessageType.MAP_REQUEST: 3,
     MessageType.JOIN: 4,
     MessageType.COMPACT_ODOMETRY_BATCH: 5,
+    MessageType.TEAM_STATUS: 6,
+    MessageType.REPLICA_BATCH: 6,
 }
 
 
@@ -1749,6 +1974,38 @@ def _decode_join(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimit
     return Join(**common, fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height, baseline_m=baseline)
 
 
+def _decode_team_status(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> TeamStatus:
+    term, stream, index, flags = r.unpack("<IIIB", "term, replica and flags")
+    if flags & ~3:
+        raise InvalidField(f"TeamStatus.flags: unknown bits set in {flags:#04x} (bit 0 hosting, bit 1 replica complete)")
+    host = _read_robot(r, "TeamStatus.host")
+    standby = _read_robot(r, "TeamStatus.standby")
+    return TeamStatus(**common, term=term, host=host, standby=standby, hosting=bool(flags & 1), replica_stream=stream,
+                      replica_index=index, replica_complete=bool(flags & 2))
+
+
+def _decode_replica_batch(r: _PayloadReader, h: Header, common: dict, limits: DecodeLimits) -> ReplicaBatch:
+    term, stream, flags, length = r.unpack("<IIBI", "term, stream, flags and length")
+    if flags & ~3:
+        raise InvalidField(f"ReplicaBatch.flags: unknown bits set in {flags:#04x} (bit 0 reset, bit 1 snapshot end)")
+    body = r.take(length, "the ops")
+    try:
+        ops = json.loads(body.decode("utf-8"), parse_constant=_refuse_constant)
+    except UnicodeDecodeError:
+        raise InvalidField("ReplicaBatch.ops: not UTF-8") from None
+    except RecursionError:
+        raise InvalidField("ReplicaBatch.ops: nested too deeply") from None
+    except ValueError as err:
+        if isinstance(err, MessageError):
+            raise
+        raise InvalidField(f"ReplicaBatch.ops: not JSON ({err})") from None
+    return ReplicaBatch(**common, term=term, stream=stream, reset=bool(flags & 1), snapshot_end=bool(flags & 2), ops=ops)
+
+
+def _refuse_constant(name: str) -> None:
+    raise NonFiniteValue(f"ReplicaBatch.ops: {name} is not a finite number")
+
+
 _DECODERS = {
     MessageType.ODOMETRY: _decode_odometry,
     MessageType.PLACE_CODE: _decode_place_code,
@@ -1762,4 +2019,6 @@ _DECODERS = {
     MessageType.MAP_DELTA: _decode_map_delta,
     MessageType.MAP_REQUEST: _decode_map_request,
     MessageType.JOIN: _decode_join,
+    MessageType.TEAM_STATUS: _decode_team_status,
+    MessageType.REPLICA_BATCH: _decode_replica_batch,
 }
