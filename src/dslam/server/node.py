@@ -96,6 +96,17 @@ publishes the final map updates and releases the robots; an agent leaves once it
 heartbeat is acknowledged. Then the server writes its outputs (:meth:`ServerNode.write_outputs`)
 and :meth:`ServerNode.run` returns.
 
+Replication (a team's map host)
+-------------------------------
+In a team without a dedicated server (:mod:`dslam.team`) the map host's node is given a
+``replication`` object (:class:`Replication`). Its store is then a
+:class:`~dslam.server.replica.JournalingStore`, which hands the writes of every commit to
+``replication.on_commit`` (the host streams them to its standby), and every acknowledgement, every
+resume answer and the release wait for ``replication.ack_limit(robot)``: a robot is acknowledged
+only up to what the standby has confirmed holding, so that nothing acknowledged is lost with the
+host. ``ack_limit`` returning None means no limit (no standby is needed). A resume query waits at
+most ``resume_timeout_s`` for the copy; the release waits until it covers every robot.
+
 Bad input
 ---------
 Payloads that do not decode, or arrive under another robot's key, are rejected by the transport
@@ -114,6 +125,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -139,10 +151,11 @@ from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
 from dslam.server.loops import LoopWorkerConfig, make_loop_runner
 from dslam.server.mapfeed import MapFeed, MapFeedConfig
 from dslam.server.merge import MapServer, ServerConfig
+from dslam.server.replica import JournalingStore
 from dslam.server.rerun_log import RerunConfig
 from dslam.server.store import RobotProgressRow, ServerStore, StoreConfig, restore_map_server
 
-__all__ = ["STORE_FILE", "LazyDepth", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
+__all__ = ["STORE_FILE", "LazyDepth", "Replication", "ServerNode", "ServerNodeConfig", "pose_cnn_estimator"]
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +212,19 @@ class ServerNodeConfig:
     @property
     def store_path(self) -> Path:
         return Path(self.out_dir) / STORE_FILE
+
+
+class Replication(Protocol):
+    """What a map host's node asks of its replication (module docstring, "Replication")."""
+
+    def on_commit(self, store: ServerStore, ops: list) -> None:
+        """The writes of one commit (the worker thread, right after the commit)."""
+
+    def wants_commit(self) -> bool:
+        """Commit now even without messages (a standby waits for its snapshot)."""
+
+    def ack_limit(self, robot: str) -> int | None:
+        """The highest sequence number of ``robot`` that may be acknowledged (None: no limit)."""
 
 
 @dataclass
@@ -337,7 +363,7 @@ class ServerNode:
     """
 
     def __init__(self, config: ServerNodeConfig, estimate: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                 depth=None, camera=None, depth_loader=None) -> None:
+                 depth=None, camera=None, depth_loader=None, replication: Replication | None = None) -> None:
         if depth is not None and depth_loader is not None:
             raise ValueError("ServerNode: give depth or depth_loader, not both")
         self.lazy_depth = LazyDepth(depth_loader) if depth_loader is not None else None
@@ -357,8 +383,13 @@ class ServerNode:
         self.acks_sent = 0
         self.store: ServerStore | None = None
         self.restored: dict | None = None
+        self.replication = replication
+        if replication is not None and not config.store:
+            raise ValueError("ServerNode: replication needs the store (ServerNodeConfig.store)")
         if config.store:
-            self.store = ServerStore(config.store_path, config.store_config)
+            self.store = ServerStore(config.store_path, config.store_config) if replication is None else \
+                JournalingStore(config.store_path, config.store_config, on_commit=replication.on_commit,
+                                wants_commit=replication.wants_commit)
             if self.store.empty:
                 self.map = MapServer(estimate, config.server, depth=depth, camera=camera)
                 for robot, (robot_camera, _) in self.store.cameras().items():  # joins before any data
@@ -452,7 +483,9 @@ class ServerNode:
                     log.warning("server: timeout after %.0f s, writing what it has", timeout_s)
                     break
                 if self.step(wait_s=0.1) == 0:
-                    for robot, progress in self.progress.items():  # acks held back by the pacer
+                    if isinstance(self.store, JournalingStore) and self.store.wants_commit():
+                        self._commit()  # a new standby's snapshot, with no message to carry it
+                    for robot, progress in self.progress.items():  # acks held back by the pacer (or the replica)
                         self._acknowledge(robot, progress)
                 self._send_map_updates()
                 self._log_live()
@@ -462,6 +495,9 @@ class ServerNode:
                     self._publish_updates(self._loops.optimise_now())
                     self._send_map_updates(force=True)  # the final map, before the release
                     self._commit()
+                    if not self._replicated(self.config.resume_timeout_s):
+                        log.warning("server: the standby does not hold everything yet: the release waits")
+                        continue
                     self._release_all()
                     break
             self._log_live(force=True)  # the final map
@@ -510,8 +546,28 @@ class ServerNode:
         for ticket in resumes:
             ticket.answer = self._resume(ticket.robot) if ticket.join is None else self._join(ticket.join)
             self._commit()
+            if ticket.join is None and not self._replicated(self.config.resume_timeout_s, ticket.robot):
+                ticket.answer = None  # the robot would number on from what the standby may not hold: it asks again
             ticket.done.set()
         return len(batch)
+
+    def _ack_limit(self, robot: str) -> int | None:
+        return None if self.replication is None else self.replication.ack_limit(robot)
+
+    def _replicated(self, timeout_s: float, robot: str | None = None) -> bool:
+        """Wait (at most ``timeout_s``) until the replication allows acknowledging every processed
+        message of ``robot`` (of every robot when None); True at once without replication."""
+        if self.replication is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        robots = [robot] if robot is not None else list(self.progress)
+        while True:
+            limits = {r: self._ack_limit(r) for r in robots}
+            if all(limit is None or limit >= self.progress[r].contiguous for r, limit in limits.items() if r in self.progress):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
 
     def _answer_waiting_resumes(self) -> None:
         while True:
@@ -709,6 +765,9 @@ class ServerNode:
         """Acknowledge ``robot`` up to its highest contiguous number, when the pacer says so
         (``force``: now, e.g. a release or a resume answer)."""
         limit = progress.contiguous
+        allowed = self._ack_limit(robot)
+        if allowed is not None:
+            limit = min(limit, allowed)  # only what the standby holds (module docstring, "Replication")
         if progress.finished_seq is not None and not progress.released:
             limit = min(limit, progress.finished_seq - 1)  # the finished heartbeat is acked at release
         now = time.monotonic()
@@ -769,6 +828,8 @@ class ServerNode:
             "transport_errors": self.transport.errors.to_dict(),
             "store": None if self.store is None else {"path": str(self.config.store_path), "commits": self.store.commits},
             "restored": self.restored,
+            "replication": None if self.replication is None or not hasattr(self.replication, "to_dict")
+            else self.replication.to_dict(),
             "traffic": self.transport.traffic.totals(),
             "heap": self.heap_summary(),
             "rerun": None if self.rerun is None else self.rerun.to_dict(),

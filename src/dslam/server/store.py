@@ -71,7 +71,8 @@ from dslam.server.graph import PoseGraphResult
 from dslam.server.merge import LoopRecord, LoopStatus, MapServer, ServerConfig
 from dslam.server.verify import PoseEstimator, Verification
 
-__all__ = ["MapState", "RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "restore_map_server"]
+__all__ = ["MapState", "RobotProgressRow", "ServerStore", "StoreConfig", "StoreError", "StoredInput", "loop_record", "loop_row",
+           "restore_map_server"]
 
 SCHEMA_VERSION = 3
 
@@ -254,14 +255,8 @@ class ServerStore:
 
     def save_loops(self, records: Iterable[LoopRecord]) -> None:
         """Insert or update these loop records (all of their fields)."""
-        rows = []
-        for record in records:
-            c = record.candidate
-            verification = None if record.verification is None else json.dumps(record.verification.to_dict())
-            weight = None if record.weight != record.weight else float(record.weight)
-            rows.append((record.number, c.robot_a, c.frame_a, c.robot_b, c.frame_b, float(c.distance), int(c.support),
-                         int(c.direction), record.status.value, record.reason, weight, verification))
-        self._db.executemany("INSERT OR REPLACE INTO loops VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        self._db.executemany("INSERT OR REPLACE INTO loops VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             [loop_row(record) for record in records])
 
     def save_progress(self, robot: str, progress: RobotProgressRow) -> None:
         self._db.execute(
@@ -335,14 +330,14 @@ class ServerStore:
         """The stored loop records, by number (numbers 0..L-1, none missing)."""
         records = []
         for row in self._db.execute("SELECT * FROM loops ORDER BY number"):
-            number, ra, fa, rb, fb, distance, support, direction, status, reason, weight, verification = row
-            if number != len(records):
-                raise StoreError(f"{self.path}: loop numbers are not 0..{len(records)} (found {number})")
-            candidate = LoopCandidate(ra, int(fa), rb, int(fb), float(distance), int(support), int(direction))
-            records.append(LoopRecord(int(number), candidate, LoopStatus(status), reason,
-                                      None if verification is None else _verification_from_json(verification),
-                                      float("nan") if weight is None else float(weight)))
+            if row[0] != len(records):
+                raise StoreError(f"{self.path}: loop numbers are not 0..{len(records)} (found {row[0]})")
+            records.append(loop_record(row))
         return records
+
+    def rollback(self) -> None:
+        """Drop everything written since the last commit."""
+        self._db.rollback()
 
     def progress(self) -> dict[str, RobotProgressRow]:
         """Every robot's stored sequence numbers."""
@@ -358,6 +353,26 @@ class ServerStore:
         poses = {robot: np.frombuffer(blob, dtype="<f8").reshape(int(n), 4, 4).copy()
                  for robot, blob, n in self._db.execute("SELECT robot, common_from_cam, frames FROM graph")}
         return self._meta("anchor"), 0 if version is None else int(version), poses
+
+
+def loop_row(record: LoopRecord) -> tuple:
+    """The ``loops`` table's row of ``record``: number, robot_a, frame_a, robot_b, frame_b, distance,
+    support, direction, status, reason, weight (None for NaN), verification (JSON text or None)."""
+    c = record.candidate
+    verification = None if record.verification is None else json.dumps(record.verification.to_dict())
+    weight = None if record.weight != record.weight else float(record.weight)
+    return (int(record.number), c.robot_a, int(c.frame_a), c.robot_b, int(c.frame_b), float(c.distance), int(c.support),
+            int(c.direction), record.status.value, record.reason, weight, verification)
+
+
+def loop_record(row: tuple) -> LoopRecord:
+    """The :class:`LoopRecord` of a ``loops`` row (:func:`loop_row`); ``ValueError`` for an unknown
+    status or a verification that does not parse."""
+    number, ra, fa, rb, fb, distance, support, direction, status, reason, weight, verification = row
+    candidate = LoopCandidate(ra, int(fa), rb, int(fb), float(distance), int(support), int(direction))
+    return LoopRecord(int(number), candidate, LoopStatus(status), reason,
+                      None if verification is None else _verification_from_json(verification),
+                      float("nan") if weight is None else float(weight))
 
 
 def _verification_from_json(text: str) -> Verification:
