@@ -56,7 +56,6 @@ import json
 import logging
 import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,7 +80,7 @@ from dslam.comm import (
 from dslam.comm.mapview import MapView
 from dslam.comm.messages import COMPACT_MAX_SPAN_S
 from dslam.comm.policy import (CodeGate, CodeGateConfig, OdometryBatcher, OdometryBatcherConfig, OdometryEncoder,
-                               PendingBatch)
+                               Outbox, PendingBatch)
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
@@ -156,36 +155,6 @@ class AgentConfig:
     depth_model: Path | None = None
 
 
-class _Outbox:
-    """Data messages not yet acknowledged, oldest first, with the time each was last sent."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._pending: OrderedDict[int, tuple[Message, float]] = OrderedDict()
-        self.resent = 0
-
-    def add(self, message: Message, sent_s: float) -> None:
-        with self._lock:
-            self._pending[message.seq] = (message, sent_s)
-
-    def acknowledge(self, acked_seq: int) -> None:
-        with self._lock:
-            for seq in [s for s in self._pending if s <= acked_seq]:
-                del self._pending[seq]
-
-    def due(self, now_s: float, older_than_s: float) -> list[Message]:
-        with self._lock:
-            due = [m for m, sent in self._pending.values() if now_s - sent >= older_than_s]
-            for message in due:
-                self._pending[message.seq] = (message, now_s)
-            self.resent += len(due)
-            return due
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._pending)
-
-
 def pipeline_figures(report) -> dict:
     """Table I of one run: median and p95 of T0..T3 (ms), T_f, the final N, late frames, VO latency,
     keyframes (their depth-CNN job times) and bridged frames (the first 20 with their reasons)."""
@@ -240,7 +209,7 @@ class Agent:
         self.sequence = open_sequence(config.sequence, load_right=False, size=NETWORK_INPUT_SIZE)
         self._seq = 0
         self._seq_lock = threading.Lock()
-        self.outbox = _Outbox()
+        self.outbox = Outbox()
         self.acked_seq = 0
         self.map_view = MapView()
         self._map_lock = threading.Lock()

@@ -19,15 +19,17 @@ tested without a transport (``tests/test_comm_policy.py``):
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
-from dslam.comm.messages import COMPACT_MAX_SPAN_S, CompactOdometryBatch, compact_motions
+from dslam.comm.messages import COMPACT_MAX_SPAN_S, CompactOdometryBatch, Message, compact_motions
 from dslam.geometry import se3_inverse
 
 __all__ = ["AckPacer", "AckPacerConfig", "CodeGate", "CodeGateConfig", "OdometryBatcher", "OdometryBatcherConfig",
-           "OdometryEncoder", "PendingBatch"]
+           "OdometryEncoder", "Outbox", "PendingBatch"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,3 +325,38 @@ class AckPacer:
 
     def sent(self, robot: str, now_s: float) -> None:
         self._last_s[robot] = now_s
+
+
+# --------------------------------------------------------------------------------------------
+# the sender's outbox
+
+
+class Outbox:
+    """Data messages not yet acknowledged, by sequence number, oldest first, with the time each was
+    last sent: :meth:`due` gives those to send again (an agent's, a protocol-level robot's)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pending: OrderedDict[int, tuple[Message, float]] = OrderedDict()
+        self.resent = 0
+
+    def add(self, message: Message, sent_s: float) -> None:
+        with self._lock:
+            self._pending[message.seq] = (message, sent_s)
+
+    def acknowledge(self, acked_seq: int) -> None:
+        with self._lock:
+            for seq in [s for s in self._pending if s <= acked_seq]:
+                del self._pending[seq]
+
+    def due(self, now_s: float, older_than_s: float) -> list[Message]:
+        with self._lock:
+            due = [m for m, sent in self._pending.values() if now_s - sent >= older_than_s]
+            for message in due:
+                self._pending[message.seq] = (message, now_s)
+            self.resent += len(due)
+            return due
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._pending)

@@ -50,6 +50,7 @@ from dslam.comm.messages import (
     MapRequest,
     Message,
     MessageError,
+    TeamStatus,
     decode,
     encode,
 )
@@ -382,13 +383,13 @@ class Transport:
         """Encode and put ``message`` on its key (:meth:`KeyScheme.for_message`, or ``key``).
 
         Data messages block when Zenoh's queues are full (congestion control BLOCK) rather than
-        being dropped; heartbeats and map requests (both repeated while they matter) are dropped
-        instead. Returns the bytes sent.
+        being dropped; heartbeats, map requests and team statuses (all repeated while they
+        matter) are dropped instead. Returns the bytes sent.
         """
         self._require_open()
         key = key if key is not None else self.keys.for_message(message)
         data = encode(message)
-        self._publisher(key, block=not isinstance(message, (Heartbeat, MapRequest))).put(data)
+        self._publisher(key, block=not isinstance(message, (Heartbeat, MapRequest, TeamStatus))).put(data)
         self.traffic.record("sent", message.TYPE.label, message.robot, len(data))
         return len(data)
 

@@ -22,7 +22,8 @@ acknowledged is therefore in two stores, the host's and its standby's.
 A stream starts, for each new standby, with ``reset`` and a snapshot of the host's whole store
 (:func:`snapshot_ops`), cut into batches of at most ``max_batch_bytes`` of JSON; the last one
 says ``snapshot_end``. A batch out of order (a gap after a loss, a resend already applied) is not
-applied; the host sends again everything not confirmed after ``resend_after_s``.
+applied at once: it waits (at most 4,096 batches) until the missing ones arrive; the host sends
+again everything not confirmed after ``resend_after_s``.
 """
 from __future__ import annotations
 
@@ -303,8 +304,10 @@ class ReplicaReceiver:
         self.stream = 0
         self.index = 0
         self.complete = False
-        self.counts = {"applied": 0, "ops": 0, "out_of_order": 0, "ignored": 0, "errors": 0}
+        self.counts = {"applied": 0, "ops": 0, "out_of_order": 0, "duplicates_or_stale": 0, "ignored": 0, "errors": 0}
         self.errors: list[str] = []
+        self.max_ahead = 4096
+        self._ahead: dict[int, ReplicaBatch] = {}
 
     def _fresh(self) -> None:
         if self.store is not None:
@@ -324,23 +327,37 @@ class ReplicaReceiver:
                 self._fresh()
                 self.host, self.term, self.stream, self.index, self.complete = batch.robot, batch.term, batch.stream, \
                     batch.seq - 1, False
-            if (batch.robot, batch.term, batch.stream) != (self.host, self.term, self.stream) or batch.seq != self.index + 1:
+                self._ahead = {seq: b for seq, b in self._ahead.items() if (b.term, b.stream) == (batch.term, batch.stream)}
+            if (batch.robot, batch.term, batch.stream) != (self.host, self.term, self.stream) or batch.seq <= self.index:
+                self.counts["duplicates_or_stale"] += 1
+                return False
+            if batch.seq > self.index + 1:  # ahead of a gap: kept until the missing ones come again
                 self.counts["out_of_order"] += 1
+                if len(self._ahead) < self.max_ahead:
+                    self._ahead[batch.seq] = batch
                 return False
-            assert self.store is not None
-            try:
-                apply_ops(self.store, batch.ops)
-                self.store.commit()
-            except ReplicaError as err:
-                self.store.rollback()
-                self.counts["errors"] += 1
-                self.errors.append(f"batch {batch.seq} of {batch.robot}: {err}")
-                return False
-            self.index = batch.seq
-            self.complete = self.complete or batch.snapshot_end
-            self.counts["applied"] += 1
-            self.counts["ops"] += len(batch.ops)
-            return True
+            applied = self._apply(batch)
+            while applied and self.index + 1 in self._ahead:
+                applied = self._apply(self._ahead.pop(self.index + 1))
+            for stale in [seq for seq in self._ahead if seq <= self.index]:
+                del self._ahead[stale]
+            return applied
+
+    def _apply(self, batch: ReplicaBatch) -> bool:
+        assert self.store is not None
+        try:
+            apply_ops(self.store, batch.ops)
+            self.store.commit()
+        except ReplicaError as err:
+            self.store.rollback()
+            self.counts["errors"] += 1
+            self.errors.append(f"batch {batch.seq} of {batch.robot}: {err}")
+            return False
+        self.index = batch.seq
+        self.complete = self.complete or batch.snapshot_end
+        self.counts["applied"] += 1
+        self.counts["ops"] += len(batch.ops)
+        return True
 
     def holds(self, host: str, term: int, stream: int) -> bool:
         """A complete copy of ``host``'s stream ``stream`` in ``term``."""
