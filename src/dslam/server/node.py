@@ -559,13 +559,17 @@ class ServerNode:
         message of ``robot`` (of every robot when None); True at once without replication."""
         if self.replication is None:
             return True
-        deadline = time.monotonic() + timeout_s
+        started = time.monotonic()
         robots = [robot] if robot is not None else list(self.progress)
         while True:
             limits = {r: self._ack_limit(r) for r in robots}
             if all(limit is None or limit >= self.progress[r].contiguous for r, limit in limits.items() if r in self.progress):
+                if time.monotonic() - started > 0.5:
+                    log.info("server: waited %.2f s for the standby to hold %s", time.monotonic() - started, robots)
                 return True
-            if time.monotonic() >= deadline:
+            if time.monotonic() - started >= timeout_s:
+                log.warning("server: the standby holds %s, not yet %s", limits,
+                            {r: self.progress[r].contiguous for r in robots if r in self.progress})
                 return False
             time.sleep(0.005)
 
