@@ -29,6 +29,7 @@ from dslam.server.store import RobotProgressRow, ServerStore, restore_map_server
 from dslam.server.merge import ServerConfig
 from dslam.team import Election, TeamConfig
 from dslam.team_robot import ProtocolScene
+from test_node_support import node_assets  # noqa: F401 - a fixture
 
 REPO = Path(__file__).resolve().parents[1]
 TEAM = ("r0", "r1", "r2")
@@ -358,3 +359,51 @@ def test_partitioned_robot_catches_up(tmp_path, undisturbed):
     print(f"r2 partitioned 6 s: longest ack gap {report['longest_ack_gap_s']:.2f} s, resent {report['resent']}, "
           f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
+
+
+# ---------------------------------------------------------------------------------------------
+# dslam agent --team
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--serve"], "exclude each other"),
+    (["--fresh"], "exclude each other"),
+    (["--credentials", "x.json"], "not supported yet"),
+    ([], "needs --listen"),
+])
+def test_team_agent_refuses_what_it_cannot_do(tmp_path, capsys, extra, words):
+    from dslam.cli import main
+
+    listen = [] if not extra else ["--listen", "tcp/127.0.0.1:1"]
+    code = main(["agent", "--robot", "r0", "--team", "r0", "r1", "--sequence", str(tmp_path), *listen, *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_two_real_agents_elect_a_host_among_themselves(tmp_path, node_assets):  # noqa: F811
+    from test_node_support import CODE_GATE_OFF, SCENE_FRAMES, dslam_command, start, stop_all, wait_all
+
+    ports = [free_tcp_port(), free_tcp_port()]
+    processes = []
+    for i, robot in enumerate(("r0", "r1")):
+        args = dslam_command(
+            "agent", "--robot", robot, "--team", "r0", "r1", "--listen", f"tcp/127.0.0.1:{ports[i]}",
+            "--connect", f"tcp/127.0.0.1:{ports[1 - i]}", "--sequence", str(node_assets["scene"] / f"robot_{i}"),
+            "--out", str(tmp_path / robot), "--backend", "torch", "--precision", "fp32", "--offline",
+            "--pose-model", str(node_assets["drive_pose"]), "--allow-random-weights", "--n", "5", "--resend-after", "1.0",
+            "--no-depth", "--code", "float16", *CODE_GATE_OFF)
+        processes.append(start(args, tmp_path / f"{robot}.log"))
+    try:
+        assert wait_all(processes, 240.0) == [0, 0], (tmp_path / "r0.log").read_text()[-3000:]
+    finally:
+        stop_all(processes)
+    host = tmp_path / "r0" / "team" / "host"  # the first robot of --team hosted, r1 kept the copy
+    summary = json.loads((host / "summary.json").read_text())
+    assert summary["replication"]["standby"] == "r1" and summary["replication"]["unconfirmed"] == 0
+    with ServerStore(host / "server.sqlite") as store, ServerStore(tmp_path / "r1" / "team" / "host" / "server.sqlite") as copy:
+        for robot in ("r0", "r1"):
+            assert store.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
+            assert copy.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
+            assert copy.code_frames(robot).tolist() == store.code_frames(robot).tolist()
+        assert len(copy.loops()) == len(store.loops())

@@ -14,6 +14,13 @@
     this agent (a robot acting as the central agent): it listens on ``--listen`` as well. A
     restarted agent asks the server where it stopped and carries on from there.
 
+``dslam agent --team R0 R1 R2 --robot ID --listen tcp/HOST:PORT --connect ENDPOINT ... --sequence DIR``
+    One robot of a team without a dedicated server (:mod:`dslam.team`): this process runs a Zenoh
+    router on ``--listen`` connected to the other robots' routers (``--connect``); the team elects
+    a map host (the first alive robot in ``--team`` order, with a majority alive) which runs the
+    server in its process, the next robot keeps a copy of its store and takes over when the host
+    is silent for ``--team-timeout`` seconds. The host's outputs go to ``OUT/team/host``.
+
 ``dslam credentials --robots R0 R1 ... --out DIR [--tls [--tls-host HOST ...]]``
     Throwaway credentials (:mod:`dslam.comm.auth`): ``server.json`` + ``users.txt`` for
     ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``; with
@@ -160,6 +167,15 @@ def register(subparsers) -> None:
     agent.add_argument("--server-wait", type=float, default=30.0,
                        help="seconds to wait for the server at start (default 30)")
     agent.add_argument("--serve", action="store_true", help="also run the server in this process (a robot as the central agent)")
+    agent.add_argument("--team", nargs="+", metavar="ID",
+                       help="the robots of a team without a dedicated server, in election order (this robot among them): "
+                            "this process runs a Zenoh router on --listen connected to --connect (the other robots' "
+                            "routers), and hosts the map when elected (docs/team.md)")
+    agent.add_argument("--team-timeout", type=float, default=2.0, metavar="S",
+                       help="with --team: a robot not heard for S seconds is lost; the host's standby takes over after "
+                            "S seconds of silence (default 2)")
+    agent.add_argument("--team-quorum", type=int, metavar="K",
+                       help="with --team: robots that must be alive for a host (default: a majority of the team)")
     agent.add_argument("--server-out", type=Path, help="with --serve: the server's output folder (default OUT/server)")
     _add_server_options(agent, listen_required=False)
     agent.set_defaults(func=run_agent)
@@ -208,7 +224,7 @@ def _auth_settings(path: Path | None, role: str, robot: str | None = None,
     return transport_settings(credentials)
 
 
-def _server_node(args: argparse.Namespace, transport, out: Path):
+def _server_node(args: argparse.Namespace, transport, out: Path, replication=None, expect_robots: int | None = None):
     from dslam.comm import ImageFormat
     from dslam.comm.mapview import MapDeltaConfig
     from dslam.comm.policy import AckPacerConfig
@@ -227,7 +243,8 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
     if args.fresh:
         for suffix in ("", "-wal", "-shm"):
             (out / (STORE_FILE + suffix)).unlink(missing_ok=True)
-    config = ServerNodeConfig(transport=transport, out_dir=out, expect_robots=args.expect_robots,
+    config = ServerNodeConfig(transport=transport, out_dir=out,
+                              expect_robots=args.expect_robots if expect_robots is None else expect_robots,
                               server=ServerConfig(anchor=args.anchor), store=not args.no_store,
                               image_format=ImageFormat.WEBP if args.image_format == "webp" else ImageFormat.JPEG,
                               image_quality=args.image_quality, loops=LoopWorkerConfig(mode=args.loops),
@@ -250,7 +267,7 @@ def _server_node(args: argparse.Namespace, transport, out: Path):
         def depth_loader(camera):
             return DirectRefiner.load(camera, depth_model).depth
 
-    return ServerNode(config, pose_cnn_estimator(args.pose_model), depth_loader=depth_loader)
+    return ServerNode(config, pose_cnn_estimator(args.pose_model), depth_loader=depth_loader, replication=replication)
 
 
 def run_credentials(args: argparse.Namespace) -> int:
@@ -290,11 +307,10 @@ def run_server(args: argparse.Namespace) -> int:
 
 
 def run_agent(args: argparse.Namespace) -> int:
-    from dslam.agent import Agent, AgentConfig
-    from dslam.comm import CodeEncoding
-    from dslam.comm.policy import CodeGateConfig, OdometryBatcherConfig
     from dslam.comm.transport import TransportConfig
 
+    if args.team:
+        return _run_team_agent(args)
     if not args.serve and not args.connect:
         raise ValueError("--connect is required (the server's endpoint), unless --serve runs the server here")
     if args.serve and not args.listen:
@@ -309,10 +325,22 @@ def run_agent(args: argparse.Namespace) -> int:
         connect = tuple(endpoint for endpoint in _endpoint_list(args.listen))
     else:
         connect = _endpoint_list(args.connect)
+    transport = TransportConfig(mode=args.mode, connect=connect,
+                                extra=_auth_settings(args.credentials, "robot", args.robot, endpoints=connect))
+    summary = _agent(args, transport).run()
+    if server_thread is not None:
+        server_thread.join(timeout=args.release_timeout)
+    return _print_agent(summary)
+
+
+def _agent(args: argparse.Namespace, transport):
+    from dslam.agent import Agent, AgentConfig
+    from dslam.comm import CodeEncoding
+    from dslam.comm.policy import CodeGateConfig, OdometryBatcherConfig
+
     config = AgentConfig(
         robot=args.robot, sequence=args.sequence,
-        transport=TransportConfig(mode=args.mode, connect=connect,
-                                  extra=_auth_settings(args.credentials, "robot", args.robot, endpoints=connect)),
+        transport=transport,
         resend_after_s=args.resend_after, server_wait_s=args.server_wait,
         fps=args.fps, realtime=not args.offline, frames=args.frames, encoder=args.encoder, backend=args.backend,
         precision=args.precision, pose_model=args.pose_model, place_model=args.place_model,
@@ -325,9 +353,48 @@ def run_agent(args: argparse.Namespace) -> int:
         vo=args.vo,
         depth_model=args.depth_model,
     )
-    summary = Agent(config).run()
-    if server_thread is not None:
-        server_thread.join(timeout=args.release_timeout)
+    return Agent(config)
+
+
+def _run_team_agent(args: argparse.Namespace) -> int:
+    """``dslam agent --team ...``: router, team member, agent (module docstring)."""
+    from dslam.comm.transport import TransportConfig
+    from dslam.team import TeamConfig, TeamMember, TeamRouter
+
+    if args.serve:
+        raise ValueError("--team and --serve exclude each other: in a team the elected robot hosts the map")
+    if args.credentials is not None:
+        raise ValueError("--team with --credentials is not supported yet (the team's routers would need the "
+                         "credentials and ACLs of every robot; docs/team.md, 'What is left')")
+    if args.fresh:
+        raise ValueError("--team and --fresh exclude each other: a team's first host always starts a new map, and a "
+                         "standby taking over must keep its copy")
+    if not args.listen:
+        raise ValueError("--team needs --listen: the endpoint of this robot's router (the other robots connect to it)")
+    if args.robot not in args.team:
+        raise ValueError(f"--robot {args.robot} is not in --team {' '.join(args.team)}")
+    out = args.out or Path("agent_out")
+    team = TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=out / "team", timeout_s=args.team_timeout,
+                      quorum=args.team_quorum)
+    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect))
+    local = TransportConfig(mode="client", connect=(router.local_endpoint,))
+    expect = args.expect_robots if args.expect_robots is not None else len(team.members)
+    if args.anchor is None:
+        args.anchor = team.members[0]  # every host of the team uses the same common frame
+
+    def make_node(out_dir: Path, transport: TransportConfig, replication):
+        return _server_node(args, transport, out_dir, replication=replication, expect_robots=expect)
+
+    member = TeamMember(team, local, make_node).start()
+    try:
+        summary = _agent(args, local).run()
+    finally:
+        member.stop(host_wait_s=args.release_timeout)
+        router.close()
+    return _print_agent(summary)
+
+
+def _print_agent(summary: dict) -> int:
     figures = summary["pipeline"]
     print(json.dumps({"robot": summary["robot"], "frames": summary["frames"], "released": summary["released"],
                       "N": figures["N"], "late_frames": figures["late_frames"], "images_served": summary["images_served"],
