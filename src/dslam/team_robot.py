@@ -318,9 +318,14 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description="one protocol-level team robot (router, team member, robot)")
     parser.add_argument("--robot", required=True)
-    parser.add_argument("--team", nargs="+", required=True, metavar="ID", help="the team, in election order")
-    parser.add_argument("--listen", required=True, help="this robot's router endpoint")
-    parser.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
+    parser.add_argument("--team", nargs="+", metavar="ID",
+                        help="the team, in election order (without it: a plain robot, a client of --connect, for a "
+                             "dedicated server such as 'dslam server' with --pose-model)")
+    parser.add_argument("--robots", type=int, help="without --team: robots in the scene (default: the robot's index + 1)")
+    parser.add_argument("--listen", help="with --team: this robot's router endpoint")
+    parser.add_argument("--connect", action="append", default=[],
+                        help="with --team: another router's endpoint; without: the router or server to connect to "
+                             "(repeatable)")
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--fps", type=float, default=20.0)
@@ -330,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--partition-s", type=float, default=5.0, help="... for this many seconds (default 5)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.team is None:
+        return _plain_robot(args)
+    if args.listen is None:
+        parser.error("--team needs --listen (this robot's router)")
     scene = ProtocolScene(robots=len(args.team), frames=args.frames, seed=args.seed)
     router = [TeamRouter((args.listen,), tuple(args.connect))]
     member = TeamMember(TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=args.out,
@@ -358,6 +367,20 @@ def main(argv: list[str] | None = None) -> int:
         member.stop()
         router[0].close()
     report["partition"] = partition or None
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "robot.json").write_text(json.dumps(report, default=float))
+    print(json.dumps({k: report[k] for k in ("robot", "released", "acked_seq", "resent", "latency_ms")}), flush=True)
+    return 0 if report["released"] else 1
+
+
+def _plain_robot(args: argparse.Namespace) -> int:
+    """A protocol robot alone, a client of ``--connect`` (a router, or a listening server)."""
+    if not args.connect:
+        raise SystemExit("team_robot: without --team, --connect names the router or server to reach")
+    scene = ProtocolScene(robots=args.robots or int(args.robot[1:]) + 1, frames=args.frames, seed=args.seed)
+    robot = ProtocolRobot(scene, args.robot, TransportConfig(mode="client", connect=tuple(args.connect)), fps=args.fps)
+    report = robot.run()
+    report["partition"] = None
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "robot.json").write_text(json.dumps(report, default=float))
     print(json.dumps({k: report[k] for k in ("robot", "released", "acked_seq", "resent", "latency_ms")}), flush=True)

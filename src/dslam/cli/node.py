@@ -26,6 +26,10 @@
     ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``; with
     ``--tls`` also a CA and a server certificate, used on ``tls/HOST:PORT`` endpoints.
 
+``dslam router --listen ENDPOINT ... [--connect ENDPOINT ...]``
+    A Zenoh router (Zenoh's own router mode, a session of this process) between robots, servers
+    and other routers, e.g. one per site of a multi-machine deployment (docs/team.md).
+
 Zenoh runs with explicit endpoints only: multicast and gossip scouting are off.
 """
 from __future__ import annotations
@@ -180,6 +184,17 @@ def register(subparsers) -> None:
     _add_server_options(agent, listen_required=False)
     agent.set_defaults(func=run_agent)
 
+    router = subparsers.add_parser("router", help="run a Zenoh router (Zenoh's own router mode) between robots and servers",
+                                   description="Run a Zenoh router in this process (a session in Zenoh's router mode, "
+                                               "the distributed engine; no zenohd needed): robots, servers and other "
+                                               "routers connect to its --listen endpoints, it connects to --connect. "
+                                               "Multicast and gossip scouting stay off. Until Ctrl-C or SIGTERM.")
+    router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                        help="endpoint to accept sessions and routers on, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    router.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to (repeatable)")
+    router.add_argument("--ready-file", type=Path, help="write this file once the router is up (for scripts)")
+    router.set_defaults(func=run_router)
+
     creds = subparsers.add_parser("credentials", help="generate throwaway credentials for a server and its robots",
                                   description="Write random user/password credentials: server.json and users.txt for "
                                               "'dslam server --credentials', one ROBOT.json per robot for 'dslam agent "
@@ -281,6 +296,28 @@ def run_credentials(args: argparse.Namespace) -> int:
     except TlsUnavailableError as err:
         raise ValueError(f"--tls: {err}") from None
     print(json.dumps({name: str(path) for name, path in paths.items()}, indent=1))
+    return 0
+
+
+def run_router(args: argparse.Namespace) -> int:
+    import signal
+
+    from dslam.team import TeamRouter
+
+    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(f"dslam router: listening on {', '.join(args.listen)}; connected to {', '.join(args.connect or []) or 'nothing'}",
+          flush=True)
+    if args.ready_file is not None:
+        args.ready_file.write_text(router.transport.zid)
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        router.close()
     return 0
 
 
