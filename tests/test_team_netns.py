@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -29,85 +28,38 @@ from pathlib import Path
 import pytest
 
 from dslam.server.store import ServerStore
-from test_netem import sh
+from dslam.team_netns import LinkShape, NetnsTopology, NetnsUnavailable
 from test_node_support import make_pose_nets
 
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-TAG = f"{os.getpid() % 10000}"
-CORE, BASE = f"t21core{TAG}", f"t21base{TAG}"
 ROBOTS = ("r0", "r1", "r2")
-NAMESPACES = {"base": BASE, **{robot: f"t21{robot}{TAG}" for robot in ROBOTS}}
-LINKS = {"base": 0, "r0": 1, "r1": 2, "r2": 3}  # link index: subnet 10.77.<i>.0/24
+HOSTS = ["base", *ROBOTS]
 ROUTER_OF = {"base": "a", "r0": "a", "r1": "b", "r2": "b"}
 PORT = 7447
 FRAMES = 200
 CUT_S = 4.0
-RATE_KBIT, DELAY_MS, LOSS_PERCENT = 1000, 100, 5
-
-
-def core_ip(name: str) -> str:
-    return f"10.77.{LINKS[name]}.1"
-
-
-def far_ip(name: str) -> str:
-    return f"10.77.{LINKS[name]}.2"
-
-
-def interfaces(name: str) -> tuple[str, str]:
-    """(core end, far end) of ``name``'s veth pair (at most 15 characters)."""
-    return f"t21c{LINKS[name]}x{TAG}", f"t21f{LINKS[name]}x{TAG}"
-
-
-def shape(interface: str, ns: str) -> str:
-    try:
-        sh("tc", "qdisc", "add", "dev", interface, "root", "netem", "delay", f"{DELAY_MS}ms", "loss", f"{LOSS_PERCENT}%",
-           "rate", f"{RATE_KBIT}kbit", ns=ns)
-        return "netem"
-    except subprocess.CalledProcessError:
-        sh("tc", "qdisc", "add", "dev", interface, "root", "tbf", "rate", f"{RATE_KBIT}kbit", "burst", "4kb",
-           "latency", "400ms", ns=ns)
-        return "tbf"
 
 
 @pytest.fixture
 def network():
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    for tool in ("ip", "tc"):
-        if shutil.which(tool) is None:
-            pytest.skip(f"'{tool}' not found (install the Debian package iproute2)")
+    topology = NetnsTopology(HOSTS, LinkShape(rate_kbit=1000, delay_ms=100, loss_percent=5))
     try:
-        sh("ip", "netns", "add", CORE)
-    except subprocess.CalledProcessError as err:
-        pytest.skip(f"cannot create a network namespace: {err.stderr.strip()}")
-    made = [CORE]
+        topology.create()
+    except NetnsUnavailable as err:
+        pytest.skip(str(err))
     try:
-        sh("ip", "link", "set", "lo", "up", ns=CORE)
-        kinds = set()
-        for name, ns in NAMESPACES.items():
-            sh("ip", "netns", "add", ns)
-            made.append(ns)
-            sh("ip", "link", "set", "lo", "up", ns=ns)
-            core_end, far_end = interfaces(name)
-            sh("ip", "link", "add", core_end, "netns", CORE, "type", "veth", "peer", "name", far_end, "netns", ns)
-            for namespace, interface, address in ((CORE, core_end, core_ip(name)), (ns, far_end, far_ip(name))):
-                sh("ip", "addr", "add", f"{address}/24", "dev", interface, ns=namespace)
-                sh("ip", "link", "set", interface, "up", ns=namespace)
-            if name != "base":
-                kinds.add(shape(core_end, CORE))
-                kinds.add(shape(far_end, ns))
-        yield {"shaping": sorted(kinds)}
+        yield topology
     finally:
-        for ns in made:
-            sh("ip", "netns", "del", ns, check=False)
+        topology.delete()
 
 
-def in_ns(ns: str, args: list[str], log: Path) -> subprocess.Popen:
+def in_ns(topology: NetnsTopology, name: str | None, args: list[str], log: Path) -> subprocess.Popen:
     handle = open(log, "w")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.environ.get("PYTHONPATH", str(REPO / "src"))}
-    return subprocess.Popen(["ip", "netns", "exec", ns, *args], stdout=handle, stderr=subprocess.STDOUT, cwd=REPO, env=env)
+    return subprocess.Popen([*topology.exec_prefix(name), *args], stdout=handle, stderr=subprocess.STDOUT, cwd=REPO,
+                            env=env)
 
 
 def wait_for_file(path: Path, timeout_s: float = 30.0) -> None:
@@ -119,36 +71,36 @@ def wait_for_file(path: Path, timeout_s: float = 30.0) -> None:
 
 
 def test_robots_and_base_station_in_namespaces_through_two_routers(tmp_path, network):
+    net = network
     pose, _ = make_pose_nets(tmp_path / "models")
     dslam = [sys.executable, "-m", "dslam"]
-    router_a = [f"tcp/{core_ip(n)}:{PORT}" for n, r in ROUTER_OF.items() if r == "a"] + [f"tcp/127.0.0.1:{PORT}"]
-    router_b = [f"tcp/{core_ip(n)}:{PORT}" for n, r in ROUTER_OF.items() if r == "b"]
+    router_a = [f"tcp/{net.core_ip(n)}:{PORT}" for n, r in ROUTER_OF.items() if r == "a"] + [f"tcp/127.0.0.1:{PORT}"]
+    router_b = [f"tcp/{net.core_ip(n)}:{PORT}" for n, r in ROUTER_OF.items() if r == "b"]
     processes = {
-        "router_a": in_ns(CORE, dslam + ["router", *[a for e in router_a for a in ("--listen", e)],
+        "router_a": in_ns(net, None, dslam + ["router", *[a for e in router_a for a in ("--listen", e)],
                                          "--ready-file", str(tmp_path / "a.ready")], tmp_path / "router_a.log"),
-        "router_b": in_ns(CORE, dslam + ["router", *[a for e in router_b for a in ("--listen", e)],
+        "router_b": in_ns(net, None, dslam + ["router", *[a for e in router_b for a in ("--listen", e)],
                                          "--connect", f"tcp/127.0.0.1:{PORT}", "--ready-file", str(tmp_path / "b.ready")],
                           tmp_path / "router_b.log"),
     }
     try:
         wait_for_file(tmp_path / "a.ready")
         wait_for_file(tmp_path / "b.ready")
-        processes["base"] = in_ns(NAMESPACES["base"], dslam + [
-            "server", "--listen", f"tcp/{far_ip('base')}:{PORT}", "--connect", f"tcp/{core_ip('base')}:{PORT}",
+        processes["base"] = in_ns(net, "base", dslam + [
+            "server", "--listen", f"tcp/{net.far_ip('base')}:{PORT}", "--connect", f"tcp/{net.core_ip('base')}:{PORT}",
             "--out", str(tmp_path / "server"), "--expect-robots", str(len(ROBOTS)), "--pose-model", str(pose),
             "--no-depth", "--anchor", "r0", "--timeout", "240", "--image-format", "jpeg", "--image-quality", "90"],
             tmp_path / "server.log")
         for robot in ROBOTS:
-            processes[robot] = in_ns(NAMESPACES[robot], [
+            processes[robot] = in_ns(net, robot, [
                 sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--robots", str(len(ROBOTS)),
-                "--connect", f"tcp/{core_ip(robot)}:{PORT}", "--frames", str(FRAMES), "--out", str(tmp_path / robot)],
+                "--connect", f"tcp/{net.core_ip(robot)}:{PORT}", "--frames", str(FRAMES), "--out", str(tmp_path / robot)],
                 tmp_path / f"{robot}.log")
         time.sleep(8.0)  # the robots are driving: cut r2's link
-        core_end, far_end = interfaces("r2")
         cut_at = time.time()
-        sh("ip", "link", "set", far_end, "down", ns=NAMESPACES["r2"])
+        net.cut("r2")
         time.sleep(CUT_S)
-        sh("ip", "link", "set", far_end, "up", ns=NAMESPACES["r2"])
+        net.mend("r2")
         codes = {}
         for name in ("base", *ROBOTS):
             try:
@@ -178,6 +130,6 @@ def test_robots_and_base_station_in_namespaces_through_two_routers(tmp_path, net
     assert reports["r2"]["longest_ack_gap_s"] >= CUT_S - 0.5
     acks_during_cut = [t for t, _ in reports["r2"]["acks"] if cut_at + 0.5 < t < cut_at + CUT_S - 0.5]
     assert acks_during_cut == []  # the cut was real
-    print(f"namespaces, two routers, {network['shaping']} shaping: publish -> ack p50/p95 ms",
+    print(f"namespaces, two routers, {net.description()}: publish -> ack p50/p95 ms",
           {robot: (round(r["latency_ms"]["p50"]), round(r["latency_ms"]["p95"])) for robot, r in reports.items()},
           f"r2 cut {CUT_S:.0f} s: longest ack gap {reports['r2']['longest_ack_gap_s']:.1f} s, resent {reports['r2']['resent']}")

@@ -309,6 +309,7 @@ class ProtocolRobot:
             "sent": {str(seq): [kind, frames] for seq, (kind, frames) in self.sent.items()},
             "latency_ms": {q: (float(np.percentile(latency, p)) if latency.size else None)
                            for q, p in (("p50", 50), ("p95", 95), ("p99", 99), ("max", 100))},
+            "latency_samples_ms": [round(float(v), 2) for v in latency],
             "longest_ack_gap_s": float(gaps.max()) if gaps.size else None,
         }
 
