@@ -8,8 +8,9 @@ Usage: ``python benchmarks/bench_team_netns.py [--robots 8] [--fps 20] [--second
 Robots ``r0 .. r(K/2-1)`` reach the server through router A (the server's), the others through
 router B, which is connected to A. Each robot (:mod:`dslam.team_robot`, a separate process)
 drives its route at ``--fps``: int16 odometry batches, a float16 place code every 5 frames, a
-heartbeat a second, images on request; the robots meet on one square route, so the server
-finds and verifies loops throughout (its pose net has random weights: the load is what counts).
+heartbeat a second, images on request; with ``--places shared`` (default) the robots meet on one
+square route, so the server finds and verifies loops throughout (its pose net has random weights:
+the load is what counts); ``--places distinct`` puts them 10 km apart (the message path alone).
 
 Measured: publish -> acknowledgement latency of every data message, pooled over the robots
 (p50 / p95 / p99 / max); the server's resident memory every second (first and last 10 s, slope of
@@ -53,7 +54,7 @@ def make_pose_model(path: Path) -> None:
     torch.save({"pose_net": PoseNet(PoseNetConfig()).state_dict(), "pose_config": asdict(PoseNetConfig())}, path)
 
 
-def run(robots: int, fps: float, seconds: float, shaped: bool = True) -> dict:
+def run(robots: int, fps: float, seconds: float, shaped: bool = True, places: str = "shared") -> dict:
     from dslam.server.store import ServerStore
     from dslam.team_netns import LinkShape, NetnsTopology
 
@@ -94,7 +95,8 @@ def run(robots: int, fps: float, seconds: float, shaped: bool = True) -> dict:
         for name in names:
             start(name, name, [sys.executable, "-m", "dslam.team_robot", "--robot", name, "--robots", str(robots),
                                "--connect", f"tcp/{topology.core_ip(name)}:{PORT}", "--frames", str(frames),
-                               "--fps", str(fps), "--out", str(tmp / name)])
+                               "--fps", str(fps), "--out", str(tmp / name),
+                               "--spread-m", "10000" if places == "distinct" else "0"])
         rss: list[tuple[float, float]] = []
         server_pid = processes["server"].pid  # ip netns exec execs the command: the same process
         while any(processes[n].poll() is None for n in names) and time.perf_counter() - t0 < seconds + 600:
@@ -123,7 +125,7 @@ def run(robots: int, fps: float, seconds: float, shaped: bool = True) -> dict:
     half = times >= times[-1] / 2 if len(times) else np.zeros(0, bool)
     slope = float(np.polyfit(times[half], values[half], 1)[0] * 60) if half.sum() > 2 else None
     return {
-        "robots": robots, "fps": fps, "seconds": seconds, "frames_per_robot": frames, "links": topology.description(),
+        "robots": robots, "fps": fps, "seconds": seconds, "places": places, "frames_per_robot": frames, "links": topology.description(),
         "routers": {"a": [n for n, r in router_of.items() if r == "a"], "b": [n for n, r in router_of.items() if r == "b"]},
         "exit_codes": codes, "released": sum(r["released"] for r in reports.values()),
         "latency_ms": {"count": int(latency.size), **{q: (float(np.percentile(latency, p)) if latency.size else None)
@@ -147,10 +149,13 @@ def main() -> int:
     parser.add_argument("--fps", type=float, default=20.0)
     parser.add_argument("--seconds", type=float, default=300.0)
     parser.add_argument("--unshaped", action="store_true", help="no tc shaping on the robots' links")
+    parser.add_argument("--places", choices=("shared", "distinct"), default="shared",
+                        help="shared: one route, the robots meet all the time (loop work throughout); distinct: each "
+                             "robot 10 km from the others (no loops: the message path alone)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     try:
-        result = run(args.robots, args.fps, args.seconds, shaped=not args.unshaped)
+        result = run(args.robots, args.fps, args.seconds, shaped=not args.unshaped, places=args.places)
     except NetnsUnavailable as err:
         print(f"bench_team_netns: {err}", file=sys.stderr)
         return 2

@@ -53,12 +53,14 @@ _TAG_BITS = 32  # 8 bits robot index, 24 bits frame
 class ProtocolScene:
     """K robots on one square route (module docstring); everything drawn from ``seed``.
 
-    ``truth[k]`` (F, 4, 4): robot k's ``world_from_cam``; ``motions[k]`` (F, 4, 4): its odometry
+    ``spread_m``: robot k's route moved ``k * spread_m`` along x (10 km: no robot ever sees another's
+    places, so the map server has no loop work: the message path alone). ``truth[k]`` (F, 4, 4):
+    robot k's ``world_from_cam``; ``motions[k]`` (F, 4, 4): its odometry
     ``cam_prev_from_cam`` (frame 0: identity); ``codes[k]`` (ceil(F / code_period), 128) float32.
     """
 
     def __init__(self, robots: int = 3, frames: int = 200, seed: int = 0, code_period: int = 5, step_m: float = 0.5,
-                 offset_frames: int = 37) -> None:
+                 offset_frames: int = 37, spread_m: float = 0.0) -> None:
         if not 1 <= robots <= 255 or frames < 2 or code_period < 1:
             raise ValueError(f"ProtocolScene: robots 1..255, frames >= 2, code_period >= 1 (got {robots}, {frames}, "
                              f"{code_period})")
@@ -69,7 +71,8 @@ class ProtocolScene:
         self.truth, self.motions, self.codes = [], [], []
         for k in range(robots):
             route = np.roll(base, -offset_frames * k, axis=0)
-            route = np.concatenate([route] * (frames // len(route) + 1))[:frames]
+            route = np.concatenate([route] * (frames // len(route) + 1))[:frames].copy()
+            route[:, 0, 3] += spread_m * k  # spread_m > 0: each robot in its own place, no loops
             odometry = drifting_odometry(route, rng)
             motions = np.concatenate([np.eye(4)[None], relative_se3(odometry[:-1], odometry[1:])])
             self.truth.append(route)
@@ -266,8 +269,7 @@ class ProtocolRobot:
                                "code", [frame])
                 if time.monotonic() >= next_beat:
                     next_beat += self.heartbeat_s
-                    for message in self.outbox.due(time.monotonic(), self.resend_after_s):
-                        transport.publish(message)
+                    self._resend_if_stalled(transport)
                     transport.publish(Heartbeat(robot=robot, time_s=time.time() % 1e6, frame=frame, last_seq=self._seq))
             send_batch(batcher.flush())
             final = Heartbeat(robot=robot, seq=self._next_seq(), time_s=time.time() % 1e6, frame=scene.frames - 1,
@@ -278,6 +280,17 @@ class ProtocolRobot:
             self.transport = None
         return self.report(started, start, released)
 
+    def _resend_if_stalled(self, transport: Transport) -> None:
+        """Send again what is older than ``resend_after_s`` and unacknowledged, but only when no
+        acknowledgement has moved on for ``resend_after_s``: a host that acknowledges, however late,
+        is working through its backlog, and resending everything it has not reached yet would only
+        lengthen its queue (measured: 28,000 resends a robot in 5 minutes against a loaded host)."""
+        last_ack = self.acks[-1][0] if self.acks else 0.0
+        if time.time() - last_ack < self.resend_after_s:
+            return
+        for message in self.outbox.due(time.monotonic(), self.resend_after_s):
+            transport.publish(message)
+
     def _wait_release(self, final_seq: int) -> bool:
         deadline = time.monotonic() + self.release_timeout_s
         with self._lock:
@@ -286,8 +299,7 @@ class ProtocolRobot:
                 if remaining <= 0:
                     return False
                 if not self._lock.wait(timeout=min(remaining, self.resend_after_s)):
-                    for message in self.outbox.due(time.monotonic(), self.resend_after_s):
-                        self.transport.publish(message)
+                    self._resend_if_stalled(self.transport)
         return True
 
     def acked_frames(self, up_to_seq: int | None = None) -> dict[str, list[int]]:
@@ -332,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fps", type=float, default=20.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--team-timeout", type=float, default=2.0, help="T: a member unheard this long is lost")
+    parser.add_argument("--spread-m", type=float, default=0.0,
+                        help="move robot k's route k * M metres away (10000: no loops, the message path alone)")
     parser.add_argument("--partition-at", type=int, metavar="FRAME", help="cut this robot's router off at FRAME")
     parser.add_argument("--partition-s", type=float, default=5.0, help="... for this many seconds (default 5)")
     args = parser.parse_args(argv)
@@ -340,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         return _plain_robot(args)
     if args.listen is None:
         parser.error("--team needs --listen (this robot's router)")
-    scene = ProtocolScene(robots=len(args.team), frames=args.frames, seed=args.seed)
+    scene = ProtocolScene(robots=len(args.team), frames=args.frames, seed=args.seed, spread_m=args.spread_m)
     router = [TeamRouter((args.listen,), tuple(args.connect))]
     member = TeamMember(TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=args.out,
                                    timeout_s=args.team_timeout),
@@ -378,7 +392,8 @@ def _plain_robot(args: argparse.Namespace) -> int:
     """A protocol robot alone, a client of ``--connect`` (a router, or a listening server)."""
     if not args.connect:
         raise SystemExit("team_robot: without --team, --connect names the router or server to reach")
-    scene = ProtocolScene(robots=args.robots or int(args.robot[1:]) + 1, frames=args.frames, seed=args.seed)
+    scene = ProtocolScene(robots=args.robots or int(args.robot[1:]) + 1, frames=args.frames, seed=args.seed,
+                          spread_m=args.spread_m)
     robot = ProtocolRobot(scene, args.robot, TransportConfig(mode="client", connect=tuple(args.connect)), fps=args.fps)
     report = robot.run()
     report["partition"] = None
