@@ -128,3 +128,16 @@ def test_team_types_travel_under_version_6_on_their_own_keys():
         KEYS.check(KEYS.replica("r1"), batch)  # the host's stream is under its own id only
     with pytest.raises(KeyMismatch):
         KEYS.check(KEYS.team("r1"), batch)
+
+
+def test_a_version_5_decoder_refuses_the_team_types_and_reads_the_rest(monkeypatch):
+    import dslam.comm.messages as messages
+    from dslam.comm import Join
+
+    status = encode(TeamStatus(robot="r0", term=1, host="r0", hosting=True))
+    batch = encode(ReplicaBatch(robot="r0", seq=1, term=1, stream=1, ops=[["map", None, 0]]))
+    monkeypatch.setattr(messages, "SUPPORTED_VERSIONS", frozenset({1, 2, 3, 4, 5}))
+    for data in (status, batch):
+        with pytest.raises(UnsupportedVersion, match=r"wire version 6 \(this decoder reads \[1, 2, 3, 4, 5\]\)"):
+            decode(data)
+    assert isinstance(decode(encode(Join(robot="r0", fx=300.0, fy=300.0, cx=300.0, cy=80.0, width=608, height=160))), Join)
