@@ -118,6 +118,10 @@ def register(subparsers) -> None:
     server.add_argument("--credentials", type=Path, metavar="FILE",
                         help="server credentials (server.json of 'dslam credentials'): only robots in its dictionary may "
                              "join, each publishing under its own id only")
+    server.add_argument("--behind-router", action="store_true",
+                        help="with --credentials: reach the robots through the routers in --connect (dslam router "
+                             "--credentials, which hold the per-robot access control); the server only logs in to them, "
+                             "and --listen must be loopback (docs/team.md)")
     server.set_defaults(func=run_server)
 
     agent = subparsers.add_parser("agent", help="run one robot (VO + place codes over Zenoh)",
@@ -193,6 +197,10 @@ def register(subparsers) -> None:
                         help="endpoint to accept sessions and routers on, e.g. tcp/10.0.0.1:7447 (repeatable)")
     router.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to (repeatable)")
     router.add_argument("--ready-file", type=Path, help="write this file once the router is up (for scripts)")
+    router.add_argument("--credentials", type=Path, metavar="FILE",
+                        help="the server's credentials (server.json of 'dslam credentials'): robots log in to this "
+                             "router with their own passwords and may publish only under their own id, as at the "
+                             "server; the server and other routers log in with the server's user (docs/team.md)")
     router.set_defaults(func=run_router)
 
     creds = subparsers.add_parser("credentials", help="generate throwaway credentials for a server and its robots",
@@ -304,7 +312,19 @@ def run_router(args: argparse.Namespace) -> int:
 
     from dslam.team import TeamRouter
 
-    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect))
+    extra: dict[str, str] = {}
+    secrets_dir = None
+    if args.credentials is not None:
+        import tempfile
+
+        from dslam.comm.auth import load_credentials, router_settings
+
+        _auth_settings(args.credentials, "server", endpoints=_endpoint_list(args.listen))  # the same checks as a server's
+        secrets_dir = tempfile.TemporaryDirectory(prefix="dslam-router-")
+        extra = router_settings(load_credentials(args.credentials), secrets_dir.name)
+    elif any(endpoint.startswith("tls/") for endpoint in args.listen):
+        raise ValueError(f"--listen {args.listen[0]}: a tls/ endpoint needs --credentials with TLS files")
+    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect), extra=extra)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"dslam router: listening on {', '.join(args.listen)}; connected to {', '.join(args.connect or []) or 'nothing'}",
@@ -318,14 +338,31 @@ def run_router(args: argparse.Namespace) -> int:
         pass
     finally:
         router.close()
+        if secrets_dir is not None:
+            secrets_dir.cleanup()
     return 0
 
 
 def run_server(args: argparse.Namespace) -> int:
     from dslam.comm.transport import TransportConfig
 
+    if args.behind_router:
+        if args.credentials is None or not args.connect:
+            raise ValueError("--behind-router needs --credentials (the server's) and --connect (its routers)")
+        exposed = [e for e in _endpoint_list(args.listen) if not e.split("/", 1)[1].startswith(("127.", "localhost"))]
+        if exposed:
+            raise ValueError(f"--behind-router: --listen {exposed[0]} is not loopback; behind routers the server has no "
+                             "access control of its own, so it may listen on 127.0.0.1 only")
+        from dslam.comm.auth import load_credentials, login_settings
+
+        credentials = load_credentials(args.credentials)
+        if credentials.role != "server":
+            raise ValueError(f"--credentials {args.credentials}: these are {credentials.role} credentials, this is a server")
+        extra = login_settings(credentials)
+    else:
+        extra = _auth_settings(args.credentials, "server", endpoints=_endpoint_list(args.listen))
     transport = TransportConfig(mode=args.mode, listen=_endpoint_list(args.listen), connect=_endpoint_list(args.connect),
-                                extra=_auth_settings(args.credentials, "server", endpoints=_endpoint_list(args.listen)))
+                                extra=extra)
     node = _server_node(args, transport, args.out)
     if node.rerun is not None:
         where = [f"recording to {args.rerun} (open it with: rerun {args.rerun})"] if args.rerun else []

@@ -79,7 +79,9 @@ __all__ = [
     "generate_credentials",
     "generate_tls_certificates",
     "load_credentials",
+    "login_settings",
     "read_dictionary",
+    "router_settings",
     "transport_settings",
 ]
 
@@ -318,9 +320,11 @@ def read_dictionary(path: str | Path) -> dict[str, str]:
     return users
 
 
-def access_control_config(robots: Iterable[str], keys: KeyScheme = KEYS) -> dict:
+def access_control_config(robots: Iterable[str], keys: KeyScheme = KEYS, trusted: Iterable[str] = ()) -> dict:
     """Zenoh's ``access_control`` section for the server: deny by default, each robot allowed
-    only what the module docstring's table lists, under its own id; egress allowed."""
+    only what the module docstring's table lists, under its own id; egress allowed. ``trusted``:
+    user names allowed everything (the server's own user, with which the server and the routers on
+    its side log in to each other; see :func:`router_settings`)."""
     rules: list[dict] = [{
         "id": "to-robots", "permission": "allow", "flows": ["egress"],
         "messages": ["put", "declare_subscriber", "query", "declare_queryable", "reply"],
@@ -345,7 +349,53 @@ def access_control_config(robots: Iterable[str], keys: KeyScheme = KEYS) -> dict
                           "key_exprs": key_exprs})
         subjects.append({"id": f"robot-{robot}", "usernames": [robot]})
         policies.append({"id": f"policy-{robot}", "rules": [*names, "to-robots"], "subjects": [f"robot-{robot}"]})
+    trusted = list(trusted)
+    if trusted:
+        rules.append({"id": "infrastructure", "permission": "allow", "flows": ["ingress", "egress"],
+                      "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                                   "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+                      "key_exprs": [keys.everything]})
+        subjects.append({"id": "infrastructure", "usernames": trusted})
+        policies.append({"id": "policy-infrastructure", "rules": ["infrastructure"], "subjects": ["infrastructure"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def login_settings(credentials: Credentials) -> dict[str, str]:
+    """Only the login of these credentials (user/password, and the CA to trust on ``tls/`` links):
+    for a server that reaches its robots through routers holding the access control
+    (:func:`router_settings`). A router does not log in to the sessions that connect to it, so a
+    server's own access control would refuse the router's link: behind routers the server has none."""
+    settings = {
+        "transport/auth/usrpwd/user": json.dumps(credentials.user),
+        "transport/auth/usrpwd/password": json.dumps(credentials.password),
+    }
+    if credentials.tls is not None:
+        settings["transport/link/tls/root_ca_certificate"] = json.dumps(str(credentials.tls.root_ca))
+    return settings
+
+
+def router_settings(credentials: Credentials, folder: str | Path, keys: KeyScheme = KEYS) -> dict[str, str]:
+    """Zenoh settings of a router on the server's side (``dslam router --credentials server.json``):
+    robots log in to it with their own passwords and are held to the same per-robot access control
+    as at the server; the server (with :func:`login_settings`) and the other routers log in with the
+    server's user, which the access control trusts (the routers are the base station's
+    infrastructure and hold its secrets).
+    The router's dictionary is the robots' plus the server's user, written (owner-only) to
+    ``folder/router-users.txt``; TLS as for the server."""
+    if credentials.role != "server":
+        raise ValueError(f"a router needs the server's credentials (server.json), got {credentials.role} credentials")
+    assert credentials.dictionary_file is not None
+    robots = read_dictionary(credentials.dictionary_file)
+    if credentials.user in robots:
+        raise ValueError(f"{credentials.dictionary_file}: the server's user {credentials.user!r} is also a robot")
+    dictionary = Path(folder) / "router-users.txt"
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    _write_secret(dictionary, "".join(f"{user}:{password}\n" for user, password in
+                                      {**robots, credentials.user: credentials.password}.items()))
+    settings = transport_settings(credentials, keys)
+    settings["transport/auth/usrpwd/dictionary_file"] = json.dumps(str(dictionary))
+    settings["access_control"] = json.dumps(access_control_config(robots, keys, trusted=[credentials.user]))
+    return settings
 
 
 def transport_settings(credentials: Credentials, keys: KeyScheme = KEYS) -> dict[str, str]:
