@@ -36,7 +36,7 @@ import numpy as np
 from dslam.comm import KEYS, Ack, Heartbeat, ImageFormat, ImageReply, ImageRequest, PlaceCode
 from dslam.comm.messages import CodeEncoding
 from dslam.comm.policy import OdometryBatcher, OdometryBatcherConfig, OdometryEncoder, Outbox
-from dslam.comm.transport import Transport, TransportConfig
+from dslam.comm.transport import Transport, TransportConfig, TransportError
 from dslam.geometry import relative_se3, se3_inverse
 from dslam.server.synthetic import PlaceCodeModel, drifting_odometry, polyline_route
 
@@ -220,6 +220,19 @@ class ProtocolRobot:
         self._seq += 1
         return self._seq
 
+    def _open(self) -> Transport:
+        """The session; a client whose router is not reachable yet fails at open (Zenoh), so try
+        again until ``server_wait_s``."""
+        deadline = time.monotonic() + self.server_wait_s
+        while True:
+            try:
+                return Transport(self.transport_config)
+            except TransportError as err:
+                if time.monotonic() >= deadline:
+                    raise
+                log.info("robot %s: %s; trying again", self.robot, err)
+                time.sleep(0.5)
+
     def _resume(self) -> Heartbeat:
         assert self.transport is not None
         key = KEYS.heartbeat(self.robot)
@@ -236,7 +249,7 @@ class ProtocolRobot:
     def run(self) -> dict:
         scene, robot, k = self.scene, self.robot, self.index
         period_s = 1.0 / self.fps
-        with Transport(self.transport_config) as transport:
+        with self._open() as transport:
             self.transport = transport
             transport.subscribe(KEYS.ack(robot), self._on_ack)
             transport.serve(KEYS.image(robot), self._serve_image)
