@@ -97,6 +97,24 @@ def test_photometric_check_prefers_the_true_pose():
     assert verify_candidate(img_a, img_b, _fixed(wrong), VerifyConfig(photometric=False), depth, CAMERA).accepted
 
 
+def test_cameras_millimetres_apart_pass_on_the_warp_error_alone():
+    """Two cameras 5 mm apart: no motion explains the images nearly as well as the true pose, so
+    the ratio cannot be small; the small warp error itself accepts the loop. A wrong pose leaves a
+    large error and is still rejected."""
+    a_from_b = se3_from_vec6([0.005, 0.0, 0.0, 0.0, 0.0, 0.0])
+    img_a = _texture(5)
+    img_b = _view_from(img_a, a_from_b)
+    depth = lambda image: np.full(image.shape[:2], WALL_M, np.float32)  # noqa: E731
+    ratio_only = VerifyConfig(max_photometric_error_alone=1e-9, refine=False)
+    near = verify_candidate(img_a, img_b, _fixed(a_from_b), ratio_only, depth, CAMERA)
+    assert not near.accepted and near.reason == "photometric" and near.photometric_ratio > 0.6
+    assert near.photometric_error <= VerifyConfig().max_photometric_error_alone
+    assert verify_candidate(img_a, img_b, _fixed(a_from_b), VerifyConfig(refine=False), depth, CAMERA).accepted
+    wrong = se3_from_vec6([0.0, 0.0, 0.0, 0.0, 0.0, 0.06])  # 3.4 degrees about the optical axis
+    bad = verify_candidate(img_a, img_b, _fixed(wrong), VerifyConfig(refine=False), depth, CAMERA)
+    assert not bad.accepted and bad.reason == "photometric"
+
+
 def test_depth_refines_the_nets_answers_and_tightens_the_agreement():
     true = se3_from_vec6([0.8, 0.0, 0.0, 0.0, 0.0, 0.0])  # camera b 0.8 m to the right of a
     img_a = _texture(3)
