@@ -38,10 +38,13 @@ answers something; the checks below decide whether the answer is worth a pose-gr
    with 120 candidates, session 11): every accurate loop (error <= 0.23 m) had a ratio below 0.45,
    every verified loop more than 2 m off between 0.71 and 0.89 (the bound was 0.9 before; GNC had
    caught those four, but two such loops on a test run were kept at weight 1). A pose whose warp
-   leaves a mean error of at most ``max_photometric_error_alone`` (0.02, 5/255) passes whatever
-   the ratio: when the two cameras stand centimetres apart no motion explains the images almost
-   as well as the true pose (the quick demo's one loop, 0.1 m: error 0.017, identity 0.020, ratio
-   0.83); the validation loops' errors were 0.007-0.047, the wrong ones' 0.058-0.116.
+   leaves a mean error of at most ``max_photometric_error_alone`` (0.03) passes whatever the
+   ratio: when the two cameras stand centimetres apart no motion explains the images almost as
+   well as the true pose (the quick demo's one loop, 0.1 m: error 0.017, identity 0.020, ratio
+   0.83; a true loop of the 8-robot demo at 0.33 m: error 0.023, ratio 0.66). On validation the
+   accurate loops' errors were 0.007-0.047 and the wrong ones' 0.058-0.116; 0.03 is half the
+   smallest wrong one (first set at 0.02, raised after the 8-robot demo's rejection: both values
+   separate the validation loops alike).
 
 :func:`verify_candidate` runs the checks in that order and returns a :class:`Verification` with
 the decision, the first failed check and every number computed.
@@ -87,7 +90,7 @@ class VerifyConfig:
     max_rotation_deg: float = 30.0
     photometric: bool = True
     max_photometric_ratio: float = 0.6
-    max_photometric_error_alone: float = 0.02
+    max_photometric_error_alone: float = 0.03
     min_valid_fraction: float = 0.3
     refine: bool = True
     max_refined_fb_translation_m: float = 0.3
