@@ -70,7 +70,11 @@ def test_run_merge_with_an_injected_estimator_writes_the_map(files, tmp_path):
         (robot_a, frame_a), (robot_b, frame_b) = who(img_a), who(img_b)
         return relative_se3(truth[robot_a][frame_a], truth[robot_b][frame_b])
 
-    summary = run_merge(paths["trajectories"], paths["codes"], paths["sequences"], tmp_path, estimate=estimate)
+    # The images are noise with a token in their first pixel: the depth net's photometric check
+    # has nothing to see in them, so the injected estimator's answers are verified alone.
+    summary = run_merge(paths["trajectories"], paths["codes"], paths["sequences"], tmp_path, estimate=estimate,
+                        use_depth=False)
+    assert summary["verification_without_depth"] and summary["verifications_refined"] == 0
     assert summary["joined"] == ["R0", "R1"] and summary["inter_robot_loops_verified"] >= 2
     assert summary["ate_merged_m"] < min(summary["ate_single_m"].values())
     assert summary["ground_truth"] == "world_from_origin.txt @ poses.txt"
