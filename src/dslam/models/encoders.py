@@ -8,8 +8,15 @@ layer can use.
 
 Input
 -----
-``(B, 3, H, W)`` RGB floats in ``[0, 1]``. Normalisation with the ImageNet mean and standard
-deviation (the convention of ImageNet-trained VGG weights) is part of :meth:`ConvEncoder.forward`.
+``(B, 3, H, W)`` RGB floats in ``[0, 1]``. The normalisation the weights expect is part of
+:meth:`ConvEncoder.forward`, chosen by :attr:`EncoderConfig.normalization`:
+
+* ``"imagenet"`` (default): ``(x - mean) / std`` with the ImageNet RGB mean and standard deviation
+  (torchvision's convention);
+* ``"caffe"``: ``255 x - mean_rgb`` with the Caffe VGG means (:data:`CAFFE_MEAN_BGR`, here in RGB
+  order) and no scaling: 0-255 pixel values minus the mean, the convention of Caffe-trained VGG
+  weights such as HED's (:mod:`dslam.models.pretrained`). Caffe feeds BGR; the converter reverses
+  the first convolution's input channels instead, which is exact, so the encoder still takes RGB.
 
 Output
 ------
@@ -47,7 +54,9 @@ from torch import nn
 from dslam.models.spec import TensorSpec
 
 __all__ = [
+    "CAFFE_MEAN_BGR",
     "IMAGENET_MEAN",
+    "NORMALIZATIONS",
     "IMAGENET_STD",
     "LIGHT_VGG",
     "VGG16_CONV5",
@@ -60,6 +69,10 @@ __all__ = [
 # Per-channel RGB statistics of ImageNet, the normalisation ImageNet-trained VGG weights expect.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# Per-channel BGR means (0-255) that Caffe's VGG-16 subtracts, without scaling (HED's preprocessing).
+CAFFE_MEAN_BGR = (104.00699, 116.66877, 122.67892)
+#: The input normalisations :class:`ConvEncoder` can apply (module docstring).
+NORMALIZATIONS = ("imagenet", "caffe")
 
 
 @dataclass(frozen=True)
@@ -71,6 +84,8 @@ class EncoderConfig:
     ``first_stride``: stride of the very first convolution (1 in VGG; 2 halves all the work after it).
     ``in_channels``: 3 (RGB).
     ``final_relu``: whether the last convolution keeps its ReLU (False, as NetVLAD crops VGG).
+    ``normalization``: how [0, 1] RGB input is normalised for the weights (:data:`NORMALIZATIONS`,
+    module docstring): ``"imagenet"`` or ``"caffe"``.
     """
 
     name: str
@@ -78,8 +93,14 @@ class EncoderConfig:
     first_stride: int = 1
     in_channels: int = 3
     final_relu: bool = False
+    normalization: str = "imagenet"
 
     def __post_init__(self) -> None:
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(f"EncoderConfig {self.name!r}: normalization must be one of {NORMALIZATIONS}, "
+                             f"got {self.normalization!r}")
+        if self.normalization == "caffe" and self.in_channels != 3:
+            raise ValueError(f"EncoderConfig {self.name!r}: the caffe normalization is for 3-channel RGB input")
         if not self.stages or any(not stage for stage in self.stages):
             raise ValueError(f"EncoderConfig {self.name!r}: stages must be non-empty tuples of widths, got {self.stages}")
         if any(width < 1 for stage in self.stages for width in stage):
@@ -186,8 +207,12 @@ class ConvEncoder(nn.Module):
             layers.pop()
         self.features = nn.Sequential(*layers)
         channels = config.in_channels
-        mean = torch.tensor(IMAGENET_MEAN if channels == 3 else (0.5,) * channels).view(1, channels, 1, 1)
-        std = torch.tensor(IMAGENET_STD if channels == 3 else (0.25,) * channels).view(1, channels, 1, 1)
+        if config.normalization == "caffe":  # 255 x - mean, the mean in RGB order
+            mean = torch.tensor(CAFFE_MEAN_BGR[::-1]).div(255.0).view(1, 3, 1, 1)
+            std = torch.full((1, 3, 1, 1), 1.0 / 255.0)
+        else:
+            mean = torch.tensor(IMAGENET_MEAN if channels == 3 else (0.5,) * channels).view(1, channels, 1, 1)
+            std = torch.tensor(IMAGENET_STD if channels == 3 else (0.25,) * channels).view(1, channels, 1, 1)
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
         for module in self.features:
