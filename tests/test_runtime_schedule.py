@@ -227,3 +227,45 @@ def test_scheduler_gives_the_vo_room_when_it_cannot_keep_up():
     feed(scheduler, StageTimes(20.0, 5.0, 58.0, 3.0), 2)
     assert scheduler.update(0.0) == 12
     assert not scheduler.solution.feasible and "host VO" in scheduler.solution.reason
+
+
+def test_segmented_place_cnn_uses_its_longest_segment_in_eq_3_only():
+    # T0 170 ms whole, T1 10, T2 30 at 20 fps: eq. 3 with T0 needs 1.1 * (170 + 10 - 30) / (50 - 33) -> N = 10
+    whole = StageTimes(t0_ms=170.0, t1_ms=10.0, t2_ms=30.0, t3_ms=5.0)
+    cut = StageTimes(t0_ms=170.0, t1_ms=10.0, t2_ms=30.0, t3_ms=5.0, t0_segment_ms=50.0)
+    assert whole.t0_wait_ms == 170.0 and cut.t0_wait_ms == 50.0
+    full = solve_n(whole, 50.0)
+    assert full.n_per_inequality[Inequality.VO_HOST] == 10 and full.n == 10
+    segmented = solve_n(cut, 50.0)
+    # eq. 3 with T0s: 1.1 * (50 + 10 - 30) = 33 < 17 N -> 2; eq. 2 keeps the whole T0: 1.1 * 170 < 39 N -> 5
+    assert segmented.n_per_inequality[Inequality.VO_HOST] == 2
+    assert segmented.n_per_inequality[Inequality.ACCELERATOR] == full.n_per_inequality[Inequality.ACCELERATOR] == 5
+    assert segmented.n == 5 and segmented.binding == (Inequality.ACCELERATOR,)
+    slack = inequality_slack_ms(cut, 2, 50.0)
+    assert slack[Inequality.VO_HOST] == pytest.approx(100 - 1.1 * (50 + 10 + 30))
+    assert inequality_slack_ms(cut, 5, 50.0)[Inequality.ACCELERATOR] == inequality_slack_ms(whole, 5, 50.0)[Inequality.ACCELERATOR]
+    with pytest.raises(ValueError, match="t0_segment_ms"):
+        StageTimes(170.0, 10.0, 30.0, 5.0, t0_segment_ms=-1.0)
+
+
+def test_segmented_budget_bounds_the_sum_and_each_segment():
+    budget = budget_for_n(3, t1_ms=10.0, t2_ms=30.0, frame_period_ms=50.0, margin=0.1, segmented=True)
+    available = 150 / 1.1
+    assert budget.t0_max_ms == pytest.approx(available - 30)
+    assert budget.t0_segment_max_ms == pytest.approx(available - 10 - 60)
+    fits = StageTimes(budget.t0_max_ms - 0.01, 10.0, 30.0, 5.0, t0_segment_ms=budget.t0_segment_max_ms - 0.01)
+    long_segment = StageTimes(budget.t0_max_ms - 0.01, 10.0, 30.0, 5.0, t0_segment_ms=budget.t0_segment_max_ms + 0.01)
+    assert solve_n(fits, 50.0, 0.1).n <= 3
+    assert solve_n(long_segment, 50.0, 0.1).n > 3
+    assert budget_for_n(3, 10.0, 30.0, 50.0).t0_segment_max_ms is None
+
+
+def test_timings_report_the_segment_statistic():
+    timings = StageTimings(window=10)
+    for stage in Stage:
+        timings.add(stage, 10.0)
+    assert timings.times("median").t0_segment_ms is None
+    for value in (20.0, 30.0, 40.0):
+        timings.add_segment(value)
+    assert timings.times("median").t0_segment_ms == pytest.approx(30.0)
+    assert timings.times("p95").t0_segment_ms == pytest.approx(39.0)

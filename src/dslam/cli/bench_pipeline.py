@@ -57,6 +57,10 @@ def register(bench_subparsers) -> None:
     parser.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                         help="the agents' VO: keyframe (default; the depth net on keyframes in the accelerator, the "
                              "alignment in host VO) or posenet (the pose net alone)")
+    parser.add_argument("--segments", choices=("auto", "pool", "conv", "none"), default="auto",
+                        help="run the place CNN on the accelerator in segments, pose jobs first between them: auto "
+                             "(at its pools when it is long: VGG-16, not the default encoder), pool, conv, or none "
+                             "(one job); ONNX Runtime only")
     parser.add_argument("--periods", type=int, default=3, help="NetVLAD periods drawn in the timeline (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drive and of random weights (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -75,7 +79,7 @@ def _run(args: argparse.Namespace) -> int:
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
         max_in_flight=args.max_in_flight, refine_above_deg=None if args.no_refine else args.refine_rotation,
-        vo=args.vo,
+        vo=args.vo, segments=args.segments,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

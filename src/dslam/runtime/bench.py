@@ -47,6 +47,8 @@ __all__ = [
 ENCODERS = {"default": "light_vgg", "vgg16": "vgg16_conv5"}
 
 _SIZE = (608, 160)
+#: ``--segments`` choices: how the place CNN is cut into accelerator jobs (``none``: one job).
+SEGMENTS = ("auto", "pool", "conv", "none")
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,9 @@ class PipelineBenchConfig:
     ``refine_above_deg``: the pose CNN's de-rotation refinement, as the agents run it
     (:func:`dslam.runtime.stages.refined_stages`); ``None``: the first answers only. ``vo``:
     ``"keyframe"`` (the agents' default: keyframe tracking with the depth net,
-    :func:`dslam.runtime.stages.vo_stages`) or ``"posenet"``.
+    :func:`dslam.runtime.stages.vo_stages`) or ``"posenet"``. ``segments``: how the place CNN runs
+    on the accelerator (ONNX Runtime only): ``"auto"`` (cut at its pools when it is long, VGG-16;
+    :func:`dslam.runtime.stages.build_stages`), ``"pool"``, ``"conv"`` or ``"none"`` (one job).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -86,8 +90,11 @@ class PipelineBenchConfig:
     max_in_flight: int = 4
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
     vo: str = "keyframe"
+    segments: Literal["auto", "pool", "conv", "none"] = "auto"
 
     def __post_init__(self) -> None:
+        if self.segments not in SEGMENTS:
+            raise ValueError(f"segments must be one of {SEGMENTS}, got {self.segments!r}")
         if self.encoder not in ENCODERS:
             raise ValueError(f"encoder must be one of {sorted(ENCODERS)}, got {self.encoder!r}")
         if not self.fps > 0:
@@ -143,6 +150,11 @@ class PipelineBenchmark:
             "T3_p95_ms": self.times_p95.t3_ms,
             "Tf_ms": self.config.frame_period_ms,
             "T0_p95_frame_periods": self.times_p95.t0_ms / self.config.frame_period_ms,
+            # segmented place CNN: the longest segment of each place job (eq. 3), None when it ran whole
+            "T0s_ms": self.times_median.t0_segment_ms,
+            "T0s_p95_ms": self.times_p95.t0_segment_ms,
+            "place_segments": self.stages.get("place_segments", 1),
+            "T0_hold_p95_frame_periods": self.times_p95.t0_wait_ms / self.config.frame_period_ms,
             "max_in_flight": self.config.max_in_flight,
             "N": self.n,
             "N_from_medians": self.n_from_medians.n,
@@ -238,6 +250,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
         stages = build_stages(
             encoder=ENCODERS[config.encoder], pose_model=config.pose_model, place_model=config.place_model,
             backend=backend, precision=precision, seed=config.seed,
+            place_segments=None if config.segments == "none" else config.segments,
         )
         width, height = stages.description.get("size", NETWORK_SIZE)
         camera = source.sequence.native_camera.scaled(width, height)
@@ -256,12 +269,16 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     missing = [stage.value for stage, value in stats.items() if value is None]
     if missing:
         raise ValueError(f"the run measured no {', '.join(missing)} job ({report.frames} frames): play more frames")
-    medians = StageTimes(*(stats[stage].median_ms for stage in Stage))
-    p95 = StageTimes(*(stats[stage].p95_ms for stage in Stage))
+    segment = report.segment_stats()  # None: the place CNN ran whole
+    medians = StageTimes(*(stats[stage].median_ms for stage in Stage),
+                         t0_segment_ms=None if segment is None else segment.median_ms)
+    p95 = StageTimes(*(stats[stage].p95_ms for stage in Stage),
+                     t0_segment_ms=None if segment is None else segment.p95_ms)
     from_medians = solve_n(medians, config.frame_period_ms, config.margin)
     budget = None
     if report.final_n > 1:
-        budget = budget_for_n(report.final_n - 1, p95.t1_ms, p95.t2_ms, config.frame_period_ms, config.margin)
+        budget = budget_for_n(report.final_n - 1, p95.t1_ms, p95.t2_ms, config.frame_period_ms, config.margin,
+                              segmented=segment is not None)
     tag = f"{config.encoder}_{config.fps:g}fps"
     png = save_timeline(
         out_dir / f"timeline_{tag}.png", report, periods=config.timeline_periods,
@@ -312,6 +329,9 @@ def format_table(result: PipelineBenchmark) -> str:
         lines.append(
             f"{stage.value + ' ' + stage.description:<34} {data[key]:>10.1f} {data[stage.value + '_p95_ms']:>10.1f} {paper[key]:>10.0f}"
         )
+        if stage is Stage.T0 and data["T0s_ms"] is not None:
+            lines.append(f"{'T0s longest of ' + str(data['place_segments']) + ' segments':<34} "
+                         f"{data['T0s_ms']:>10.1f} {data['T0s_p95_ms']:>10.1f} {'':>10}")
     lines.append(f"{'Tf camera period':<34} {data['Tf_ms']:>10.1f} {'':>10} {paper['Tf_ms']:>10.0f}")
     lines.append(
         f"{'N (NetVLAD every N frames)':<34} {data['N']:>10d} {'':>10} {paper['N']:>10d}"
@@ -326,15 +346,18 @@ def format_table(result: PipelineBenchmark) -> str:
         "CPU use per thread (share of one core): "
         + ", ".join(f"{name} {share:.0%}" for name, share in data["cpu_use"].items()),
     ]
-    if data["T0_p95_frame_periods"] > data["max_in_flight"] - 1:
+    if data["T0_hold_p95_frame_periods"] > data["max_in_flight"] - 1:
+        what = "one segment of the place CNN" if data["T0s_ms"] is not None else "the place CNN"
         lines.append(
-            f"the place CNN holds the accelerator for {data['T0_p95_frame_periods']:.1f} frame periods (p95), longer than "
+            f"{what} holds the accelerator for {data['T0_hold_p95_frame_periods']:.1f} frame periods (p95), longer than "
             f"the {data['max_in_flight']}-frame camera buffer lasts: frames arriving meanwhile are late whatever N is"
         )
     if data["budget_smaller_N"] is not None:
         budget = data["budget_smaller_N"]
+        each = ("" if budget.get("t0_segment_max_ms") is None
+                else f", each segment < {budget['t0_segment_max_ms']:.1f} ms")
         lines.append(
-            f"N = {budget['n']} would need T0 < {budget['t0_max_ms']:.1f} ms and T3 < {budget['t3_max_ms']:.1f} ms "
+            f"N = {budget['n']} would need T0 < {budget['t0_max_ms']:.1f} ms{each} and T3 < {budget['t3_max_ms']:.1f} ms "
             f"(with the measured p95 T1, T2 and the {data['margin']:.0%} margin)"
         )
     if data["schedule_changes"]:

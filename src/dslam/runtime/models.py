@@ -384,6 +384,7 @@ def pipeline_runners(
     spin: bool = False,
     weights_dir: str | Path | None = None,
     calibration: tuple | None = None,
+    place_segments: str | None = None,
 ) -> tuple[PoseRunner, PlaceEncoderRunner]:
     """ONNX runners for the given float models (what :func:`dslam.runtime.stages.build_stages` asks for).
 
@@ -394,8 +395,12 @@ def pipeline_runners(
     these very weights (``float_weights_sha256``); otherwise the model is quantized on the spot,
     its decimal points calibrated on ``calibration`` = ``(pairs (b, 6, H, W), images (b, 3, H, W))``
     float tensors in [0, 1], or by default on 8 seeded random inputs with a warning (timings
-    hold, accuracy needs ``dslam quantize``).
+    hold, accuracy needs ``dslam quantize``). ``place_segments`` (``"pool"`` or ``"conv"``): the
+    place runner is a :class:`dslam.runtime.segments.SegmentedPlaceRunner` of the same graph cut
+    there (one session per segment); None: one session.
     """
+    from dslam.runtime.segments import load_segmented_place_runner
+
     _check_precision(precision)
     runners = []
     jobs = (("pose", pose_net, None), ("place", recognizer.encoder, tuple(recognizer.input_size)))
@@ -404,11 +409,14 @@ def pipeline_runners(
         runner_class = PoseRunner if kind == "pose" else PlaceEncoderRunner
         path = (Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR) / onnx_file_name(stem, precision)
         if path.is_file() and _card_of(path).get("float_weights_sha256") == weights_fingerprint(model):
-            runners.append(runner_class(make_session(path, threads, spin), precision, str(path), threads))
-            continue
-        onnx_bytes = _export_on_the_spot(kind, model, precision, calibration, size)
-        source = f"{stem} ({precision}, exported from the given weights)"
-        runners.append(runner_class(make_session(onnx_bytes, threads, spin), precision, source, threads))
+            graph, source = path, str(path)
+        else:
+            graph = _export_on_the_spot(kind, model, precision, calibration, size)
+            source = f"{stem} ({precision}, exported from the given weights)"
+        if kind == "place" and place_segments is not None:
+            runners.append(load_segmented_place_runner(graph, place_segments, precision, threads, spin, source))
+        else:
+            runners.append(runner_class(make_session(graph, threads, spin), precision, source, threads))
     return runners[0], runners[1]
 
 

@@ -8,6 +8,8 @@ Threads
                   submits the pose-CNN job (and, every N-th frame, the place-CNN job) to the
                   accelerator, and composes each returned relative pose into the trajectory.
 ``accelerator``   one worker executing CNN jobs in order, pose CNN first when both kinds wait.
+                  A place CNN given as segments (``PipelineStages.place_segments``) runs as one
+                  job per segment, and waiting pose (and depth) jobs go first between segments.
 ``host_netvlad``  VLAD pooling + PCA of each place-CNN feature map into a code.
 
 The frames come from a :class:`FrameSource` (:mod:`dslam.runtime.sources`); the work is injected
@@ -20,7 +22,8 @@ Timing conventions
 Times are seconds on ``time.perf_counter`` since the pipeline started (after calibration); job
 durations are in milliseconds. ``T0`` = place-CNN job, ``T1`` = pose-CNN job, ``T2`` = the host VO
 work of one frame (pre-processing + pose composition), ``T3`` = the host NetVLAD job; see
-:mod:`dslam.runtime.schedule` for how they set N.
+:mod:`dslam.runtime.schedule` for how they set N. A segmented place job's ``T0`` is the sum of its
+segments (jobs ``place_seg``), and its longest segment is ``T0s`` (eq. 3).
 
 Late frames
 -----------
@@ -165,7 +168,7 @@ class StageEvent:
     """One job of one thread, for the timeline and the CPU accounting.
 
     ``thread``: one of :data:`THREADS`; ``job``: ``read`` (camera), ``pose_cnn`` / ``place_cnn``
-    (accelerator), ``pre`` / ``post`` (host VO), ``vlad_pca`` (host NetVLAD). ``ready_s``: when
+    / ``place_seg`` (one segment of a segmented place CNN) / ``depth_cnn`` (accelerator), ``pre`` / ``post`` (host VO), ``vlad_pca`` (host NetVLAD). ``ready_s``: when
     the job could have started (its input was queued; for a read, when the camera began it, as
     it reads each frame ahead of its due time); ``start_s`` /
     ``end_s``: when it ran (s since the pipeline started); ``cpu_ms``: this thread's CPU time
@@ -299,6 +302,23 @@ class PipelineReport:
     def job_times_ms(self, job: str) -> list[float]:
         return [event.duration_ms for event in self.events if event.job == job]
 
+    def _segment_sums_ms(self) -> dict[int, float]:
+        """Per frame, the summed ``place_seg`` jobs of its segmented place CNN (its T0)."""
+        sums: dict[int, float] = {}
+        for event in self.events:
+            if event.job == "place_seg":
+                sums[event.frame] = sums.get(event.frame, 0.0) + event.duration_ms
+        return sums
+
+    def segment_stats(self) -> TimingStats | None:
+        """Median / p95 over the segmented place jobs of their longest segment (T0s of eq. 3);
+        None when the place CNN ran whole."""
+        longest: dict[int, float] = {}
+        for event in self.events:
+            if event.job == "place_seg":
+                longest[event.frame] = max(longest.get(event.frame, 0.0), event.duration_ms)
+        return _stats(list(longest.values()))
+
     def stage_stats(self) -> dict[Stage, TimingStats | None]:
         """Median / p95 of T0..T3 over the whole run (T2: pre + post of each frame, less its waits
         for a depth job, ``wait_depth``; T1: the pose-CNN jobs alone, the depth jobs are
@@ -309,7 +329,7 @@ class PipelineReport:
                 sign = -1.0 if event.job == "wait_depth" else 1.0
                 host_vo[event.frame] = host_vo.get(event.frame, 0.0) + sign * event.duration_ms
         return {
-            Stage.T0: _stats(self.job_times_ms("place_cnn")),
+            Stage.T0: _stats(self.job_times_ms("place_cnn") + list(self._segment_sums_ms().values())),
             Stage.T1: _stats(self.job_times_ms("pose_cnn")),
             Stage.T2: _stats(list(host_vo.values())),
             Stage.T3: _stats(self.job_times_ms("vlad_pca")),
@@ -425,6 +445,18 @@ class _Job:
 
 
 @dataclass(frozen=True, eq=False)
+class _Segment:
+    """The rest of a segmented place job: segment ``index`` runs next on ``value``; ``total_ms`` /
+    ``longest_ms``: the segments that ran so far (their sum, the longest)."""
+
+    job: _Job
+    index: int
+    value: Any
+    total_ms: float
+    longest_ms: float
+
+
+@dataclass(frozen=True, eq=False)
 class _Result:
     frame: int
     value: Any
@@ -492,7 +524,9 @@ class Pipeline:
         frames = len(source)
         self._slots = _Slots(config.max_in_flight)
         self._vo_inbox = _Mailbox({"depth": None, "result": None, "frame": config.max_in_flight + 1}, self._now)
-        self._board = _Mailbox({"depth": None, "pose": config.max_in_flight + 1, "place": config.place_queue}, self._now)
+        # "segment": the rest of a place job that runs in segments (written by the accelerator only)
+        self._board = _Mailbox({"depth": None, "pose": config.max_in_flight + 1, "segment": None,
+                                "place": config.place_queue}, self._now)
         self._depth_jobs: deque[tuple[int, float]] = deque(maxlen=8)  # (frame, ms) of the latest depth jobs (accelerator only)
         self._host_wait_ms = 0.0  # host VO time spent waiting for a depth job (the host VO thread only)
         self._bridged: list[tuple[int, str]] = []
@@ -688,10 +722,20 @@ class Pipeline:
                 timed("host_vo", "post", lambda: stages.host_vo.first(prev_input, stages.depth_cnn))
             _, post = timed("host_vo", "post",
                             lambda: self._compose(np.eye(4), self._pose_host(prev_input, current, pose_vec)))
-            features, t0 = timed("accelerator", "place_cnn", lambda: stages.place_cnn(current))
+            if stages.place_segments is None:
+                features, t0 = timed("accelerator", "place_cnn", lambda: stages.place_cnn(current))
+                t0_segment = None
+            else:
+                features, segment_ms = current, []
+                for segment in stages.place_segments:
+                    features, ms = timed("accelerator", "place_seg", lambda f=features, g=segment: g(f))
+                    segment_ms.append(ms)
+                t0, t0_segment = sum(segment_ms), max(segment_ms)
             _, t3 = timed("host_netvlad", "vlad_pca", lambda: self._code(stages.place_host(features)))
             if run == 0:
                 continue  # the warm-up run (first-call allocations, lazy initialisation)
+            if t0_segment is not None:
+                self.scheduler.record_segment(t0_segment)
             for stage, value in zip(Stage, (t0, t1, (pre_a + pre_b) / 2 + post, t3)):
                 samples[stage].append(value)
                 self.scheduler.record(stage, value)
@@ -894,11 +938,15 @@ class Pipeline:
                                    keyframe, bridged))
 
     def _accelerator(self, log: _ThreadLog) -> None:
+        """CNN jobs in priority order: depth, pose, the next segment of a running place job, a new
+        place job. A segmented place job (``stages.place_segments``) runs one segment per job and
+        queues the rest as a ``_Segment``, so that pose jobs that arrived meanwhile go first."""
         stages = self.stages
         scheduler = self.scheduler
+        segments = stages.place_segments
         ending = False
         while True:
-            got = self._board.take(("depth", "pose", "place"), block=not ending)
+            got = self._board.take(("depth", "pose", "segment", "place"), block=not ending)
             if got is None:
                 break  # ending and no place job left
             lane, job, put_s = got
@@ -913,10 +961,23 @@ class Pipeline:
                 value, event = log.run("pose_cnn", job.frame, put_s, lambda j=job: stages.pose_cnn(*j.inputs))
                 scheduler.record(Stage.T1, event.duration_ms + self._depth_per_frame_ms(job.frame))
                 self._vo_inbox.put("result", _Result(job.frame, value))
-            else:
+            elif segments is None:
                 value, event = log.run("place_cnn", job.frame, put_s, lambda j=job: stages.place_cnn(*j.inputs))
                 scheduler.record(Stage.T0, event.duration_ms)
                 self._place_inbox.put("features", _Job(job.frame, (value,), job.arrival_s, job.n))
+            else:
+                step = job if lane == "segment" else _Segment(job, 0, job.inputs[0], 0.0, 0.0)
+                value, event = log.run("place_seg", step.job.frame, put_s,
+                                       lambda g=segments[step.index], x=step.value: g(x))
+                total_ms = step.total_ms + event.duration_ms
+                longest_ms = max(step.longest_ms, event.duration_ms)
+                if step.index + 1 < len(segments):
+                    self._board.put("segment", _Segment(step.job, step.index + 1, value, total_ms, longest_ms))
+                else:
+                    scheduler.record(Stage.T0, total_ms)
+                    scheduler.record_segment(longest_ms)
+                    place = step.job
+                    self._place_inbox.put("features", _Job(place.frame, (value,), place.arrival_s, place.n))
         log.frame = None
         self._place_inbox.put("features", _END)
 

@@ -27,6 +27,19 @@ paper chose.
 No N exists when ``(1 + margin) * T1 >= T_f`` or ``(1 + margin) * T2 >= T_f``: the pose CNN or the
 host VO alone cannot keep up with the camera, however rarely NetVLAD runs.
 
+Segmented place CNN
+-------------------
+When the accelerator runs a long place CNN in segments (:mod:`dslam.runtime.segments`: the
+encoder's graph cut at its pooling layers, each segment a job, pose jobs first between them), a
+frame's pose job waits for at most the segment that is running, not for the whole place job. Eq. 3
+then holds with ``T0s``, the longest segment of a place job, in place of ``T0``:
+
+* eq. 3 (host VO, segmented):  ``N * T_f > T0s + T1 + (N - 1) * T2``
+
+while eq. 2 keeps ``T0``, the sum of the segments (the accelerator still does all of the work in
+each period). :attr:`StageTimes.t0_segment_ms` carries ``T0s``; ``None`` (the default) means the
+place CNN runs in one piece (``T0s = T0``).
+
 Online
 ------
 :class:`StageTimings` keeps the last ``window`` samples of each stage (median and 95th percentile);
@@ -100,7 +113,7 @@ class Inequality(str, Enum):
     """The three constraints on N (see the module docstring)."""
 
     ACCELERATOR = "eq2"  # N*Tf > T0 + N*T1
-    VO_HOST = "eq3"  # N*Tf > T0 + T1 + (N-1)*T2
+    VO_HOST = "eq3"  # N*Tf > T0 + T1 + (N-1)*T2, T0s for T0 when the place CNN runs in segments
     PLACE_HOST = "eq4"  # N*Tf > T3
 
     @property
@@ -123,11 +136,20 @@ class StageTimes:
     t1_ms: float
     t2_ms: float
     t3_ms: float
+    #: the longest segment of a place-CNN job when it runs in segments (module docstring); None: one piece
+    t0_segment_ms: float | None = None
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
+            if value is None and name == "t0_segment_ms":
+                continue
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"StageTimes: {name} must be a finite non-negative time, got {value}")
+
+    @property
+    def t0_wait_ms(self) -> float:
+        """How long a place job can hold a pose job back: its longest segment, or all of it (eq. 3)."""
+        return self.t0_ms if self.t0_segment_ms is None else self.t0_segment_ms
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -157,7 +179,7 @@ def inequality_slack_ms(
     available = n * frame_period_ms
     return {
         Inequality.ACCELERATOR: available - scale * (times.t0_ms + n * times.t1_ms),
-        Inequality.VO_HOST: available - scale * (times.t0_ms + times.t1_ms + (n - 1) * times.t2_ms),
+        Inequality.VO_HOST: available - scale * (times.t0_wait_ms + times.t1_ms + (n - 1) * times.t2_ms),
         Inequality.PLACE_HOST: available - scale * times.t3_ms,
     }
 
@@ -221,7 +243,7 @@ def solve_n(
     # each inequality rearranged to N * per_frame > numerator
     per_inequality: dict[Inequality, int | None] = {
         Inequality.ACCELERATOR: _smallest_n(scale * times.t0_ms, tf - scale * times.t1_ms),
-        Inequality.VO_HOST: _smallest_n(scale * (times.t0_ms + times.t1_ms - times.t2_ms), tf - scale * times.t2_ms),
+        Inequality.VO_HOST: _smallest_n(scale * (times.t0_wait_ms + times.t1_ms - times.t2_ms), tf - scale * times.t2_ms),
         Inequality.PLACE_HOST: _smallest_n(scale * times.t3_ms, tf),
     }
     # floor() of a ratio can land one off where the ratio is an integer up to rounding: settle
@@ -260,28 +282,36 @@ def solve_n(
 class NBudget:
     """The largest place-recognition times a given N tolerates (strict upper bounds, ms).
 
-    ``t0_max_ms``: the place CNN must take less than this (eqs. 2 and 3, with T1 and T2 as given);
-    ``t3_max_ms``: VLAD + PCA must take less than this (eq. 4). Negative when T1 / T2 leave no room.
+    ``t0_max_ms``: the place CNN must take less than this (eqs. 2 and 3, with T1 and T2 as given;
+    segmented: eq. 2 alone); ``t3_max_ms``: VLAD + PCA must take less than this (eq. 4);
+    ``t0_segment_max_ms`` (segmented only, else None): each segment must take less than this (eq. 3).
+    Negative when T1 / T2 leave no room.
     """
 
     n: int
     t0_max_ms: float
     t3_max_ms: float
+    t0_segment_max_ms: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def budget_for_n(
-    n: int, t1_ms: float, t2_ms: float, frame_period_ms: float, margin: float = DEFAULT_MARGIN
+    n: int, t1_ms: float, t2_ms: float, frame_period_ms: float, margin: float = DEFAULT_MARGIN,
+    segmented: bool = False,
 ) -> NBudget:
-    """What the NetVLAD stages would need for period ``n``: eqs. 2-4 solved for T0 and T3."""
+    """What the NetVLAD stages would need for period ``n``: eqs. 2-4 solved for T0 and T3 (and, for a
+    ``segmented`` place CNN, eq. 3 for its longest segment instead of T0)."""
     _check_common(frame_period_ms, margin)
     if n < 1:
         raise ValueError(f"N must be >= 1, got {n}")
     available = n * frame_period_ms / (1.0 + margin)
-    t0_max = min(available - n * t1_ms, available - t1_ms - (n - 1) * t2_ms)
-    return NBudget(n=n, t0_max_ms=t0_max, t3_max_ms=available)
+    eq2 = available - n * t1_ms
+    eq3 = available - t1_ms - (n - 1) * t2_ms
+    if segmented:
+        return NBudget(n=n, t0_max_ms=eq2, t3_max_ms=available, t0_segment_max_ms=eq3)
+    return NBudget(n=n, t0_max_ms=min(eq2, eq3), t3_max_ms=available)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -338,11 +368,22 @@ class StageTimings:
     def __init__(self, window: int = 100) -> None:
         self.window = window
         self._windows = {stage: SlidingWindow(window) for stage in Stage}
+        self._segments = SlidingWindow(window)  # T0s: the longest segment of each segmented place job
         self._lock = threading.Lock()
 
     def add(self, stage: Stage, value_ms: float) -> None:
         with self._lock:
             self._windows[Stage(stage)].add(value_ms)
+
+    def add_segment(self, value_ms: float) -> None:
+        """The longest segment (ms) of one place-CNN job that ran in segments (T0s, module docstring)."""
+        with self._lock:
+            self._segments.add(value_ms)
+
+    def segment_stats(self) -> TimingStats | None:
+        """Median / p95 of T0s; None when no place job ran in segments."""
+        with self._lock:
+            return self._segments.stats()
 
     def count(self, stage: Stage) -> int:
         with self._lock:
@@ -365,7 +406,9 @@ class StageTimings:
         if any(stats is None or stats.count < min_samples for stats in summary.values()):
             return None
         pick = (lambda s: s.median_ms) if statistic == "median" else (lambda s: s.p95_ms)
-        return StageTimes(*(pick(summary[stage]) for stage in Stage))
+        segments = self.segment_stats()
+        return StageTimes(*(pick(summary[stage]) for stage in Stage),
+                          t0_segment_ms=None if segments is None else pick(segments))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -478,6 +521,10 @@ class AdaptiveScheduler:
     def record(self, stage: Stage, value_ms: float) -> None:
         """Add one measured job time (ms) of ``stage``."""
         self.timings.add(stage, value_ms)
+
+    def record_segment(self, value_ms: float) -> None:
+        """Add the longest segment (ms) of one segmented place-CNN job (T0s of eq. 3)."""
+        self.timings.add_segment(value_ms)
 
     def current_times(self) -> StageTimes | None:
         return self.timings.times(self.config.statistic, self.config.min_samples)

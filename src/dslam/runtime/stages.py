@@ -11,6 +11,9 @@ and with real models here (:func:`torch_stages`, :func:`onnx_stages`, :func:`bui
 * ``pose_cnn(input_prev, input) -> (6,) cam_prev_from_cam``              (accelerator)
   ``[tx, ty, tz, rx, ry, rz]`` in metres and radians, as :mod:`dslam.models.pose_net` defines it
 * ``place_cnn(input) -> feature map``                                     (accelerator)
+* ``place_segments`` (optional): ``place_cnn`` as a chain of callables, ``f_k(...(f_1(input)))``
+  equal to ``place_cnn(input)`` (:mod:`dslam.runtime.segments`); when set, the accelerator runs
+  each as its own job with pose jobs first between them, and eq. 3 plans with the longest one
 * ``place_host(feature map) -> (D,) code``                               (host NetVLAD thread)
 * ``pose_host(input_prev, input, pose_cnn's answer) -> (6,)`` (optional)  (host VO thread)
   when set, the pose CNN's answer goes through it before composition, and ``pose_cnn`` may
@@ -33,7 +36,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -77,8 +80,11 @@ class PipelineStages:
     pose_host: Callable[[Any, Any, Any], Any] | None = None
     host_vo: "HostVO | None" = None
     depth_cnn: Callable[[Any], Any] | None = None
+    place_segments: tuple[Callable[[Any], Any], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.place_segments is not None and len(self.place_segments) == 0:
+            raise ValueError("PipelineStages: place_segments must hold at least one callable (or be None)")
         if self.host_vo is not None and self.pose_host is not None:
             raise ValueError("PipelineStages: give a pose_host or a host_vo stage, not both")
         if self.host_vo is not None and self.depth_cnn is None:
@@ -178,7 +184,9 @@ def onnx_stages(pose_runner, place_runner, recognizer, size: tuple[int, int] = N
 
     ``pose_runner(pair (1, 6, H, W) float32) -> (1, 6)`` and ``place_runner(images (1, 3, H, W)
     float32) -> (1, D, h, w)`` are callables on numpy arrays (the runners of
-    :mod:`dslam.runtime.models`); ``recognizer.host`` does VLAD + PCA.
+    :mod:`dslam.runtime.models`); ``recognizer.host`` does VLAD + PCA. A place runner with
+    ``segments`` (:class:`dslam.runtime.segments.SegmentedPlaceRunner`) gives the stages its
+    ``place_segments``.
     """
     import torch
 
@@ -190,8 +198,12 @@ def onnx_stages(pose_runner, place_runner, recognizer, size: tuple[int, int] = N
             return recognizer.host(torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32)))[0].numpy()
 
     info = {"backend": "onnxruntime", "size": list(size), "encoder": recognizer.config.encoder.name}
+    segments = getattr(place_runner, "segments", None)
+    if segments is not None:
+        info["place_segments"] = len(segments)
     info.update(description or {})
-    return PipelineStages(lambda image: preprocess_image(image, size), pose_cnn, place_runner, place_host, info)
+    return PipelineStages(lambda image: preprocess_image(image, size), pose_cnn, place_runner, place_host, info,
+                          place_segments=None if segments is None else tuple(segments))
 
 
 def refined_stages(stages: PipelineStages, camera, above_deg: float) -> PipelineStages:
@@ -217,8 +229,7 @@ def refined_stages(stages: PipelineStages, camera, above_deg: float) -> Pipeline
         return vec6_from_se3(refine_by_derotation(estimate, prev, hwc, motion, camera))
 
     description = dict(stages.description, refine_above_deg=float(above_deg))
-    return PipelineStages(stages.preprocess, pose_cnn, stages.place_cnn, stages.place_host, description,
-                          stages.pose_host)
+    return replace(stages, pose_cnn=pose_cnn, description=description)
 
 
 def _to_image(network_input: np.ndarray) -> np.ndarray:
@@ -285,11 +296,15 @@ def keyframe_stages(stages: PipelineStages, camera, depth, config=None) -> Pipel
     description = dict(stages.description, vo="keyframe", keyframe_config={
         "max_distance_m": config.max_distance_m, "max_rotation_deg": config.max_rotation_deg,
         "min_overlap": config.min_overlap, "max_frames": config.max_frames})
-    return PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host, description,
-                          host_vo=host, depth_cnn=depth)
+    return replace(stages, description=description, host_vo=host, depth_cnn=depth)
 
 
 Backend = Literal["torch", "onnxruntime"]
+
+#: ``place_segments="auto"`` cuts the place encoder at its pools when one image costs more than this
+#: many multiply-accumulates: VGG-16 (29.7 G at 608x160, about 170 ms int8 on one AVX2 core, more
+#: than three frame periods at 20 fps) is cut, the light encoder (1.48 G, 10-20 ms) runs whole.
+SEGMENT_ABOVE_MACS = 5e9
 
 
 def build_stages(
@@ -300,6 +315,7 @@ def build_stages(
     precision: Literal["fp32", "int8"] = "fp32",
     seed: int = 0,
     runners_factory: Callable[..., tuple[Callable, Callable]] | None = None,
+    place_segments: Literal["auto", "pool", "conv"] | None = "auto",
 ) -> PipelineStages:
     """The pipeline's stages from the project's models.
 
@@ -314,6 +330,12 @@ def build_stages(
     ``backend='torch'`` runs the float models in torch. ``backend='onnxruntime'`` runs the CNNs
     through ``runners_factory(pose_net, recognizer, precision=...) -> (pose_runner, place_runner)``
     (default: :func:`dslam.runtime.models.pipeline_runners`, when that module provides it).
+
+    ``place_segments`` (ONNX Runtime only): run the place encoder as a chain of jobs cut at its
+    pools (``"pool"``) or convolutions (``"conv"``) so that pose jobs run between them
+    (:mod:`dslam.runtime.segments`); ``"auto"``: at the pools when the encoder costs more than
+    :data:`SEGMENT_ABOVE_MACS` per image, else whole; ``None``: whole. The factory is then called
+    with ``place_segments=`` too.
     """
     import torch
 
@@ -368,6 +390,8 @@ def build_stages(
         "precision": precision if backend == "onnxruntime" else "fp32",
     }
     if backend == "torch":
+        if place_segments not in (None, "auto"):
+            raise ValueError("build_stages: place_segments runs with backend='onnxruntime' only")
         if precision != "fp32":
             raise ValueError(f"build_stages: the torch backend runs fp32 models only, got precision={precision!r} "
                              "(int8 runs through backend='onnxruntime')")
@@ -376,8 +400,29 @@ def build_stages(
         raise ValueError(f"build_stages: backend must be 'torch' or 'onnxruntime', got {backend!r}")
     if runners_factory is None:
         runners_factory = _default_runners_factory()
-    pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision)
+    cut = _resolve_segments(place_segments, recognizer)
+    if cut is None:
+        pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision)
+    else:
+        pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision, place_segments=cut)
     return onnx_stages(pose_runner, place_runner, recognizer, size, description)
+
+
+def _resolve_segments(place_segments: str | None, recognizer) -> str | None:
+    """Where to cut the recognizer's encoder (``build_stages``' ``place_segments``), or None."""
+    from dslam.models.encoders import conv_macs
+    from dslam.runtime.segments import CUTS
+
+    if place_segments is None:
+        return None
+    if place_segments == "auto":
+        config = recognizer.config
+        macs = conv_macs(config.encoder, config.height, config.width)
+        return "pool" if macs > SEGMENT_ABOVE_MACS else None
+    if place_segments not in CUTS:
+        raise ValueError(f"build_stages: place_segments must be 'auto', {', '.join(map(repr, CUTS))} or None, "
+                         f"got {place_segments!r}")
+    return place_segments
 
 
 def _default_runners_factory() -> Callable[..., tuple[Callable, Callable]]:
@@ -413,8 +458,6 @@ def vo_stages(stages: PipelineStages, camera, vo: str = "keyframe", refine_above
 
         refiner = DirectRefiner.load(camera, depth_model)
         stages = keyframe_stages(stages, camera, refiner.depth, keyframe_config)
-        stages = PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host,
-                                dict(stages.description, depth_size=list(refiner.depth_size),
-                                     depth_backend=refiner.backend),
-                                host_vo=stages.host_vo, depth_cnn=stages.depth_cnn)
+        stages = replace(stages, description=dict(stages.description, depth_size=list(refiner.depth_size),
+                                                  depth_backend=refiner.backend))
     return stages

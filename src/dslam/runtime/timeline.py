@@ -23,6 +23,7 @@ JOB_COLOURS: dict[str, tuple[str, str]] = {
     "read": ("#9e9e9e", "read frame"),
     "pose_cnn": ("#ef6c00", "pose CNN (T1)"),
     "place_cnn": ("#c62828", "place CNN (T0)"),
+    "place_seg": ("#e57373", "place CNN segment (T0 = sum, T0s = longest)"),
     "pre": ("#64b5f6", "VO pre-processing (T2)"),
     "post": ("#1565c0", "VO tracking + composition (T2)"),
     "depth_cnn": ("#ffb74d", "depth CNN, keyframes (in T1)"),
