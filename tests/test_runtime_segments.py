@@ -194,8 +194,9 @@ def test_calibration_seeds_the_segment_window():
     stages = _segmented_stages(5.0, 3, order, lock)
     schedule = SchedulerConfig(frame_period_ms=50.0, min_samples=1)
     pipeline = Pipeline(_frames(4), stages, PipelineConfig(schedule=schedule, realtime=False, calibration_runs=2))
-    pipeline.run()
+    report = pipeline.run()
     assert pipeline.scheduler.timings.segment_stats().count >= 2
+    assert report.calibration.t0_segment_ms is not None and report.calibration.t0_segment_ms < report.calibration.t0_ms
     times = pipeline.scheduler.current_times()
     assert times.t0_segment_ms is not None and times.t0_segment_ms < times.t0_ms
 

@@ -714,6 +714,7 @@ class Pipeline:
         first, _ = timed("camera", "read", lambda: self.source.read(0))
         second, _ = timed("camera", "read", lambda: self.source.read(1 % len(self.source)))
         samples: dict[Stage, list[float]] = {stage: [] for stage in Stage}
+        segment_samples: list[float] = []
         for run in range(self.config.calibration_runs + 1):
             prev_input, pre_a = timed("host_vo", "pre", lambda: stages.preprocess(first))
             current, pre_b = timed("host_vo", "pre", lambda: stages.preprocess(second))
@@ -735,11 +736,13 @@ class Pipeline:
             if run == 0:
                 continue  # the warm-up run (first-call allocations, lazy initialisation)
             if t0_segment is not None:
+                segment_samples.append(t0_segment)
                 self.scheduler.record_segment(t0_segment)
             for stage, value in zip(Stage, (t0, t1, (pre_a + pre_b) / 2 + post, t3)):
                 samples[stage].append(value)
                 self.scheduler.record(stage, value)
-        self._calibration = StageTimes(*(float(np.median(samples[stage])) for stage in Stage))
+        self._calibration = StageTimes(*(float(np.median(samples[stage])) for stage in Stage),
+                                       t0_segment_ms=float(np.median(segment_samples)) if segment_samples else None)
         self.scheduler.update(0.0)
         if stages.host_vo is not None:
             stages.host_vo.reset()  # the calibration's frames are not the run's
