@@ -61,6 +61,8 @@ def register(bench_subparsers) -> None:
                         help="run the place CNN on the accelerator in segments, pose jobs first between them: auto "
                              "(at its pools when it is long: VGG-16, not the default encoder), pool, conv, or none "
                              "(one job); ONNX Runtime only")
+    parser.add_argument("--place-threads", type=int, default=None,
+                        help="ONNX Runtime intra-op threads of the place CNN (default 1, as the pose CNN)")
     parser.add_argument("--periods", type=int, default=3, help="NetVLAD periods drawn in the timeline (default 3)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drive and of random weights (default 0)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -79,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
         pose_model=args.pose_model, place_model=args.place_model, threads=args.threads, margin=args.margin,
         statistic=args.statistic, seed=args.seed, timeline_periods=args.periods,
         max_in_flight=args.max_in_flight, refine_above_deg=None if args.no_refine else args.refine_rotation,
-        vo=args.vo, segments=args.segments,
+        vo=args.vo, segments=args.segments, place_threads=args.place_threads,
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

@@ -70,6 +70,7 @@ class PipelineBenchConfig:
     :func:`dslam.runtime.stages.vo_stages`) or ``"posenet"``. ``segments``: how the place CNN runs
     on the accelerator (ONNX Runtime only): ``"auto"`` (cut at its pools when it is long, VGG-16;
     :func:`dslam.runtime.stages.build_stages`), ``"pool"``, ``"conv"`` or ``"none"`` (one job).
+    ``place_threads``: ONNX Runtime intra-op threads of the place CNN (None: one, like the pose CNN).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -91,6 +92,7 @@ class PipelineBenchConfig:
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
     vo: str = "keyframe"
     segments: Literal["auto", "pool", "conv", "none"] = "auto"
+    place_threads: int | None = None
 
     def __post_init__(self) -> None:
         if self.segments not in SEGMENTS:
@@ -251,6 +253,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
             encoder=ENCODERS[config.encoder], pose_model=config.pose_model, place_model=config.place_model,
             backend=backend, precision=precision, seed=config.seed,
             place_segments=None if config.segments == "none" else config.segments,
+            place_threads=config.place_threads,
         )
         width, height = stages.description.get("size", NETWORK_SIZE)
         camera = source.sequence.native_camera.scaled(width, height)

@@ -385,6 +385,7 @@ def pipeline_runners(
     weights_dir: str | Path | None = None,
     calibration: tuple | None = None,
     place_segments: str | None = None,
+    place_threads: int | None = None,
 ) -> tuple[PoseRunner, PlaceEncoderRunner]:
     """ONNX runners for the given float models (what :func:`dslam.runtime.stages.build_stages` asks for).
 
@@ -397,7 +398,8 @@ def pipeline_runners(
     float tensors in [0, 1], or by default on 8 seeded random inputs with a warning (timings
     hold, accuracy needs ``dslam quantize``). ``place_segments`` (``"pool"`` or ``"conv"``): the
     place runner is a :class:`dslam.runtime.segments.SegmentedPlaceRunner` of the same graph cut
-    there (one session per segment); None: one session.
+    there (one session per segment); None: one session. ``place_threads``: intra-op threads of the
+    place sessions (default ``threads``).
     """
     from dslam.runtime.segments import load_segmented_place_runner
 
@@ -413,10 +415,11 @@ def pipeline_runners(
         else:
             graph = _export_on_the_spot(kind, model, precision, calibration, size)
             source = f"{stem} ({precision}, exported from the given weights)"
+        count = threads if kind == "pose" or place_threads is None else place_threads
         if kind == "place" and place_segments is not None:
-            runners.append(load_segmented_place_runner(graph, place_segments, precision, threads, spin, source))
+            runners.append(load_segmented_place_runner(graph, place_segments, precision, count, spin, source))
         else:
-            runners.append(runner_class(make_session(graph, threads, spin), precision, source, threads))
+            runners.append(runner_class(make_session(graph, count, spin), precision, source, count))
     return runners[0], runners[1]
 
 

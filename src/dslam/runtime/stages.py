@@ -316,6 +316,7 @@ def build_stages(
     seed: int = 0,
     runners_factory: Callable[..., tuple[Callable, Callable]] | None = None,
     place_segments: Literal["auto", "pool", "conv"] | None = "auto",
+    place_threads: int | None = None,
 ) -> PipelineStages:
     """The pipeline's stages from the project's models.
 
@@ -335,7 +336,8 @@ def build_stages(
     pools (``"pool"``) or convolutions (``"conv"``) so that pose jobs run between them
     (:mod:`dslam.runtime.segments`); ``"auto"``: at the pools when the encoder costs more than
     :data:`SEGMENT_ABOVE_MACS` per image, else whole; ``None``: whole. The factory is then called
-    with ``place_segments=`` too.
+    with ``place_segments=`` too. ``place_threads``: intra-op threads of the place CNN's sessions
+    (ONNX Runtime; None: the factory's default, one), passed on as ``place_threads=`` when given.
     """
     import torch
 
@@ -390,8 +392,8 @@ def build_stages(
         "precision": precision if backend == "onnxruntime" else "fp32",
     }
     if backend == "torch":
-        if place_segments not in (None, "auto"):
-            raise ValueError("build_stages: place_segments runs with backend='onnxruntime' only")
+        if place_segments not in (None, "auto") or place_threads is not None:
+            raise ValueError("build_stages: place_segments and place_threads are for backend='onnxruntime' only")
         if precision != "fp32":
             raise ValueError(f"build_stages: the torch backend runs fp32 models only, got precision={precision!r} "
                              "(int8 runs through backend='onnxruntime')")
@@ -401,10 +403,13 @@ def build_stages(
     if runners_factory is None:
         runners_factory = _default_runners_factory()
     cut = _resolve_segments(place_segments, recognizer)
-    if cut is None:
-        pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision)
-    else:
-        pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision, place_segments=cut)
+    options = {} if cut is None else {"place_segments": cut}
+    if place_threads is not None:
+        if place_threads < 1:
+            raise ValueError(f"build_stages: place_threads must be >= 1, got {place_threads}")
+        options["place_threads"] = place_threads
+        description["place_threads"] = place_threads
+    pose_runner, place_runner = runners_factory(pose_net, recognizer, precision=precision, **options)
     return onnx_stages(pose_runner, place_runner, recognizer, size, description)
 
 
