@@ -205,3 +205,33 @@ def test_empty_segment_chain_is_refused():
     stages = _segmented_stages(0.0, 1, [], threading.Lock())
     with pytest.raises(ValueError, match="place_segments"):
         PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host, place_segments=())
+
+
+def test_build_stages_cuts_long_encoders_only(monkeypatch, tmp_path):
+    import warnings
+
+    import dslam.place.describe
+    from dslam.runtime.stages import build_stages
+
+    monkeypatch.setattr(dslam.place.describe, "SHIPPED_PLACE_MODEL", tmp_path / "netvlad.pt")  # random recognizers
+    calls = []
+
+    def factory(pose_net, recognizer, precision, **options):
+        calls.append(options)
+        return (lambda pair: np.zeros((1, 6))), (lambda images: images)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        build_stages(encoder="light_vgg", backend="onnxruntime", precision="int8", runners_factory=factory)
+        build_stages(encoder="vgg16_conv5", backend="onnxruntime", precision="int8", runners_factory=factory,
+                     place_threads=2)
+        build_stages(encoder="vgg16_conv5", backend="onnxruntime", precision="int8", runners_factory=factory,
+                     place_segments=None)
+        build_stages(encoder="light_vgg", backend="onnxruntime", precision="int8", runners_factory=factory,
+                     place_segments="conv")
+        with pytest.raises(ValueError, match="place_segments must be"):
+            build_stages(encoder="light_vgg", backend="onnxruntime", runners_factory=factory, place_segments="relu")
+        with pytest.raises(ValueError, match="onnxruntime' only"):
+            build_stages(encoder="light_vgg", backend="torch", place_segments="pool")
+    # 1.48 G MACs: whole; 29.7 G: at the pools (SEGMENT_ABOVE_MACS = 5 G); or as asked
+    assert calls == [{}, {"place_segments": "pool", "place_threads": 2}, {}, {"place_segments": "conv"}]
