@@ -235,3 +235,29 @@ def test_build_stages_cuts_long_encoders_only(monkeypatch, tmp_path):
             build_stages(encoder="light_vgg", backend="torch", place_segments="pool")
     # 1.48 G MACs: whole; 29.7 G: at the pools (SEGMENT_ABOVE_MACS = 5 G); or as asked
     assert calls == [{}, {"place_segments": "pool", "place_threads": 2}, {}, {"place_segments": "conv"}]
+
+
+def test_bench_reports_the_segments(tmp_path):
+    from pathlib import Path
+
+    from dslam.runtime.bench import PipelineBenchConfig, PipelineBenchmark, format_table
+    from dslam.runtime.schedule import StageTimes, budget_for_n, solve_n
+
+    median = StageTimes(170.0, 8.0, 20.0, 3.0, t0_segment_ms=45.0)
+    p95 = StageTimes(190.0, 12.0, 35.0, 5.0, t0_segment_ms=60.0)
+    config = PipelineBenchConfig(encoder="vgg16", segments="pool")
+    result = PipelineBenchmark(
+        config=config, times_median=median, times_p95=p95, n=6, n_from_medians=solve_n(median, 50.0),
+        late_frames=(), frames=100, codes=17, cpu_use={"accelerator": 0.9}, vo_latency_ms=np.full(100, 30.0),
+        changes=[], budget_smaller_n=budget_for_n(5, 12.0, 35.0, 50.0, segmented=True), calibration=None,
+        stages={"place_segments": 5, "backend": "onnxruntime", "precision": "int8"}, sequence=Path(tmp_path),
+        loops=1, wall_s=5.0, timeline_png=Path(tmp_path / "t.png"), load_before=(0.1, 0.1, 0.1),
+        load_after=(0.2, 0.2, 0.2))
+    data = result.to_dict()
+    assert data["T0s_ms"] == 45.0 and data["T0s_p95_ms"] == 60.0 and data["place_segments"] == 5
+    assert data["T0_hold_p95_frame_periods"] == pytest.approx(60.0 / 50.0)
+    assert data["budget_smaller_N"]["t0_segment_max_ms"] == pytest.approx(250 / 1.1 - 12 - 4 * 35)
+    table = format_table(result)
+    assert "T0s longest of 5 segments" in table and "each segment <" in table
+    with pytest.raises(ValueError, match="segments must be one of"):
+        PipelineBenchConfig(segments="layers")
