@@ -148,44 +148,49 @@ def _segmented_stages(segment_ms: float, segments: int, order: list, lock: threa
     return PipelineStages(preprocess, pose_cnn, place_cnn, place_host, {"backend": "fake"}, place_segments=chain)
 
 
-def test_pose_jobs_run_between_the_segments_of_a_place_job():
+def _run_place_jobs(segmented: bool):
+    """30 frames at 40 ms, a place job every 10th frame of 4 segments x 60 ms (240 ms, six frame
+    periods, longer than the 4-frame camera buffer lasts)."""
     order: list = []
-    lock = threading.Lock()
-    # 4 segments of 30 ms = one 120 ms place job; frames every 20 ms: whole, it would hold 5-6 pose jobs back
-    stages = _segmented_stages(30.0, 4, order, lock)
-    schedule = SchedulerConfig(frame_period_ms=20.0, fixed_n=10, min_samples=1)
+    stages = _segmented_stages(60.0, 4, order, threading.Lock())
+    if not segmented:
+        stages = PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host,
+                                {"backend": "fake"})
+    schedule = SchedulerConfig(frame_period_ms=40.0, fixed_n=10, min_samples=1)
     report = Pipeline(_frames(30), stages, PipelineConfig(schedule=schedule, realtime=True, calibration_runs=0)).run()
+    return report, order
+
+
+def _poses_between_segments(order: list, frame: int) -> list:
+    positions = [i for i, entry in enumerate(order) if entry[0] == "seg" and entry[1] == frame]
+    assert [order[i][2] for i in positions] == [0, 1, 2, 3]
+    return [entry for entry in order[positions[0]:positions[-1]] if entry[0] == "pose"]
+
+
+def test_pose_jobs_run_between_the_segments_of_a_place_job():
+    report, order = _run_place_jobs(segmented=True)
     assert list(report.code_frames) == [0, 10, 20]
     np.testing.assert_array_equal(report.codes[:, 0], [0, 10, 20])
-    # within each place job, a pose job ran between its segments
-    for frame in (10, 20):
-        positions = [i for i, entry in enumerate(order) if entry[0] == "seg" and entry[1] == frame]
-        assert [order[i][2] for i in positions] == [0, 1, 2, 3]
-        between = [entry for entry in order[positions[0]:positions[-1]] if entry[0] == "pose"]
-        assert len(between) >= 2, f"no pose job between the segments of frame {frame}: {order}"
+    for frame in (10, 20):  # the frames that arrive during a place job get their poses meanwhile
+        assert len(_poses_between_segments(order, frame)) >= 3, f"frame {frame}: {order}"
     events = [e for e in report.events if e.job == "place_seg"]
     assert len(events) == 12 and not [e for e in report.events if e.job == "place_cnn"]
     # T0 is the sum of a job's segments, T0s the longest
-    t0 = report.stage_stats()[next(iter(report.stage_stats()))]
-    assert t0.count == 3 and t0.median_ms == pytest.approx(120.0, abs=25.0)
+    t0 = next(iter(report.stage_stats().values()))
+    assert t0.count == 3 and 235.0 <= t0.median_ms <= 300.0
     segment = report.segment_stats()
-    assert segment.count == 3 and 28.0 <= segment.median_ms <= 55.0
-    # with pose jobs between the segments, a frame waits for one segment at most, not the whole job
+    assert segment.count == 3 and 58.0 <= segment.median_ms <= 90.0
+    # a frame waits for one segment at most, not for the whole job: none is late
     assert report.late_frames == ()
-    assert np.nanmax(report.vo_latency_ms) < 100.0
+    assert np.nanmax(report.vo_latency_ms) < 160.0
 
 
 def test_whole_place_job_holds_pose_jobs_back():
-    """The counterpart: the same work as one job delays the frames that arrive during it."""
-    order: list = []
-    lock = threading.Lock()
-    stages = _segmented_stages(30.0, 4, order, lock)
-    whole = PipelineStages(stages.preprocess, stages.pose_cnn, stages.place_cnn, stages.place_host, {"backend": "fake"})
-    schedule = SchedulerConfig(frame_period_ms=20.0, fixed_n=10, min_samples=1)
-    report = Pipeline(_frames(30), whole, PipelineConfig(schedule=schedule, realtime=True, calibration_runs=0)).run()
-    positions = [i for i, entry in enumerate(order) if entry[0] == "seg" and entry[1] == 10]
-    assert not [entry for entry in order[positions[0]:positions[-1]] if entry[0] == "pose"]
-    assert np.nanmax(report.vo_latency_ms) > 100.0
+    """The counterpart: the same work as one job holds back every frame that arrives during it."""
+    report, order = _run_place_jobs(segmented=False)
+    assert not _poses_between_segments(order, 10)
+    assert np.nanmax(report.vo_latency_ms) > 200.0
+    assert len(report.late_frames) > 0  # six frame periods of work, a four-frame buffer
 
 
 def test_calibration_seeds_the_segment_window():
