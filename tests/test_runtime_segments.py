@@ -59,6 +59,8 @@ def test_segments_compose_to_the_whole_encoder(tiny_graphs, precision, at, count
     np.testing.assert_array_equal(runner(images), expected)
     uint8 = (images[0].transpose(1, 2, 0) * 255).astype(np.uint8)
     np.testing.assert_array_equal(runner(uint8), whole(uint8))
+    plain = load_segmented_place_runner(graph, at, precision, channels_last=False)
+    np.testing.assert_array_equal(plain(images), expected)
     if precision == "int8":  # only 8-bit activations cross the cuts
         types = [session.get_inputs()[0].type for session in runner.sessions[1:]]
         assert set(types) == {"tensor(uint8)"}
@@ -72,7 +74,12 @@ def test_cuts_are_in_front_of_the_pools(tiny_graphs):
     segments = [onnx.load_from_string(data) for data in split_model(model, cut_points(model, "pool"))]
     ops = [[node.op_type for node in segment.graph.node if node.op_type not in ("Identity", "Constant")]
            for segment in segments]
-    assert "MaxPool" not in ops[0] and ops[1][0] == "MaxPool" and ops[2][0] == "MaxPool"
+    assert "MaxPool" not in ops[0] and ops[1][:2] == ["Transpose", "MaxPool"] and ops[2][:2] == ["Transpose", "MaxPool"]
+    # the tensors between segments go channels-last: (B, H, W, C), 8 channels at 32x48 after conv1_2
+    dims = [d.dim_value for d in segments[1].graph.input[0].type.tensor_type.shape.dim]
+    assert dims[1:] == [32, 48, 8] and ops[0][-1] == "Transpose"
+    plain = [onnx.load_from_string(data) for data in split_model(model, cut_points(model, "pool"), channels_last=False)]
+    assert [d.dim_value for d in plain[1].graph.input[0].type.tensor_type.shape.dim][1:] == [8, 32, 48]
     # each weight goes with the segment that uses it (an initializer shared across a cut, like the
     # exporter's one zero bias for several layers, is copied into each)
     names = {init.name for segment in segments for init in segment.graph.initializer}

@@ -92,9 +92,18 @@ def cut_points(model, at: Cut = "pool") -> list[str]:
     return cuts
 
 
-def split_model(model, cuts: list[str]) -> list[bytes]:
+def split_model(model, cuts: list[str], channels_last: bool = True) -> list[bytes]:
     """``model`` as ``len(cuts) + 1`` ONNX graphs (bytes), segment ``k`` from cut ``k - 1`` (or the
-    graph's input) to cut ``k`` (or the graph's output), each with its own share of the weights."""
+    graph's input) to cut ``k`` (or the graph's output), each with its own share of the weights.
+
+    ``channels_last``: the tensors that cross a cut are passed as ``(B, H, W, C)``: each segment
+    ends with a ``Transpose`` to that layout and the next one begins with the inverse. ONNX
+    Runtime runs the int8 convolutions in that layout anyway and cancels the pair against the
+    transposes it inserts itself, so no segment converts its input and output; with plain
+    ``(B, C, H, W)`` cuts each segment paid two layout conversions (VGG-16 int8 cut at its pools:
+    about 15 % more than the whole graph, measured).
+    """
+    from onnx import helper
     from onnx.shape_inference import infer_shapes
     from onnx.utils import Extractor
 
@@ -105,12 +114,36 @@ def split_model(model, cuts: list[str]) -> list[bytes]:
     ends = [graph.input[0].name, *cuts, graph.output[0].name]
     extractor = Extractor(infer_shapes(model))  # the cut tensors' types and shapes
     segments = []
-    for start, end in zip(ends[:-1], ends[1:]):
+    for index, (start, end) in enumerate(zip(ends[:-1], ends[1:])):
         segment = extractor.extract_model([start], [end])
         if not segment.graph.node:
             raise ValueError(f"split_model: no node between {start!r} and {end!r}")
+        if channels_last and index > 0:  # the input arrives as (B, H, W, C)
+            value = segment.graph.input[0]
+            _permute_shape(value, (0, 2, 3, 1))
+            value.name = f"{start}.nhwc"
+            segment.graph.node.insert(0, helper.make_node("Transpose", [value.name], [start], perm=[0, 3, 1, 2],
+                                                          name=f"{start}.to_nchw"))
+        if channels_last and index < len(ends) - 2:  # the output leaves as (B, H, W, C)
+            value = segment.graph.output[0]
+            _permute_shape(value, (0, 2, 3, 1))
+            value.name = f"{end}.nhwc"
+            segment.graph.node.append(helper.make_node("Transpose", [end], [value.name], perm=[0, 2, 3, 1],
+                                                       name=f"{end}.to_nhwc"))
         segments.append(segment.SerializeToString())
     return segments
+
+
+def _permute_shape(value, perm: tuple[int, ...]) -> None:
+    """Permute the dimensions of a 4-D ``ValueInfoProto`` in place (unknown shapes stay unknown)."""
+    dims = value.type.tensor_type.shape.dim
+    if len(dims) != len(perm):
+        return
+    copies = [type(dims[0])() for _ in perm]
+    for target, source in zip(copies, perm):
+        target.CopyFrom(dims[source])
+    del dims[:]
+    dims.extend(copies)
 
 
 class SegmentedPlaceRunner:
@@ -170,12 +203,14 @@ class SegmentedPlaceRunner:
 
 
 def load_segmented_place_runner(model: str | Path | bytes, at: Cut = "pool", precision: str = "int8",
-                                threads: int = 1, spin: bool = False, source: str | None = None) -> SegmentedPlaceRunner:
+                                threads: int = 1, spin: bool = False, source: str | None = None,
+                                channels_last: bool = True) -> SegmentedPlaceRunner:
     """A :class:`SegmentedPlaceRunner` for an encoder's ONNX file or bytes, cut ``at`` its pools or
-    convolutions (:func:`cut_points`), one session per segment with ``threads`` intra-op threads."""
+    convolutions (:func:`cut_points`), one session per segment with ``threads`` intra-op threads;
+    ``channels_last``: the layout of the tensors between segments (:func:`split_model`)."""
     graph = _load(model)
     cuts = cut_points(graph, at)
-    sessions = [make_session(segment, threads, spin) for segment in split_model(graph, cuts)]
+    sessions = [make_session(segment, threads, spin) for segment in split_model(graph, cuts, channels_last)]
     if source is None:
         source = str(model) if not isinstance(model, bytes) else "the given ONNX bytes"
     return SegmentedPlaceRunner(sessions, cuts, precision, f"{source} ({len(sessions)} segments at {at})", threads)
