@@ -33,15 +33,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 PORT = 7447
 
-
-def rss_mib(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except FileNotFoundError:
-        return None
-    return None
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_load import rss_mib  # noqa: E402  (the load benchmark's memory probe)
 
 
 def make_pose_model(path: Path) -> None:
