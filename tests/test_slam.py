@@ -123,6 +123,9 @@ def test_code_distance_and_rotation_choose_the_gate(loop_drive, tmp_path, capsys
     vo = read_kitti_poses(out / "vo.txt").poses
     sent, skipped = gated_code_frames(vo, list(range(12)), CodeGateConfig(3.5, 90.0))
     assert 1 < report["codes"] == len(sent) < 12 and report["codes_skipped"] == skipped
+    # the codes the gate let through are written for an offline replay of the back end (dslam merge)
+    np.testing.assert_array_equal(np.load(out / "codes.frames.npy"), sent)
+    assert np.load(out / "codes.npy").shape[0] == len(sent)
     assert json.loads((out / "slam.json").read_text())["code_gate"] == {"min_distance_m": 3.5, "min_rotation_deg": 90.0}
 
     assert main(["slam", "--sequence", str(loop_drive), "--out", str(tmp_path / "bad"), *every,

@@ -20,7 +20,9 @@ together, offline, for a user with one camera:
 
 Files in ``OUT``: ``vo.txt`` (the raw VO, KITTI poses), ``slam.txt`` (every frame after the
 pose graph; the raw VO when no loop was verified), ``loops.json`` (every candidate with its fate
-and, with ground truth, its true distance), ``slam.json`` (the figures below) and ``slam.png``
+and, with ground truth, its true distance), ``codes.npy`` with ``codes.frames.npy`` (the place codes
+the gate let through, as ``dslam place describe`` writes them: ``dslam merge --trajectories
+r0=OUT/vo.txt --codes r0=OUT/codes.npy --sequences r0=SEQ`` replays the back end alone), ``slam.json`` (the figures below) and ``slam.png``
 (top-down: ground truth, raw VO and SLAM, each SE(3)-aligned; with ground truth only).
 
 ``slam.json``: ``frames``, ``path_length_m`` (VO; ``path_length_true_m`` with ground truth),
@@ -159,7 +161,7 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
 
     from dslam.data.trajectory import write_kitti_poses
     from dslam.eval.plots import save_json
-    from dslam.place.describe import describe_sequence
+    from dslam.place.describe import describe_sequence, save_descriptors
     from dslam.runtime.models import load_place_describer
     from dslam.server.merge import RobotInput, merge_offline
     from dslam.server.verify import estimator_from_pose_net
@@ -225,6 +227,7 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
 
     write_kitti_poses(out / "vo.txt", raw)
     write_kitti_poses(out / "slam.txt", slam)
+    save_descriptors(out / "codes.npy", codes, code_frames)
     records = [record.to_dict() for record in server.loops]
     report: dict = {
         "sequence": str(sequence_dir),
