@@ -20,7 +20,7 @@ SQLite store, the float pose CNN with random weights on one thread) runs in its 
 ``--ingest-robots`` protocol-level robots (``benchmarks/bench_load.py``'s ``LoadRobot``, each
 with its own Zenoh session, in this process) drive one shared square route at ``--ingest-fps``
 for ``--ingest-seconds`` with a place code every ``--ingest-n`` frames, so candidates come all
-the time. Every image carries its robot and frame in a row of 16-pixel black/white blocks
+the time. Every image carries its robot and frame in rows of 16-pixel black/white blocks (dslam.team_robot.tag_image)
 (robust to JPEG); the server's estimator runs the pose CNN on the pair, for its cost, and then
 answers the true relative pose from the route, so that loops are verified and the graph is
 optimised as it would be with a trained net (random weights would reject nearly every pair).
@@ -65,6 +65,7 @@ from dslam.geometry import relative_se3, se3_from_vec6
 from dslam.server.candidates import CandidateDetector
 from dslam.server.graph import GraphConfig, LoopConstraint, optimise_pose_graph
 from dslam.server.synthetic import PlaceCodeModel, drifting_odometry, grid_route, polyline_route
+from dslam.team_robot import read_tag, tag_image
 
 CODE_EVERY = 5
 
@@ -216,33 +217,6 @@ def bench_gil(frames: int, seed: int) -> dict:
 #: ROBOT_OFFSET * k frames further along it.
 SQUARE = np.array([[0.0, 0.0], [60.0, 0.0], [60.0, 60.0], [0.0, 60.0], [0.0, 0.0]])
 ROBOT_OFFSET = 37
-TAG_BLOCK = 16
-TAG_BITS = 32  # 8 bits of robot index, 24 bits of frame
-
-
-def tag_image(image: np.ndarray, robot_index: int, frame: int) -> np.ndarray:
-    """A copy of ``image`` (H, W, 3) uint8 whose first row of 16x16 blocks spells
-    ``robot_index << 24 | frame`` (most significant bit first, white = 1)."""
-    if not (0 <= robot_index < 256 and 0 <= frame < 1 << 24):
-        raise ValueError(f"tag_image: robot index {robot_index} or frame {frame} out of range")
-    out = image.copy()
-    value = robot_index << 24 | frame
-    for bit in range(TAG_BITS):
-        on = (value >> (TAG_BITS - 1 - bit)) & 1
-        out[:TAG_BLOCK, bit * TAG_BLOCK:(bit + 1) * TAG_BLOCK] = 255 if on else 0
-    return out
-
-
-def read_tag(image: np.ndarray) -> tuple[int, int]:
-    """``(robot_index, frame)`` of an image made by :func:`tag_image` (after JPEG)."""
-    half = TAG_BLOCK // 2
-    value = 0
-    for bit in range(TAG_BITS):
-        centre = image[half - 4:half + 4, bit * TAG_BLOCK + half - 4:bit * TAG_BLOCK + half + 4]
-        value = value << 1 | int(centre.mean() > 127)
-    return value >> 24, value & ((1 << 24) - 1)
-
-
 def shared_routes(robots: int) -> list[np.ndarray]:
     """Robot k's ``world_from_cam`` along the shared square, one lap (frame f is row f % len)."""
     from dslam.server.synthetic import polyline_route
@@ -310,7 +284,7 @@ def bench_ingest(mode: str, robots: int, fps: float, seconds: float, n: int, see
             origin_from_cam = np.linalg.inv(world[0]) @ world
             codes = model.codes(lap[np.arange(0, frames, n) % len(lap)], rng)
             fleet.append(LoadRobot(f"r{k}", port, origin_from_cam, codes, fps, n, frames, base_image,
-                                   image_for=lambda frame, k=k: tag_image(base_image, k, frame)))
+                                   image_for=lambda frame, k=k: tag_image(k, frame, base_image)))
         try:
             for robot in fleet:
                 if not robot.transport.wait_for_subscribers(KEYS.odom(robot.robot), 120.0):

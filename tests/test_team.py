@@ -407,3 +407,21 @@ def test_two_real_agents_elect_a_host_among_themselves(tmp_path, node_assets):  
             assert copy.odometry_frames(robot).tolist() == list(range(SCENE_FRAMES))
             assert copy.code_frames(robot).tolist() == store.code_frames(robot).tolist()
         assert len(copy.loops()) == len(store.loops())
+
+
+def test_image_tags_survive_jpeg_on_grey_and_on_a_textured_base():
+    import cv2
+
+    from dslam.team_robot import IMAGE_SIZE, read_tag, tag_image
+
+    rng = np.random.default_rng(0)
+    textured = rng.integers(60, 200, (IMAGE_SIZE[1], IMAGE_SIZE[0], 3), dtype=np.uint8)
+    for base in (None, textured):
+        image = tag_image(7, 123456, base)
+        ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 75])
+        assert ok and read_tag(cv2.imdecode(encoded, cv2.IMREAD_COLOR)) == (7, 123456)
+    assert np.array_equal(textured[100:], tag_image(7, 123456, textured)[100:])  # only the tag rows change
+    with pytest.raises(ValueError, match="base"):
+        tag_image(1, 2, textured[:, :100])
+    with pytest.raises(ValueError, match="disagree"):
+        read_tag(textured)

@@ -93,13 +93,19 @@ class ProtocolScene:
         return se3_inverse(self.truth[anchor][0]) @ self.truth[k]
 
 
-def tag_image(robot_index: int, frame: int) -> np.ndarray:
-    """(160, 608, 3) uint8: grey, with the 32 bits of ``robot_index`` (8) and ``frame`` (24) as
-    16x16 black / white blocks, twice (rows 1 and 5 of blocks)."""
+def tag_image(robot_index: int, frame: int, base: np.ndarray | None = None) -> np.ndarray:
+    """(160, 608, 3) uint8: ``base`` (default mid grey) with the 32 bits of ``robot_index`` (8)
+    and ``frame`` (24) written over it as 16x16 black / white blocks, twice (rows 1 and 5 of
+    blocks), readable by :func:`read_tag` after lossy compression."""
     if not 0 <= robot_index < 256 or not 0 <= frame < 2**24:
         raise ValueError(f"tag_image: robot index 0..255 and frame 0..2^24-1, got {robot_index}, {frame}")
     width, height = IMAGE_SIZE
-    image = np.full((height, width, 3), 128, np.uint8)
+    if base is None:
+        image = np.full((height, width, 3), 128, np.uint8)
+    else:
+        if base.shape != (height, width, 3) or base.dtype != np.uint8:
+            raise ValueError(f"tag_image: base must be a ({height}, {width}, 3) uint8 image, got {base.shape} {base.dtype}")
+        image = base.copy()
     value = (robot_index << 24) | frame
     for copy_row in (1, 5):
         for bit in range(_TAG_BITS):
