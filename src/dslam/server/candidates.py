@@ -204,8 +204,8 @@ class CandidateDetector:
         """``(count, direction)``: the consistent neighbouring matches of ``(a, frame_a) ~ (b, frame_b)``
         for the better of the two travel directions (+1 same, -1 opposite); see the module docstring.
 
-        The count is taken on both sides of the match, robot ``a``'s codes around ``frame_a`` and
-        robot ``b``'s around ``frame_b``, and the larger one kept: a match at the end of one
+        The count is taken on robot ``a``'s codes around ``frame_a`` and, where that is not enough,
+        on robot ``b``'s around ``frame_b``, the larger one kept: a match at the end of one
         robot's trajectory (nothing after it: the last code a robot sent, or the very first
         frames where one robot's route starts at another's end) is confirmed by the other
         robot's codes around it."""
@@ -223,15 +223,19 @@ class CandidateDetector:
 
     def _supported(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int) -> tuple[bool, int, int]:
         """``(enough, count, direction)``: ``enough`` when one side's count reaches what that side
-        needs (:meth:`needed_support`); the direction with enough support first, then the larger count."""
+        needs (:meth:`needed_support`); the direction with enough support first, then the larger
+        count. Robot ``b``'s side is counted only where robot ``a``'s falls short (the common
+        case, a match in the middle of both drives, then costs one count per direction)."""
+        needed_a, needed_b = self.needed_support(robot_a, frame_a), self.needed_support(robot_b, frame_b)
         best = (False, 0, 1)
         for direction in (1, -1):
-            count_a = self._one_side(robot_a, frame_a, robot_b, frame_b, direction)
-            count_b = self._one_side(robot_b, frame_b, robot_a, frame_a, direction)
-            enough = count_a >= self.needed_support(robot_a, frame_a) or count_b >= self.needed_support(robot_b, frame_b)
-            option = (enough, max(count_a, count_b), direction)
-            if option[:2] > best[:2]:
-                best = option
+            count = self._one_side(robot_a, frame_a, robot_b, frame_b, direction)
+            enough = count >= needed_a
+            if not enough:
+                count_b = self._one_side(robot_b, frame_b, robot_a, frame_a, direction)
+                enough, count = count_b >= needed_b, max(count, count_b)
+            if (enough, count) > best[:2]:
+                best = (enough, count, direction)
         return best
 
     def _one_side(self, robot_a: RobotId, frame_a: int, robot_b: RobotId, frame_b: int, direction: int) -> int:
