@@ -24,7 +24,9 @@ from dslam.data.trajectory import read_kitti_poses
 from dslam.eval.trajectory import ate, rpe
 
 SNIPPET = Path("kitti_real_stereo") / "seq06_000-050"
-RUNS = (("keyframe VO (the robots' default)", []), ("pose net alone (de-rotation)", ["--vo", "posenet"]),
+RUNS = (("keyframe VO (the robots' default; the folder states no camera height)", []),
+        ("keyframe VO, road-plane scale at KITTI's 1.65 m camera height", ["--camera-height", "1.65"]),
+        ("pose net alone (de-rotation)", ["--vo", "posenet"]),
         ("classical (ORB, stereo scale)", ["--method", "classical"]))
 
 

@@ -195,6 +195,10 @@ def test_kitti_layout_is_complete_and_poses_rebased(kitti07, tmp_path):
     np.testing.assert_allclose(stored, np.where(depth < 255.99, depth, 0), atol=1 / 256)
     info = json.loads((out / "sim.json").read_text())
     assert info["source_frames"] == [200, 203] and info["size"] == [64, 24]
+    from dslam.data.sequence import camera_height_of
+    from dslam.sim import CAMERA_HEIGHT_M
+
+    assert info["camera_height_m"] == CAMERA_HEIGHT_M == camera_height_of(out)  # the road-plane scale reads it
 
 
 def test_a_monocular_render_writes_the_left_images_only(grid_city, tmp_path):

@@ -218,3 +218,59 @@ def test_the_keyframe_vo_refines_fewer_turning_answers_than_the_pose_net_alone()
     assert default_refine_above_deg("posenet") == POSENET_REFINE_ABOVE_DEG == 0.5
     with pytest.raises(ValueError, match="vo"):
         default_refine_above_deg("orb")
+
+
+def _path_scale(poses, truth):
+    """Estimated over true path length."""
+    estimated = np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))
+    true = np.sum(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1))
+    return float(estimated / true)
+
+
+def test_the_road_plane_gives_the_camera_height_in_the_units_of_the_motion(drive):
+    from dslam.sim import CAMERA_HEIGHT_M
+    from dslam.vo.direct import pyramid
+    from dslam.vo.ground import GroundConfig, fit_road_plane
+
+    _, sequence, _ = drive
+    heights, shrunk = [], []
+    for index in range(0, len(sequence) - 3, 3):
+        a = pyramid(sequence.frame(index).left, DirectConfig())
+        b = pyramid(sequence.frame(index + 3).left, DirectConfig())
+        b_from_a = se3_inverse(sequence.poses[index + 3]) @ sequence.poses[index]
+        if np.linalg.norm(b_from_a[:3, 3]) < 1.0:
+            continue
+        fit = fit_road_plane(a.planes, b.planes, sequence.camera, b_from_a, start_height=1.3)
+        if fit is None or fit.tilt_deg > GroundConfig().max_tilt_deg or fit.error > GroundConfig().max_error:
+            continue  # what GroundScale refuses: a road bending away, or not road (the drive turns a corner)
+        heights.append(fit.height)
+        short = b_from_a.copy()
+        short[:3, 3] *= 0.8  # a VO 20 % short sees the camera 20 % lower
+        shrunk.append(fit_road_plane(a.planes, b.planes, sequence.camera, short, start_height=1.3).height)
+    assert len(heights) >= 5
+    assert np.median(heights) == pytest.approx(CAMERA_HEIGHT_M, rel=0.03)
+    np.testing.assert_allclose(np.array(shrunk) / np.array(heights), 0.8, rtol=0.02)
+
+
+def test_a_depth_net_10_percent_short_is_made_metric_by_the_road(drive):
+    from dslam.vo.ground import GroundConfig
+
+    _, sequence, depths = drive
+    depth, _ = _true_depth(depths)
+
+    def short_depth(image):
+        return depth(image) * np.float32(0.9)
+
+    estimate = _biased_net(sequence, scale=1.0, yaw_rad=0.0)
+    plain = run_keyframe_vo(sequence, estimate, KeyframeTracker(sequence.camera, short_depth))
+    ground = GroundConfig(min_samples=3)
+    tracker = KeyframeTracker(sequence.camera, short_depth, KeyframeConfig(max_distance_m=2.0, ground=ground))
+    scaled = run_keyframe_vo(sequence, estimate, tracker)
+    truth = sequence.poses
+    assert _path_scale(plain.world_from_cam, truth) == pytest.approx(0.9, abs=0.02)
+    assert scaled.ground["samples"] >= 3 and scaled.ground["factor"] == pytest.approx(1 / 0.9, rel=0.03)
+    # once the factor is in use the VO is metric: the second half of the drive within 3 %
+    half = len(truth) // 2
+    assert _path_scale(scaled.world_from_cam[half:], truth[half:]) == pytest.approx(1.0, abs=0.03)
+    assert scaled.scale_factor[0] == 1.0 and scaled.scale_factor[-1] == pytest.approx(scaled.ground["factor"])
+    assert plain.ground is None and np.all(plain.scale_factor == 1.0)

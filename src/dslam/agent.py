@@ -124,7 +124,9 @@ class AgentConfig:
     ``vo``: ``"keyframe"`` (default: every frame tracked against a keyframe by direct alignment
     with the depth net's depth, :mod:`dslam.vo.keyframe`, as ``dslam vo run`` does) or
     ``"posenet"`` (the pose net alone, for comparison); :func:`dslam.runtime.stages.vo_stages`.
-    ``depth_model``: the depth-net file (default: the shipped one).
+    ``depth_model``: the depth-net file (default: the shipped one). ``camera_height``: the keyframe
+    VO's road-plane metric scale (:func:`dslam.vo.robot.ground_config_for`: ``"auto"``, the height
+    the sequence states, by default; ``None``: off; or metres).
     """
 
     robot: str
@@ -153,6 +155,7 @@ class AgentConfig:
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
     vo: str = "keyframe"
     depth_model: Path | None = None
+    camera_height: str | float | None = "auto"
 
 
 def pipeline_figures(report) -> dict:
@@ -182,6 +185,12 @@ def pipeline_figures(report) -> dict:
     figures["depth_cnn_ms"] = float(np.median(depth_ms)) if depth_ms else None
     figures["depth_cnn_p95_ms"] = float(np.percentile(depth_ms, 95)) if depth_ms else None
     return figures
+
+
+def _ground_summary(stages) -> dict | None:
+    """The keyframe VO's road-plane scale (:meth:`dslam.vo.ground.GroundScale.summary`), or None."""
+    ground = getattr(getattr(stages.host_vo, "tracker", None), "ground", None)
+    return None if ground is None else ground.summary()
 
 
 @dataclass(frozen=True, eq=False)
@@ -373,6 +382,7 @@ class Agent:
         from dslam.runtime.sources import SequenceSource
         from dslam.runtime.stages import NETWORK_SIZE, build_stages, vo_stages
         from dslam.runtime.schedule import SchedulerConfig
+        from dslam.vo.robot import keyframe_config_for
 
         config = self.config
         with _BUILD_LOCK:  # random-weight stages draw from torch's global generator: one agent at a time
@@ -397,7 +407,8 @@ class Agent:
             full = SequenceSource.open(config.sequence, frames=config.frames, size=(width, height))
             camera = full.sequence.camera
             with _BUILD_LOCK:  # the depth net's ONNX export (torch.onnx) is not thread-safe either
-                stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model)
+                stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model,
+                                   keyframe_config_for(config.sequence, config.camera_height))
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq
@@ -529,6 +540,7 @@ class Agent:
             "pipeline": pipeline_figures(report),
             "stages": report.stages,
             "traffic": traffic.totals(),
+            "ground": _ground_summary(stages),
         }
         if config.out_dir is not None:
             from dslam.data.trajectory import write_kitti_poses

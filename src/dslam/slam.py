@@ -63,7 +63,8 @@ class SlamConfig:
 
     ``pose_model`` / ``pose_precision``: the VO's pose net (:func:`dslam.vo.robot.load_pose_estimator`;
     default the shipped int8 model); ``depth_model``: the keyframes' depth net (default shipped);
-    ``refine_above_deg``: de-rotation threshold (None: never); ``camera``: which left camera.
+    ``refine_above_deg``: de-rotation threshold (None: never); ``camera``: which left camera;
+    ``camera_height``: the VO's road-plane scale (:func:`dslam.vo.robot.ground_config_for`).
     ``place_model`` / ``place_precision``: the NetVLAD recognizer (default shipped) and its
     encoder's precision. ``code_period``: the pipeline's NetVLAD period; ``code_gate``: the
     robots' gate. ``verify_model``: the server's pose net for the loops (float, default shipped);
@@ -79,6 +80,7 @@ class SlamConfig:
     depth_model: Path | None = None
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
     camera: str = "auto"
+    camera_height: str | float | None = "auto"
     place_model: Path | None = None
     place_precision: str = "int8"
     code_period: int = DEFAULT_CODE_PERIOD
@@ -186,7 +188,7 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
         bar = tqdm(desc=f"VO {sequence_dir.name}", unit="frame")
     vo = run_robot_vo(sequence_dir, pose, camera=config.camera, refine_above_deg=config.refine_above_deg,
                       depth_model=config.depth_model, max_frames=config.max_frames,
-                      on_frame=None if bar is None else (lambda _: bar.update(1)))
+                      on_frame=None if bar is None else (lambda _: bar.update(1)), camera_height=config.camera_height)
     if bar is not None:
         bar.close()
     times["vo_s"] = time.perf_counter() - start
@@ -248,6 +250,7 @@ def run_slam(sequence_dir: str | Path, out_dir: str | Path, config: SlamConfig =
         "rejection_reasons": summary["rejection_reasons"],
         "pose_graph_optimised": closed,
         "optimisations": summary["optimisations"],
+        "vo_ground_scale": result.ground,
         "models": {"vo_pose_net": f"{pose.source} ({pose.runtime})", "depth_net": vo.depth.backend,
                    "place": f"{config.place_model or 'shipped netvlad.pt'} ({config.place_precision} encoder)",
                    "verify_pose_net": str(config.verify_model or "shipped posenet.pt (torch, fp32)"),

@@ -58,6 +58,9 @@ def register(bench_subparsers) -> None:
     parser.add_argument("--vo", choices=("keyframe", "posenet"), default="keyframe",
                         help="the agents' VO: keyframe (default; the depth net on keyframes in the accelerator, the "
                              "alignment in host VO) or posenet (the pose net alone)")
+    parser.add_argument("--camera-height", default="auto", metavar="M|auto|none",
+                        help="--vo keyframe: the camera's height above the road for the VO's road-plane scale, as "
+                             "the agents run it (default auto: what the sequence states; none: off)")
     parser.add_argument("--segments", choices=("auto", "pool", "conv", "none"), default="auto",
                         help="run the place CNN on the accelerator in segments, pose jobs first between them: auto "
                              "(at its pools when it is long: VGG-16, not the default encoder), pool, conv, or none "
@@ -74,6 +77,8 @@ def _run(args: argparse.Namespace) -> int:
     import json
     import warnings
 
+    from dslam.vo.robot import parse_camera_height
+
     from dslam.runtime.bench import PipelineBenchConfig, format_table, run_pipeline_benchmark
 
     config = PipelineBenchConfig(
@@ -85,6 +90,7 @@ def _run(args: argparse.Namespace) -> int:
         refine_above_deg=None if args.no_refine else (default_refine_above_deg(args.vo) if args.refine_rotation is None
                                                       else args.refine_rotation),
         vo=args.vo, segments=args.segments, place_threads=args.place_threads,
+        camera_height=parse_camera_height(args.camera_height),
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # random weights are reported in the output itself

@@ -153,6 +153,8 @@ def register(subparsers) -> None:
                        help="keyframe: every frame tracked against a keyframe by direct alignment with the depth net's "
                             "depth (default, as dslam vo run); posenet: the pose net alone, for comparison")
     agent.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO (default: the shipped one)")
+    agent.add_argument("--camera-height", default="auto", metavar="M|auto|none",
+                       help="--vo keyframe: " + "the camera's height above the road in metres, for the keyframe VO's metric scale from the road plane (docs/vo.md, 'Metric scale from the road'): auto (default) takes what the sequence states (dslam sim writes it; other layouts state none and run without), none turns it off; 1.65 on KITTI's car")
     agent.add_argument("--code", choices=("float16", "int8"), default="int8",
                        help="place-code encoding on the wire (default int8, 166 bytes; float16 290 bytes)")
     agent.add_argument("--code-distance", type=float, default=_GATE.min_distance_m, metavar="M",
@@ -412,6 +414,7 @@ def _agent(args: argparse.Namespace, transport):
     from dslam.agent import Agent, AgentConfig
     from dslam.comm import CodeEncoding
     from dslam.comm.policy import CodeGateConfig, OdometryBatcherConfig
+    from dslam.vo.robot import parse_camera_height
 
     config = AgentConfig(
         robot=args.robot, sequence=args.sequence,
@@ -428,6 +431,7 @@ def _agent(args: argparse.Namespace, transport):
                                                       else args.refine_rotation),
         vo=args.vo,
         depth_model=args.depth_model,
+        camera_height=parse_camera_height(args.camera_height),
     )
     return Agent(config)
 

@@ -37,6 +37,7 @@ def register(subparsers) -> None:
     parser.add_argument("--precision", choices=("int8", "fp32"), help="shipped VO pose net: int8 (default) or fp32")
     parser.add_argument("--depth-model", type=Path, help="depth net of the keyframe VO and of the loops' refinement "
                                                          "(default: the shipped one)")
+    parser.add_argument("--camera-height", default="auto", metavar="M|auto|none", help="the camera's height above the road in metres, for the keyframe VO's metric scale from the road plane (docs/vo.md): auto (default) takes what the sequence states (dslam sim writes it), none turns it off")
     parser.add_argument("--no-refine", action="store_true", help="never refine turning pairs by de-rotation "
                         f"(default: above {DEFAULT_REFINE_ABOVE_DEG:g} degrees, as the robots)")
     parser.add_argument("--place-model", type=Path, help="NetVLAD recognizer (.pt; default the shipped netvlad.pt)")
@@ -68,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dslam.server.merge import ServerConfig
     from dslam.slam import DEFAULT_CODE_PERIOD, SlamConfig, run_slam
+    from dslam.vo.robot import parse_camera_height
 
     base = ServerConfig()
     chosen = {"max_distance": args.max_distance, "min_support": args.min_support, "exclusion_frames": args.exclusion_frames}
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         code_period=DEFAULT_CODE_PERIOD if args.code_period is None else args.code_period,
         code_gate=CodeGateConfig(min_distance_m=args.code_distance, min_rotation_deg=args.code_rotation),
         verify_model=args.verify_model, verify_depth=not args.no_depth, server=replace(base, candidates=candidates),
-        max_frames=args.max_frames, threads=args.threads,
+        max_frames=args.max_frames, threads=args.threads, camera_height=parse_camera_height(args.camera_height),
     )
     log = None if args.json else (lambda line: print(f"  {line}", file=sys.stderr))
     report = run_slam(args.sequence, args.out, config, log=log, progress=args.progress)

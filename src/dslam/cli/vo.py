@@ -70,6 +70,8 @@ def register(subparsers) -> None:
                           "answers alone, for comparison")
     run.add_argument("--depth-model", type=Path,
                      help="--vo keyframe: depth net of the keyframes (default: the shipped depthnet.pt)")
+    run.add_argument("--camera-height", default="auto", metavar="M|auto|none",
+                     help="--vo keyframe: " + "the camera's height above the road in metres, for the keyframe VO's metric scale from the road plane (docs/vo.md, 'Metric scale from the road'): auto (default) takes what the sequence states (dslam sim writes it; other layouts state none and run without), none turns it off; 1.65 on KITTI's car")
     run.add_argument("--max-frames", type=int, help="process only the first N frames")
     run.add_argument("--threads", type=int, default=1, help="torch threads for the pose net (default 1)")
     run.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
@@ -90,6 +92,11 @@ def run_vo(args: argparse.Namespace) -> int:
         raise ValueError("--refine-rotation and --no-refine exclude each other")
     if args.vo == "posenet" and args.depth_model is not None:
         raise ValueError("--depth-model applies to --vo keyframe only")
+    from dslam.vo.robot import parse_camera_height
+
+    camera_height = parse_camera_height(args.camera_height)
+    if camera_height != "auto" and (args.vo != "keyframe" or args.method != "cnn"):
+        raise ValueError("--camera-height applies to --method cnn --vo keyframe only")
     refine = None
     keyframe = None
     if args.method == "cnn":
@@ -107,7 +114,8 @@ def run_vo(args: argparse.Namespace) -> int:
             if args.both_orders:
                 raise ValueError("--both-orders applies to --vo posenet only")
             run = run_robot_vo(args.sequence, pose, camera=args.camera, refine_above_deg=refine,
-                               depth_model=args.depth_model, max_frames=args.max_frames, layout=args.layout)
+                               depth_model=args.depth_model, max_frames=args.max_frames, layout=args.layout,
+                               camera_height=camera_height)
             sequence, keyframe, depth_net = run.sequence, run.result, run.depth
             poses, times_ms = keyframe.world_from_cam, keyframe.time_ms[1:]
             timing = f"keyframe VO per frame: pose net ({timing}), keyframe depth, alignment"
@@ -165,6 +173,7 @@ def run_vo(args: argparse.Namespace) -> int:
         "depth_ms_per_keyframe_median": (median(keyframe.depth_time_ms[keyframe.keyframe])
                                          if keyframe is not None else None),
         "align_ms_median": median(keyframe.align_time_ms[1:]) if keyframe is not None else None,
+        "ground": keyframe.ground if keyframe is not None else None,
         "out": str(written),
     }
     if args.json:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dslam.data.kitti import CameraKind, KittiSequence
 
-__all__ = ["LAYOUTS", "UnknownLayoutError", "detect_layout", "open_sequence"]
+__all__ = ["LAYOUTS", "UnknownLayoutError", "camera_height_of", "detect_layout", "open_sequence"]
 
 LAYOUTS = ("kitti", "euroc", "kitti-raw")
 
@@ -71,3 +71,32 @@ def open_sequence(path: str | Path, layout: str = "auto", camera: CameraKind = "
 
         return KittiRawSequence.open(path, camera=camera, size=size, load_right=load_right, load_depth=load_depth)
     raise ValueError(f"unknown layout {layout!r} (expected auto, {', '.join(LAYOUTS)})")
+
+
+def camera_height_of(path: str | Path) -> float | None:
+    """The left camera's height above the road (metres) that a sequence folder states, or ``None``.
+
+    ``dslam sim`` writes it into ``sim.json`` (``camera_height_m``); a render of this simulator
+    from before that field rides at :data:`dslam.sim.routes.CAMERA_HEIGHT_M` (every route and grid
+    of the simulator does). Other layouts state none: the user gives it (``--camera-height``; on
+    KITTI's car 1.65 m). A malformed ``sim.json`` or height raises ``ValueError`` naming the file."""
+    import json
+    import math
+
+    info_path = Path(path) / "sim.json"
+    if not info_path.is_file():
+        return None
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{info_path}: not readable JSON ({err})") from err
+    if not isinstance(info, dict):
+        raise ValueError(f"{info_path}: expected a JSON object, got {type(info).__name__}")
+    if "camera_height_m" not in info:
+        from dslam.sim.routes import CAMERA_HEIGHT_M
+
+        return CAMERA_HEIGHT_M
+    height = info["camera_height_m"]
+    if isinstance(height, bool) or not isinstance(height, (int, float)) or not math.isfinite(height) or height <= 0:
+        raise ValueError(f"{info_path}: camera_height_m must be a positive number of metres, got {height!r}")
+    return float(height)

@@ -71,6 +71,8 @@ class PipelineBenchConfig:
     on the accelerator (ONNX Runtime only): ``"auto"`` (cut at its pools when it is long, VGG-16;
     :func:`dslam.runtime.stages.build_stages`), ``"pool"``, ``"conv"`` or ``"none"`` (one job).
     ``place_threads``: ONNX Runtime intra-op threads of the place CNN (None: one, like the pose CNN).
+    ``camera_height``: the keyframe VO's road-plane scale, as the agents run it
+    (:func:`dslam.vo.robot.ground_config_for`; ``"auto"``: what the sequence states).
     """
 
     encoder: Literal["default", "vgg16"] = "default"
@@ -91,6 +93,7 @@ class PipelineBenchConfig:
     max_in_flight: int = 4
     refine_above_deg: float | None = DEFAULT_REFINE_ABOVE_DEG
     vo: str = "keyframe"
+    camera_height: str | float | None = "auto"
     segments: Literal["auto", "pool", "conv", "none"] = "auto"
     place_threads: int | None = None
 
@@ -236,6 +239,7 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
     from dslam.runtime.stages import NETWORK_SIZE, build_stages, vo_stages
     from dslam.runtime.schedule import SchedulerConfig
     from dslam.runtime.timeline import save_timeline
+    from dslam.vo.robot import keyframe_config_for
 
     out_dir = Path(config.out_dir)
     load_before = os.getloadavg()
@@ -257,7 +261,8 @@ def run_pipeline_benchmark(config: PipelineBenchConfig) -> PipelineBenchmark:
         )
         width, height = stages.description.get("size", NETWORK_SIZE)
         camera = source.sequence.native_camera.scaled(width, height)
-        stages = vo_stages(stages, camera, config.vo, config.refine_above_deg)
+        stages = vo_stages(stages, camera, config.vo, config.refine_above_deg,
+                           keyframe_config=keyframe_config_for(sequence, config.camera_height))
         schedule = SchedulerConfig(frame_period_ms=config.frame_period_ms, margin=config.margin, statistic=config.statistic)
         pipeline_config = PipelineConfig(
             schedule=schedule, realtime=True, max_in_flight=config.max_in_flight, buffer_outputs=False

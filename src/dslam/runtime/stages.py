@@ -295,7 +295,8 @@ def keyframe_stages(stages: PipelineStages, camera, depth, config=None) -> Pipel
     host = KeyframeHost(KeyframeTracker(camera, depth, config))
     description = dict(stages.description, vo="keyframe", keyframe_config={
         "max_distance_m": config.max_distance_m, "max_rotation_deg": config.max_rotation_deg,
-        "min_overlap": config.min_overlap, "max_frames": config.max_frames})
+        "min_overlap": config.min_overlap, "max_frames": config.max_frames,
+        "camera_height_m": config.ground.camera_height_m if config.ground is not None else None})
     return replace(stages, description=description, host_vo=host, depth_cnn=depth)
 
 

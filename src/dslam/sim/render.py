@@ -15,7 +15,7 @@ import numpy as np
 
 from dslam.geometry import PinholeCamera, se3
 from dslam.sim import _kernel as K
-from dslam.sim.routes import FRAME_PERIOD_S, Route
+from dslam.sim.routes import CAMERA_HEIGHT_M, FRAME_PERIOD_S, Route
 from dslam.sim.world import World
 
 __all__ = ["BASELINE_M", "KITTI_00_CAMERA", "Renderer", "kitti_camera", "render_robots", "render_sequence"]
@@ -155,6 +155,7 @@ def render_sequence(
         size=[camera.width, camera.height],
         world_seed=world.seed,
         baseline_m=renderer.baseline_m,
+        camera_height_m=CAMERA_HEIGHT_M,
         depth=bool(depth),
         right=bool(right),
     )

@@ -37,6 +37,7 @@ import numpy as np
 
 from dslam.geometry import PinholeCamera, se3_inverse
 from dslam.vo.direct import DirectConfig, DirectResult, Pyramid, Reference, align_to, pyramid, reference
+from dslam.vo.ground import GroundConfig, GroundScale
 
 __all__ = [
     "FrameStatus",
@@ -68,7 +69,11 @@ class KeyframeConfig:
     ``both_ways``: when a tracked frame becomes the next keyframe, also align the previous keyframe
     to it through the *new* keyframe's depth, and keep the mean of the two estimates of their
     relative pose (the two depth maps' errors partly cancel; one more alignment per keyframe).
-    ``direct``: the alignment's settings. ``min_contrast``: a grey image whose standard deviation
+    ``direct``: the alignment's settings. ``ground``: when set, the metric scale is taken from the
+    road and the camera's known height (:mod:`dslam.vo.ground`): each new keyframe's road plane is
+    fitted against the previous keyframe's under their VO relative pose, and the depth of the next
+    keyframes is scaled by the factor that puts the camera at its known height (``None``: the depth
+    net's scale as it is). ``min_contrast``: a grey image whose standard deviation
     (in [0, 1]) is below this is black, saturated or blank and is bridged instead of tracked.
     """
 
@@ -83,8 +88,11 @@ class KeyframeConfig:
     both_ways: bool = True
     min_contrast: float = 0.02
     direct: DirectConfig = field(default_factory=DirectConfig)
+    ground: GroundConfig | None = None
 
     def __post_init__(self) -> None:
+        if self.ground is not None and not isinstance(self.ground, GroundConfig):
+            raise ValueError(f"KeyframeConfig: ground must be a GroundConfig or None, got {type(self.ground).__name__}")
         for name in ("max_distance_m", "max_rotation_deg", "max_net_change_m", "max_net_change_deg",
                      "max_velocity_change_m", "max_velocity_change_deg"):
             if not getattr(self, name) > 0:
@@ -193,6 +201,15 @@ class KeyframeTracker:
         self._last_tracked = False         # the last frame was aligned to a keyframe (or is the origin)
         self.keyframes: list[int] = []
         self.bridged: list[tuple[int, str]] = []
+        #: the road-plane scale (``None`` without ``config.ground``); ``factor`` the one applied now
+        self.ground = GroundScale(self.camera, self.config.ground) if self.config.ground is not None else None
+        self._keyframe_factor = 1.0
+        self._ground_tried = False
+
+    @property
+    def scale_factor(self) -> float:
+        """The factor the depth net's depth is multiplied by for new keyframes (1 without ``ground``)."""
+        return self.ground.factor if self.ground is not None else 1.0
 
     @property
     def frames(self) -> int:
@@ -203,6 +220,10 @@ class KeyframeTracker:
         """``image`` the keyframe; ``prepared``: its :func:`~dslam.vo.direct.pyramid` when already made."""
         tick = time.perf_counter()
         depth = self.depth(image)
+        self._keyframe_factor = self.scale_factor
+        self._ground_tried = False
+        if self._keyframe_factor != 1.0:
+            depth = np.asarray(depth, dtype=np.float32) * np.float32(self._keyframe_factor)
         prepared = pyramid(image, self.config.direct) if prepared is None else prepared
         self._keyframe = reference(prepared, depth, self.camera, self.config.direct)
         self._keyframe_image = prepared
@@ -294,12 +315,28 @@ class KeyframeTracker:
         new_keyframe = (not accepted or moved_m > config.max_distance_m or turned_deg > config.max_rotation_deg
                         or overlap < config.min_overlap or index - self._keyframe_frame >= config.max_frames)
         depth_ms = 0.0
+        ground = self.ground
+        if (ground is not None and accepted and ground.config.pair == "near" and not self._ground_tried
+                and moved_m >= ground.config.min_baseline_m):
+            # the road plane of the keyframe against the first frame tracked far enough from it
+            tick = time.perf_counter()
+            ground.add(self._keyframe_image.planes, prepared.planes, se3_inverse(keyframe_from_cam), self._keyframe_factor)
+            self._ground_tried = True
+            align_ms += (time.perf_counter() - tick) * 1e3
         if new_keyframe:
             previous_image, world_from_previous = self._keyframe_image, self._world_from_keyframe
+            previous_factor = self._keyframe_factor
             depth_ms = self._make_keyframe(image, world_from_cam, prepared)
             if accepted and config.both_ways:
                 tick = time.perf_counter()
                 world_from_cam = self._fused(previous_image, world_from_previous, keyframe_from_cam)
+                align_ms += (time.perf_counter() - tick) * 1e3
+            if accepted and ground is not None and ground.config.pair == "keyframes":
+                tick = time.perf_counter()
+                new_from_previous = se3_inverse(world_from_cam) @ world_from_previous
+                # the pair's translation came from both keyframes' depth (both ways)
+                used = 0.5 * (previous_factor + self._keyframe_factor) if config.both_ways else previous_factor
+                self.ground.add(previous_image.planes, prepared.planes, new_from_previous, used)
                 align_ms += (time.perf_counter() - tick) * 1e3
         self._advance(world_from_cam, used=True, tracked=accepted)
         status = FrameStatus.TRACKED if accepted else FrameStatus.POSE_NET
@@ -315,7 +352,10 @@ class KeyframeVOResult:
     ``keyframe`` (N,) bool; ``status`` (N,) :class:`FrameStatus` values; ``bridged``: ``(frame,
     reason)`` of every bridged frame. ``pose_time_ms`` / ``depth_time_ms`` / ``align_time_ms``
     (N,): the pose net (its refinements included), the depth net (keyframes only) and the
-    alignment per frame (0 where not run; reading excluded).
+    alignment per frame (0 where not run; reading excluded; the road-plane fits count as
+    alignment). ``scale_factor`` (N,): the factor the keyframes' depth is scaled by after each
+    frame (1 without the road-plane scale, :class:`KeyframeConfig` ``ground``); ``ground``: that
+    scale's summary (:meth:`dslam.vo.ground.GroundScale.summary`; ``None`` without it).
     """
 
     world_from_cam: np.ndarray
@@ -325,6 +365,8 @@ class KeyframeVOResult:
     pose_time_ms: np.ndarray
     depth_time_ms: np.ndarray
     align_time_ms: np.ndarray
+    scale_factor: np.ndarray | None = None
+    ground: dict | None = None
 
     @property
     def time_ms(self) -> np.ndarray:
@@ -367,6 +409,7 @@ def run_keyframe_vo(sequence, estimate: Callable[[np.ndarray, np.ndarray], np.nd
     keyframe = np.zeros(count, dtype=bool)
     status: list[str] = []
     pose_ms, depth_ms, align_ms = np.zeros(count), np.zeros(count), np.zeros(count)
+    factors = np.ones(count)
     previous: np.ndarray | None = None  # the last used image
     for index in range(count):
         try:
@@ -386,8 +429,11 @@ def run_keyframe_vo(sequence, estimate: Callable[[np.ndarray, np.ndarray], np.nd
         keyframe[index] = outcome.keyframe
         status.append(outcome.status)
         depth_ms[index], align_ms[index] = outcome.depth_ms, outcome.align_ms
+        factors[index] = tracker.scale_factor
         if on_frame is not None:
             on_frame(outcome)
     cam0_from_left = sequence.cam0_from_left
     world_from_cam = cam0_from_left @ left_world_from_cam @ se3_inverse(cam0_from_left)
-    return KeyframeVOResult(world_from_cam, keyframe, status, list(tracker.bridged), pose_ms, depth_ms, align_ms)
+    ground = tracker.ground.summary() if tracker.ground is not None else None
+    return KeyframeVOResult(world_from_cam, keyframe, status, list(tracker.bridged), pose_ms, depth_ms, align_ms,
+                            factors, ground)

@@ -22,7 +22,8 @@ import numpy as np
 
 from dslam.vo import DEFAULT_REFINE_ABOVE_DEG
 
-__all__ = ["PoseEstimator", "RobotVORun", "load_pose_estimator", "open_for_pose", "run_robot_vo"]
+__all__ = ["PoseEstimator", "RobotVORun", "ground_config_for", "keyframe_config_for", "load_pose_estimator",
+           "open_for_pose", "parse_camera_height", "run_robot_vo"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +82,48 @@ def open_for_pose(sequence_dir: str | Path, pose: PoseEstimator, camera: str = "
     return open_sequence(sequence_dir, layout=layout, camera=camera, size=pose.input_size, load_right=False)
 
 
+def parse_camera_height(text: str | float | None) -> str | float | None:
+    """``--camera-height`` as given: ``"auto"`` (what the sequence states, :func:`dslam.data.sequence.camera_height_of`),
+    ``"none"`` / ``None`` (no road-plane scale), or a height in metres (> 0)."""
+    if text is None:
+        return None
+    if isinstance(text, str):
+        word = text.strip().lower()
+        if word == "auto":
+            return "auto"
+        if word in ("none", "off"):
+            return None
+        try:
+            text = float(word)
+        except ValueError:
+            raise ValueError(f"camera height must be 'auto', 'none' or metres, got {text!r}") from None
+    height = float(text)
+    if not np.isfinite(height) or height <= 0:
+        raise ValueError(f"camera height must be a positive number of metres, got {text!r}")
+    return height
+
+
+def ground_config_for(sequence_dir: str | Path, camera_height: str | float | None = "auto"):
+    """The road-plane scale settings (:class:`~dslam.vo.ground.GroundConfig`) for a sequence, or
+    ``None`` when off: ``camera_height`` as :func:`parse_camera_height` takes it (``"auto"``: the
+    height the sequence folder states; a folder stating none runs without it)."""
+    from dslam.data.sequence import camera_height_of
+    from dslam.vo.ground import GroundConfig
+
+    height = parse_camera_height(camera_height)
+    if height == "auto":
+        height = camera_height_of(sequence_dir)
+    return None if height is None else GroundConfig(camera_height_m=height)
+
+
+def keyframe_config_for(sequence_dir: str | Path, camera_height: str | float | None = "auto"):
+    """The robots' :class:`~dslam.vo.keyframe.KeyframeConfig` for a sequence (its defaults, with the
+    road-plane scale of :func:`ground_config_for`)."""
+    from dslam.vo.keyframe import KeyframeConfig
+
+    return KeyframeConfig(ground=ground_config_for(sequence_dir, camera_height))
+
+
 @dataclass(frozen=True, eq=False)
 class RobotVORun:
     """What :func:`run_robot_vo` ran and got: ``sequence`` (opened at the net's size), ``result``
@@ -103,6 +146,7 @@ def run_robot_vo(
     max_frames: int | None = None,
     on_frame: Callable | None = None,
     layout: str = "auto",
+    camera_height: str | float | None = "auto",
 ) -> RobotVORun:
     """The robots' keyframe VO over a sequence folder of any layout (see the module docstring;
     ``layout``: :func:`dslam.data.sequence.open_sequence`'s, detected by default).
@@ -110,7 +154,8 @@ def run_robot_vo(
     ``pose``: :func:`load_pose_estimator`'s answer; ``refine_above_deg``: de-rotate pairs turning
     more than this (None: never); ``depth_model``: the keyframes' depth net (default: the shipped
     one); ``max_frames``: the first N frames only; ``on_frame``: called with each frame's
-    :class:`~dslam.vo.keyframe.TrackResult`.
+    :class:`~dslam.vo.keyframe.TrackResult`; ``camera_height``: the road-plane metric scale
+    (:func:`ground_config_for`; default: on when the sequence states its camera's height).
     """
     from dslam.vo.cnn import refining
     from dslam.vo.direct import DirectRefiner
@@ -118,7 +163,7 @@ def run_robot_vo(
 
     sequence = open_for_pose(sequence_dir, pose, camera, layout)
     depth = DirectRefiner.load(sequence.camera, depth_model)
-    tracker = KeyframeTracker(sequence.camera, depth.depth)
+    tracker = KeyframeTracker(sequence.camera, depth.depth, keyframe_config_for(sequence_dir, camera_height))
     estimate = pose.estimate if refine_above_deg is None else refining(pose.estimate, sequence.camera, refine_above_deg)
     result = run_keyframe_vo(sequence, estimate, tracker, max_frames=max_frames, on_frame=on_frame)
     return RobotVORun(sequence, result, depth, refine_above_deg)

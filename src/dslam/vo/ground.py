@@ -1,0 +1,261 @@
+"""The VO's metric scale from the road: the camera's known height above the ground plane.
+
+The keyframe VO takes its metric scale from the depth net, whose scale depends on the scene
+(1.5-3 % short on some simulated worlds, right on others, 10 % long on real KITTI frames:
+``docs/vo.md``). A camera on a car rides at a known height above the road (KITTI's rig: 1.65 m).
+Between two keyframes whose relative pose the VO has estimated, the road in front of the car is a
+plane ``m . X = 1`` in the first camera's frame (``m = n / h``: its normal over the camera's
+height above it); the road pixels of the first image map into the second by the homography
+``K (R + t m^T) K^-1``. Fitting ``m`` by Gauss-Newton on the grey residuals of the road pixels
+gives ``h`` in the VO's own units (the translation ``t`` is the VO's), so ``h_known / h`` is the
+factor that makes the VO's translation metric: it does not involve the depth net at all.
+
+:func:`fit_road_plane` does one pair; :class:`GroundScale` keeps the last samples of keyframe
+pairs and gives the factor (their median), which the tracker applies to the depth of the next
+keyframes (the alignment's translation scales with the depth exactly).
+
+On the validation worlds, with the true relative poses (every 10th pair of frames 3 apart, 600
+frames): median height 1.652 / 1.659 / 1.638 m against the true 1.65 m (KITTI 06 world 1306,
+KITTI 05 world 1305, grid world 1201), so the factor is right to better than 1 %; single pairs
+spread +-5-10 %, hence the median over a window.
+
+Hand-written (about 150 lines): OpenCV has homography estimation from point matches and plane
+decomposition (``cv2.decomposeHomographyMat``), but nothing that fits a plane's parameters
+photometrically under a known motion.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dslam.geometry import PinholeCamera
+
+__all__ = ["GroundConfig", "GroundScale", "PlaneFit", "fit_road_plane"]
+
+_MIN_POINTS = 50  # road pixels a level needs to take part in the fit
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Settings of the road-plane fit and of :class:`GroundScale`.
+
+    ``camera_height_m``: the camera's height above the road (the known quantity). The road region
+    of the first image: pixels below the horizon whose ray meets a level road at the nominal height
+    between ``min_distance_m`` and ``max_distance_m`` ahead and within ``half_width_m`` of the
+    camera's line (the lane it drives in: parked cars, kerbs and pavements lie farther out).
+    ``min_gradient``: road pixels flatter than this (grey per pixel) carry no information and are
+    left out; ``max_points``: at most this many per level (evenly thinned). ``levels``: pyramid
+    levels used (coarsest first), ``iterations`` Gauss-Newton steps per level, ``huber`` the Huber
+    threshold on grey residuals. A pair is used when its baseline is at least ``min_baseline_m``
+    (in the VO's units) and it turns less than ``max_rotation_deg``; a fit is kept when its plane's
+    normal is within ``max_tilt_deg`` of the camera's vertical axis (a road that bends up or down
+    ahead is not the plane under the car), its mean absolute grey residual at most ``max_error``
+    (something else than road in the region: a car, a crossing, an intersection) and its height within
+    ``[1 / max_factor, max_factor]`` of the known one. ``window``: the samples kept (the median of
+    their factors is the scale), ``min_samples`` before any factor other than 1 is given.
+    """
+
+    camera_height_m: float = 1.65
+    min_distance_m: float = 4.0
+    max_distance_m: float = 15.0
+    half_width_m: float = 1.8
+    min_gradient: float = 0.004
+    max_points: int = 4000
+    levels: int = 3
+    iterations: int = 10
+    huber: float = 0.03
+    min_baseline_m: float = 1.0
+    max_rotation_deg: float = 5.0
+    max_tilt_deg: float = 3.0
+    max_error: float = 0.008
+    max_factor: float = 1.3
+    window: int = 40
+    min_samples: int = 10
+    pair: str = "keyframes"
+
+    def __post_init__(self) -> None:
+        for name in ("camera_height_m", "min_distance_m", "half_width_m", "huber", "min_baseline_m",
+                     "max_rotation_deg", "max_tilt_deg", "max_error"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"GroundConfig: {name} must be > 0, got {getattr(self, name)}")
+        if not self.max_distance_m > self.min_distance_m:
+            raise ValueError(f"GroundConfig: max_distance_m ({self.max_distance_m}) must exceed "
+                             f"min_distance_m ({self.min_distance_m})")
+        if not self.max_factor > 1:
+            raise ValueError(f"GroundConfig: max_factor must be > 1, got {self.max_factor}")
+        for name in ("max_points", "levels", "iterations", "window", "min_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GroundConfig: {name} must be >= 1, got {getattr(self, name)}")
+        if self.min_gradient < 0:
+            raise ValueError(f"GroundConfig: min_gradient must be >= 0, got {self.min_gradient}")
+        if self.pair not in ("near", "keyframes"):
+            raise ValueError(f"GroundConfig: pair must be 'near' or 'keyframes', got {self.pair!r}")
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """One pair's road plane: ``height`` (the camera's height above it, in the units of the pose
+    given), ``tilt_deg`` (its normal against the camera's vertical axis), ``error`` (mean absolute
+    grey residual of the road pixels after the fit), ``points`` (road pixels used at the finest level)."""
+
+    height: float
+    tilt_deg: float
+    error: float
+    points: int
+
+
+def _intrinsics_at(camera: PinholeCamera, width: int, height: int) -> np.ndarray:
+    sx, sy = width / camera.width, height / camera.height
+    return np.array([[camera.fx * sx, 0.0, (camera.cx + 0.5) * sx - 0.5],
+                     [0.0, camera.fy * sy, (camera.cy + 0.5) * sy - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+def _road_pixels(planes_a: np.ndarray, K: np.ndarray, config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Road pixels ``(u, v)`` of one level of the first image (module docstring)."""
+    height, width = planes_a.shape[:2]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    v, u = np.mgrid[2:height - 2, 2:width - 2]
+    below = v - cy
+    ahead = fy * config.camera_height_m / np.maximum(below, 1e-6)
+    lateral = (u - cx) / fx * ahead
+    keep = ((below > 0.5) & (ahead >= config.min_distance_m) & (ahead <= config.max_distance_m)
+            & (np.abs(lateral) <= config.half_width_m))
+    keep &= np.hypot(planes_a[2:height - 2, 2:width - 2, 1], planes_a[2:height - 2, 2:width - 2, 2]) >= config.min_gradient
+    u, v = u[keep], v[keep]
+    if len(u) > config.max_points:
+        step = len(u) / config.max_points
+        pick = (np.arange(config.max_points) * step).astype(int)
+        u, v = u[pick], v[pick]
+    return u.astype(np.float64), v.astype(np.float64)
+
+
+def _sample(planes: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` grey and gradients of ``planes`` at ``(u, v)``, bilinear."""
+    map_u = u.astype(np.float32).reshape(1, -1)
+    map_v = v.astype(np.float32).reshape(1, -1)
+    return cv2.remap(planes, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+
+
+def fit_road_plane(planes_a: tuple, planes_b: tuple, camera: PinholeCamera, b_from_a: np.ndarray,
+                   config: GroundConfig = GroundConfig(), start_height: float | None = None) -> PlaneFit | None:
+    """The road plane of the first image of a pair (module docstring), or ``None`` when too few
+    road pixels are seen in both. ``planes_a`` / ``planes_b``: the two images'
+    :class:`~dslam.vo.direct.Pyramid` ``planes`` (finest first: grey and gradients per level);
+    ``b_from_a``: their relative pose, its translation in the units the height comes out in;
+    ``start_height``: the first guess (default the known height)."""
+    rotation, translation = b_from_a[:3, :3], b_from_a[:3, 3]
+    m = np.array([0.0, 1.0 / (start_height or config.camera_height_m), 0.0])
+    levels = min(config.levels, len(planes_a), len(planes_b))
+    fit = None
+    for level in range(levels - 1, -1, -1):
+        pa, pb = planes_a[level], planes_b[level]
+        K = _intrinsics_at(camera, pa.shape[1], pa.shape[0])
+        u, v = _road_pixels(pa, K, config)
+        if len(u) < _MIN_POINTS:
+            if level == 0:
+                return None
+            continue  # a small image's coarse levels hold too little road: start finer
+        values = _sample(pa, u, v)[:, 0]
+        rays = np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)])  # (3, N)
+        turned = K @ rotation @ rays                                 # K R r
+        moved = K @ translation                                      # K t
+        width, height = pb.shape[1] - 1, pb.shape[0] - 1
+        for _ in range(config.iterations):
+            scale = m @ rays                                         # m . r  (N,)
+            q = turned + np.outer(moved, scale)                      # K (R + t m^T) r
+            w = q[2]
+            ok = w > 1e-6
+            ub, vb = q[0] / np.where(ok, w, 1.0), q[1] / np.where(ok, w, 1.0)
+            ok &= (ub > 0) & (ub < width) & (vb > 0) & (vb < height)
+            if ok.sum() < _MIN_POINTS:
+                break  # too little road seen in both: a coarse level is skipped, the finest ends the fit
+            sampled = _sample(pb, ub[ok], vb[ok])
+            residual = sampled[:, 0] - values[ok]
+            # d residual / d m = (g . d(u, v)/dq . K t) r^T
+            wo, qo = w[ok], q[:, ok]
+            du = (moved[0] - qo[0] / wo * moved[2]) / wo
+            dv = (moved[1] - qo[1] / wo * moved[2]) / wo
+            g = sampled[:, 1] * du + sampled[:, 2] * dv
+            jac = g[:, None] * rays[:, ok].T
+            weight = np.minimum(1.0, config.huber / np.maximum(np.abs(residual), 1e-12))
+            hessian = (jac * weight[:, None]).T @ jac + 1e-12 * np.eye(3)
+            step = -np.linalg.solve(hessian, (jac * weight[:, None]).T @ residual)
+            m = m + step
+            if np.linalg.norm(step) < 1e-6 * np.linalg.norm(m):
+                break
+        if ok.sum() < _MIN_POINTS:
+            if level == 0:
+                return None
+            continue
+        fit = (float(np.mean(np.abs(residual))), int(ok.sum()))
+    norm = float(np.linalg.norm(m))
+    if not np.isfinite(norm) or norm <= 0 or fit is None:
+        return None
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(m[1]) / norm))))
+    return PlaneFit(1.0 / norm, tilt, fit[0], fit[1])
+
+
+class GroundScale:
+    """The factor that makes the VO metric, from the road planes of keyframe pairs.
+
+    :meth:`add` a pair (the two keyframes' pyramid planes, their VO relative pose and the factor
+    their depth was scaled with); :attr:`factor` is the median of the last ``window`` pairs'
+    factors (``used_factor * known height / fitted height``), 1 until ``min_samples`` were kept.
+    ``samples`` counts the pairs kept, ``rejected`` those refused, by reason."""
+
+    def __init__(self, camera: PinholeCamera, config: GroundConfig = GroundConfig()) -> None:
+        self.camera = camera
+        self.config = config
+        self._factors: deque[float] = deque(maxlen=config.window)
+        self.samples = 0
+        self.rejected: dict[str, int] = {}
+        self.last: PlaneFit | None = None
+
+    @property
+    def factor(self) -> float:
+        if len(self._factors) < self.config.min_samples:
+            return 1.0
+        return float(np.median(self._factors))
+
+    def summary(self) -> dict:
+        """``factor``, ``camera_height_m``, ``samples`` kept and ``rejected`` pairs by reason (for reports)."""
+        return {"factor": self.factor, "camera_height_m": self.config.camera_height_m,
+                "samples": self.samples, "rejected": dict(self.rejected)}
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def add(self, planes_a: tuple, planes_b: tuple, b_from_a: np.ndarray, used_factor: float = 1.0) -> PlaneFit | None:
+        config = self.config
+        baseline = float(np.linalg.norm(b_from_a[:3, 3]))
+        cos = (np.trace(b_from_a[:3, :3]) - 1.0) / 2.0
+        turned = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        if baseline < config.min_baseline_m:
+            self._reject("baseline")
+            return None
+        if turned > config.max_rotation_deg:
+            self._reject("turning")
+            return None
+        start = config.camera_height_m / used_factor
+        fit = fit_road_plane(planes_a, planes_b, self.camera, b_from_a, config, start_height=start)
+        self.last = fit
+        if fit is None:
+            self._reject("no road")
+            return None
+        if fit.tilt_deg > config.max_tilt_deg:
+            self._reject("tilt")
+            return None
+        if fit.error > config.max_error:
+            self._reject("residual")
+            return None
+        factor = used_factor * config.camera_height_m / fit.height
+        if not 1.0 / config.max_factor <= factor / max(self.factor, 1e-9) <= config.max_factor:
+            self._reject("far from the scale")
+            return None
+        self._factors.append(factor)
+        self.samples += 1
+        return fit
