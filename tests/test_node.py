@@ -417,6 +417,8 @@ def test_two_agents_every_frame_and_code_arrives(tmp_path, node_assets):
             assert report["sent"]["odometry_frames"] == SCENE_FRAMES
             assert report["sent"]["odometry_messages"] == SCENE_FRAMES // 10
             assert (tmp_path / robot / "odometry.txt").is_file() and (tmp_path / robot / "agent.json").is_file()
+            # the scene is the simulator's: its folders state the camera height, the VO takes its scale from the road
+            assert report["ground"]["camera_height_m"] == 1.65 and report["ground"]["samples"] >= 0
     assert server_result["frames"] == {"r0": SCENE_FRAMES, "r1": SCENE_FRAMES}
     assert server_result["internal_errors"] == [] and server_result["transport_errors"]["counts"] == {}
     assert (out / "robot_r0_merged.txt").is_file()

@@ -187,9 +187,9 @@ def pipeline_figures(report) -> dict:
     return figures
 
 
-def _ground_summary(stages) -> dict | None:
+def _ground_summary(host_vo) -> dict | None:
     """The keyframe VO's road-plane scale (:meth:`dslam.vo.ground.GroundScale.summary`), or None."""
-    ground = getattr(getattr(stages.host_vo, "tracker", None), "ground", None)
+    ground = getattr(getattr(host_vo, "tracker", None), "ground", None)
     return None if ground is None else ground.summary()
 
 
@@ -409,6 +409,7 @@ class Agent:
             with _BUILD_LOCK:  # the depth net's ONNX export (torch.onnx) is not thread-safe either
                 stages = vo_stages(stages, camera, config.vo, config.refine_above_deg, config.depth_model,
                                    keyframe_config_for(config.sequence, config.camera_height))
+            self._host_vo = stages.host_vo
             self.start_frame = min(resume.frame, len(full) - 1)
             with self._seq_lock:
                 self._seq = resume.last_seq
@@ -540,7 +541,7 @@ class Agent:
             "pipeline": pipeline_figures(report),
             "stages": report.stages,
             "traffic": traffic.totals(),
-            "ground": _ground_summary(stages),
+            "ground": _ground_summary(getattr(self, "_host_vo", None)),
         }
         if config.out_dir is not None:
             from dslam.data.trajectory import write_kitti_poses

@@ -54,8 +54,13 @@ class GroundConfig:
     normal is within ``max_tilt_deg`` of the camera's vertical axis (a road that bends up or down
     ahead is not the plane under the car), its mean absolute grey residual at most ``max_error``
     (something else than road in the region: a car, a crossing, an intersection) and its height within
-    ``[1 / max_factor, max_factor]`` of the known one. ``window``: the samples kept (the median of
+    ``[1 / max_factor, max_factor]`` of what the current factor predicts. ``window``: the samples kept (the median of
     their factors is the scale), ``min_samples`` before any factor other than 1 is given.
+    ``pair``: which two frames the tracker fits: ``"keyframes"`` (each new keyframe against the
+    previous one, under their both-ways relative pose; chosen on validation: the VO's path scale
+    within 0.1-0.8 % of the truth on the three validation worlds, against 1.1-2.0 % for
+    ``"near"``), or ``"near"`` (the keyframe against the first frame tracked at least
+    ``min_baseline_m`` from it: a shorter baseline, more road seen in both when the camera is fast).
     """
 
     camera_height_m: float = 1.65
@@ -182,8 +187,15 @@ def fit_road_plane(planes_a: tuple, planes_b: tuple, camera: PinholeCamera, b_fr
             g = sampled[:, 1] * du + sampled[:, 2] * dv
             jac = g[:, None] * rays[:, ok].T
             weight = np.minimum(1.0, config.huber / np.maximum(np.abs(residual), 1e-12))
-            hessian = (jac * weight[:, None]).T @ jac + 1e-12 * np.eye(3)
-            step = -np.linalg.solve(hessian, (jac * weight[:, None]).T @ residual)
+            if level > 0:
+                # the coarse levels see little road: only the height moves there, the normal stays
+                # (a free normal there ran away on real KITTI frames; the simulator's fits are unchanged)
+                jac_h = jac[:, 1]
+                step = np.zeros(3)
+                step[1] = -float((jac_h * weight) @ residual) / max(float((jac_h * weight) @ jac_h), 1e-12)
+            else:
+                hessian = (jac * weight[:, None]).T @ jac + 1e-12 * np.eye(3)
+                step = -np.linalg.solve(hessian, (jac * weight[:, None]).T @ residual)
             m = m + step
             if np.linalg.norm(step) < 1e-6 * np.linalg.norm(m):
                 break
