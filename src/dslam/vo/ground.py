@@ -25,10 +25,12 @@ photometrically under a known motion.
 """
 from __future__ import annotations
 
+import functools
 from collections import deque
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from dslam.geometry import PinholeCamera
@@ -119,17 +121,28 @@ def _intrinsics_at(camera: PinholeCamera, width: int, height: int) -> np.ndarray
                      [0.0, 0.0, 1.0]])
 
 
-def _road_pixels(planes_a: np.ndarray, K: np.ndarray, config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Road pixels ``(u, v)`` of one level of the first image (module docstring)."""
-    height, width = planes_a.shape[:2]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+@functools.lru_cache(maxsize=32)
+def _road_region(width: int, height: int, fx: float, fy: float, cx: float, cy: float, camera_height_m: float,
+                 min_distance_m: float, max_distance_m: float, half_width_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(v, u)`` int arrays of the pixels whose ray meets a level road at the nominal height in the
+    region (module docstring); the same for every frame of a camera, so computed once."""
     v, u = np.mgrid[2:height - 2, 2:width - 2]
     below = v - cy
-    ahead = fy * config.camera_height_m / np.maximum(below, 1e-6)
+    ahead = fy * camera_height_m / np.maximum(below, 1e-6)
     lateral = (u - cx) / fx * ahead
-    keep = ((below > 0.5) & (ahead >= config.min_distance_m) & (ahead <= config.max_distance_m)
-            & (np.abs(lateral) <= config.half_width_m))
-    keep &= np.hypot(planes_a[2:height - 2, 2:width - 2, 1], planes_a[2:height - 2, 2:width - 2, 2]) >= config.min_gradient
+    keep = (below > 0.5) & (ahead >= min_distance_m) & (ahead <= max_distance_m) & (np.abs(lateral) <= half_width_m)
+    v, u = v[keep], u[keep]
+    v.setflags(write=False)
+    u.setflags(write=False)
+    return v, u
+
+
+def _road_pixels(planes_a: np.ndarray, K: np.ndarray, config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Road pixels ``(u, v)`` of one level of the first image with some texture (module docstring)."""
+    height, width = planes_a.shape[:2]
+    v, u = _road_region(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                        config.camera_height_m, config.min_distance_m, config.max_distance_m, config.half_width_m)
+    keep = np.hypot(planes_a[v, u, 1], planes_a[v, u, 2]) >= config.min_gradient
     u, v = u[keep], v[keep]
     if len(u) > config.max_points:
         step = len(u) / config.max_points
@@ -143,6 +156,65 @@ def _sample(planes: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     map_u = u.astype(np.float32).reshape(1, -1)
     map_v = v.astype(np.float32).reshape(1, -1)
     return cv2.remap(planes, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _plane_equations(rays, values, turned, moved, planes_b, huber, m):
+    """Gauss-Newton normal equations of the plane ``m`` (3,) for the Huber-weighted grey residuals
+    of the road pixels: their rays ``(3, N)`` (``K^-1 (u, v, 1)``), grey values ``(N,)``, ``K R r``
+    ``(3, N)``, ``K t`` (3,), ``planes_b`` the second image's level (grey and gradients). Each pixel
+    goes to ``K (R r + t (m . r))``; ``d residual / d m = (gradient . d pixel / d (K t)) r``.
+    Returns ``(H 3x3, g 3, pixels inside, sum of |residual|)``. Compiled (numba) like the
+    alignment's loop: numpy spent most of its time in temporaries of a few thousand pixels."""
+    height, width = planes_b.shape[0], planes_b.shape[1]
+    h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+    g0 = g1 = g2 = 0.0
+    count = 0
+    abs_sum = 0.0
+    for k in range(rays.shape[1]):
+        rx, ry, rz = rays[0, k], rays[1, k], rays[2, k]
+        scale = m[0] * rx + m[1] * ry + m[2] * rz
+        qx = turned[0, k] + moved[0] * scale
+        qy = turned[1, k] + moved[1] * scale
+        qz = turned[2, k] + moved[2] * scale
+        if qz <= 1e-6:
+            continue
+        u = qx / qz
+        v = qy / qz
+        if not (u >= 0.0 and u < width - 1 and v >= 0.0 and v < height - 1):
+            continue
+        u0, v0 = int(u), int(v)
+        au, av = u - u0, v - v0
+        w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
+        p00, p01 = planes_b[v0, u0], planes_b[v0, u0 + 1]
+        p10, p11 = planes_b[v0 + 1, u0], planes_b[v0 + 1, u0 + 1]
+        sample = w00 * p00[0] + w01 * p01[0] + w10 * p10[0] + w11 * p11[0]
+        du = w00 * p00[1] + w01 * p01[1] + w10 * p10[1] + w11 * p11[1]
+        dv = w00 * p00[2] + w01 * p01[2] + w10 * p10[2] + w11 * p11[2]
+        r = sample - values[k]
+        a = abs(r)
+        weight = 1.0 if a <= huber else huber / a
+        count += 1
+        abs_sum += a
+        g = (du * (moved[0] - u * moved[2]) + dv * (moved[1] - v * moved[2])) / qz
+        j0, j1, j2 = g * rx, g * ry, g * rz
+        e0, e1, e2 = weight * j0, weight * j1, weight * j2
+        h00 += e0 * j0
+        h01 += e0 * j1
+        h02 += e0 * j2
+        h11 += e1 * j1
+        h12 += e1 * j2
+        h22 += e2 * j2
+        g0 += e0 * r
+        g1 += e1 * r
+        g2 += e2 * r
+    hessian = np.empty((3, 3))
+    hessian[0, 0], hessian[0, 1], hessian[0, 2] = h00, h01, h02
+    hessian[1, 0], hessian[1, 1], hessian[1, 2] = h01, h11, h12
+    hessian[2, 0], hessian[2, 1], hessian[2, 2] = h02, h12, h22
+    gradient = np.empty(3)
+    gradient[0], gradient[1], gradient[2] = g0, g1, g2
+    return hessian, gradient, count, abs_sum
 
 
 def fit_road_plane(planes_a: tuple, planes_b: tuple, camera: PinholeCamera, b_from_a: np.ndarray,
@@ -165,45 +237,29 @@ def fit_road_plane(planes_a: tuple, planes_b: tuple, camera: PinholeCamera, b_fr
                 return None
             continue  # a small image's coarse levels hold too little road: start finer
         values = _sample(pa, u, v)[:, 0]
-        rays = np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)])  # (3, N)
-        turned = K @ rotation @ rays                                 # K R r
-        moved = K @ translation                                      # K t
-        width, height = pb.shape[1] - 1, pb.shape[0] - 1
+        rays = np.ascontiguousarray(np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)]))  # (3, N)
+        turned = np.ascontiguousarray(K @ rotation @ rays)                                # K R r
+        moved = K @ translation                                                           # K t
         for _ in range(config.iterations):
-            scale = m @ rays                                         # m . r  (N,)
-            q = turned + np.outer(moved, scale)                      # K (R + t m^T) r
-            w = q[2]
-            ok = w > 1e-6
-            ub, vb = q[0] / np.where(ok, w, 1.0), q[1] / np.where(ok, w, 1.0)
-            ok &= (ub > 0) & (ub < width) & (vb > 0) & (vb < height)
-            if ok.sum() < _MIN_POINTS:
+            hessian, gradient, count, abs_sum = _plane_equations(rays, values, turned, moved, pb, config.huber, m)
+            if count < _MIN_POINTS:
                 break  # too little road seen in both: a coarse level is skipped, the finest ends the fit
-            sampled = _sample(pb, ub[ok], vb[ok])
-            residual = sampled[:, 0] - values[ok]
-            # d residual / d m = (g . d(u, v)/dq . K t) r^T
-            wo, qo = w[ok], q[:, ok]
-            du = (moved[0] - qo[0] / wo * moved[2]) / wo
-            dv = (moved[1] - qo[1] / wo * moved[2]) / wo
-            g = sampled[:, 1] * du + sampled[:, 2] * dv
-            jac = g[:, None] * rays[:, ok].T
-            weight = np.minimum(1.0, config.huber / np.maximum(np.abs(residual), 1e-12))
             if level > 0:
                 # the coarse levels see little road: only the height moves there, the normal stays
                 # (a free normal there ran away on real KITTI frames; the simulator's fits are unchanged)
-                jac_h = jac[:, 1]
                 step = np.zeros(3)
-                step[1] = -float((jac_h * weight) @ residual) / max(float((jac_h * weight) @ jac_h), 1e-12)
+                step[1] = -gradient[1] / max(hessian[1, 1], 1e-12)
             else:
-                hessian = (jac * weight[:, None]).T @ jac + 1e-12 * np.eye(3)
-                step = -np.linalg.solve(hessian, (jac * weight[:, None]).T @ residual)
+                step = -np.linalg.solve(hessian + 1e-12 * np.eye(3), gradient)
             m = m + step
             if np.linalg.norm(step) < 1e-6 * np.linalg.norm(m):
                 break
-        if ok.sum() < _MIN_POINTS:
+        hessian, gradient, count, abs_sum = _plane_equations(rays, values, turned, moved, pb, config.huber, m)
+        if count < _MIN_POINTS:
             if level == 0:
                 return None
             continue
-        fit = (float(np.mean(np.abs(residual))), int(ok.sum()))
+        fit = (abs_sum / count, int(count))
     norm = float(np.linalg.norm(m))
     if not np.isfinite(norm) or norm <= 0 or fit is None:
         return None
