@@ -70,7 +70,8 @@ class DemoConfig:
     ``allow_random_weights`` run with random networks when no trained weights ship (the
     numbers then only test the plumbing); ``fixed_n`` a fixed NetVLAD period for every agent
     (``None``: each chooses N online, eqs. 2-4); ``code_gate`` the agents' code gate (``None``: their
-    default, :class:`~dslam.comm.policy.CodeGateConfig`); ``image_format`` / ``image_quality`` what the server
+    default, :class:`~dslam.comm.policy.CodeGateConfig`); ``camera_height`` the agents' ``--camera-height``
+    (``None``: their default, the height the scene states: the VO's road-plane scale); ``image_format`` / ``image_quality`` what the server
     asks for (WebP 20: 3.3 kB an image at 608x160, the loop checks' decisions and accuracy unchanged against uncompressed images on validation, ``docs/comm.md``); ``timeout_s`` the most the processes may take (``None``: a limit from the scene size).
 
     Live view: ``rerun`` a ``.rrd`` file the server records the map to, ``rerun_serve`` a port on
@@ -96,6 +97,7 @@ class DemoConfig:
     allow_random_weights: bool = False
     fixed_n: int | None = None
     code_gate: CodeGateConfig | None = None
+    camera_height: str | None = None
     image_format: str = "webp"
     image_quality: int = 20
     timeout_s: float | None = None
@@ -476,6 +478,8 @@ def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out:
     args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
             "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}", "--anchor", anchor,
             "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
+    if config.camera_height is not None:
+        args += ["--camera-height", str(config.camera_height)]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
     if config.rerun is not None:

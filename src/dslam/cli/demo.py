@@ -52,6 +52,9 @@ def register(subparsers) -> None:
                         help="the agents' code gate: send a code after this many metres (default: dslam agent's)")
     parser.add_argument("--code-rotation", type=float, default=None, metavar="DEG",
                         help="the agents' code gate: or after this many degrees (default: dslam agent's)")
+    parser.add_argument("--camera-height", default=None, metavar="M|auto|none",
+                        help="the agents' --camera-height (default: theirs, auto: the scene's stated height, for the "
+                             "VO's metric scale from the road; none: the depth net's scale alone)")
     parser.add_argument("--image-format", choices=("jpeg", "webp"), default="webp",
                         help="image compression the server asks the robots for (default: webp)")
     parser.add_argument("--image-quality", type=int, default=20,
@@ -93,7 +96,7 @@ def _run(args: argparse.Namespace) -> int:
         overlap=args.overlap, route=args.route, frames=args.frames, size=args.size, seed=args.seed,
         threads=args.threads, fps=args.fps, realtime=not args.offline, backend=args.backend,
         precision=args.precision, allow_random_weights=args.allow_random_weights, fixed_n=args.fixed_n,
-        code_gate=code_gate, image_format=args.image_format,
+        code_gate=code_gate, camera_height=args.camera_height, image_format=args.image_format,
         image_quality=args.image_quality, timeout_s=args.timeout, progress=not args.no_progress,
         rerun=(args.out / "live.rrd") if args.rerun is True else args.rerun, rerun_serve=args.rerun_serve,
         rerun_interval=args.rerun_interval,
