@@ -221,6 +221,14 @@ def test_the_demo_names_the_anchor_and_passes_the_code_gate(tmp_path):
     gated = _agent_args(DemoConfig(out_dir=tmp_path, code_gate=CodeGateConfig(2.0, 15.0)), weights, "r1", tmp_path,
                         "tcp/127.0.0.1:7447", tmp_path, 60.0)
     assert gated[gated.index("--code-distance") + 1] == "2" and gated[gated.index("--code-rotation") + 1] == "15"
+    # --camera-height goes to the agents only, and their parser takes it
+    from dslam.cli import build_parser
+
+    config = DemoConfig(out_dir=tmp_path, camera_height="none")
+    heights = _agent_args(config, weights, "r1", tmp_path, "tcp/127.0.0.1:7447", tmp_path, 60.0)
+    assert heights[heights.index("--camera-height") + 1] == "none" and "--camera-height" not in plain
+    assert "--camera-height" not in _server_args(config, weights, "tcp/127.0.0.1:7447", tmp_path, 60.0, "r0")
+    assert build_parser().parse_args(heights[3:]).camera_height == "none"
 
 
 def test_the_demo_passes_the_live_view_to_its_server(tmp_path):

@@ -478,8 +478,6 @@ def _server_args(config: DemoConfig, weights: WeightsChoice, endpoint: str, out:
     args = [sys.executable, "-m", "dslam", "server", "--listen", endpoint, "--out", str(out / "server"),
             "--expect-robots", str(config.robots), "--timeout", f"{timeout_s:.0f}", "--anchor", anchor,
             "--image-format", config.image_format, "--image-quality", str(config.image_quality)]
-    if config.camera_height is not None:
-        args += ["--camera-height", str(config.camera_height)]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
     if config.rerun is not None:
@@ -506,6 +504,8 @@ def _agent_args(config: DemoConfig, weights: WeightsChoice, robot: str, folder: 
                  "--code-rotation", f"{config.code_gate.min_rotation_deg:g}"]
     if weights.pose_model is not None:
         args += ["--pose-model", str(weights.pose_model)]
+    if config.camera_height is not None:
+        args += ["--camera-height", str(config.camera_height)]
     if weights.random:
         args.append("--allow-random-weights")
     return args
