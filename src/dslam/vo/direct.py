@@ -295,6 +295,22 @@ def _solve(matrix: np.ndarray, rhs: np.ndarray):
     return x, True
 
 
+@numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def sample_planes(planes, u, v):
+    """Bilinear sample at ``(u, v)`` (inside, one pixel from the right and bottom edges) of a
+    :class:`Pyramid` level's ``(H, W, 3)`` planes: the grey value and its two gradients. Used by
+    the compiled loops of the alignment and of the road-plane fit (:mod:`dslam.vo.ground`)."""
+    u0, v0 = int(u), int(v)
+    au, av = u - u0, v - v0
+    w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
+    p00, p01 = planes[v0, u0], planes[v0, u0 + 1]
+    p10, p11 = planes[v0 + 1, u0], planes[v0 + 1, u0 + 1]
+    sample = w00 * p00[0] + w01 * p01[0] + w10 * p10[0] + w11 * p11[0]
+    du = w00 * p00[1] + w01 * p01[1] + w10 * p10[1] + w11 * p11[1]
+    dv = w00 * p00[2] + w01 * p01[2] + w10 * p10[2] + w11 * p11[2]
+    return sample, du, dv
+
+
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def _normal_equations(points, values, b_from_a, fx, fy, cx, cy, planes_b, huber):
     """Gauss-Newton normal equations of the Huber-weighted grey residuals at ``b_from_a`` (4x4).
@@ -332,14 +348,7 @@ def _normal_equations(points, values, b_from_a, fx, fy, cx, cy, planes_b, huber)
         v = fy * y * inv_z + cy
         if not (u >= 1.0 and u <= width - 2 and v >= 1.0 and v <= height - 2):
             continue
-        u0, v0 = int(u), int(v)
-        au, av = u - u0, v - v0
-        w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
-        p00, p01 = planes_b[v0, u0], planes_b[v0, u0 + 1]
-        p10, p11 = planes_b[v0 + 1, u0], planes_b[v0 + 1, u0 + 1]
-        sample = w00 * p00[0] + w01 * p01[0] + w10 * p10[0] + w11 * p11[0]
-        du = w00 * p00[1] + w01 * p01[1] + w10 * p10[1] + w11 * p11[1]
-        dv = w00 * p00[2] + w01 * p01[2] + w10 * p10[2] + w11 * p11[2]
+        sample, du, dv = sample_planes(planes_b, u, v)
         r = sample - values[k]
         a = abs(r)
         weight = 1.0 if a <= huber else huber / a

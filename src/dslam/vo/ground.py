@@ -34,6 +34,7 @@ import numba
 import numpy as np
 
 from dslam.geometry import PinholeCamera
+from dslam.vo.direct import sample_planes
 
 __all__ = ["GroundConfig", "GroundScale", "PlaneFit", "fit_road_plane"]
 
@@ -183,14 +184,7 @@ def _plane_equations(rays, values, turned, moved, planes_b, huber, m):
         v = qy / qz
         if not (u >= 0.0 and u < width - 1 and v >= 0.0 and v < height - 1):
             continue
-        u0, v0 = int(u), int(v)
-        au, av = u - u0, v - v0
-        w00, w01, w10, w11 = (1 - au) * (1 - av), au * (1 - av), (1 - au) * av, au * av
-        p00, p01 = planes_b[v0, u0], planes_b[v0, u0 + 1]
-        p10, p11 = planes_b[v0 + 1, u0], planes_b[v0 + 1, u0 + 1]
-        sample = w00 * p00[0] + w01 * p01[0] + w10 * p10[0] + w11 * p11[0]
-        du = w00 * p00[1] + w01 * p01[1] + w10 * p10[1] + w11 * p11[1]
-        dv = w00 * p00[2] + w01 * p01[2] + w10 * p10[2] + w11 * p11[2]
+        sample, du, dv = sample_planes(planes_b, u, v)
         r = sample - values[k]
         a = abs(r)
         weight = 1.0 if a <= huber else huber / a
