@@ -279,6 +279,16 @@ def test_vo_run_and_eval_odometry_on_an_asl_folder(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["layout"] == "euroc" and report["frames"] == 5 and report["image_size"] == [608, 160]
     assert any("dropped" in note for note in report["notes"])
+    assert report["ground"] is None  # an ASL folder states no camera height: no road-plane scale
+    # a given height turns it on (this drive's six frames hold no keyframe pair far enough apart)
+    assert dslam(["vo", "run", "--sequence", str(root), "--out", str(tmp_path / "vo_h.txt"), "--json",
+                  "--camera-height", "1.2"]) == 0
+    ground = json.loads(capsys.readouterr().out)["ground"]
+    assert ground["camera_height_m"] == 1.2 and ground["factor"] == 1.0
+    for bad, message in ((["--camera-height", "-1"], "camera height"),
+                         (["--camera-height", "1.2", "--vo", "posenet"], "--camera-height applies")):
+        assert dslam(["vo", "run", "--sequence", str(root), "--out", str(tmp_path / "x.txt")] + bad) == 2
+        assert message in capsys.readouterr().err
     # (the synthetic drive is a straight line: origin alignment, se3 / sim3 would be degenerate)
     assert dslam(["eval", "odometry", "--gt", str(root), "--est", str(out), "--align", "origin", "--json"]) == 0
     scored = json.loads(capsys.readouterr().out)
