@@ -37,6 +37,7 @@ FRAMES = 200
 CODE_PERIOD = 5
 TIMEOUT_S = 2.0
 RUN_TIMEOUT_S = 90.0
+PARTITION_S = 30.0  # the issue's partition: longer than Zenoh's 10 s lease, so every session to r2 is closed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -165,6 +166,36 @@ def test_the_copy_holds_what_the_host_committed_and_rebuilds_its_map(tmp_path):
             assert left == right, name
         maps = [restore_map_server(s, lambda x, y: np.eye(4), ServerConfig(anchor="r0")) for s in (a, b)]
     assert np.array_equal(maps[0].trajectory("r1"), maps[1].trajectory("r1"))
+
+
+def test_a_standby_that_lost_its_copy_gets_a_new_stream(tmp_path):
+    """A standby restarted quicker than T reports an empty copy of no stream: the host must not wait
+    for it to confirm the old stream (it never will), it sends a new snapshot."""
+    sender = ReplicaSender("r0", term=1)
+    host = JournalingStore(tmp_path / "host.sqlite", on_commit=lambda store, ops: wire.extend(sender.on_commit(store, ops)))
+    wire: list[ReplicaBatch] = []
+    sender.follow("r1")
+    host.add_odometry("r2", 0, 1, 0.0, np.eye(4))
+    host.save_progress("r2", RobotProgressRow(1, set(), None, 0))
+    host.commit()
+    receiver = ReplicaReceiver(tmp_path / "copy.sqlite")
+    assert all(receiver.on_batch(b, "r0", 1) for b in wire)
+    assert not sender.on_confirmed("r1", 1, *receiver.state())
+    assert sender.confirmed_seq("r2") == 1 and sender.stream == 1
+    assert not sender.on_confirmed("r1", 1, 1, receiver.index, True)  # the same confirmation again: nothing new
+    receiver.close()
+    restarted = ReplicaReceiver(tmp_path / "copy.sqlite")  # the standby's process again: no stream, no copy
+    assert sender.on_confirmed("r1", 1, *restarted.state())
+    assert sender.stream == 2 and sender.confirmed_seq("r2") == 0 and sender.snapshot_wanted()
+    assert not sender.on_confirmed("r1", 1, *restarted.state())  # once: now it waits for the new snapshot
+    wire.clear()
+    host.commit()
+    assert wire and wire[0].reset and wire[-1].snapshot_end and wire[0].stream == 2
+    assert all(restarted.on_batch(b, "r0", 1) for b in wire)
+    sender.on_confirmed("r1", 1, *restarted.state())
+    assert sender.confirmed_seq("r2") == 1 and sender.to_dict()["restarted"] == 1
+    restarted.close()
+    host.close()
 
 
 def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
@@ -342,22 +373,59 @@ def test_partitioned_robot_catches_up(tmp_path, undisturbed):
     team = Team(tmp_path)
     try:
         for robot in TEAM:
-            team.start(robot, *(("--partition-at", "60", "--partition-s", "6") if robot == "r2" else ()))
+            team.start(robot, *(("--partition-at", "60", "--partition-s", str(PARTITION_S)) if robot == "r2" else ()))
         codes = team.wait()
     finally:
         team.stop()
     assert codes == {r: 0 for r in TEAM}, team.log("r2.log")[-3000:]
     report = team.robot_report("r2")
-    assert report["partition"] is not None and report["partition"]["end"] - report["partition"]["start"] >= 6.0
-    assert report["longest_ack_gap_s"] >= 6.0  # nothing acknowledged while cut off
+    assert report["partition"] is not None and report["partition"]["end"] - report["partition"]["start"] >= PARTITION_S
+    assert report["longest_ack_gap_s"] >= PARTITION_S  # nothing acknowledged while cut off
     assert report["resent"] > 0
     host = team.final_host()
     assert host == tmp_path / "r0" / "host"  # the majority's host stayed; r2 alone never hosted
     check_complete(host)
     assert "hosting" not in team.log("r2.log")
     ate, per_robot = merged_ate_m(host, SCENE)
-    print(f"r2 partitioned 6 s: longest ack gap {report['longest_ack_gap_s']:.2f} s, resent {report['resent']}, "
+    print(f"r2 partitioned {PARTITION_S:.0f} s: longest ack gap {report['longest_ack_gap_s']:.2f} s, resent {report['resent']}, "
           f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
+    assert ate <= 1.05 * undisturbed["ate"] + 0.05
+
+
+def test_restarted_standby_resumes_and_catches_up(tmp_path, undisturbed):
+    """The standby (r1, not the host) SIGKILLed mid-run and started again at once with the same id
+    and out dir: it resumes from the host's answer, the host streams it a new copy, nobody's
+    acknowledgements stop for good (they wait, while no standby holds the copy), the map is whole."""
+    team = Team(tmp_path)
+    try:
+        for robot in TEAM:
+            team.start(robot)
+        team.wait_for("r0.log", r"hosting \{'term': 1")
+        team.wait_for("r1.log", r"copy complete")
+        time.sleep(FRAMES / 20.0 / 2)
+        killed_at = time.time()
+        team.processes["r1"].send_signal(signal.SIGKILL)
+        team.processes["r1"].wait()
+        team.start("r1", log_name="r1_restarted.log")
+        team.wait_for("r1_restarted.log", r"copy complete", timeout_s=60.0)
+        codes = team.wait()
+    finally:
+        team.stop()
+    assert codes == {r: 0 for r in TEAM}, team.log("r0.log")[-3000:]
+    host = team.final_host()
+    assert host == tmp_path / "r0" / "host"  # the host never changed
+    summary = check_complete(host)
+    assert summary["replication"]["standby"] == "r1" and summary["replication"]["unconfirmed"] == 0
+    with ServerStore(tmp_path / "r1" / "host" / "server.sqlite") as copy:  # the restarted standby's new copy
+        for robot in TEAM:
+            assert copy.odometry_frames(robot).tolist() == list(range(FRAMES)), robot
+    report = team.robot_report("r1")
+    assert report["released"] and report["start_frame"] > 0  # it resumed, it did not start again from frame 0
+    gaps = {r: team.robot_report(r)["longest_ack_gap_s"] for r in ("r0", "r2")}
+    ate, per_robot = merged_ate_m(host, SCENE)
+    print(f"standby r1 killed and restarted: resumed at frame {report['start_frame']}, longest ack gap of the others "
+          f"{gaps}, merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
+    assert max(gaps.values()) < 10.0
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 

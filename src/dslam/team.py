@@ -356,8 +356,9 @@ class TeamMember:
                 self._event("following", term=self.election.term, host=self.election.host, heard_from=status.robot)
             sender = self.sender
         if sender is not None and status.host == self.config.robot:
-            sender.on_confirmed(status.robot, status.term, status.replica_stream, status.replica_index,
-                                status.replica_complete)
+            if sender.on_confirmed(status.robot, status.term, status.replica_stream, status.replica_index,
+                                   status.replica_complete):
+                self._event("streaming", standby=status.robot, stream=sender.stream, why="the standby lost its copy")
 
     def _on_replica(self, batch, key: str) -> None:
         if not isinstance(batch, ReplicaBatch):

@@ -197,23 +197,28 @@ class ReplicaSender:
         self._confirmed: dict[str, int] = {}
         self.confirmed_index = 0
         self.snapshot_confirmed = False
-        self.counts = {"batches": 0, "ops": 0, "bytes": 0, "resent": 0, "streams": 0, "snapshot_ops": 0}
+        self.counts = {"batches": 0, "ops": 0, "bytes": 0, "resent": 0, "streams": 0, "snapshot_ops": 0,
+                       "restarted": 0}
 
     def follow(self, standby: str | None) -> None:
         """Stream to ``standby`` from now on (a new stream, starting with a snapshot); None: no standby."""
         with self._lock:
             if standby == self.standby:
                 return
-            self.standby = standby
-            self._pending.clear()
-            self._progress_of.clear()
-            self._confirmed = {}
-            self.snapshot_confirmed = False
-            self.confirmed_index = 0
-            self._snapshot_wanted = standby is not None
-            if standby is not None:
-                self.stream += 1
-                self.counts["streams"] += 1
+            self._new_stream(standby)
+
+    def _new_stream(self, standby: str | None) -> None:
+        """(under the lock) a new stream to ``standby``, from a snapshot."""
+        self.standby = standby
+        self._pending.clear()
+        self._progress_of.clear()
+        self._confirmed = {}
+        self.snapshot_confirmed = False
+        self.confirmed_index = 0
+        self._snapshot_wanted = standby is not None
+        if standby is not None:
+            self.stream += 1
+            self.counts["streams"] += 1
 
     def snapshot_wanted(self) -> bool:
         with self._lock:
@@ -250,13 +255,24 @@ class ReplicaSender:
                 self.counts["ops"] += len(chunk)
             return batches
 
-    def on_confirmed(self, standby: str, term: int, stream: int, index: int, complete: bool) -> None:
-        """The standby says it applied every batch of (``term``, ``stream``) up to ``index``."""
+    def on_confirmed(self, standby: str, term: int, stream: int, index: int, complete: bool) -> bool:
+        """The standby says it applied every batch of (``term``, ``stream``) up to ``index``.
+
+        A standby that had confirmed this stream and now reports less (another stream, an
+        incomplete copy or a lower index: it restarted, quicker than the timeout that would have
+        replaced it, and its copy is gone with its process) is sent a new stream from a snapshot;
+        returns True then. Until it confirms that one, nothing more is acknowledged."""
         with self._lock:
-            if standby != self.standby or term != self.term or stream != self.stream or not complete:
-                return
+            if standby != self.standby or term != self.term:
+                return False
+            if self.snapshot_confirmed and (stream != self.stream or not complete or index < self.confirmed_index):
+                self._new_stream(standby)
+                self.counts["restarted"] += 1
+                return True
+            if stream != self.stream or not complete:
+                return False
             if index <= self.confirmed_index:
-                return
+                return False
             for done in [i for i in self._pending if i <= index]:
                 del self._pending[done]
             for done in sorted(i for i in self._progress_of if i <= index):
@@ -264,6 +280,7 @@ class ReplicaSender:
                     self._confirmed[robot] = max(self._confirmed.get(robot, 0), seq)
             self.confirmed_index = index
             self.snapshot_confirmed = True
+            return False
 
     def due(self, now_s: float, older_than_s: float) -> list[ReplicaBatch]:
         """Batches not confirmed and last sent ``older_than_s`` or more ago (marked sent now)."""
