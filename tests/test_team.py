@@ -221,17 +221,22 @@ def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
 class Team:
     """Three ``python -m dslam.team_robot`` processes on loopback, each with its router."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, credentials: dict[str, Path] | None = None) -> None:
+        """``credentials``: each robot's team credentials (then its links are mutual TLS)."""
         self.root = root
         self.ports = [free_tcp_port() for _ in TEAM]
         self.processes: dict[str, subprocess.Popen] = {}
+        self.credentials = credentials
+        self.scheme = "tcp" if credentials is None else "tls"
 
     def args(self, robot: str, *extra: str) -> list[str]:
         i = TEAM.index(robot)
-        connect = [a for j, port in enumerate(self.ports) if j != i for a in ("--connect", f"tcp/127.0.0.1:{port}")]
+        connect = [a for j, port in enumerate(self.ports) if j != i
+                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
+        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
         return [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *TEAM,
-                "--listen", f"tcp/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
-                "--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S), *extra]
+                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
+                "--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S), *login, *extra]
 
     def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
         log = open(self.root / (log_name or f"{robot}.log"), "w")
@@ -330,8 +335,21 @@ def undisturbed(tmp_path_factory):
     return {"ate": ate, "team": team}
 
 
-def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed):
-    team = Team(tmp_path)
+@pytest.fixture(scope="module")
+def team_credentials(tmp_path_factory):
+    from dslam.comm.auth import TlsUnavailableError
+    from dslam.comm.team_auth import generate_team_credentials
+
+    try:
+        return generate_team_credentials(tmp_path_factory.mktemp("team-credentials"), TEAM)
+    except TlsUnavailableError as err:
+        pytest.skip(str(err))
+
+
+@pytest.mark.parametrize("login", ["open", "mutual TLS and the team's access control"])
+def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed, login, request):
+    credentials = request.getfixturevalue("team_credentials") if login != "open" else None
+    team = Team(tmp_path, credentials)
     try:
         for robot in TEAM:
             team.start(robot)
@@ -363,7 +381,7 @@ def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed):
     ate, per_robot = merged_ate_m(host, SCENE)
     takeover_s = takeover_at - killed_at
     gaps = {r: team.robot_report(r)["longest_ack_gap_s"] for r in ("r1", "r2")}
-    print(f"host killed: takeover {takeover_s:.2f} s after the kill (T = {TIMEOUT_S} s), longest ack gap {gaps}, "
+    print(f"host killed ({login}): takeover {takeover_s:.2f} s after the kill (T = {TIMEOUT_S} s), longest ack gap {gaps}, "
           f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f}) {per_robot}")
     assert takeover_s <= TIMEOUT_S + 5.0
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
@@ -436,7 +454,6 @@ def test_restarted_standby_resumes_and_catches_up(tmp_path, undisturbed):
 @pytest.mark.parametrize("extra, words", [
     (["--serve"], "exclude each other"),
     (["--fresh"], "exclude each other"),
-    (["--credentials", "x.json"], "not supported yet"),
     ([], "needs --listen"),
 ])
 def test_team_agent_refuses_what_it_cannot_do(tmp_path, capsys, extra, words):

@@ -367,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="move robot k's route k * M metres away (10000: no loops, the message path alone)")
     parser.add_argument("--partition-at", type=int, metavar="FRAME", help="cut this robot's router off at FRAME")
     parser.add_argument("--partition-s", type=float, default=5.0, help="... for this many seconds (default 5)")
+    parser.add_argument("--credentials", type=Path,
+                        help="with --team: this robot's team credentials (dslam credentials --team): mutual TLS on "
+                             "tls/ endpoints, the team's access control on its router")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.team is None:
@@ -374,10 +377,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.listen is None:
         parser.error("--team needs --listen (this robot's router)")
     scene = ProtocolScene(robots=len(args.team), frames=args.frames, seed=args.seed, spread_m=args.spread_m)
-    router = [TeamRouter((args.listen,), tuple(args.connect))]
+    router_extra, local_extra = {}, {}
+    if args.credentials is not None:
+        from dslam.comm.team_auth import load_team_credentials, team_client_settings, team_router_settings
+
+        credentials = load_team_credentials(args.credentials)
+        if credentials.user != args.robot or set(credentials.team) != set(args.team):
+            parser.error(f"--credentials {args.credentials}: {credentials.user!r} of {list(credentials.team)}, not "
+                         f"{args.robot!r} of {args.team}")
+        router_extra, local_extra = team_router_settings(credentials), team_client_settings(credentials)
+    local = TransportConfig(mode="client", connect=(args.listen,), extra=local_extra)
+    router = [TeamRouter((args.listen,), tuple(args.connect), extra=router_extra)]
     member = TeamMember(TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=args.out,
                                    timeout_s=args.team_timeout),
-                        TransportConfig(mode="client", connect=(args.listen,)),
+                        local,
                         protocol_node_factory(scene, expect_robots=len(args.team))).start()
     partition = {}
 
@@ -388,13 +401,12 @@ def main(argv: list[str] | None = None) -> int:
 
             def mend() -> None:
                 time.sleep(args.partition_s)
-                router[0] = TeamRouter((args.listen,), tuple(args.connect))
+                router[0] = TeamRouter((args.listen,), tuple(args.connect), extra=router_extra)
                 partition["end"] = time.time()
 
             threading.Thread(target=mend, daemon=True).start()
 
-    robot = ProtocolRobot(scene, args.robot, TransportConfig(mode="client", connect=(args.listen,)), fps=args.fps,
-                          at_frame=at_frame)
+    robot = ProtocolRobot(scene, args.robot, local, fps=args.fps, at_frame=at_frame)
     try:
         report = robot.run()
     finally:

@@ -26,6 +26,11 @@
     ``dslam server --credentials``, ``<robot>.json`` for ``dslam agent --credentials``; with
     ``--tls`` also a CA and a server certificate, used on ``tls/HOST:PORT`` endpoints.
 
+``dslam credentials --team R0 R1 R2 [--observer NAME ...] --out DIR [--tls-host HOST ...]``
+    A team's credentials (:mod:`dslam.comm.team_auth`): a throwaway CA, one certificate per robot
+    (and observer), ``<robot>.json`` for ``dslam agent --team ... --credentials`` (mutual TLS on
+    ``tls/`` endpoints, the team's access control on every robot's router).
+
 ``dslam router --listen ENDPOINT ... [--connect ENDPOINT ...]``
     A Zenoh router (Zenoh's own router mode, a session of this process) between robots, servers
     and other routers, e.g. one per site of a multi-machine deployment (docs/team.md).
@@ -209,7 +214,15 @@ def register(subparsers) -> None:
                                               "'dslam server --credentials', one ROBOT.json per robot for 'dslam agent "
                                               "--credentials' (files readable by their owner only). For demos and tests; "
                                               "see the README for real deployments.")
-    creds.add_argument("--robots", nargs="+", required=True, metavar="ID", help="robot ids ([a-z0-9_-], at most 32 characters)")
+    who = creds.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robots", nargs="+", metavar="ID", help="robot ids ([a-z0-9_-], at most 32 characters)")
+    who.add_argument("--team", nargs="+", metavar="ID",
+                     help="instead of --robots: the members of a team without a server (dslam agent --team): a "
+                          "throwaway CA and one certificate per member for mutual TLS, and the team's access control "
+                          "(docs/team.md); --tls-host names where the robots' routers are reached")
+    creds.add_argument("--observer", action="append", default=[], metavar="NAME",
+                       help="with --team: a certificate for a process that may watch the team's statuses and maps "
+                            "only (repeatable)")
     creds.add_argument("--out", required=True, type=Path, help="folder for the credential files")
     creds.add_argument("--tls", action="store_true",
                        help="also make a throwaway CA and a server certificate (openssl) for tls/HOST:PORT endpoints: "
@@ -297,6 +310,18 @@ def _server_node(args: argparse.Namespace, transport, out: Path, replication=Non
 def run_credentials(args: argparse.Namespace) -> int:
     from dslam.comm.auth import DEFAULT_TLS_HOSTS, TlsUnavailableError, generate_credentials
 
+    if args.team:
+        from dslam.comm.team_auth import generate_team_credentials
+
+        try:
+            paths = generate_team_credentials(args.out, args.team, observers=args.observer,
+                                              hosts=tuple(args.tls_host) if args.tls_host else DEFAULT_TLS_HOSTS)
+        except TlsUnavailableError as err:
+            raise ValueError(f"--team: {err}") from None
+        print(json.dumps({name: str(path) for name, path in paths.items()}, indent=1))
+        return 0
+    if args.observer:
+        raise ValueError("--observer needs --team")
     if args.tls_host and not args.tls:
         raise ValueError("--tls-host needs --tls")
     try:
@@ -439,9 +464,6 @@ def _run_team_agent(args: argparse.Namespace) -> int:
 
     if args.serve:
         raise ValueError("--team and --serve exclude each other: in a team the elected robot hosts the map")
-    if args.credentials is not None:
-        raise ValueError("--team with --credentials is not supported yet (the team's routers would need the "
-                         "credentials and ACLs of every robot; docs/team.md, 'What is left')")
     if args.fresh:
         raise ValueError("--team and --fresh exclude each other: a team's first host always starts a new map, and a "
                          "standby taking over must keep its copy")
@@ -452,8 +474,10 @@ def _run_team_agent(args: argparse.Namespace) -> int:
     out = args.out or Path("agent_out")
     team = TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=out / "team", timeout_s=args.team_timeout,
                       quorum=args.team_quorum)
-    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect))
-    local = TransportConfig(mode="client", connect=(router.local_endpoint,))
+    router_extra, local_extra = _team_auth_settings(args.credentials, args.robot, team.members,
+                                                    _endpoint_list(args.listen) + _endpoint_list(args.connect))
+    router = TeamRouter(_endpoint_list(args.listen), _endpoint_list(args.connect), extra=router_extra)
+    local = TransportConfig(mode="client", connect=(router.local_endpoint,), extra=local_extra)
     expect = args.expect_robots if args.expect_robots is not None else len(team.members)
     if args.anchor is None:
         args.anchor = team.members[0]  # every host of the team uses the same common frame
@@ -468,6 +492,31 @@ def _run_team_agent(args: argparse.Namespace) -> int:
         member.stop(host_wait_s=args.release_timeout)
         router.close()
     return _print_agent(summary)
+
+
+def _team_auth_settings(path: Path | None, robot: str, members: tuple[str, ...],
+                        endpoints: tuple[str, ...]) -> tuple[dict[str, str], dict[str, str]]:
+    """(router settings, local session settings) of a team robot with the team credentials in
+    ``path`` (:mod:`dslam.comm.team_auth`; none without a file). Every endpoint must then be
+    ``tls/``, the credentials this robot's, their team this ``--team``."""
+    tls_endpoints = [endpoint for endpoint in endpoints if endpoint.startswith("tls/")]
+    if path is None:
+        if tls_endpoints:
+            raise ValueError(f"{tls_endpoints[0]}: a tls/ endpoint in a team needs --credentials (made by "
+                             "'dslam credentials --team')")
+        return {}, {}
+    from dslam.comm.team_auth import load_team_credentials, team_client_settings, team_router_settings
+
+    credentials = load_team_credentials(path)
+    if credentials.user != robot:
+        raise ValueError(f"--credentials {path}: they are {credentials.user!r}'s, but --robot is {robot!r}")
+    if set(credentials.team) != set(members):
+        raise ValueError(f"--credentials {path}: made for the team {list(credentials.team)}, not --team {list(members)}")
+    plain = [endpoint for endpoint in endpoints if not endpoint.startswith("tls/")]
+    if plain:
+        raise ValueError(f"--credentials in a team: {plain[0]} is not tls/HOST:PORT (mutual TLS is the robots' "
+                         "login; a plain link would carry no identity)")
+    return team_router_settings(credentials), team_client_settings(credentials)
 
 
 def _print_agent(summary: dict) -> int:
