@@ -3,7 +3,9 @@ dslam.team_robot``, each a process with its own Zenoh router, on loopback) drivi
 a 30 s partition in the middle of the run, through one fault each, against an undisturbed run.
 
 Usage: ``python benchmarks/bench_team_faults.py [--frames 1200] [--fps 20] [--partition-s 30]
-[--scenarios undisturbed host_killed partitioned restarted standby_restarted] [--json]``
+[--scenarios undisturbed host_killed partitioned restarted standby_restarted] [--auth] [--repeat K] [--json]``
+(``--auth``: the team's credentials, ``dslam credentials --team``: mutual TLS between the robots'
+routers and the team's access control on each; ``--repeat``: each fault scenario K times).
 
 Scenarios (T = ``--team-timeout``, 2 s; r0 hosts first, r1 is its standby, r2 neither):
 
@@ -49,10 +51,13 @@ SCENARIOS = ("undisturbed", "host_killed", "partitioned", "restarted", "standby_
 class LoopbackTeam:
     """Three team robot processes on loopback ports, each with its router."""
 
-    def __init__(self, root: Path, frames: int, fps: float, timeout_s: float) -> None:
+    def __init__(self, root: Path, frames: int, fps: float, timeout_s: float, credentials: dict | None = None) -> None:
         from dslam.comm.transport import free_tcp_port
 
         self.root, self.frames, self.fps, self.timeout_s = root, frames, fps, timeout_s
+        self.credentials = credentials
+        self.robot_args: tuple[str, ...] = ()
+        self.scheme = "tcp" if credentials is None else "tls"
         self.ports = [free_tcp_port() for _ in TEAM]
         self.processes: dict[str, subprocess.Popen] = {}
         self.env = {**os.environ, "OMP_NUM_THREADS": "1",
@@ -60,10 +65,13 @@ class LoopbackTeam:
 
     def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
         i = TEAM.index(robot)
-        connect = [a for j, port in enumerate(self.ports) if j != i for a in ("--connect", f"tcp/127.0.0.1:{port}")]
+        connect = [a for j, port in enumerate(self.ports) if j != i
+                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
+        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
         args = [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *TEAM,
-                "--listen", f"tcp/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
-                "--frames", str(self.frames), "--fps", str(self.fps), "--team-timeout", str(self.timeout_s), *extra]
+                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
+                "--frames", str(self.frames), "--fps", str(self.fps), "--team-timeout", str(self.timeout_s), *login,
+                *self.robot_args, *extra]
         log = open(self.root / (log_name or f"{robot}.log"), "w")
         self.processes[robot] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=self.env)
 
@@ -129,10 +137,12 @@ def acked_frames(report: dict, before_s: float | None = None) -> set[int]:
     return {f for seq, (kind, frames) in report["sent"].items() if int(seq) <= limit and kind == "odometry" for f in frames}
 
 
-def run_scenario(name: str, root: Path, scene, frames: int, fps: float, timeout_s: float, partition_s: float) -> dict:
+def run_scenario(name: str, root: Path, scene, frames: int, fps: float, timeout_s: float, partition_s: float,
+                 credentials: dict | None = None, robot_args: tuple[str, ...] = ()) -> dict:
     from dslam.server.store import ServerStore
 
-    team = LoopbackTeam(root, frames, fps, timeout_s)
+    team = LoopbackTeam(root, frames, fps, timeout_s, credentials)
+    team.robot_args = robot_args
     run_s = frames / fps
     out: dict = {"scenario": name}
     started = time.time()
@@ -165,6 +175,8 @@ def run_scenario(name: str, root: Path, scene, frames: int, fps: float, timeout_
     out["longest_ack_gap_s"] = {r: round(rep["longest_ack_gap_s"], 2) for r, rep in reports.items()
                                 if rep is not None and rep["longest_ack_gap_s"] is not None}
     out["resent"] = {r: rep["resent"] for r, rep in reports.items() if rep is not None}
+    out["resent_on_new_host"] = {r: rep.get("resent_on_new_host") for r, rep in reports.items()
+                                 if rep is not None and rep.get("resent_on_new_host")}
     if name in ("restarted", "standby_restarted", "host_killed"):
         out["resumed_at_frame"] = reports[out["killed"]]["start_frame"] if reports[out["killed"]] else None
     if name == "partitioned" and reports["r2"] is not None and reports["r2"]["partition"]:
@@ -210,19 +222,30 @@ def main() -> int:
     parser.add_argument("--team-timeout", type=float, default=2.0)
     parser.add_argument("--partition-s", type=float, default=30.0)
     parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
+    parser.add_argument("--auth", action="store_true", help="the team's credentials: mutual TLS and access control")
+    parser.add_argument("--no-resend-on-new-host", action="store_true",
+                        help="robots resend only when acknowledgements stall (the behaviour before the new-host resend)")
+    parser.add_argument("--repeat", type=int, default=1, help="run each fault scenario this many times")
     parser.add_argument("--json", action="store_true", help="one line of JSON")
     args = parser.parse_args()
     from dslam.team_robot import ProtocolScene
 
     scene = ProtocolScene(robots=len(TEAM), frames=args.frames, seed=0)
-    scenarios = list(dict.fromkeys(["undisturbed", *args.scenarios]))
+    faults = [s for s in args.scenarios if s != "undisturbed"]
+    scenarios = ["undisturbed"] + [s for s in faults for _ in range(args.repeat)]
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-team-faults-") as tmp:
-        for name in scenarios:
-            root = Path(tmp) / name
+        credentials = None
+        if args.auth:
+            from dslam.comm.team_auth import generate_team_credentials
+
+            credentials = generate_team_credentials(Path(tmp) / "credentials", TEAM)
+        for k, name in enumerate(scenarios):
+            root = Path(tmp) / f"{k}-{name}"
             root.mkdir()
             load = os.getloadavg()[0]
-            result = run_scenario(name, root, scene, args.frames, args.fps, args.team_timeout, args.partition_s)
+            result = run_scenario(name, root, scene, args.frames, args.fps, args.team_timeout, args.partition_s,
+                                  credentials, ("--no-resend-on-new-host",) if args.no_resend_on_new_host else ())
             result["load_average_1min"] = [round(load, 2), round(os.getloadavg()[0], 2)]
             results.append(result)
             print(f"{name}: done in {result['wall_s']} s", file=sys.stderr, flush=True)
@@ -234,7 +257,8 @@ def main() -> int:
             result["map_difference_rms_m"] = round(float(np.sqrt(np.mean(diff ** 2))), 4)
             result["map_difference_max_m"] = round(float(diff.max()), 4)
             result["ate_vs_undisturbed"] = round(result["merged_ate_m"] / results[0]["merged_ate_m"], 4)
-    report = {"frames": args.frames, "fps": args.fps, "team_timeout_s": args.team_timeout,
+    report = {"frames": args.frames, "fps": args.fps, "team_timeout_s": args.team_timeout, "auth": args.auth,
+              "resend_on_new_host": not args.no_resend_on_new_host,
               "partition_s": args.partition_s, "cpus": os.cpu_count(), "results": results}
     print(json.dumps(report, indent=None if args.json else 1, default=str))
     ok = all(not r.get("error") and not r.get("store_missing") and not any(r.get("acknowledged_lost", {}).values())

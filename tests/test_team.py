@@ -467,14 +467,20 @@ def test_team_agent_refuses_what_it_cannot_do(tmp_path, capsys, extra, words):
 
 @pytest.mark.slow
 def test_two_real_agents_elect_a_host_among_themselves(tmp_path, node_assets):  # noqa: F811
+    """``dslam agent --team`` end to end, with the team's credentials (``dslam credentials --team``):
+    mutual TLS between the two robots' routers, the team's access control on each."""
+    from dslam.cli import main
     from test_node_support import CODE_GATE_OFF, SCENE_FRAMES, dslam_command, start, stop_all, wait_all
 
+    if main(["credentials", "--team", "r0", "r1", "--out", str(tmp_path / "creds")]) != 0:
+        pytest.skip("no team credentials here (openssl)")
     ports = [free_tcp_port(), free_tcp_port()]
     processes = []
     for i, robot in enumerate(("r0", "r1")):
         args = dslam_command(
-            "agent", "--robot", robot, "--team", "r0", "r1", "--listen", f"tcp/127.0.0.1:{ports[i]}",
-            "--connect", f"tcp/127.0.0.1:{ports[1 - i]}", "--sequence", str(node_assets["scene"] / f"robot_{i}"),
+            "agent", "--robot", robot, "--team", "r0", "r1", "--listen", f"tls/127.0.0.1:{ports[i]}",
+            "--connect", f"tls/127.0.0.1:{ports[1 - i]}", "--credentials", str(tmp_path / "creds" / f"{robot}.json"),
+            "--sequence", str(node_assets["scene"] / f"robot_{i}"),
             "--out", str(tmp_path / robot), "--backend", "torch", "--precision", "fp32", "--offline",
             "--pose-model", str(node_assets["drive_pose"]), "--allow-random-weights", "--n", "5", "--resend-after", "1.0",
             "--no-depth", "--code", "float16", *CODE_GATE_OFF)

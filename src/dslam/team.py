@@ -266,8 +266,10 @@ class TeamMember:
     node to finish, up to ``host_wait_s``). ``events`` is the timeline, written to ``team.json``."""
 
     def __init__(self, config: TeamConfig, transport: TransportConfig,
-                 make_node: Callable[[Path, TransportConfig, object], object]) -> None:
+                 make_node: Callable[[Path, TransportConfig, object], object],
+                 on_new_host: Callable[[str, int], None] | None = None) -> None:
         self.config = config
+        self.on_new_host = on_new_host
         self.transport_config = transport
         self.make_node = make_node
         self._lock = threading.RLock()
@@ -354,6 +356,7 @@ class TeamMember:
             self.election.heard(status, self._now())
             if (self.election.term, self.election.host) != before:
                 self._event("following", term=self.election.term, host=self.election.host, heard_from=status.robot)
+                self._new_host(before)
             sender = self.sender
         if sender is not None and status.host == self.config.robot:
             if sender.on_confirmed(status.robot, status.term, status.replica_stream, status.replica_index,
@@ -417,6 +420,8 @@ class TeamMember:
         me = self.config.robot
         if event is not None and election.host == me and self.node is None and not self._stop.is_set():
             self._start_node(from_copy=event == "takeover")
+            if event == "takeover":
+                self._new_host((election.term - 1, self.receiver.host))
         elif election.host != me and self.node is not None:
             self._stop_node("deposed")
         if election.host == me and self.sender is not None:
@@ -433,6 +438,15 @@ class TeamMember:
                 self._replica_sub = self.transport.subscribe(KEYS.replica(wanted), self._on_replica)
                 self._event("standby", host=wanted, term=election.term)
             self._replica_from = wanted
+
+    def _new_host(self, before: tuple[int, str | None]) -> None:
+        """(under the lock) the host changed: tell ``on_new_host`` (on a thread of its own: it may wait),
+        not for the first host a member learns of (nothing was sent to another yet)."""
+        term, host = self.election.term, self.election.host
+        if self.on_new_host is None or host is None or before[1] is None:
+            return
+        threading.Thread(target=self.on_new_host, args=(host, term), name=f"team-{self.config.robot}-new-host",
+                         daemon=True).start()
 
     def _start_node(self, from_copy: bool) -> None:
         election = self.election

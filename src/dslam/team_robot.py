@@ -175,7 +175,7 @@ class ProtocolRobot:
 
     def __init__(self, scene: ProtocolScene, robot: str, transport: TransportConfig, fps: float = 20.0,
                  resend_after_s: float = 1.0, heartbeat_s: float = 1.0, server_wait_s: float = 60.0,
-                 release_timeout_s: float = 120.0, at_frame=None) -> None:
+                 release_timeout_s: float = 120.0, at_frame=None, resend_on_new_host: bool = True) -> None:
         self.scene, self.robot, self.index = scene, robot, scene.index_of(robot)
         self.transport_config = transport
         self.fps, self.resend_after_s, self.heartbeat_s = fps, resend_after_s, heartbeat_s
@@ -191,6 +191,8 @@ class ProtocolRobot:
         self._seq = 0
         self.images_served = 0
         self.transport: Transport | None = None
+        self.resend_on_new_host = resend_on_new_host
+        self.resent_on_new_host: list[tuple[float, str, int, int]] = []  # (UNIX time, host, term, messages)
 
     def _on_ack(self, message, key: str) -> None:
         if not isinstance(message, Ack):
@@ -299,6 +301,22 @@ class ProtocolRobot:
             self.transport = None
         return self.report(started, start, released)
 
+    def on_new_host(self, host: str, term: int) -> None:
+        """The team has a new map host (:class:`dslam.team.TeamMember`'s ``on_new_host``): send it
+        every unacknowledged message at once, once its server node's subscription has reached this
+        robot's router (at most ``resend_after_s`` of waiting), instead of at the next stalled
+        heartbeat. With ``resend_on_new_host`` off, nothing (the stall-based resend alone)."""
+        transport = self.transport
+        if not self.resend_on_new_host or transport is None or transport.closed:
+            return
+        transport.wait_for_subscribers(KEYS.odom(self.robot), timeout_s=self.resend_after_s)
+        due = self.outbox.due(time.monotonic(), 0.0)
+        for message in due:
+            transport.publish(message)
+        self.resent_on_new_host.append((time.time(), host, term, len(due)))
+        log.info("robot %s: new host %s (term %d): %d unacknowledged messages sent again", self.robot, host, term,
+                 len(due))
+
     def _resend_if_stalled(self, transport: Transport) -> None:
         """Send again what is older than ``resend_after_s`` and unacknowledged, but only when no
         acknowledgement has moved on for ``resend_after_s``: a host that acknowledges, however late,
@@ -342,6 +360,7 @@ class ProtocolRobot:
                            for q, p in (("p50", 50), ("p95", 95), ("p99", 99), ("max", 100))},
             "latency_samples_ms": [round(float(v), 2) for v in latency],
             "longest_ack_gap_s": float(gaps.max()) if gaps.size else None,
+            "resent_on_new_host": self.resent_on_new_host,
         }
 
 
@@ -367,6 +386,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="move robot k's route k * M metres away (10000: no loops, the message path alone)")
     parser.add_argument("--partition-at", type=int, metavar="FRAME", help="cut this robot's router off at FRAME")
     parser.add_argument("--partition-s", type=float, default=5.0, help="... for this many seconds (default 5)")
+    parser.add_argument("--no-resend-on-new-host", action="store_true",
+                        help="with --team: resend only when acknowledgements stall, not at once when a new host is heard")
     parser.add_argument("--credentials", type=Path,
                         help="with --team: this robot's team credentials (dslam credentials --team): mutual TLS on "
                              "tls/ endpoints, the team's access control on its router")
@@ -388,10 +409,12 @@ def main(argv: list[str] | None = None) -> int:
         router_extra, local_extra = team_router_settings(credentials), team_client_settings(credentials)
     local = TransportConfig(mode="client", connect=(args.listen,), extra=local_extra)
     router = [TeamRouter((args.listen,), tuple(args.connect), extra=router_extra)]
+    robot_ref: list[ProtocolRobot] = []
     member = TeamMember(TeamConfig(robot=args.robot, members=tuple(args.team), out_dir=args.out,
                                    timeout_s=args.team_timeout),
                         local,
-                        protocol_node_factory(scene, expect_robots=len(args.team))).start()
+                        protocol_node_factory(scene, expect_robots=len(args.team)),
+                        on_new_host=lambda host, term: robot_ref[0].on_new_host(host, term) if robot_ref else None).start()
     partition = {}
 
     def at_frame(frame: int) -> None:
@@ -406,7 +429,9 @@ def main(argv: list[str] | None = None) -> int:
 
             threading.Thread(target=mend, daemon=True).start()
 
-    robot = ProtocolRobot(scene, args.robot, local, fps=args.fps, at_frame=at_frame)
+    robot = ProtocolRobot(scene, args.robot, local, fps=args.fps, at_frame=at_frame,
+                          resend_on_new_host=not args.no_resend_on_new_host)
+    robot_ref.append(robot)
     try:
         report = robot.run()
     finally:
