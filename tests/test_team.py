@@ -198,6 +198,56 @@ def test_a_standby_that_lost_its_copy_gets_a_new_stream(tmp_path):
     host.close()
 
 
+class InProcessStandby:
+    """A node's replication whose standby is in this process: every batch applied and confirmed as
+    soon as it is made (a ``Replication`` of :mod:`dslam.server.node`)."""
+
+    def __init__(self, path: Path) -> None:
+        self.sender = ReplicaSender("r0", term=1)
+        self.receiver = ReplicaReceiver(path)
+        self.sender.follow("r1")
+
+    def on_commit(self, store, ops) -> None:
+        for batch in self.sender.on_commit(store, ops):
+            self.receiver.on_batch(batch, "r0", 1)
+        self.sender.on_confirmed("r1", 1, *self.receiver.state())
+
+    def wants_commit(self) -> bool:
+        return self.sender.snapshot_wanted()
+
+    def ack_limit(self, robot: str) -> int:
+        return self.sender.confirmed_seq(robot)
+
+
+def test_a_resume_answer_waiting_for_the_copy_lets_a_new_snapshot_out(tmp_path):
+    """The worker waiting for the standby to hold a robot (a resume answer) must itself make the
+    snapshot a new stream waits for (it is made on the worker's commit): else it waits its whole
+    timeout (measured: a restarted standby stalled every robot's acknowledgements for 11 s)."""
+    from dslam.comm import Odometry
+    from dslam.comm.transport import TransportConfig
+    from dslam.server.node import ServerNode, ServerNodeConfig
+
+    standby = InProcessStandby(tmp_path / "copy.sqlite")
+    config = ServerNodeConfig(transport=TransportConfig.listening(free_tcp_port()), out_dir=tmp_path / "host",
+                              expect_robots=1, server=ServerConfig(anchor="r1"))
+    node = ServerNode(config, lambda a, b: np.eye(4), replication=standby)
+    try:
+        for seq in range(1, 4):
+            node._enqueue(Odometry(robot="r1", seq=seq, frame=seq - 1, cam_prev_from_cam=np.eye(4)), "dslam/robot/r1/odom")
+        while node.step(wait_s=0.1):
+            pass
+        assert standby.ack_limit("r1") == 3
+        assert standby.sender.on_confirmed("r1", 1, 0, 0, False)  # the standby restarted: a new stream
+        assert standby.ack_limit("r1") == 0 and standby.wants_commit()
+        started = time.monotonic()
+        assert node._replicated(3.0, "r1")
+        assert time.monotonic() - started < 1.0 and standby.ack_limit("r1") == 3
+    finally:
+        node.stop()
+        node.transport.close()
+        standby.receiver.close()
+
+
 def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
     receiver = ReplicaReceiver(tmp_path / "server.sqlite")
     good = ReplicaBatch(robot="r0", seq=1, term=1, stream=1, reset=True, snapshot_end=True,

@@ -246,6 +246,21 @@ class Agent:
             self._seq += 1
             return self._seq
 
+    def on_new_host(self, host: str, term: int) -> None:
+        """A team's new map host (``dslam agent --team``: :class:`dslam.team.TeamMember`'s
+        ``on_new_host``): send it every unacknowledged message at once, once its server's
+        subscription has reached this robot's router (at most ``resend_after_s`` of waiting),
+        instead of when they are ``resend_after_s`` old."""
+        transport = self.transport
+        if transport is None or transport.closed:
+            return
+        transport.wait_for_subscribers(KEYS.odom(self.config.robot), timeout_s=self.config.resend_after_s)
+        due = self.outbox.due(time.monotonic(), 0.0)
+        for message in due:
+            transport.publish(message)
+        log.info("agent %s: new host %s (term %d): %d unacknowledged messages sent again", self.config.robot, host,
+                 term, len(due))
+
     def _send(self, message: Message, keep: bool = True) -> None:
         assert self.transport is not None
         self.transport.publish(message)

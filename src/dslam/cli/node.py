@@ -485,9 +485,10 @@ def _run_team_agent(args: argparse.Namespace) -> int:
     def make_node(out_dir: Path, transport: TransportConfig, replication):
         return _server_node(args, transport, out_dir, replication=replication, expect_robots=expect)
 
-    member = TeamMember(team, local, make_node).start()
+    agent = _agent(args, local)
+    member = TeamMember(team, local, make_node, on_new_host=agent.on_new_host).start()
     try:
-        summary = _agent(args, local).run()
+        summary = agent.run()
     finally:
         member.stop(host_wait_s=args.release_timeout)
         router.close()

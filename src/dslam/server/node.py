@@ -567,6 +567,8 @@ class ServerNode:
                 if time.monotonic() - started > 0.5:
                     log.info("server: waited %.2f s for the standby to hold %s", time.monotonic() - started, robots)
                 return True
+            if isinstance(self.store, JournalingStore) and self.store.wants_commit():
+                self._commit()  # a new standby (or one that lost its copy) waits for its snapshot: this thread makes it
             if time.monotonic() - started >= timeout_s:
                 log.warning("server: the standby holds %s, not yet %s", limits,
                             {r: self.progress[r].contiguous for r in robots if r in self.progress})
