@@ -493,7 +493,7 @@ def test_restarted_standby_resumes_and_catches_up(tmp_path, undisturbed):
     ate, per_robot = merged_ate_m(host, SCENE)
     print(f"standby r1 killed and restarted: resumed at frame {report['start_frame']}, longest ack gap of the others "
           f"{gaps}, merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
-    assert max(gaps.values()) < 10.0
+    assert max(gaps.values()) < TIMEOUT_S + 4.0  # not the resume timeout (10 s): nobody waits for it
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 
