@@ -226,6 +226,7 @@ def main() -> int:
     parser.add_argument("--no-resend-on-new-host", action="store_true",
                         help="robots resend only when acknowledgements stall (the behaviour before the new-host resend)")
     parser.add_argument("--repeat", type=int, default=1, help="run each fault scenario this many times")
+    parser.add_argument("--keep", type=Path, help="run in this folder and keep it (logs, stores), not in a temporary one")
     parser.add_argument("--json", action="store_true", help="one line of JSON")
     args = parser.parse_args()
     from dslam.team_robot import ProtocolScene
@@ -234,7 +235,9 @@ def main() -> int:
     faults = [s for s in args.scenarios if s != "undisturbed"]
     scenarios = ["undisturbed"] + [s for s in faults for _ in range(args.repeat)]
     results = []
-    with tempfile.TemporaryDirectory(prefix="bench-team-faults-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench-team-faults-") as scratch:
+        tmp = args.keep if args.keep is not None else Path(scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         credentials = None
         if args.auth:
             from dslam.comm.team_auth import generate_team_credentials
