@@ -183,6 +183,8 @@ def test_a_standby_that_lost_its_copy_gets_a_new_stream(tmp_path):
     assert not sender.on_confirmed("r1", 1, *receiver.state())
     assert sender.confirmed_seq("r2") == 1 and sender.stream == 1
     assert not sender.on_confirmed("r1", 1, 1, receiver.index, True)  # the same confirmation again: nothing new
+    assert not sender.on_confirmed("r1", 1, 1, receiver.index - 1, False)  # a stale status (sent before): no restart
+    assert sender.stream == 1 and sender.confirmed_seq("r2") == 1
     receiver.close()
     restarted = ReplicaReceiver(tmp_path / "copy.sqlite")  # the standby's process again: no stream, no copy
     assert sender.on_confirmed("r1", 1, *restarted.state())

@@ -258,14 +258,17 @@ class ReplicaSender:
     def on_confirmed(self, standby: str, term: int, stream: int, index: int, complete: bool) -> bool:
         """The standby says it applied every batch of (``term``, ``stream``) up to ``index``.
 
-        A standby that had confirmed this stream and now reports less (another stream, an
-        incomplete copy or a lower index: it restarted, quicker than the timeout that would have
-        replaced it, and its copy is gone with its process) is sent a new stream from a snapshot;
-        returns True then. Until it confirms that one, nothing more is acknowledged."""
+        A standby that had confirmed this stream and now reports no stream at all (stream 0: it
+        restarted, quicker than the timeout that would have replaced it, and its copy went with its
+        process) is sent a new stream from a snapshot; returns True then. Until it confirms that
+        one, nothing more is acknowledged. Only stream 0 counts: a standby's statuses go out from two
+        threads, so one computed earlier (a lower index, the snapshot not yet complete) may arrive
+        after a later one; those are stale, not a lost copy (measured: taking them for one restarted
+        the stream about every 15 s and held every robot's acknowledgements for up to 4.6 s)."""
         with self._lock:
             if standby != self.standby or term != self.term:
                 return False
-            if self.snapshot_confirmed and (stream != self.stream or not complete or index < self.confirmed_index):
+            if self.snapshot_confirmed and stream == 0:
                 self._new_stream(standby)
                 self.counts["restarted"] += 1
                 return True
