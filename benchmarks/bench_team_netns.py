@@ -2,7 +2,7 @@
 and a base station (``dslam server``) in another, linked through two Zenoh routers (``dslam
 router``, Zenoh's router mode) over shaped links (:mod:`dslam.team_netns`). A benchmark, not a test.
 
-Usage: ``python benchmarks/bench_team_netns.py [--robots 8] [--fps 20] [--seconds 300] [--json]``
+Usage: ``python benchmarks/bench_team_netns.py [--robots 8] [--fps 20] [--seconds 300] [--probe-memory DIR] [--json]``
 (root and iproute2 needed; says why and exits 2 otherwise).
 
 Robots ``r0 .. r(K/2-1)`` reach the server through router A (the server's), the others through
@@ -47,7 +47,8 @@ def make_pose_model(path: Path) -> None:
     torch.save({"pose_net": PoseNet(PoseNetConfig()).state_dict(), "pose_config": asdict(PoseNetConfig())}, path)
 
 
-def run(robots: int, fps: float, seconds: float, shaped: bool = True, places: str = "shared") -> dict:
+def run(robots: int, fps: float, seconds: float, shaped: bool = True, places: str = "shared",
+        probe_memory: Path | None = None, probe_every_s: float = 30.0) -> dict:
     from dslam.server.store import ServerStore
     from dslam.team_netns import LinkShape, NetnsTopology
 
@@ -79,7 +80,10 @@ def run(robots: int, fps: float, seconds: float, shaped: bool = True, places: st
             if time.monotonic() > deadline:
                 raise RuntimeError("the routers did not come up")
             time.sleep(0.1)
-        start("server", "base", dslam + [
+        server_program = dslam if probe_memory is None else [
+            sys.executable, str(REPO / "benchmarks" / "probe_memory.py"), "--out", str(probe_memory.resolve()),
+            "--every", str(probe_every_s), "--"]
+        start("server", "base", server_program + [
             "server", "--listen", f"tcp/{topology.far_ip('base')}:{PORT}", "--connect", f"tcp/{topology.core_ip('base')}:{PORT}",
             "--out", str(tmp / "server"), "--expect-robots", str(robots), "--pose-model", str(tmp / "pose.pt"), "--no-depth",
             "--anchor", "r0", "--timeout", str(seconds + 600), "--image-format", "jpeg", "--image-quality", "90"])
@@ -145,10 +149,15 @@ def main() -> int:
     parser.add_argument("--places", choices=("shared", "distinct"), default="shared",
                         help="shared: one route, the robots meet all the time (loop work throughout); distinct: each "
                              "robot 10 km from the others (no loops: the message path alone)")
+    parser.add_argument("--probe-memory", type=Path, metavar="DIR",
+                        help="run the server under benchmarks/probe_memory.py (tracemalloc, mallinfo2, object counts "
+                             "every --probe-every s, into DIR/probe.jsonl); slows the server")
+    parser.add_argument("--probe-every", type=float, default=30.0)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     try:
-        result = run(args.robots, args.fps, args.seconds, shaped=not args.unshaped, places=args.places)
+        result = run(args.robots, args.fps, args.seconds, shaped=not args.unshaped, places=args.places,
+                     probe_memory=args.probe_memory, probe_every_s=args.probe_every)
     except NetnsUnavailable as err:
         print(f"bench_team_netns: {err}", file=sys.stderr)
         return 2

@@ -568,3 +568,31 @@ def test_image_tags_survive_jpeg_on_grey_and_on_a_textured_base():
         tag_image(1, 2, textured[:, :100])
     with pytest.raises(ValueError, match="disagree"):
         read_tag(textured)
+
+
+def test_an_agent_sends_its_outbox_at_once_to_a_new_host(node_assets):  # noqa: F811
+    """``Agent.on_new_host`` (wired to the team member by ``dslam agent --team``): what is not
+    acknowledged goes out again now, not when it is ``resend_after_s`` old."""
+    from dslam.agent import Agent, AgentConfig
+    from dslam.comm import KEYS, Odometry
+    from dslam.comm.keys import Channel
+    from dslam.comm.transport import Transport, TransportConfig
+
+    port = free_tcp_port()
+    got: list[int] = []
+    with Transport(TransportConfig.listening(port)) as host:
+        agent = Agent(AgentConfig(robot="r0", sequence=node_assets["scene"] / "robot_0",
+                                  transport=TransportConfig.connecting(port), resend_after_s=30.0))
+        with Transport(agent.config.transport) as session:
+            agent.transport = session
+            for seq in (1, 2, 3):
+                agent.outbox.add(Odometry(robot="r0", seq=seq, frame=seq, cam_prev_from_cam=np.eye(4)), time.monotonic())
+            assert agent.outbox.due(time.monotonic(), 30.0) == []  # the age-based resend would wait 30 s
+            host.subscribe(KEYS.all_robots(Channel.ODOM), lambda m, k: got.append(m.seq))
+            started = time.monotonic()
+            agent.on_new_host("r1", 2)
+            deadline = time.monotonic() + 10.0
+            while sorted(got) != [1, 2, 3] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            agent.transport = None
+    assert sorted(got) == [1, 2, 3] and time.monotonic() - started < 10.0 and agent.outbox.resent == 3
