@@ -596,35 +596,3 @@ def test_an_agent_sends_its_outbox_at_once_to_a_new_host(node_assets):  # noqa: 
                 time.sleep(0.05)
             agent.transport = None
     assert sorted(got) == [1, 2, 3] and time.monotonic() - started < 10.0 and agent.outbox.resent == 3
-
-
-def test_a_robot_that_does_not_answer_keeps_its_candidates_pending():
-    """A robot down for a few seconds (killed and restarted, cut off) must not cost the map the
-    loops whose images it would have sent: no answer at all defers them (``FetchLater``; the node
-    asks again when the robot is heard), only a wrong answer drops them."""
-    import threading
-
-    from dslam.server.loops import FetchLater, _LoopSteps
-    from dslam.server.merge import MapServer
-    from dslam.team_robot import TagEstimator
-
-    scene = ProtocolScene(robots=2, frames=120, seed=0)
-    server = MapServer(TagEstimator(scene), ServerConfig(anchor="r0"))
-    for frame in range(scene.frames):
-        for k, robot in enumerate(("r0", "r1")):
-            server.on_odometry(robot, frame, scene.motions[k][frame], 0.05 * frame)
-            if frame % scene.code_period == 0:
-                server.on_code(robot, frame, scene.codes[k][frame // scene.code_period])
-    wanted = sorted(key for key in server.wanted_images() if key[0] == "r1")
-    assert wanted, "the scene gave no candidate needing r1's images"
-
-    def down(robot, frame):
-        raise FetchLater(f"{robot}/{frame}: no answer")
-
-    steps = _LoopSteps(server, threading.RLock(), down, lambda updates: None)
-    assert not steps.fetch_and_verify(*wanted[0])
-    assert sorted(key for key in server.wanted_images() if key[0] == "r1") == wanted  # all still pending
-    assert steps.counters.fetches_deferred == 1 and steps.counters.fetches_failed == 0
-    steps = _LoopSteps(server, threading.RLock(), lambda robot, frame: None, lambda updates: None)
-    assert not steps.fetch_and_verify(*wanted[0])  # an answer without the image: dropped, as before
-    assert not [key for key in server.wanted_images() if key[0] == "r1"]

@@ -78,7 +78,6 @@ from dslam.server.heap import HeapConfig, trim_heap, tune_heap
 from dslam.server.merge import GraphProblem, MapServer, MapUpdate
 
 __all__ = [
-    "FetchLater",
     "InlineLoops",
     "LoopMode",
     "LoopRunner",
@@ -202,7 +201,6 @@ class _Counters:
         self.fetches = 0
         self.from_memory = 0
         self.fetches_failed = 0
-        self.fetches_deferred = 0
         self.dropped_queue_full = 0
         self.verifications = 0
         self.verify_ms_total = 0.0
@@ -225,7 +223,6 @@ class _Counters:
             "fetches": self.fetches,
             "images_from_memory": self.from_memory,
             "fetches_failed": self.fetches_failed,
-            "fetches_deferred": self.fetches_deferred,
             "dropped_queue_full": self.dropped_queue_full,
             "verifications": self.verifications,
             "verify_ms_mean": self.verify_ms_total / self.verifications if self.verifications else None,
@@ -238,11 +235,6 @@ class _Counters:
             "queue_depth_max": self.queue_depth_max,
             "errors": self.errors[:100],
         }
-
-
-class FetchLater(Exception):
-    """Raised by an image fetcher: the robot is not reachable now (no answer at all); keep the
-    candidates that need its images pending, the fetcher asks again when the robot is heard."""
 
 
 class _LoopSteps:
@@ -261,10 +253,6 @@ class _LoopSteps:
             self.counters.fetches += 1
             try:
                 image = self.fetch(robot, frame)
-            except FetchLater:
-                self.counters.fetches_deferred += 1
-                log.info("server: no answer from %s for frame %d: its candidates wait until it is heard", robot, frame)
-                return False
             except Exception as err:  # noqa: BLE001 - a failed fetch is the robot's problem, not the server's
                 self.report_error(f"fetch {robot}/{frame}", err)
                 image = None

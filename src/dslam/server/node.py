@@ -148,7 +148,7 @@ from dslam.comm.policy import AckPacer, AckPacerConfig
 from dslam.comm.transport import Transport, TransportConfig
 from dslam.server.graph import PoseGraphResult
 from dslam.server.heap import HeapConfig, HeapTrimmer, heap_stats, tune_heap
-from dslam.server.loops import FetchLater, LoopWorkerConfig, make_loop_runner
+from dslam.server.loops import LoopWorkerConfig, make_loop_runner
 from dslam.server.mapfeed import MapFeed, MapFeedConfig
 from dslam.server.merge import MapServer, ServerConfig
 from dslam.server.replica import JournalingStore
@@ -171,10 +171,7 @@ class ServerNodeConfig:
     ``out_dir``: where the outputs (and the store) go. ``expect_robots``: finish after this many
     robots have finished (``None``: run until :meth:`ServerNode.stop`). ``image_format`` /
     ``image_quality``: what the server asks the robots to send. ``request_timeout_s``: how long
-    an image request may take. ``fetch_tries``: an image request that gets no answer at all (the
-    robot down, restarting, cut off) leaves the candidates that need it pending and is asked again
-    when the robot is next heard, up to this many times per image; then (and at once for a wrong
-    answer) the robot's pending candidates are dropped. ``map_updates``: what each robot is told of the map and how often
+    an image request may take. ``map_updates``: what each robot is told of the map and how often
     (:class:`~dslam.server.mapfeed.MapFeedConfig`: deltas within 5 cm / 0.1 degree, at most every
     2 s, keyframe poses included; ``deltas=False`` for version-1 robots). ``inbox_size``: messages
     waiting for the worker. ``store``: persist the state in ``out_dir/server.sqlite`` and resume
@@ -199,7 +196,6 @@ class ServerNodeConfig:
     image_format: ImageFormat = ImageFormat.WEBP
     image_quality: int = 20
     request_timeout_s: float = 5.0
-    fetch_tries: int = 3
     map_updates: MapFeedConfig = MapFeedConfig()
     inbox_size: int = 100_000
     store: bool = True
@@ -414,9 +410,7 @@ class ServerNode:
         self._saved_version = self.map.version if self.restored is None else -1
         self._saved_anchor = self.map.anchor
         self._refetch: set[tuple[str, int]] = self.map.wanted_images()  # asked again when the robot is heard
-        self._refetch_lock = threading.Lock()  # the loop runner's thread adds to it (fetches deferred)
-        self._fetch_tries: dict[tuple[str, int], int] = {}
-        self.image_requests = {"asked": 0, "answered": 0, "failed": 0, "deferred": 0}
+        self.image_requests = {"asked": 0, "answered": 0, "failed": 0}
         self.handler_errors: list[str] = []
         self.internal_errors: list[str] = []
         self.frame_duplicates: dict[str, int] = {}
@@ -691,10 +685,9 @@ class ServerNode:
         """After a restart: ask ``robot`` for the images its pending candidates still need."""
         if not self._refetch:
             return
-        with self._refetch_lock:
-            wanted = sorted(key for key in self._refetch if key[0] == robot)
-            self._refetch.difference_update(wanted)
+        wanted = sorted(key for key in self._refetch if key[0] == robot)
         for key in wanted:
+            self._refetch.discard(key)
             with self._lock:
                 still = key in self.map.wanted_images()
             if still:
@@ -702,8 +695,7 @@ class ServerNode:
 
     def _fetch_image(self, robot: str, frame: int) -> np.ndarray | None:
         """Ask ``robot`` for its image of ``frame`` (on the loop runner's thread); None when it
-        answers with another frame, or gave no answer ``fetch_tries`` times; :class:`FetchLater`
-        when it gave none (its candidates wait, the image is asked again when it is heard)."""
+        does not answer in time or answers with another frame."""
         self.image_requests["asked"] += 1
         request = ImageRequest(robot=robot, frame=frame, time_s=time.time() - self._started_s,
                                image_format=self.config.image_format, quality=self.config.image_quality)
@@ -711,14 +703,6 @@ class ServerNode:
                                        expect=ImageReply)
         if reply is None or reply.frame != frame:
             self.image_requests["failed"] += 1
-            if reply is None:
-                key = (robot, frame)
-                with self._refetch_lock:
-                    tries = self._fetch_tries[key] = self._fetch_tries.get(key, 0) + 1
-                    if tries < self.config.fetch_tries:
-                        self._refetch.add(key)
-                        self.image_requests["deferred"] += 1
-                        raise FetchLater(f"{robot}/{frame}: no answer ({tries} of {self.config.fetch_tries})")
             return None
         self.image_requests["answered"] += 1
         if self.rerun is not None:
