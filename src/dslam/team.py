@@ -50,7 +50,12 @@ Each team process runs a Zenoh router (:class:`TeamRouter`, a session in Zenoh's
 mode) listening on the robot's endpoint and connected to the other robots' routers (or to
 infrastructure routers); the agent, the team member and the host's server node are peers of that
 local router. Routers route between each other (Zenoh's link-state routing), so the robots reach
-the host wherever it runs, and losing one robot loses only its own router.
+the host wherever it runs, and losing one robot loses only its own router. With the team's
+credentials (:mod:`dslam.comm.team_auth`) every link is mutual TLS with one certificate per robot
+and every router runs the team's access control.
+
+A member tells its robot when it hears a new host (``on_new_host``), so that the robot sends
+what is not acknowledged at once instead of at its next resend.
 """
 from __future__ import annotations
 
