@@ -389,18 +389,21 @@ def undisturbed(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def team_credentials(tmp_path_factory):
+    """The team's credentials (mutual TLS, access control), or None where openssl is missing."""
     from dslam.comm.auth import TlsUnavailableError
     from dslam.comm.team_auth import generate_team_credentials
 
     try:
         return generate_team_credentials(tmp_path_factory.mktemp("team-credentials"), TEAM)
-    except TlsUnavailableError as err:
-        pytest.skip(str(err))
+    except TlsUnavailableError:
+        return None
 
 
-@pytest.mark.parametrize("login", ["open", "mutual TLS and the team's access control"])
-def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed, login, request):
-    credentials = request.getfixturevalue("team_credentials") if login != "open" else None
+def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed, team_credentials):
+    """With the team's credentials on (mutual TLS between the routers, the team's access control on
+    each): the path without them is the other process tests'."""
+    credentials = team_credentials
+    login = "open (no openssl)" if credentials is None else "mutual TLS and the team's access control"
     team = Team(tmp_path, credentials)
     try:
         for robot in TEAM:
@@ -439,41 +442,19 @@ def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed, login
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 
-def test_partitioned_robot_catches_up(tmp_path, undisturbed):
+def test_partitioned_robot_and_restarted_standby_catch_up(tmp_path, undisturbed):
+    """Two faults in one run (one run of test time): r2's router closed for 30 s from frame 60
+    (longer than Zenoh's 10 s lease: every session to r2 ends; r2 drives on, then waits); while it
+    is cut off, the standby r1 SIGKILLed and started again at once with the same id and out dir (it
+    resumes from the host's answer, the host streams it a new copy). r0 alone has no quorum while
+    r1 is down: nothing is acknowledged then, nobody hosts but r0."""
     team = Team(tmp_path)
     try:
         for robot in TEAM:
             team.start(robot, *(("--partition-at", "60", "--partition-s", str(PARTITION_S)) if robot == "r2" else ()))
-        codes = team.wait()
-    finally:
-        team.stop()
-    assert codes == {r: 0 for r in TEAM}, team.log("r2.log")[-3000:]
-    report = team.robot_report("r2")
-    assert report["partition"] is not None and report["partition"]["end"] - report["partition"]["start"] >= PARTITION_S
-    assert report["longest_ack_gap_s"] >= PARTITION_S  # nothing acknowledged while cut off
-    assert report["resent"] > 0
-    host = team.final_host()
-    assert host == tmp_path / "r0" / "host"  # the majority's host stayed; r2 alone never hosted
-    check_complete(host)
-    assert "hosting" not in team.log("r2.log")
-    ate, per_robot = merged_ate_m(host, SCENE)
-    print(f"r2 partitioned {PARTITION_S:.0f} s: longest ack gap {report['longest_ack_gap_s']:.2f} s, resent {report['resent']}, "
-          f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
-    assert ate <= 1.05 * undisturbed["ate"] + 0.05
-
-
-def test_restarted_standby_resumes_and_catches_up(tmp_path, undisturbed):
-    """The standby (r1, not the host) SIGKILLed mid-run and started again at once with the same id
-    and out dir: it resumes from the host's answer, the host streams it a new copy, nobody's
-    acknowledgements stop for good (they wait, while no standby holds the copy), the map is whole."""
-    team = Team(tmp_path)
-    try:
-        for robot in TEAM:
-            team.start(robot)
         team.wait_for("r0.log", r"hosting \{'term': 1")
         team.wait_for("r1.log", r"copy complete")
         time.sleep(FRAMES / 20.0 / 2)
-        killed_at = time.time()
         team.processes["r1"].send_signal(signal.SIGKILL)
         team.processes["r1"].wait()
         team.start("r1", log_name="r1_restarted.log")
@@ -483,19 +464,24 @@ def test_restarted_standby_resumes_and_catches_up(tmp_path, undisturbed):
         team.stop()
     assert codes == {r: 0 for r in TEAM}, team.log("r0.log")[-3000:]
     host = team.final_host()
-    assert host == tmp_path / "r0" / "host"  # the host never changed
+    assert host == tmp_path / "r0" / "host"  # the host never changed; r2 alone never hosted
+    assert "hosting" not in team.log("r2.log") and "hosting" not in team.log("r1_restarted.log")
     summary = check_complete(host)
     assert summary["replication"]["standby"] == "r1" and summary["replication"]["unconfirmed"] == 0
     with ServerStore(tmp_path / "r1" / "host" / "server.sqlite") as copy:  # the restarted standby's new copy
         for robot in TEAM:
             assert copy.odometry_frames(robot).tolist() == list(range(FRAMES)), robot
-    report = team.robot_report("r1")
-    assert report["released"] and report["start_frame"] > 0  # it resumed, it did not start again from frame 0
-    gaps = {r: team.robot_report(r)["longest_ack_gap_s"] for r in ("r0", "r2")}
+    cut = team.robot_report("r2")
+    assert cut["partition"] is not None and cut["partition"]["end"] - cut["partition"]["start"] >= PARTITION_S
+    assert cut["longest_ack_gap_s"] >= PARTITION_S and cut["resent"] > 0  # nothing acknowledged while cut off
+    restarted = team.robot_report("r1")
+    assert restarted["released"] and restarted["start_frame"] > 0  # it resumed, it did not start again from frame 0
+    gap_r0 = team.robot_report("r0")["longest_ack_gap_s"]
     ate, per_robot = merged_ate_m(host, SCENE)
-    print(f"standby r1 killed and restarted: resumed at frame {report['start_frame']}, longest ack gap of the others "
-          f"{gaps}, merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
-    assert max(gaps.values()) < TIMEOUT_S + 4.0  # not the resume timeout (10 s): nobody waits for it
+    print(f"r2 partitioned {PARTITION_S:.0f} s: longest ack gap {cut['longest_ack_gap_s']:.2f} s, resent {cut['resent']}; "
+          f"standby r1 killed and restarted: resumed at frame {restarted['start_frame']}, r0's longest ack gap "
+          f"{gap_r0:.2f} s; merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
+    assert gap_r0 < TIMEOUT_S + 4.0  # not the resume timeout (10 s): nobody waits for it
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 
