@@ -476,10 +476,12 @@ def test_partitioned_robot_and_restarted_standby_catch_up(tmp_path, undisturbed)
     assert cut["longest_ack_gap_s"] >= PARTITION_S and cut["resent"] > 0  # nothing acknowledged while cut off
     restarted = team.robot_report("r1")
     assert restarted["released"] and restarted["start_frame"] > 0  # it resumed, it did not start again from frame 0
-    gap_r0 = team.robot_report("r0")["longest_ack_gap_s"]
+    # r0's acknowledgements while it drives (its release waits for r2, cut off, so its last one comes late)
+    r0 = team.robot_report("r0")
+    gap_r0 = float(np.diff([t for t, seq in r0["acks"] if seq < r0["last_seq"]]).max())
     ate, per_robot = merged_ate_m(host, SCENE)
     print(f"r2 partitioned {PARTITION_S:.0f} s: longest ack gap {cut['longest_ack_gap_s']:.2f} s, resent {cut['resent']}; "
-          f"standby r1 killed and restarted: resumed at frame {restarted['start_frame']}, r0's longest ack gap "
+          f"standby r1 killed and restarted: resumed at frame {restarted['start_frame']}, r0's longest ack gap driving "
           f"{gap_r0:.2f} s; merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
     assert gap_r0 < TIMEOUT_S + 4.0  # not the resume timeout (10 s): nobody waits for it
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
