@@ -102,7 +102,11 @@ def run(robots: int, fps: float, seconds: float, shaped: bool = True, places: st
                 rss.append((time.perf_counter() - t0, value))
             time.sleep(1.0)
         codes = {n: processes[n].wait(timeout=60) for n in names}
-        codes["server"] = processes["server"].wait(timeout=120)
+        try:  # a server under the memory probe is slow: it may still be working through its inbox
+            codes["server"] = processes["server"].wait(timeout=120 if probe_memory is None else 900)
+        except subprocess.TimeoutExpired:
+            processes["server"].terminate()
+            codes["server"] = processes["server"].wait(timeout=60)
         for name in ("router_a", "router_b"):
             processes[name].terminate()
             processes[name].wait(timeout=10)
