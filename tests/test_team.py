@@ -37,6 +37,7 @@ FRAMES = 200
 CODE_PERIOD = 5
 TIMEOUT_S = 2.0
 RUN_TIMEOUT_S = 90.0
+PARTITION_S = 30.0  # the issue's partition: longer than Zenoh's 10 s lease, so every session to r2 is closed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,6 +168,88 @@ def test_the_copy_holds_what_the_host_committed_and_rebuilds_its_map(tmp_path):
     assert np.array_equal(maps[0].trajectory("r1"), maps[1].trajectory("r1"))
 
 
+def test_a_standby_that_lost_its_copy_gets_a_new_stream(tmp_path):
+    """A standby restarted quicker than T reports an empty copy of no stream: the host must not wait
+    for it to confirm the old stream (it never will), it sends a new snapshot."""
+    sender = ReplicaSender("r0", term=1)
+    host = JournalingStore(tmp_path / "host.sqlite", on_commit=lambda store, ops: wire.extend(sender.on_commit(store, ops)))
+    wire: list[ReplicaBatch] = []
+    sender.follow("r1")
+    host.add_odometry("r2", 0, 1, 0.0, np.eye(4))
+    host.save_progress("r2", RobotProgressRow(1, set(), None, 0))
+    host.commit()
+    receiver = ReplicaReceiver(tmp_path / "copy.sqlite")
+    assert all(receiver.on_batch(b, "r0", 1) for b in wire)
+    assert not sender.on_confirmed("r1", 1, *receiver.state())
+    assert sender.confirmed_seq("r2") == 1 and sender.stream == 1
+    assert not sender.on_confirmed("r1", 1, 1, receiver.index, True)  # the same confirmation again: nothing new
+    assert not sender.on_confirmed("r1", 1, 1, receiver.index - 1, False)  # a stale status (sent before): no restart
+    assert sender.stream == 1 and sender.confirmed_seq("r2") == 1
+    receiver.close()
+    restarted = ReplicaReceiver(tmp_path / "copy.sqlite")  # the standby's process again: no stream, no copy
+    assert sender.on_confirmed("r1", 1, *restarted.state())
+    assert sender.stream == 2 and sender.confirmed_seq("r2") == 0 and sender.snapshot_wanted()
+    assert not sender.on_confirmed("r1", 1, *restarted.state())  # once: now it waits for the new snapshot
+    wire.clear()
+    host.commit()
+    assert wire and wire[0].reset and wire[-1].snapshot_end and wire[0].stream == 2
+    assert all(restarted.on_batch(b, "r0", 1) for b in wire)
+    sender.on_confirmed("r1", 1, *restarted.state())
+    assert sender.confirmed_seq("r2") == 1 and sender.to_dict()["restarted"] == 1
+    restarted.close()
+    host.close()
+
+
+class InProcessStandby:
+    """A node's replication whose standby is in this process: every batch applied and confirmed as
+    soon as it is made (a ``Replication`` of :mod:`dslam.server.node`)."""
+
+    def __init__(self, path: Path) -> None:
+        self.sender = ReplicaSender("r0", term=1)
+        self.receiver = ReplicaReceiver(path)
+        self.sender.follow("r1")
+
+    def on_commit(self, store, ops) -> None:
+        for batch in self.sender.on_commit(store, ops):
+            self.receiver.on_batch(batch, "r0", 1)
+        self.sender.on_confirmed("r1", 1, *self.receiver.state())
+
+    def wants_commit(self) -> bool:
+        return self.sender.snapshot_wanted()
+
+    def ack_limit(self, robot: str) -> int:
+        return self.sender.confirmed_seq(robot)
+
+
+def test_a_resume_answer_waiting_for_the_copy_lets_a_new_snapshot_out(tmp_path):
+    """The worker waiting for the standby to hold a robot (a resume answer) must itself make the
+    snapshot a new stream waits for (it is made on the worker's commit): else it waits its whole
+    timeout (measured: a restarted standby stalled every robot's acknowledgements for 11 s)."""
+    from dslam.comm import Odometry
+    from dslam.comm.transport import TransportConfig
+    from dslam.server.node import ServerNode, ServerNodeConfig
+
+    standby = InProcessStandby(tmp_path / "copy.sqlite")
+    config = ServerNodeConfig(transport=TransportConfig.listening(free_tcp_port()), out_dir=tmp_path / "host",
+                              expect_robots=1, server=ServerConfig(anchor="r1"))
+    node = ServerNode(config, lambda a, b: np.eye(4), replication=standby)
+    try:
+        for seq in range(1, 4):
+            node._enqueue(Odometry(robot="r1", seq=seq, frame=seq - 1, cam_prev_from_cam=np.eye(4)), "dslam/robot/r1/odom")
+        while node.step(wait_s=0.1):
+            pass
+        assert standby.ack_limit("r1") == 3
+        assert standby.sender.on_confirmed("r1", 1, 0, 0, False)  # the standby restarted: a new stream
+        assert standby.ack_limit("r1") == 0 and standby.wants_commit()
+        started = time.monotonic()
+        assert node._replicated(3.0, "r1")
+        assert time.monotonic() - started < 1.0 and standby.ack_limit("r1") == 3
+    finally:
+        node.stop()
+        node.transport.close()
+        standby.receiver.close()
+
+
 def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
     receiver = ReplicaReceiver(tmp_path / "server.sqlite")
     good = ReplicaBatch(robot="r0", seq=1, term=1, stream=1, reset=True, snapshot_end=True,
@@ -190,17 +273,22 @@ def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
 class Team:
     """Three ``python -m dslam.team_robot`` processes on loopback, each with its router."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, credentials: dict[str, Path] | None = None) -> None:
+        """``credentials``: each robot's team credentials (then its links are mutual TLS)."""
         self.root = root
         self.ports = [free_tcp_port() for _ in TEAM]
         self.processes: dict[str, subprocess.Popen] = {}
+        self.credentials = credentials
+        self.scheme = "tcp" if credentials is None else "tls"
 
     def args(self, robot: str, *extra: str) -> list[str]:
         i = TEAM.index(robot)
-        connect = [a for j, port in enumerate(self.ports) if j != i for a in ("--connect", f"tcp/127.0.0.1:{port}")]
+        connect = [a for j, port in enumerate(self.ports) if j != i
+                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
+        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
         return [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *TEAM,
-                "--listen", f"tcp/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
-                "--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S), *extra]
+                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
+                "--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S), *login, *extra]
 
     def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
         log = open(self.root / (log_name or f"{robot}.log"), "w")
@@ -299,8 +387,24 @@ def undisturbed(tmp_path_factory):
     return {"ate": ate, "team": team}
 
 
-def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed):
-    team = Team(tmp_path)
+@pytest.fixture(scope="module")
+def team_credentials(tmp_path_factory):
+    """The team's credentials (mutual TLS, access control), or None where openssl is missing."""
+    from dslam.comm.auth import TlsUnavailableError
+    from dslam.comm.team_auth import generate_team_credentials
+
+    try:
+        return generate_team_credentials(tmp_path_factory.mktemp("team-credentials"), TEAM)
+    except TlsUnavailableError:
+        return None
+
+
+def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed, team_credentials):
+    """With the team's credentials on (mutual TLS between the routers, the team's access control on
+    each): the path without them is the other process tests'."""
+    credentials = team_credentials
+    login = "open (no openssl)" if credentials is None else "mutual TLS and the team's access control"
+    team = Team(tmp_path, credentials)
     try:
         for robot in TEAM:
             team.start(robot)
@@ -332,32 +436,54 @@ def test_host_killed_mid_run_the_standby_takes_over(tmp_path, undisturbed):
     ate, per_robot = merged_ate_m(host, SCENE)
     takeover_s = takeover_at - killed_at
     gaps = {r: team.robot_report(r)["longest_ack_gap_s"] for r in ("r1", "r2")}
-    print(f"host killed: takeover {takeover_s:.2f} s after the kill (T = {TIMEOUT_S} s), longest ack gap {gaps}, "
+    print(f"host killed ({login}): takeover {takeover_s:.2f} s after the kill (T = {TIMEOUT_S} s), longest ack gap {gaps}, "
           f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f}) {per_robot}")
     assert takeover_s <= TIMEOUT_S + 5.0
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 
-def test_partitioned_robot_catches_up(tmp_path, undisturbed):
+def test_partitioned_robot_and_restarted_standby_catch_up(tmp_path, undisturbed):
+    """Two faults in one run (one run of test time): r2's router closed for 30 s from frame 60
+    (longer than Zenoh's 10 s lease: every session to r2 ends; r2 drives on, then waits); while it
+    is cut off, the standby r1 SIGKILLed and started again at once with the same id and out dir (it
+    resumes from the host's answer, the host streams it a new copy). r0 alone has no quorum while
+    r1 is down: nothing is acknowledged then, nobody hosts but r0."""
     team = Team(tmp_path)
     try:
         for robot in TEAM:
-            team.start(robot, *(("--partition-at", "60", "--partition-s", "6") if robot == "r2" else ()))
+            team.start(robot, *(("--partition-at", "60", "--partition-s", str(PARTITION_S)) if robot == "r2" else ()))
+        team.wait_for("r0.log", r"hosting \{'term': 1")
+        team.wait_for("r1.log", r"copy complete")
+        time.sleep(FRAMES / 20.0 / 2)
+        team.processes["r1"].send_signal(signal.SIGKILL)
+        team.processes["r1"].wait()
+        team.start("r1", log_name="r1_restarted.log")
+        team.wait_for("r1_restarted.log", r"copy complete", timeout_s=60.0)
         codes = team.wait()
     finally:
         team.stop()
-    assert codes == {r: 0 for r in TEAM}, team.log("r2.log")[-3000:]
-    report = team.robot_report("r2")
-    assert report["partition"] is not None and report["partition"]["end"] - report["partition"]["start"] >= 6.0
-    assert report["longest_ack_gap_s"] >= 6.0  # nothing acknowledged while cut off
-    assert report["resent"] > 0
+    assert codes == {r: 0 for r in TEAM}, team.log("r0.log")[-3000:]
     host = team.final_host()
-    assert host == tmp_path / "r0" / "host"  # the majority's host stayed; r2 alone never hosted
-    check_complete(host)
-    assert "hosting" not in team.log("r2.log")
+    assert host == tmp_path / "r0" / "host"  # the host never changed; r2 alone never hosted
+    assert "hosting" not in team.log("r2.log") and "hosting" not in team.log("r1_restarted.log")
+    summary = check_complete(host)
+    assert summary["replication"]["standby"] == "r1" and summary["replication"]["unconfirmed"] == 0
+    with ServerStore(tmp_path / "r1" / "host" / "server.sqlite") as copy:  # the restarted standby's new copy
+        for robot in TEAM:
+            assert copy.odometry_frames(robot).tolist() == list(range(FRAMES)), robot
+    cut = team.robot_report("r2")
+    assert cut["partition"] is not None and cut["partition"]["end"] - cut["partition"]["start"] >= PARTITION_S
+    assert cut["longest_ack_gap_s"] >= PARTITION_S and cut["resent"] > 0  # nothing acknowledged while cut off
+    restarted = team.robot_report("r1")
+    assert restarted["released"] and restarted["start_frame"] > 0  # it resumed, it did not start again from frame 0
+    # r0's acknowledgements while it drives (its release waits for r2, cut off, so its last one comes late)
+    r0 = team.robot_report("r0")
+    gap_r0 = float(np.diff([t for t, seq in r0["acks"] if seq < r0["last_seq"]]).max())
     ate, per_robot = merged_ate_m(host, SCENE)
-    print(f"r2 partitioned 6 s: longest ack gap {report['longest_ack_gap_s']:.2f} s, resent {report['resent']}, "
-          f"merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
+    print(f"r2 partitioned {PARTITION_S:.0f} s: longest ack gap {cut['longest_ack_gap_s']:.2f} s, resent {cut['resent']}; "
+          f"standby r1 killed and restarted: resumed at frame {restarted['start_frame']}, r0's longest ack gap driving "
+          f"{gap_r0:.2f} s; merged ATE {ate:.3f} m (undisturbed {undisturbed['ate']:.3f})")
+    assert gap_r0 < TIMEOUT_S + 4.0  # not the resume timeout (10 s): nobody waits for it
     assert ate <= 1.05 * undisturbed["ate"] + 0.05
 
 
@@ -368,7 +494,6 @@ def test_partitioned_robot_catches_up(tmp_path, undisturbed):
 @pytest.mark.parametrize("extra, words", [
     (["--serve"], "exclude each other"),
     (["--fresh"], "exclude each other"),
-    (["--credentials", "x.json"], "not supported yet"),
     ([], "needs --listen"),
 ])
 def test_team_agent_refuses_what_it_cannot_do(tmp_path, capsys, extra, words):
@@ -382,14 +507,20 @@ def test_team_agent_refuses_what_it_cannot_do(tmp_path, capsys, extra, words):
 
 @pytest.mark.slow
 def test_two_real_agents_elect_a_host_among_themselves(tmp_path, node_assets):  # noqa: F811
+    """``dslam agent --team`` end to end, with the team's credentials (``dslam credentials --team``):
+    mutual TLS between the two robots' routers, the team's access control on each."""
+    from dslam.cli import main
     from test_node_support import CODE_GATE_OFF, SCENE_FRAMES, dslam_command, start, stop_all, wait_all
 
+    if main(["credentials", "--team", "r0", "r1", "--out", str(tmp_path / "creds")]) != 0:
+        pytest.skip("no team credentials here (openssl)")
     ports = [free_tcp_port(), free_tcp_port()]
     processes = []
     for i, robot in enumerate(("r0", "r1")):
         args = dslam_command(
-            "agent", "--robot", robot, "--team", "r0", "r1", "--listen", f"tcp/127.0.0.1:{ports[i]}",
-            "--connect", f"tcp/127.0.0.1:{ports[1 - i]}", "--sequence", str(node_assets["scene"] / f"robot_{i}"),
+            "agent", "--robot", robot, "--team", "r0", "r1", "--listen", f"tls/127.0.0.1:{ports[i]}",
+            "--connect", f"tls/127.0.0.1:{ports[1 - i]}", "--credentials", str(tmp_path / "creds" / f"{robot}.json"),
+            "--sequence", str(node_assets["scene"] / f"robot_{i}"),
             "--out", str(tmp_path / robot), "--backend", "torch", "--precision", "fp32", "--offline",
             "--pose-model", str(node_assets["drive_pose"]), "--allow-random-weights", "--n", "5", "--resend-after", "1.0",
             "--no-depth", "--code", "float16", *CODE_GATE_OFF)
@@ -425,3 +556,31 @@ def test_image_tags_survive_jpeg_on_grey_and_on_a_textured_base():
         tag_image(1, 2, textured[:, :100])
     with pytest.raises(ValueError, match="disagree"):
         read_tag(textured)
+
+
+def test_an_agent_sends_its_outbox_at_once_to_a_new_host(node_assets):  # noqa: F811
+    """``Agent.on_new_host`` (wired to the team member by ``dslam agent --team``): what is not
+    acknowledged goes out again now, not when it is ``resend_after_s`` old."""
+    from dslam.agent import Agent, AgentConfig
+    from dslam.comm import KEYS, Odometry
+    from dslam.comm.keys import Channel
+    from dslam.comm.transport import Transport, TransportConfig
+
+    port = free_tcp_port()
+    got: list[int] = []
+    with Transport(TransportConfig.listening(port)) as host:
+        agent = Agent(AgentConfig(robot="r0", sequence=node_assets["scene"] / "robot_0",
+                                  transport=TransportConfig.connecting(port), resend_after_s=30.0))
+        with Transport(agent.config.transport) as session:
+            agent.transport = session
+            for seq in (1, 2, 3):
+                agent.outbox.add(Odometry(robot="r0", seq=seq, frame=seq, cam_prev_from_cam=np.eye(4)), time.monotonic())
+            assert agent.outbox.due(time.monotonic(), 30.0) == []  # the age-based resend would wait 30 s
+            host.subscribe(KEYS.all_robots(Channel.ODOM), lambda m, k: got.append(m.seq))
+            started = time.monotonic()
+            agent.on_new_host("r1", 2)
+            deadline = time.monotonic() + 10.0
+            while sorted(got) != [1, 2, 3] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            agent.transport = None
+    assert sorted(got) == [1, 2, 3] and time.monotonic() - started < 10.0 and agent.outbox.resent == 3
