@@ -91,3 +91,23 @@ def test_ground_scale_keeps_the_median_of_its_window_and_counts_what_it_refuses(
     assert scale.rejected == {"baseline": 1, "turning": 1, "far from the scale": 1, "tilt": 1, "residual": 1}
     summary = scale.summary()
     assert summary["samples"] == 5 and summary["camera_height_m"] == GroundConfig().camera_height_m
+
+
+def test_a_resumed_tracker_goes_on_with_the_samples_of_the_earlier_run():
+    from dslam.vo.keyframe import KeyframeConfig, KeyframeTracker
+
+    config = KeyframeConfig(ground=GroundConfig(min_samples=3))
+    tracker = KeyframeTracker(CAMERA, lambda image: np.full((128, 416), 10.0, np.float32), config)
+    logged = []
+    tracker.on_ground_sample = logged.append
+    tracker.resume_ground([1.1, 1.1], [1.1])
+    assert tracker.scale_factor == 1.0  # two samples before the resume frame: fewer than min_samples
+    image = (np.random.default_rng(0).random((160, 608, 3)) * 255).astype(np.uint8)
+    tracker.track(image, None)  # the first keyframe's depth with the scale before the frame's own sample
+    assert tracker.scale_factor == pytest.approx(1.1) and tracker.ground.on_sample == logged.append
+    tracker.reset()  # (the pipeline resets after its calibration): the resumed samples stay
+    assert tracker.scale_factor == 1.0 and tracker.ground.on_sample == logged.append
+    tracker.track(image, None)
+    assert tracker.scale_factor == pytest.approx(1.1) and logged == []
+    with pytest.raises(ValueError, match="positive"):
+        GroundScale(CAMERA).restore([0.0])

@@ -430,6 +430,7 @@ class Agent:
                 self._seq = resume.last_seq
             self._on_ack(Ack(robot=config.robot, acked_seq=resume.last_seq), KEYS.ack(config.robot))
             start = self.start_frame
+            self._ground_log = self._resume_ground(start)
             frame_box = [start]
 
             def on_output(output) -> None:
@@ -510,6 +511,41 @@ class Agent:
                                  f"{config.server_wait_s:.0f} s")
             time.sleep(0.2)
 
+    def _resume_ground(self, start: int):
+        """The keyframe VO's road-plane samples kept in ``out_dir/ground_samples.jsonl`` (one line a
+        sample: the frame it was kept at, its factor), appended as they come: a robot restarted at
+        ``start`` goes on with the samples kept before it (and at it, once its first keyframe is
+        made) instead of starting its scale from 1. Returns the open log (``None`` without
+        ``out_dir`` or without the road-plane scale)."""
+        tracker = getattr(self._host_vo, "tracker", None)
+        if tracker is None or tracker.ground is None or self.config.out_dir is None:
+            return None
+        path = Path(self.config.out_dir) / "ground_samples.jsonl"
+        kept: dict[int, float] = {}
+        if path.is_file() and start > 0:
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                try:
+                    entry = json.loads(line)
+                    frame, factor = int(entry["frame"]), float(entry["factor"])
+                except (ValueError, KeyError, TypeError) as err:
+                    log.warning("robot %s: %s line %d unreadable (%s): the samples from there on are not resumed",
+                                self.config.robot, path, number, err)
+                    break
+                if frame <= start and np.isfinite(factor) and factor > 0:
+                    kept[frame] = factor  # one sample a keyframe: a frame seen twice (the pipeline's calibration) counts once
+        frames = sorted(kept)
+        tracker.resume_ground([kept[f] for f in frames if f < start], [kept[f] for f in frames if f == start])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(json.dumps({"frame": f, "factor": kept[f]}) + "\n" for f in frames))
+        handle = open(path, "a", buffering=1)
+
+        def on_sample(factor: float) -> None:
+            handle.write(json.dumps({"frame": start + tracker.frames, "factor": factor}) + "\n")
+
+        tracker.on_ground_sample = on_sample
+        tracker.resume_ground(tracker.ground_before, tracker.ground_at_first)  # re-links the callback
+        return handle
+
     def _finish(self, transport: Transport, last_frame: int) -> bool:
         """Send the finished heartbeat (again, with the unacknowledged messages, until the server
         acknowledges it); True when the server released the robot in time."""
@@ -533,6 +569,9 @@ class Agent:
 
     def _report(self, report, released: bool, traffic) -> dict:
         config = self.config
+        if getattr(self, "_ground_log", None) is not None:
+            self._ground_log.close()
+            self._ground_log = None
         summary = {
             "robot": config.robot,
             "sequence": str(config.sequence),

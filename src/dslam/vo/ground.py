@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -276,6 +277,17 @@ class GroundScale:
         self.samples = 0
         self.rejected: dict[str, int] = {}
         self.last: PlaneFit | None = None
+        #: called with each sample's factor as it is kept (a robot logs them to resume with them)
+        self.on_sample: Callable[[float], None] | None = None
+
+    def restore(self, factors: Iterable[float]) -> None:
+        """Take the samples of an earlier run of the same robot (oldest first, as :attr:`on_sample`
+        gave them): a restarted robot goes on with the scale it had, not from 1."""
+        for factor in factors:
+            factor = float(factor)
+            if not (np.isfinite(factor) and factor > 0):
+                raise ValueError(f"GroundScale.restore: a factor must be a positive number, got {factor!r}")
+            self._factors.append(factor)
 
     @property
     def factor(self) -> float:
@@ -320,4 +332,6 @@ class GroundScale:
             return None
         self._factors.append(factor)
         self.samples += 1
+        if self.on_sample is not None:
+            self.on_sample(factor)
         return fit

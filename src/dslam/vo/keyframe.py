@@ -185,6 +185,18 @@ class KeyframeTracker:
         self.camera = camera
         self.depth = depth
         self.config = config
+        #: a resumed robot's road-plane samples (:meth:`resume_ground`); ``on_ground_sample`` is
+        #: called with each new one (how a robot logs them)
+        self.ground_before: list[float] = []
+        self.ground_at_first: list[float] = []
+        self.on_ground_sample: Callable[[float], None] | None = None
+        self.reset()
+
+    def resume_ground(self, before: list[float], at_first: list[float] = ()) -> None:
+        """Go on with an earlier run's road-plane samples (those kept before the frame this run
+        starts at, oldest first, and those kept at that frame itself, added once its keyframe is
+        made): a restarted robot keeps its scale. Takes effect now and at every :meth:`reset`."""
+        self.ground_before, self.ground_at_first = list(before), list(at_first)
         self.reset()
 
     def reset(self) -> None:
@@ -203,6 +215,10 @@ class KeyframeTracker:
         self.bridged: list[tuple[int, str]] = []
         #: the road-plane scale (``None`` without ``config.ground``); ``factor`` the one applied now
         self.ground = GroundScale(self.camera, self.config.ground) if self.config.ground is not None else None
+        if self.ground is not None:
+            self.ground.restore(self.ground_before)
+            self.ground.on_sample = self.on_ground_sample
+        self._ground_after_first = list(self.ground_at_first)
         self._keyframe_factor = 1.0
         self._ground_tried = False
 
@@ -281,6 +297,10 @@ class KeyframeTracker:
             # the first frame (or the first usable one after a reset): the origin, or a bridge's end
             world_from_cam = self._world_from_last if self._frames else np.eye(4)
             depth_ms = self._make_keyframe(image, world_from_cam)
+            if self.ground is not None and self._ground_after_first:
+                # a resumed run: what the earlier run kept at this frame, after its keyframe's depth
+                self.ground.restore(self._ground_after_first)
+                self._ground_after_first = []
             status = FrameStatus.FIRST if index == 0 else FrameStatus.POSE_NET
             reason = "" if index == 0 else "no pose-net answer: a new keyframe"
             self._advance(world_from_cam, used=True, tracked=index == 0)
