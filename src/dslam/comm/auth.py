@@ -170,7 +170,8 @@ def _subject_alt_names(hosts: Sequence[str]) -> str:
     return ",".join(names)
 
 
-_OPENSSL_CONFIG = """[req]
+#: ``openssl req`` configuration: the subject and the CA's extensions, then ``openssl_config``'s leaf section
+_OPENSSL_CA_CONFIG = """[req]
 distinguished_name = subject
 prompt = no
 [subject]
@@ -179,14 +180,23 @@ CN = {common_name}
 basicConstraints = critical, CA:TRUE
 keyUsage = critical, keyCertSign, cRLSign
 subjectKeyIdentifier = hash
-[server]
+"""
+
+
+def openssl_config(section: str, key_usage: str) -> str:
+    """An ``openssl`` configuration (``{common_name}`` and ``{alt_names}`` left to fill) with the CA's
+    extensions and a leaf certificate's section ``section`` for ``key_usage`` (e.g. ``serverAuth``)."""
+    return _OPENSSL_CA_CONFIG + f"""[{section}]
 basicConstraints = critical, CA:FALSE
 keyUsage = critical, digitalSignature
-extendedKeyUsage = serverAuth
-subjectAltName = {alt_names}
+extendedKeyUsage = {key_usage}
+subjectAltName = {{alt_names}}
 subjectKeyIdentifier = hash
 authorityKeyIdentifier = keyid
 """
+
+
+_OPENSSL_CONFIG = openssl_config("server", "serverAuth")
 
 
 def generate_tls_certificates(out_dir: str | Path, hosts: Sequence[str] = DEFAULT_TLS_HOSTS,

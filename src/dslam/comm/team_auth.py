@@ -70,7 +70,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from dslam.comm.auth import DEFAULT_TLS_HOSTS, TlsFiles, _openssl, _subject_alt_names, _write_secret
+from dslam.comm.auth import DEFAULT_TLS_HOSTS, TlsFiles, _openssl, _subject_alt_names, _write_secret, openssl_config
 from dslam.comm.keys import KEYS, Channel, KeyScheme
 from dslam.comm.messages import validate_robot_id
 
@@ -79,23 +79,7 @@ __all__ = ["TeamCredentials", "generate_team_credentials", "load_team_credential
 
 TeamRole = Literal["team", "observer"]
 
-_CONFIG = """[req]
-distinguished_name = subject
-prompt = no
-[subject]
-CN = {common_name}
-[ca]
-basicConstraints = critical, CA:TRUE
-keyUsage = critical, keyCertSign, cRLSign
-subjectKeyIdentifier = hash
-[member]
-basicConstraints = critical, CA:FALSE
-keyUsage = critical, digitalSignature
-extendedKeyUsage = serverAuth, clientAuth
-subjectAltName = {alt_names}
-subjectKeyIdentifier = hash
-authorityKeyIdentifier = keyid
-"""
+_CONFIG = openssl_config("member", "serverAuth, clientAuth")  # a member's router serves and connects
 
 
 @dataclass(frozen=True)
