@@ -33,8 +33,6 @@ import argparse
 import json
 import os
 import re
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,64 +41,19 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from dslam.team_robot import LoopbackTeam
+
 TEAM = ("r0", "r1", "r2")
 SCENARIOS = ("undisturbed", "host_killed", "partitioned", "restarted", "standby_restarted")
 
 
-class LoopbackTeam:
-    """Three team robot processes on loopback ports, each with its router."""
+class FaultTeam(LoopbackTeam):
+    """Three team robot processes on loopback ports, each with its router (:class:`dslam.team_robot.LoopbackTeam`)."""
 
-    def __init__(self, root: Path, frames: int, fps: float, timeout_s: float, credentials: dict | None = None) -> None:
-        from dslam.comm.transport import free_tcp_port
-
-        self.root, self.frames, self.fps, self.timeout_s = root, frames, fps, timeout_s
-        self.credentials = credentials
-        self.robot_args: tuple[str, ...] = ()
-        self.scheme = "tcp" if credentials is None else "tls"
-        self.ports = [free_tcp_port() for _ in TEAM]
-        self.processes: dict[str, subprocess.Popen] = {}
-        self.env = {**os.environ, "OMP_NUM_THREADS": "1",
-                    "PYTHONPATH": os.environ.get("PYTHONPATH", str(REPO / "src"))}
-
-    def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
-        i = TEAM.index(robot)
-        connect = [a for j, port in enumerate(self.ports) if j != i
-                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
-        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
-        args = [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *TEAM,
-                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
-                "--frames", str(self.frames), "--fps", str(self.fps), "--team-timeout", str(self.timeout_s), *login,
-                *self.robot_args, *extra]
-        log = open(self.root / (log_name or f"{robot}.log"), "w")
-        self.processes[robot] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=self.env)
-
-    def kill(self, robot: str) -> float:
-        at = time.time()
-        self.processes[robot].send_signal(signal.SIGKILL)
-        self.processes[robot].wait()
-        return at
-
-    def wait(self, timeout_s: float) -> dict[str, int]:
-        deadline = time.monotonic() + timeout_s
-        codes = {}
-        for robot, process in self.processes.items():
-            try:
-                codes[robot] = process.wait(timeout=max(1.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                process.kill()
-                codes[robot] = process.wait()
-        return codes
-
-    def stop(self) -> None:
-        for process in self.processes.values():
-            if process.poll() is None:
-                process.kill()
-                process.wait()
-
-    def log(self, name: str) -> str:
-        path = self.root / name
-        return path.read_text() if path.is_file() else ""
+    def __init__(self, root: Path, frames: int, fps: float, timeout_s: float, credentials: dict | None = None,
+                 robot_args: tuple[str, ...] = ()) -> None:
+        super().__init__(root, TEAM, ("--frames", str(frames), "--fps", str(fps), "--team-timeout", str(timeout_s),
+                                      *robot_args), credentials)
 
     def wait_for(self, name: str, pattern: str, timeout_s: float = 60.0) -> float:
         """The UNIX time of the first log line of ``name`` matching ``pattern``."""
@@ -141,8 +94,7 @@ def run_scenario(name: str, root: Path, scene, frames: int, fps: float, timeout_
                  credentials: dict | None = None, robot_args: tuple[str, ...] = ()) -> dict:
     from dslam.server.store import ServerStore
 
-    team = LoopbackTeam(root, frames, fps, timeout_s, credentials)
-    team.robot_args = robot_args
+    team = FaultTeam(root, frames, fps, timeout_s, credentials, robot_args)
     run_s = frames / fps
     out: dict = {"scenario": name}
     started = time.time()

@@ -13,8 +13,6 @@ from __future__ import annotations
 import json
 import re
 import signal
-import subprocess
-import sys
 import time
 from datetime import datetime
 from pathlib import Path
@@ -28,10 +26,9 @@ from dslam.server.replica import JournalingStore, ReplicaReceiver, ReplicaSender
 from dslam.server.store import RobotProgressRow, ServerStore, restore_map_server
 from dslam.server.merge import ServerConfig
 from dslam.team import Election, TeamConfig
-from dslam.team_robot import ProtocolScene
+from dslam.team_robot import LoopbackTeam, ProtocolScene
 from test_node_support import node_assets  # noqa: F401 - a fixture
 
-REPO = Path(__file__).resolve().parents[1]
 TEAM = ("r0", "r1", "r2")
 FRAMES = 200
 CODE_PERIOD = 5
@@ -270,50 +267,15 @@ def test_a_batch_that_cannot_be_applied_is_rolled_back_and_named(tmp_path):
 # three robot processes
 
 
-class Team:
+class Team(LoopbackTeam):
     """Three ``python -m dslam.team_robot`` processes on loopback, each with its router."""
 
     def __init__(self, root: Path, credentials: dict[str, Path] | None = None) -> None:
         """``credentials``: each robot's team credentials (then its links are mutual TLS)."""
-        self.root = root
-        self.ports = [free_tcp_port() for _ in TEAM]
-        self.processes: dict[str, subprocess.Popen] = {}
-        self.credentials = credentials
-        self.scheme = "tcp" if credentials is None else "tls"
-
-    def args(self, robot: str, *extra: str) -> list[str]:
-        i = TEAM.index(robot)
-        connect = [a for j, port in enumerate(self.ports) if j != i
-                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
-        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
-        return [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *TEAM,
-                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
-                "--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S), *login, *extra]
-
-    def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
-        log = open(self.root / (log_name or f"{robot}.log"), "w")
-        self.processes[robot] = subprocess.Popen(self.args(robot, *extra), stdout=log, stderr=subprocess.STDOUT,
-                                                 cwd=REPO, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+        super().__init__(root, TEAM, ("--frames", str(FRAMES), "--team-timeout", str(TIMEOUT_S)), credentials)
 
     def wait(self, timeout_s: float = RUN_TIMEOUT_S) -> dict[str, int]:
-        deadline = time.monotonic() + timeout_s
-        codes = {}
-        for robot, process in self.processes.items():
-            try:
-                codes[robot] = process.wait(timeout=max(1.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                process.kill()
-                codes[robot] = process.wait()
-        return codes
-
-    def stop(self) -> None:
-        for process in self.processes.values():
-            if process.poll() is None:
-                process.kill()
-                process.wait()
-
-    def log(self, name: str) -> str:
-        return (self.root / name).read_text()
+        return super().wait(timeout_s)
 
     def wait_for(self, name: str, pattern: str, timeout_s: float = 30.0) -> re.Match:
         deadline = time.monotonic() + timeout_s

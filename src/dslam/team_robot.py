@@ -40,7 +40,8 @@ from dslam.comm.transport import Transport, TransportConfig, TransportError
 from dslam.geometry import relative_se3, se3_inverse
 from dslam.server.synthetic import PlaceCodeModel, drifting_odometry, polyline_route
 
-__all__ = ["ProtocolRobot", "ProtocolScene", "TagEstimator", "protocol_node_factory", "read_tag", "tag_image"]
+__all__ = ["LoopbackTeam", "ProtocolRobot", "ProtocolScene", "TagEstimator", "protocol_node_factory", "read_tag",
+           "tag_image"]
 
 log = logging.getLogger(__name__)
 
@@ -362,6 +363,78 @@ class ProtocolRobot:
             "longest_ack_gap_s": float(gaps.max()) if gaps.size else None,
             "resent_on_new_host": self.resent_on_new_host,
         }
+
+
+class LoopbackTeam:
+    """Team robots as ``python -m dslam.team_robot`` processes on loopback ports, each with its
+    router connected to the others' (the fault tests and ``benchmarks/bench_team_faults.py``).
+
+    ``team``: the robot ids in election order; ``root``: their output folders and logs;
+    ``credentials``: each robot's team credentials (then every link is mutual TLS); ``robot_args``:
+    arguments every robot gets (``--frames``, ``--fps``, ``--team-timeout``, ...)."""
+
+    def __init__(self, root: Path, team: tuple[str, ...], robot_args: tuple[str, ...] = (),
+                 credentials: dict | None = None) -> None:
+        import os
+
+        from dslam.comm.transport import free_tcp_port
+
+        self.root, self.team, self.robot_args, self.credentials = Path(root), tuple(team), tuple(robot_args), credentials
+        self.scheme = "tcp" if credentials is None else "tls"
+        self.ports = [free_tcp_port() for _ in self.team]
+        self.processes: dict = {}
+        self.env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        self.cwd = Path(__file__).resolve().parents[2]
+
+    def args(self, robot: str, *extra: str) -> list[str]:
+        i = self.team.index(robot)
+        connect = [a for j, port in enumerate(self.ports) if j != i
+                   for a in ("--connect", f"{self.scheme}/127.0.0.1:{port}")]
+        login = ("--credentials", str(self.credentials[robot])) if self.credentials is not None else ()
+        return [sys.executable, "-m", "dslam.team_robot", "--robot", robot, "--team", *self.team,
+                "--listen", f"{self.scheme}/127.0.0.1:{self.ports[i]}", *connect, "--out", str(self.root / robot),
+                *login, *self.robot_args, *extra]
+
+    def start(self, robot: str, *extra: str, log_name: str | None = None) -> None:
+        import subprocess
+
+        log = open(self.root / (log_name or f"{robot}.log"), "w")
+        self.processes[robot] = subprocess.Popen(self.args(robot, *extra), stdout=log, stderr=subprocess.STDOUT,
+                                                 cwd=self.cwd, env=self.env)
+
+    def kill(self, robot: str) -> float:
+        """SIGKILL ``robot``'s process; returns the UNIX time of the kill."""
+        import signal
+
+        at = time.time()
+        self.processes[robot].send_signal(signal.SIGKILL)
+        self.processes[robot].wait()
+        return at
+
+    def wait(self, timeout_s: float) -> dict[str, int]:
+        """Every process's exit code, killing those still running after ``timeout_s`` in all."""
+        import subprocess
+
+        deadline = time.monotonic() + timeout_s
+        codes = {}
+        for robot, process in self.processes.items():
+            try:
+                codes[robot] = process.wait(timeout=max(1.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                codes[robot] = process.wait()
+        return codes
+
+    def stop(self) -> None:
+        for process in self.processes.values():
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+
+    def log(self, name: str) -> str:
+        """A log file's text ('' while it does not exist)."""
+        path = self.root / name
+        return path.read_text() if path.is_file() else ""
 
 
 def main(argv: list[str] | None = None) -> int:
