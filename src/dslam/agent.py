@@ -534,7 +534,6 @@ class Agent:
                 if frame <= start and np.isfinite(factor) and factor > 0:
                     kept[frame] = factor  # one sample a keyframe: a frame seen twice (the pipeline's calibration) counts once
         frames = sorted(kept)
-        tracker.resume_ground([kept[f] for f in frames if f < start], [kept[f] for f in frames if f == start])
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(json.dumps({"frame": f, "factor": kept[f]}) + "\n" for f in frames))
         handle = open(path, "a", buffering=1)
@@ -542,8 +541,8 @@ class Agent:
         def on_sample(factor: float) -> None:
             handle.write(json.dumps({"frame": start + tracker.frames, "factor": factor}) + "\n")
 
-        tracker.on_ground_sample = on_sample
-        tracker.resume_ground(tracker.ground_before, tracker.ground_at_first)  # re-links the callback
+        tracker.on_ground_sample = on_sample  # linked by the reset resume_ground makes
+        tracker.resume_ground([kept[f] for f in frames if f < start], [kept[f] for f in frames if f == start])
         return handle
 
     def _finish(self, transport: Transport, last_frame: int) -> bool:
