@@ -289,3 +289,13 @@ def test_cli_kitti_route_and_split(tmp_path, shared_data):
                  "--out", str(split), "--no-progress"]) == 0
     frames = [r["frames"] for r in json.loads((split / "robots.json").read_text())["robots"]]
     assert frames == [[0, 4], [3, 6]]
+
+
+def test_cli_mono_writes_no_right_images(tmp_path):
+    out = tmp_path / "mono"
+    args = ["sim", "--route", "grid", "--robots", "2", "--frames-per-robot", "100", "--size", "48x16", "--seed", "0",
+            "--mono", "--out", str(out), "--no-progress", "--threads", "1"]
+    assert main(args) == 0
+    for robot in ("robot_0", "robot_1"):
+        assert len(list((out / robot / "image_2").iterdir())) == 100 and not (out / robot / "image_3").exists()
+        assert json.loads((out / robot / "sim.json").read_text())["right"] is False

@@ -309,6 +309,28 @@ def test_validation_set_pools_robots_with_world_positions(tiny_model, validation
     assert sorted(p.name for p in tmp_path.glob("*.npy")) == cached
 
 
+def test_vlad_vectors_from_an_onnx_runner_are_cached_apart_from_the_float_ones(tiny_model, validation_folders, tmp_path):
+    from dslam.train.place import sequence_vlad_vectors
+
+    recognizer = PlaceRecognizer.load(tiny_model).eval()
+
+    class FloatRunner:  # stands in for an ONNX Runtime encoder: the recogniser's own CNN on uint8 images
+        source = str(tiny_model)
+
+        def __call__(self, images):
+            with torch.inference_mode():
+                return recognizer.cnn(torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)).numpy()
+
+    cache = tmp_path / "cache"
+    float_vectors, frames = sequence_vlad_vectors(recognizer, validation_folders[0], 5, cache_dir=cache)
+    onnx_vectors, onnx_frames = sequence_vlad_vectors(recognizer, validation_folders[0], 5, cache_dir=cache,
+                                                      runner=FloatRunner())
+    assert np.array_equal(frames, onnx_frames) and np.allclose(float_vectors, onnx_vectors, atol=1e-6)
+    infos = [json.loads(p.read_text()) for p in sorted(cache.glob("*.json"))]
+    assert len(infos) == 2 and len({i["weights_sha256"] for i in infos}) == 2
+    assert sorted(i["encoder"].split()[0] for i in infos) == ["ONNX", "torch"]
+
+
 def test_refit_chooses_the_best_validation_variant_and_keeps_the_cnn(folders, validation_folders, tiny_model,
                                                                     tmp_path):
     from dslam.models.netvlad import PCABasis, PCAWhitening

@@ -5,6 +5,7 @@ Examples::
     dslam sim --route ../shared/data/kitti_odometry_poses/00.txt --frames 0:200 --size 608x160 --seed 3 --out DIR
     dslam sim --route grid --robots 3 --overlap 0.3 --frames-per-robot 300 --size 608x160 --seed 1 --out DIR
     dslam sim --route 00.txt --split 2 --overlap 0.1 --out DIR     # KITTI 00 shared by two agents
+    dslam sim --route 05.txt --seed 13 --mono --out DIR            # left images only (place recognition)
 """
 from __future__ import annotations
 
@@ -46,6 +47,10 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--depth", action="store_true", help="also write depth/NNNNNN.png (KITTI uint16, m*256)")
     parser.add_argument(
+        "--mono", action="store_true",
+        help="left images only (no image_3/): half the rendering time, enough for place recognition",
+    )
+    parser.add_argument(
         "--keep-heights", action="store_true",
         help="KITTI route: keep the poses' heights as given (default: level KITTI's height drift where the route meets itself)",
     )
@@ -69,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.route != "grid":
         meta["keep_heights"] = bool(args.keep_heights)
-    common = dict(depth=args.depth, threads=args.threads, progress=not args.no_progress)
+    common = dict(depth=args.depth, threads=args.threads, progress=not args.no_progress, right=not args.mono)
     if args.route == "grid":
         if args.split is not None or args.frames != (None, None):
             raise ValueError("--split and --frames apply to a KITTI route, not to --route grid")

@@ -178,6 +178,7 @@ def render_robots(
     threads: int | None = None,
     progress: bool = False,
     meta: dict | None = None,
+    right: bool = True,
 ) -> list[Path]:
     """One KITTI-layout sequence per route in ``out_dir/robot_K/``, plus ``out_dir/robots.json``.
 
@@ -193,7 +194,7 @@ def render_robots(
     for k, route in enumerate(routes):
         folder = render_sequence(
             world, route, out / f"robot_{k}", camera, depth=depth, threads=threads, progress=progress,
-            meta=dict(meta or {}, robot=k),
+            meta=dict(meta or {}, robot=k), right=right,
         )
         folders.append(folder)
         robots.append(

@@ -650,7 +650,8 @@ def _recognizer_fingerprint(recognizer: PlaceRecognizer) -> str:
 
 
 def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every: int = 1, batch: int = 8,
-                          cache_dir: str | Path | None = None, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                          cache_dir: str | Path | None = None, progress: bool = False,
+                          runner=None) -> tuple[np.ndarray, np.ndarray]:
     """Raw (L2-normalised, before PCA) VLAD vectors of left frames ``0, every, 2 every, ...`` of ``folder``.
 
     Returns ``(M, K*D)`` float32 vectors and ``(M,)`` int64 frame indices. With ``cache_dir``, the
@@ -659,6 +660,10 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
     recognizer's encoder + VLAD weights, so a file is reused only for the same weights (the PCA
     does not enter). A cached stride that divides ``every`` serves it too (every 6 from every 2
     or 3): its rows are subsampled, nothing is recomputed.
+
+    ``runner``: an ONNX Runtime encoder (:func:`dslam.runtime.models.load_place_runner`, e.g. the
+    int8 one the robots run) computes the local features instead of the recognizer's float CNN;
+    the cache name then also holds a hash of the ONNX file, so float and int8 vectors never mix.
     """
     import hashlib
 
@@ -668,6 +673,9 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
         raise ValueError(f"sequence_vlad_vectors: every and batch must be >= 1, got every={every}, batch={batch}")
     folder = Path(folder)
     weights = _recognizer_fingerprint(recognizer)
+    if runner is not None:
+        onnx_digest = hashlib.sha256(Path(runner.source).read_bytes()).hexdigest()
+        weights = hashlib.sha256(f"{weights}:onnx:{onnx_digest}".encode()).hexdigest()
     stem = None
     if cache_dir is not None:
         where = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:8]
@@ -694,8 +702,11 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
         for start in starts:
             chunk = frames[start : start + batch]
             images = np.stack([sequence.frame(int(f)).left for f in chunk])
-            tensor = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
-            vectors[start : start + len(chunk)] = recognizer.vlad_vectors(recognizer.cnn(tensor)).numpy()
+            if runner is not None:
+                features = torch.from_numpy(np.ascontiguousarray(runner(images), dtype=np.float32))
+            else:
+                features = recognizer.cnn(torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0))
+            vectors[start : start + len(chunk)] = recognizer.vlad_vectors(features).numpy()
     if stem is not None:
         stem.parent.mkdir(parents=True, exist_ok=True)
         for path, array in ((vectors_path, vectors), (frames_path, frames)):
@@ -703,7 +714,8 @@ def sequence_vlad_vectors(recognizer: PlaceRecognizer, folder: str | Path, every
             np.save(partial, array)
             partial.replace(path)
         info = {"folder": str(folder.resolve()), "every": every, "frames": int(len(frames)),
-                "weights_sha256": weights, "shape": list(vectors.shape)}
+                "weights_sha256": weights, "shape": list(vectors.shape),
+                "encoder": "torch float" if runner is None else f"ONNX Runtime {runner.source}"}
         stem.with_name(stem.name + ".json").write_text(json.dumps(info, indent=2) + "\n")
     return vectors, frames
 
